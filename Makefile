@@ -1,0 +1,29 @@
+# Two entry points: `make demo` (the main job) and `make test` (the suite).
+# Each creates .venv and installs the project into it on a fresh machine.
+# TORCH_SPEC is pinned because an unpinned torch pulls a multi-GB CUDA build;
+# override it, e.g. `make test TORCH_SPEC="torch==2.5.1"`.
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.sst-installed
+
+.PHONY: install test demo clean
+
+$(STAMP): pyproject.toml Makefile
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+demo: $(STAMP)
+	$(PY) scripts/demo.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

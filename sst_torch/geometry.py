@@ -1,0 +1,168 @@
+"""Point-cloud geometry: validation, nearest-neighbour distances, the summed
+distance ``D`` of the paper, and canonical-shape selection.
+
+Use this module whenever two point clouds are compared. Everything works on batched
+torch tensors and runs on any device; nothing here needs trimesh or pybullet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from sst_torch.errors import InputDataError
+
+
+def as_cloud(cloud: Tensor, *, name: str = "cloud", min_points: int = 1) -> Tensor:
+    r"""Check that ``cloud`` is a finite point cloud and return it as a tensor.
+
+    Args:
+        cloud: A `n x 3` or `batch_shape x n x 3` tensor (or anything ``torch.as_tensor``
+            accepts).
+        name: The name used in error messages.
+        min_points: The smallest valid ``n``.
+
+    Returns:
+        The cloud as a floating-point tensor (float64 when the input was an integer or
+        a numpy array of float64).
+
+    Raises:
+        InputDataError: If the cloud has the wrong shape, too few points, or NaN/inf.
+    """
+    if not isinstance(cloud, Tensor):
+        try:
+            cloud = torch.as_tensor(cloud)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise InputDataError(
+                f"{name} must be a tensor or array of shape `n x 3`; got {type(cloud).__name__}"
+            ) from exc
+    if not cloud.is_floating_point():
+        cloud = cloud.to(torch.get_default_dtype())
+    if cloud.dim() < 2 or cloud.shape[-1] != 3:
+        hint = ""
+        if cloud.dim() == 2 and cloud.shape[0] == 3:
+            hint = " It looks transposed (`3 x n`): pass cloud.T instead."
+        elif cloud.dim() < 2:
+            hint = " Reshape it to `n x 3`, e.g. cloud.reshape(-1, 3)."
+        raise InputDataError(
+            f"{name} must have shape `n x 3` or `batch_shape x n x 3`; got shape "
+            f"{tuple(cloud.shape)}.{hint}"
+        )
+    if cloud.shape[-2] < min_points:
+        raise InputDataError(
+            f"{name} has {cloud.shape[-2]} points, but at least {min_points} are needed; "
+            "sample more points from the object."
+        )
+    if not torch.isfinite(cloud).all():
+        bad = (~torch.isfinite(cloud)).any(dim=-1).sum().item()
+        raise InputDataError(
+            f"{name} contains {bad} point(s) with NaN or inf coordinates; remove them "
+            "first, e.g. cloud[torch.isfinite(cloud).all(-1)]."
+        )
+    return cloud
+
+
+def nn_distances(a: Tensor, b: Tensor, *, chunk_size: int = 4096) -> Tensor:
+    r"""Distance from every point of ``a`` to its nearest neighbour in ``b``.
+
+    Args:
+        a: A `batch_shape x n x 3` tensor of query points.
+        b: A `batch_shape x m x 3` tensor of reference points (the batch shapes
+            broadcast).
+        chunk_size: Number of query points handled at once, which bounds the memory to
+            `chunk_size x m` distances per batch element.
+
+    Returns:
+        A `batch_shape x n` tensor of Euclidean distances. It is differentiable with
+        respect to both inputs.
+    """
+    a = as_cloud(a, name="a")
+    b = as_cloud(b, name="b")
+    dtype = torch.promote_types(a.dtype, b.dtype)
+    a, b = a.to(dtype), b.to(dtype)
+    out = []
+    for start in range(0, a.shape[-2], chunk_size):
+        part = a[..., start : start + chunk_size, :]
+        # Squared distances by expansion, clamped at 0 against round-off; the sqrt
+        # is taken only of the minimum, which keeps gradients finite except at exact
+        # coincidence, where we add a tiny epsilon.
+        d2 = (
+            part.pow(2).sum(-1, keepdim=True)
+            - 2.0 * part @ b.transpose(-1, -2)
+            + b.pow(2).sum(-1).unsqueeze(-2)
+        ).clamp_min(0.0)
+        out.append(d2.min(dim=-1).values)
+    d2min = torch.cat(out, dim=-1)
+    return torch.sqrt(d2min + torch.finfo(dtype).tiny)
+
+
+def summed_distance(a: Tensor, b: Tensor) -> Tensor:
+    r"""The paper's shape distance ``D(a, b) = sum_m min_n ||a_m - b_n||``.
+
+    ``D`` is not symmetric: every point of ``a`` looks for its nearest point in ``b``.
+    It does not depend on the order of the points in either cloud.
+
+    Args:
+        a: A `batch_shape x n x 3` tensor.
+        b: A `batch_shape x m x 3` tensor.
+
+    Returns:
+        A `batch_shape` tensor of summed distances (in the units of the clouds).
+    """
+    return nn_distances(a, b).sum(dim=-1)
+
+
+def pairwise_summed_distance(clouds: Sequence[Tensor] | Tensor) -> Tensor:
+    r"""The matrix ``D[i, j] = D(clouds[i], clouds[j])`` for a set of clouds.
+
+    Args:
+        clouds: A list of `n_i x 3` tensors (sizes may differ) or a `N x n x 3` tensor.
+
+    Returns:
+        A `N x N` tensor with a zero diagonal.
+    """
+    clouds = _as_cloud_list(clouds)
+    n = len(clouds)
+    dist = torch.zeros(n, n, dtype=clouds[0].dtype, device=clouds[0].device)
+    for i in range(n):
+        for j in range(n):
+            if i != j:
+                dist[i, j] = summed_distance(clouds[i], clouds[j])
+    return dist
+
+
+def select_canonical(clouds: Sequence[Tensor] | Tensor) -> int:
+    r"""Index of the canonical shape: ``argmin_s sum_i D(s, s_i)``.
+
+    Args:
+        clouds: A list of `n_i x 3` tensors or a `N x n x 3` tensor, at least one.
+
+    Returns:
+        The index of the cloud with the smallest summed distance to all others. Ties
+        go to the lowest index.
+    """
+    dist = pairwise_summed_distance(clouds)
+    return int(torch.argmin(dist.sum(dim=1)).item())
+
+
+def _as_cloud_list(clouds: Sequence[Tensor] | Tensor) -> list[Tensor]:
+    if isinstance(clouds, Tensor):
+        if clouds.dim() != 3:
+            raise InputDataError(
+                f"a stack of clouds must have shape `N x n x 3`; got {tuple(clouds.shape)}"
+            )
+        clouds = list(clouds.unbind(0))
+    clouds = [as_cloud(c, name=f"clouds[{i}]") for i, c in enumerate(clouds)]
+    if not clouds:
+        raise InputDataError("at least one cloud is needed; got an empty list")
+    for i, c in enumerate(clouds):
+        if c.dim() != 2:
+            raise InputDataError(
+                f"clouds[{i}] must have shape `n x 3`; got {tuple(c.shape)}"
+            )
+    dtype = clouds[0].dtype
+    for c in clouds[1:]:
+        dtype = torch.promote_types(dtype, c.dtype)
+    return [c.to(dtype) for c in clouds]
