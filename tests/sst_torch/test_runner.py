@@ -1,0 +1,177 @@
+"""Tests of :mod:`sst_torch.runner` with a real (toy) Gymnasium env in spawned workers."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+import sst_toy_env  # noqa: E402
+from sst_toy_env import ENV_ID, targets, toy_cost  # noqa: E402
+
+from sst_torch.errors import ConfigError, InputDataError  # noqa: E402
+from sst_torch.runner import Job, Runner, RunnerConfig  # noqa: E402
+
+MODULE = "sst_toy_env"
+
+
+def make_jobs(n: int, **env_kwargs: object) -> list[Job]:
+    names = list(sst_toy_env.OBJECTS)
+    jobs = []
+    for i in range(n):
+        name = names[i % len(names)]
+        psi = targets(name)[i % 2] + 0.01 * (i // 2)
+        jobs.append(Job(ENV_ID, name, tuple(psi), seed=i, env_kwargs=env_kwargs, env_module=MODULE))
+    return jobs
+
+
+def read_log(path: Path) -> list[dict]:
+    return [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
+
+
+def test_results_in_order_and_one_env_per_worker(tmp_path: Path) -> None:
+    log = tmp_path / "log.jsonl"
+    jobs = make_jobs(10, log_path=str(log))
+    with Runner(RunnerConfig(n_workers=2, progress=False)) as runner:
+        results = runner.run(jobs)
+        again = runner.run(jobs[:4])  # same workers, same envs
+    assert [r.key for r in results] == [j.key for j in jobs]
+    for job, res in zip(jobs, results):
+        assert res.ok and not res.cached
+        assert res.cost == pytest.approx(toy_cost(job.object, job.psi), abs=1e-5)
+        assert res.info["name"] == job.object
+        assert res.info["reset_info"]["name"] == job.object
+    assert [r.cost for r in again] == [r.cost for r in results[:4]]
+    instances = {e["instance"] for e in read_log(log)}
+    assert len(read_log(log)) == 14
+    assert len(instances) <= 2  # one env (one client) per worker, reused across jobs
+
+
+def test_crashing_worker_gives_error_result_only_for_its_job(tmp_path: Path) -> None:
+    jobs = make_jobs(6, crash_above_x=0.0)
+    crashing = [j.psi[0] > 0 for j in jobs]
+    assert any(crashing) and not all(crashing)
+    with Runner(RunnerConfig(n_workers=2, progress=False)) as runner:
+        results = runner.run(jobs)
+        after = runner.run(make_jobs(2))  # the pool still works
+    for job, res, crash in zip(jobs, results, crashing):
+        if crash:
+            assert not res.ok and "WorkerCrash" in res.error
+            assert res.cost != res.cost  # NaN
+        else:
+            assert res.ok and res.cost == pytest.approx(toy_cost(job.object, job.psi), abs=1e-5)
+    assert all(r.ok for r in after)
+
+
+def test_env_exception_and_timeout_become_error_results(tmp_path: Path) -> None:
+    jobs = make_jobs(4, raise_above_x=0.0)
+    slow = make_jobs(1, sleep_s=30.0)
+    with Runner(RunnerConfig(n_workers=2, progress=False, job_timeout_s=8.0)) as runner:
+        results = runner.run(jobs)
+        timed_out = runner.run(slow)
+    for job, res in zip(jobs, results):
+        if job.psi[0] > 0:
+            assert "simulated failure" in res.error
+        else:
+            assert res.ok
+    assert not timed_out[0].ok and "job_timeout_s" in timed_out[0].error
+
+
+def test_cache_skips_finished_jobs_but_retries_errors(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    log = tmp_path / "log.jsonl"
+    jobs = make_jobs(4, log_path=str(log), raise_above_x=0.0)
+    cfg = RunnerConfig(n_workers=1, progress=False, cache_dir=str(cache))
+    with Runner(cfg) as runner:
+        first = runner.run(jobs + jobs[:1])  # a duplicate runs once
+    n_ok = sum(r.ok for r in first[:4])
+    assert len(read_log(log)) == n_ok and first[4] == first[0]
+    with Runner(cfg) as runner:
+        second = runner.run(jobs)
+        assert runner.n_executed == 4 - n_ok  # only the errors ran again
+    for a, b in zip(first, second):
+        assert b.cached == a.ok
+        if a.ok:
+            assert a.cost == b.cost
+    assert len(list(cache.glob("*.json"))) == n_ok
+    assert not list(cache.glob(".*.tmp"))
+
+
+_KILL_SCRIPT = """
+import sys
+sys.path.insert(0, {here!r})
+from test_runner import make_jobs
+from sst_torch.runner import Runner, RunnerConfig
+jobs = make_jobs(12, log_path={log!r}, sleep_s=0.4)
+with Runner(RunnerConfig(n_workers=2, progress=False, cache_dir={cache!r})) as r:
+    r.run(jobs)
+"""
+
+
+def test_kill_midway_and_resume_runs_no_finished_sim_twice(tmp_path: Path) -> None:
+    cache, log = tmp_path / "cache", tmp_path / "log.jsonl"
+    code = _KILL_SCRIPT.format(here=str(HERE), log=str(log), cache=str(cache))
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(cache.glob("*.json"))) < 4:
+            assert proc.poll() is None, "the run ended before it could be killed"
+            assert time.monotonic() < deadline, "no progress"
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGKILL)  # the parent and its workers, at once
+    finally:
+        proc.wait()
+    finished = {p.stem for p in cache.glob("*.json")}
+    ran_before = len(read_log(log))
+    assert 4 <= len(finished) < 12
+
+    jobs = make_jobs(12, log_path=str(log), sleep_s=0.4)
+    with Runner(RunnerConfig(n_workers=2, progress=False, cache_dir=str(cache))) as runner:
+        results = runner.run(jobs)
+        executed = runner.n_executed
+    assert len(results) == 12 and all(r.ok for r in results)  # none lost
+    assert {r.key for r in results if r.cached} == finished  # all finished ones reused
+    assert executed == 12 - len(finished)  # no finished sim ran again
+    assert len(read_log(log)) - ran_before == 12 - len(finished)
+    for job, res in zip(jobs, results):
+        assert res.cost == pytest.approx(toy_cost(job.object, job.psi), abs=1e-5)
+
+
+def test_ray_backend_runs_the_same_jobs(tmp_path: Path) -> None:
+    ray = pytest.importorskip("ray")
+    jobs = make_jobs(4)
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        runner = Runner(RunnerConfig(backend="ray", progress=False))
+        results = runner.run(jobs + make_jobs(2, crash_above_x=0.0)[1:2])
+    finally:
+        ray.shutdown()
+    for job, res in zip(jobs, results):
+        assert res.ok and res.cost == pytest.approx(toy_cost(job.object, job.psi), abs=1e-5)
+    assert not results[-1].ok
+
+
+def test_bad_jobs_and_settings_raise() -> None:
+    with pytest.raises(InputDataError, match="6 values"):
+        Job(ENV_ID, "cup_a", (0.0,) * 5, seed=0)
+    with pytest.raises(InputDataError, match="finite"):
+        Job(ENV_ID, "cup_a", (float("nan"),) * 6, seed=0)
+    with pytest.raises(InputDataError, match="JSON"):
+        Job(ENV_ID, "cup_a", (0.0,) * 6, seed=0, env_kwargs={"x": object()})
+    with pytest.raises(ConfigError, match="backend"):
+        RunnerConfig(backend="dask")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="n_workers"):
+        RunnerConfig(n_workers=0)
+    a = Job(ENV_ID, "cup_a", (0.0,) * 6, seed=0)
+    assert a.key == Job(ENV_ID, "cup_a", [0] * 6, seed=0).key != Job(ENV_ID, "cup_a", (0.0,) * 6, seed=1).key
