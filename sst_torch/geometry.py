@@ -82,20 +82,26 @@ def nn_distances(a: Tensor, b: Tensor, *, chunk_size: int = 4096) -> Tensor:
     b = as_cloud(b, name="b")
     dtype = torch.promote_types(a.dtype, b.dtype)
     a, b = a.to(dtype), b.to(dtype)
+    batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    a = a.expand(*batch, *a.shape[-2:])
+    b = b.expand(*batch, *b.shape[-2:])
+    tiny = torch.finfo(dtype).tiny
     out = []
     for start in range(0, a.shape[-2], chunk_size):
         part = a[..., start : start + chunk_size, :]
-        # Squared distances by expansion, clamped at 0 against round-off; the sqrt
-        # is taken only of the minimum, which keeps gradients finite except at exact
-        # coincidence, where we add a tiny epsilon.
-        d2 = (
-            part.pow(2).sum(-1, keepdim=True)
-            - 2.0 * part @ b.transpose(-1, -2)
-            + b.pow(2).sum(-1).unsqueeze(-2)
-        ).clamp_min(0.0)
-        out.append(d2.min(dim=-1).values)
-    d2min = torch.cat(out, dim=-1)
-    return torch.sqrt(d2min + torch.finfo(dtype).tiny)
+        # Find the nearest neighbour by the fast expansion of squared distances, then
+        # measure the distance to it exactly, so D(a, a) == 0 and the gradient is
+        # that of the true distance (finite at coincidence thanks to ``tiny``).
+        with torch.no_grad():
+            d2 = (
+                part.pow(2).sum(-1, keepdim=True)
+                - 2.0 * part @ b.transpose(-1, -2)
+                + b.pow(2).sum(-1).unsqueeze(-2)
+            )
+            idx = d2.argmin(dim=-1)
+        nearest = torch.gather(b, -2, idx.unsqueeze(-1).expand(*idx.shape, 3))
+        out.append(torch.sqrt((part - nearest).pow(2).sum(-1) + tiny))
+    return torch.cat(out, dim=-1)
 
 
 def summed_distance(a: Tensor, b: Tensor) -> Tensor:

@@ -1,0 +1,25 @@
+"""Object families (cups, spatulas), the default catalogue, and user-mesh import."""
+
+from __future__ import annotations
+
+from envs.objects.base import SSTObject
+from envs.objects.cups import CupObject, CupParams, generate_cups, make_cup
+from envs.objects.catalogue import CUPS, SPATULAS, get_object
+from envs.objects.spatulas import SpatulaObject, SpatulaParams, generate_spatulas, make_spatula
+from envs.objects.mesh_import import load_mesh_object
+
+__all__ = [
+    "CUPS",
+    "SPATULAS",
+    "CupObject",
+    "CupParams",
+    "SSTObject",
+    "SpatulaObject",
+    "SpatulaParams",
+    "generate_cups",
+    "generate_spatulas",
+    "get_object",
+    "load_mesh_object",
+    "make_cup",
+    "make_spatula",
+]

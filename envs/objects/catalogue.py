@@ -1,0 +1,86 @@
+"""The default catalogue: 12 cups and 12 spatulas with stable names.
+
+Use :func:`get_object` to build a catalogue object by name. The names and their
+parameters never change between versions; new objects get new names.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from envs.errors import UnknownObjectError
+from envs.objects.base import SSTObject
+from envs.objects.cups import CupParams, make_cup
+from envs.objects.spatulas import SpatulaParams, make_spatula
+
+# name: (height, max_diameter, lip_diameter, widest_height, base_diameter, wall, bottom,
+#        lower_exponent)
+_CUP_TABLE: dict[str, tuple[float, ...]] = {
+    "cup_tumbler": (0.100, 0.075, 0.075, 0.100, 0.055, 0.004, 0.008, 1.0),
+    "cup_shot": (0.060, 0.050, 0.050, 0.060, 0.040, 0.003, 0.006, 1.0),
+    "cup_pint": (0.150, 0.085, 0.085, 0.150, 0.060, 0.004, 0.010, 1.0),
+    "cup_flute": (0.130, 0.070, 0.070, 0.130, 0.035, 0.003, 0.008, 2.2),
+    "cup_bowl": (0.070, 0.100, 0.100, 0.070, 0.050, 0.004, 0.006, 1.8),
+    "cup_mug": (0.095, 0.080, 0.080, 0.095, 0.074, 0.005, 0.007, 1.0),
+    "cup_barrel": (0.110, 0.085, 0.070, 0.055, 0.065, 0.004, 0.008, 0.6),
+    "cup_jar": (0.130, 0.090, 0.065, 0.080, 0.070, 0.005, 0.010, 0.7),
+    "cup_tulip": (0.120, 0.080, 0.072, 0.090, 0.045, 0.003, 0.008, 1.3),
+    "cup_belly": (0.090, 0.095, 0.060, 0.035, 0.075, 0.004, 0.006, 0.5),
+    "cup_squat": (0.065, 0.095, 0.095, 0.065, 0.080, 0.004, 0.006, 1.0),
+    "cup_vase": (0.140, 0.075, 0.055, 0.045, 0.050, 0.004, 0.012, 0.6),
+}
+
+# name: (handle_angle, head_thickness, head_length, head_width, tip_angle, handle_length)
+_SPATULA_TABLE: dict[str, tuple[float, ...]] = {
+    "spatula_turner": (15.0, 0.0030, 0.100, 0.080, 20.0, 0.18),
+    "spatula_fish": (25.0, 0.0020, 0.130, 0.070, 12.0, 0.20),
+    "spatula_wide": (10.0, 0.0040, 0.090, 0.110, 25.0, 0.16),
+    "spatula_narrow": (20.0, 0.0030, 0.120, 0.050, 18.0, 0.22),
+    "spatula_steep": (40.0, 0.0030, 0.090, 0.075, 22.0, 0.15),
+    "spatula_flat": (5.0, 0.0035, 0.100, 0.085, 30.0, 0.20),
+    "spatula_thick": (18.0, 0.0060, 0.080, 0.080, 40.0, 0.17),
+    "spatula_long": (22.0, 0.0025, 0.140, 0.090, 15.0, 0.25),
+    "spatula_short": (12.0, 0.0030, 0.065, 0.070, 25.0, 0.12),
+    "spatula_square": (30.0, 0.0040, 0.100, 0.100, 30.0, 0.18),
+    "spatula_pancake": (8.0, 0.0020, 0.110, 0.100, 10.0, 0.21),
+    "spatula_mini": (35.0, 0.0025, 0.060, 0.055, 20.0, 0.10),
+}
+
+#: Names of the catalogue cups, in catalogue order.
+CUPS: tuple[str, ...] = tuple(_CUP_TABLE)
+#: Names of the catalogue spatulas, in catalogue order.
+SPATULAS: tuple[str, ...] = tuple(_SPATULA_TABLE)
+
+
+def cup_params(name: str) -> CupParams:
+    """The parameters of a catalogue cup."""
+    return CupParams(*_CUP_TABLE[_check(name, CUPS)])
+
+
+def spatula_params(name: str) -> SpatulaParams:
+    """The parameters of a catalogue spatula."""
+    return SpatulaParams(*_SPATULA_TABLE[_check(name, SPATULAS)])
+
+
+def get_object(name: str) -> SSTObject:
+    """Build (once, then cached) the catalogue object called ``name``.
+
+    Raises:
+        UnknownObjectError: If ``name`` is not a catalogue name; the message lists them.
+    """
+    return _build(_check(name, CUPS + SPATULAS))
+
+
+@lru_cache(maxsize=None)
+def _build(name: str) -> SSTObject:
+    if name in _CUP_TABLE:
+        return make_cup(cup_params(name), name=name)
+    return make_spatula(spatula_params(name), name=name)
+
+
+def _check(name: object, valid: tuple[str, ...]) -> str:
+    if not isinstance(name, str) or name not in valid:
+        raise UnknownObjectError(
+            f"unknown object {name!r}; valid names are: {', '.join(valid)}"
+        )
+    return name

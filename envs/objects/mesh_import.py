@@ -1,0 +1,155 @@
+"""Import of a user mesh (OBJ, STL or PLY) as an :class:`SSTObject`.
+
+Use :func:`load_mesh_object` to bring your own cup, spatula or tool into the
+environments. The mesh is validated (watertight, or repaired, otherwise an error), its
+units are checked, and its convex decomposition is computed with CoACD and cached on
+disk under a key of the file's content and the settings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from envs.errors import MeshError
+from envs.objects.base import SSTObject
+
+#: Suffixes that :func:`load_mesh_object` reads.
+MESH_SUFFIXES = (".obj", ".stl", ".ply")
+
+#: A plausible object's largest extent, in metres.
+PLAUSIBLE_EXTENT_M = (0.01, 2.0)
+
+
+def default_cache_dir() -> Path:
+    """``$SST_CACHE_DIR`` or ``~/.cache/sst``, where decompositions are kept."""
+    return Path(os.environ.get("SST_CACHE_DIR", Path.home() / ".cache" / "sst"))
+
+
+def load_mesh_object(
+    path: str | os.PathLike[str],
+    *,
+    name: str | None = None,
+    scale: float = 1.0,
+    family: str = "mesh",
+    threshold: float = 0.05,
+    cache_dir: str | os.PathLike[str] | None = None,
+) -> SSTObject:
+    """Load a mesh file as an object in metres, with a cached convex decomposition.
+
+    The object's frame is the file's frame, scaled by ``scale``.
+
+    Args:
+        path: An OBJ, STL or PLY file.
+        name: The object's name (the file's stem by default).
+        scale: Factor to metres, e.g. ``0.001`` for a file in millimetres.
+        family: The family recorded on the object.
+        threshold: CoACD's concavity threshold (smaller gives more, tighter pieces).
+        cache_dir: Where decompositions are cached (:func:`default_cache_dir` by default).
+
+    Returns:
+        An :class:`SSTObject` with the generic (containment-based) volume sampler and
+        its bounding-box extents as features.
+
+    Raises:
+        MeshError: If the file cannot be read, is not watertight after repair, or its
+            size in metres is implausible.
+    """
+    path = Path(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(
+            f"cannot read {str(path)!r}: the suffix {path.suffix!r} is not one of "
+            f"{', '.join(MESH_SUFFIXES)}; convert the file first"
+        )
+    if not path.is_file():
+        raise MeshError(f"mesh file {str(path)!r} does not exist")
+    if not (np.isfinite(scale) and scale > 0):
+        raise MeshError(f"scale must be a positive number; got {scale!r}")
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise MeshError(f"cannot read mesh file {str(path)!r}: {exc}") from exc
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise MeshError(f"mesh file {str(path)!r} holds no triangles")
+    mesh = mesh.copy()
+    mesh.apply_scale(scale)
+    mesh = _repair(mesh, path)
+    extent = float(mesh.extents.max())
+    lo, hi = PLAUSIBLE_EXTENT_M
+    if not lo <= extent <= hi:
+        suggestion = 0.001 if extent > 100 * hi else 0.01 if extent > hi else 100.0
+        raise MeshError(
+            f"mesh {str(path)!r} is {extent:g} m across after scale={scale}, outside the "
+            f"plausible range [{lo}, {hi}] m; if the file is in other units, pass "
+            f"scale={scale * suggestion:g}"
+        )
+    pieces = _decompose_cached(path, mesh, threshold, cache_dir)
+    return SSTObject(
+        name=name or path.stem,
+        family=family,
+        mesh=mesh,
+        convex_pieces=pieces,
+        features={f"extent_{a}": float(e) for a, e in zip("xyz", mesh.extents)},
+        params={"path": str(path), "scale": scale, "threshold": threshold},
+    )
+
+
+def _repair(mesh: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
+    if not mesh.is_watertight:
+        mesh.merge_vertices()
+        trimesh.repair.fill_holes(mesh)
+        trimesh.repair.fix_normals(mesh)
+    if not mesh.is_watertight:
+        raise MeshError(
+            f"mesh {str(path)!r} is not watertight and could not be repaired (open "
+            "boundaries remain after merging vertices and filling holes); close it in a "
+            "mesh editor, e.g. with a 'make manifold' or 'fill holes' tool"
+        )
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def _decompose_cached(
+    path: Path, mesh: trimesh.Trimesh, threshold: float, cache_dir: str | os.PathLike[str] | None
+) -> tuple[np.ndarray, ...]:
+    digest = hashlib.sha256()
+    digest.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    digest.update(f"coacd|{threshold}".encode())
+    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    file = folder / "decompositions" / f"{digest.hexdigest()[:32]}.npz"
+    if file.is_file():
+        with np.load(file) as data:
+            return tuple(data[f"piece_{i}"] for i in range(int(data["count"])))
+    pieces = decompose(mesh, threshold=threshold)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=file.parent, suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            np.savez(handle, count=len(pieces), **{f"piece_{i}": p for i, p in enumerate(pieces)})
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, file)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return pieces
+
+
+def decompose(mesh: trimesh.Trimesh, *, threshold: float = 0.05, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """Approximate convex decomposition with CoACD: the vertices `(v_i, 3)` of each piece."""
+    import coacd
+
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(
+        coacd.Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)),
+        threshold=threshold,
+        seed=seed,
+    )
+    return tuple(np.asarray(v, dtype=float) for v, _ in parts)

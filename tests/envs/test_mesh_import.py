@@ -1,0 +1,69 @@
+"""Tests of user-mesh import."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from envs.errors import MeshError
+from envs.objects import load_mesh_object
+
+
+@pytest.mark.parametrize("suffix", [".stl", ".obj", ".ply"])
+def test_import_roundtrip_and_cached_decomposition(tmp_path, suffix):
+    mesh = trimesh.creation.box(extents=[0.08, 0.06, 0.04])
+    path = tmp_path / f"block{suffix}"
+    mesh.export(path)
+    obj = load_mesh_object(path, cache_dir=tmp_path / "cache")
+    assert obj.name == "block" and obj.family == "mesh"
+    assert obj.mesh.is_watertight
+    assert obj.mesh.volume == pytest.approx(0.08 * 0.06 * 0.04, rel=1e-6)
+    assert obj.features["extent_x"] == pytest.approx(0.08)
+    assert len(obj.convex_pieces) >= 1
+    cached = list((tmp_path / "cache" / "decompositions").glob("*.npz"))
+    assert len(cached) == 1
+    again = load_mesh_object(path, cache_dir=tmp_path / "cache")
+    for a, b in zip(obj.convex_pieces, again.convex_pieces):
+        np.testing.assert_array_equal(a, b)
+    pts = obj.sample_volume(200, seed=0)
+    assert pts.shape == (200, 3) and (np.abs(pts) <= [0.04, 0.03, 0.02]).all()
+
+
+def test_millimetre_file_is_flagged_with_the_scale_to_use(tmp_path):
+    path = tmp_path / "mm.stl"
+    trimesh.creation.box(extents=[80.0, 60.0, 40.0]).export(path)
+    with pytest.raises(MeshError, match="scale=0.01|scale=0.001"):
+        load_mesh_object(path, cache_dir=tmp_path)
+    obj = load_mesh_object(path, scale=0.001, cache_dir=tmp_path)
+    assert obj.mesh.extents.max() == pytest.approx(0.08)
+
+
+def test_hole_is_repaired(tmp_path):
+    box = trimesh.creation.box(extents=[0.05, 0.05, 0.05])
+    holed = trimesh.Trimesh(box.vertices, box.faces[:-1], process=False)
+    path = tmp_path / "holed.obj"
+    holed.export(path)
+    assert load_mesh_object(path, cache_dir=tmp_path).mesh.is_watertight
+
+
+def test_unrepairable_mesh(tmp_path):
+    sheet = trimesh.Trimesh(
+        [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.2, 0.0, 0.05]],
+        [[0, 1, 2], [1, 3, 2], [1, 4, 3]],
+    )
+    path = tmp_path / "sheet.ply"
+    sheet.export(path)
+    with pytest.raises(MeshError, match="not watertight"):
+        load_mesh_object(path, cache_dir=tmp_path)
+
+
+def test_unreadable_files(tmp_path):
+    bad = tmp_path / "garbage.stl"
+    bad.write_bytes(b"\x00\x01 not a mesh at all")
+    with pytest.raises(MeshError, match="garbage.stl"):
+        load_mesh_object(bad, cache_dir=tmp_path)
+    with pytest.raises(MeshError, match="does not exist"):
+        load_mesh_object(tmp_path / "missing.obj", cache_dir=tmp_path)
+    with pytest.raises(MeshError, match="suffix"):
+        load_mesh_object(tmp_path / "model.fbx", cache_dir=tmp_path)

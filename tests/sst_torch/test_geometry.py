@@ -1,0 +1,88 @@
+"""Tests of point-cloud geometry: validation, D and canonical selection."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sst_torch.errors import InputDataError
+from sst_torch.geometry import (
+    as_cloud,
+    nn_distances,
+    pairwise_summed_distance,
+    select_canonical,
+    summed_distance,
+)
+
+
+def _cloud(n: int, seed: int) -> torch.Tensor:
+    return torch.randn(n, 3, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
+def test_distance_to_itself_is_zero():
+    a = _cloud(200, 0)
+    assert summed_distance(a, a).item() == pytest.approx(0.0, abs=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(2, 60), m=st.integers(2, 60))
+def test_distance_ignores_point_order(seed, n, m):
+    a, b = _cloud(n, seed), _cloud(m, seed + 1)
+    g = torch.Generator().manual_seed(seed)
+    pa, pb = torch.randperm(n, generator=g), torch.randperm(m, generator=g)
+    assert summed_distance(a[pa], b[pb]).item() == pytest.approx(summed_distance(a, b).item())
+
+
+def test_distance_matches_brute_force_and_is_batched():
+    a, b = _cloud(50, 1), _cloud(70, 2)
+    brute = torch.cdist(a, b).min(dim=1).values.sum()
+    assert summed_distance(a, b).item() == pytest.approx(brute.item(), rel=1e-10)
+    batch = summed_distance(torch.stack([a, a + 1]), b)
+    assert batch.shape == (2,)
+    assert batch[0].item() == pytest.approx(brute.item(), rel=1e-10)
+    # Chunked evaluation gives the same answer as one block.
+    torch.testing.assert_close(nn_distances(a, b, chunk_size=7), nn_distances(a, b))
+
+
+def test_distance_is_differentiable():
+    a = _cloud(30, 3).requires_grad_(True)
+    summed_distance(a, _cloud(40, 4)).backward()
+    assert torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
+
+
+def test_canonical_is_the_central_shape():
+    base = _cloud(100, 5)
+    clouds = [base + 2.0, base, base - 2.0, base + torch.tensor([0.0, 2.0, 0.0])]
+    assert select_canonical(clouds) == 1
+    dist = pairwise_summed_distance(clouds)
+    assert dist.shape == (4, 4) and torch.all(dist.diagonal() < 1e-9)
+    assert select_canonical(torch.stack(clouds)) == 1
+
+
+def test_canonical_accepts_clouds_of_different_sizes():
+    assert select_canonical([_cloud(30, 1), _cloud(50, 2) * 0.1, _cloud(40, 3)]) == 1
+
+
+@pytest.mark.parametrize(
+    "cloud, match",
+    [
+        (torch.zeros(0, 3), "0 points"),
+        (torch.zeros(3, 50), "transposed"),
+        (torch.zeros(12), "Reshape"),
+        (torch.tensor([[0.0, float("nan"), 0.0], [1.0, 1.0, 1.0]]), "NaN"),
+        (torch.tensor([[0.0, float("inf"), 0.0]]), "inf"),
+        ("not a cloud", "tensor or array"),
+    ],
+)
+def test_bad_clouds_get_clear_errors(cloud, match):
+    with pytest.raises(InputDataError, match=match):
+        as_cloud(cloud)
+    with pytest.raises(ValueError):
+        summed_distance(cloud, _cloud(10, 0))
+
+
+def test_empty_list_of_clouds():
+    with pytest.raises(InputDataError, match="at least one cloud"):
+        select_canonical([])
