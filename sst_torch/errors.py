@@ -30,3 +30,7 @@ class SSTWarning(UserWarning):
 
 class DroppedDataWarning(SSTWarning):
     """Some data points were not usable (NaN or inf) and were dropped."""
+
+
+class ModelFitWarning(SSTWarning):
+    """A model fit failed; the previous model (or the initial hyperparameters) is kept."""

@@ -1,0 +1,575 @@
+"""The GP cost model ``C(theta, psi)`` of SST (section III.B of the paper).
+
+Use this module to learn, from executions ``(theta, psi, cost)``, a Gaussian process that
+predicts the cost of control ``psi`` on an object of latent shape ``theta``, with its
+uncertainty. The acquisition loop (:mod:`sst_torch.acquisition`) and the SST policy
+(:mod:`sst_torch.policies.sst`) work on top of it.
+
+The model is a BoTorch :class:`~botorch.models.SingleTaskGP` over GP inputs
+`n x (k + 6)` (``theta`` first, then ``psi``), in float64, with
+
+- a :class:`~botorch.models.transforms.input.Normalize` input transform whose bounds are
+  fixed when the model is built (theta bounds from the training latents with a margin,
+  psi bounds given by the environment), so normalisation never depends on train or eval
+  mode;
+- a :class:`~botorch.models.transforms.outcome.Standardize` outcome transform;
+- a kernel chosen by :attr:`CostModelConfig.kernel`:
+
+  * ``"product"`` (default): ``ScaleKernel(Matern52_theta * Matern52_psi)``, a shape
+    kernel over the `k` theta dims times a control kernel over the 6 psi dims, each with
+    ARD lengthscales and BoTorch's dimension-scaled log-normal lengthscale prior. The
+    product says: two executions are alike only if both the shapes and the controls are
+    alike. Matern-5/2 lets the cost change faster than an RBF allows, which the pour
+    cost (a fraction of particles, with sharp edges between spilling and not) needs.
+  * ``"rbf"``: BoTorch's default, one RBF kernel with ARD over all `k + 6` dims and the
+    dimension-scaled prior, no output scale.
+
+  The choice was checked on held-out data with :func:`compare_kernels` (numbers in the
+  project README); pass ``covar_module`` to use any other kernel.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+from dataclasses import asdict, dataclass
+from os import PathLike
+from pathlib import Path
+from typing import Literal
+
+import torch
+from botorch.exceptions.errors import ModelFittingError
+from botorch.fit import fit_gpytorch_mll
+from botorch.models import SingleTaskGP
+from botorch.models.transforms.input import Normalize
+from botorch.models.transforms.outcome import Standardize
+from botorch.models.utils.gpytorch_modules import get_covar_module_with_dim_scaled_prior
+from gpytorch.kernels import Kernel, ScaleKernel
+from gpytorch.likelihoods import Likelihood
+from gpytorch.mlls import ExactMarginalLogLikelihood
+from linear_operator.utils.errors import NotPSDError
+from torch import Tensor
+
+from sst_torch.errors import (
+    ConfigError,
+    DroppedDataWarning,
+    InputDataError,
+    ModelFitWarning,
+    NotFittedError,
+)
+
+__all__ = [
+    "PSI_DIM",
+    "CostModel",
+    "CostModelConfig",
+    "build_kernel",
+    "compare_kernels",
+    "latent_bounds",
+    "spearman",
+]
+
+#: Dimension of the control ``psi``: an oriented point ``(x1, y1, z1, x2, y2, z2)``.
+PSI_DIM = 6
+_FORMAT = "sst_torch.CostModel/1"
+DTYPE = torch.float64
+
+KernelName = Literal["product", "rbf"]
+_KERNELS = ("product", "rbf")
+
+
+@dataclass(frozen=True)
+class CostModelConfig:
+    """Settings of :class:`CostModel`.
+
+    Attributes:
+        kernel: ``"product"`` (shape kernel times control kernel, Matern-5/2, ARD) or
+            ``"rbf"`` (one RBF with ARD over all dims). Ignored when a ``covar_module``
+            is passed to :class:`CostModel`.
+        theta_margin: Margin added on each side of the theta range of the training
+            latents, as a fraction of that range, when the theta bounds are derived
+            from data.
+        max_fit_attempts: Attempts :func:`botorch.fit.fit_gpytorch_mll` makes before a
+            fit counts as failed.
+    """
+
+    kernel: KernelName = "product"
+    theta_margin: float = 0.1
+    max_fit_attempts: int = 5
+
+    def __post_init__(self) -> None:
+        if self.kernel not in _KERNELS:
+            raise ConfigError(f"kernel={self.kernel!r} is unknown; use one of {_KERNELS}.")
+        if not (math.isfinite(self.theta_margin) and self.theta_margin >= 0):
+            raise ConfigError(
+                f"theta_margin={self.theta_margin} must be a finite number >= 0, e.g. 0.1."
+            )
+        if self.max_fit_attempts < 1:
+            raise ConfigError(f"max_fit_attempts={self.max_fit_attempts} must be >= 1.")
+
+
+def _as_bounds(bounds: Tensor, *, dim: int | None, name: str) -> Tensor:
+    bounds = torch.as_tensor(bounds, dtype=DTYPE).detach().clone()
+    if bounds.dim() != 2 or bounds.shape[0] != 2 or (dim is not None and bounds.shape[1] != dim):
+        want = f"`2 x {dim}`" if dim is not None else "`2 x d`"
+        raise InputDataError(f"{name} must have shape {want}; got {tuple(bounds.shape)}.")
+    if not torch.isfinite(bounds).all():
+        raise InputDataError(f"{name} contains NaN or inf: {bounds.tolist()}.")
+    bad = (bounds[0] >= bounds[1]).nonzero().flatten().tolist()
+    if bad:
+        raise InputDataError(
+            f"{name} are out of order (lower >= upper) in dims {bad}: lower="
+            f"{bounds[0, bad].tolist()}, upper={bounds[1, bad].tolist()}; row 0 must hold "
+            "the lower bounds and row 1 the upper bounds."
+        )
+    return bounds
+
+
+def latent_bounds(latents: Tensor, *, margin: float = 0.1) -> Tensor:
+    r"""Bounds of a set of latents, widened by a margin.
+
+    Args:
+        latents: A `n x k` tensor of latents, e.g. the shape space's training latents.
+        margin: Added on each side, as a fraction of each dim's range. A dim whose range
+            is zero gets a half-width of 1.
+
+    Returns:
+        A `2 x k` float64 tensor: row 0 the lower bounds, row 1 the upper bounds.
+    """
+    latents = torch.as_tensor(latents, dtype=DTYPE)
+    if latents.dim() != 2 or latents.shape[0] == 0:
+        raise InputDataError(
+            f"latents must have shape `n x k` with n >= 1; got {tuple(latents.shape)}."
+        )
+    if not torch.isfinite(latents).all():
+        raise InputDataError("latents contain NaN or inf; encode the shapes again.")
+    lo, hi = latents.min(0).values, latents.max(0).values
+    width = hi - lo
+    pad = torch.where(width > 0, margin * width, torch.ones_like(width))
+    return torch.stack([lo - pad, hi + pad])
+
+
+def build_kernel(name: KernelName, *, dim_theta: int) -> Kernel:
+    r"""Build one of the named kernels over GP inputs `n x (k + 6)`.
+
+    Args:
+        name: ``"product"`` or ``"rbf"`` (see the module docstring).
+        dim_theta: ``k``, the latent dimension; the psi dims follow the theta dims.
+
+    Returns:
+        A GPyTorch kernel, in float64.
+    """
+    if name not in _KERNELS:
+        raise ConfigError(f"kernel={name!r} is unknown; use one of {_KERNELS}.")
+    d = dim_theta + PSI_DIM
+    if name == "rbf":
+        return get_covar_module_with_dim_scaled_prior(ard_num_dims=d).to(DTYPE)
+    shape = get_covar_module_with_dim_scaled_prior(
+        ard_num_dims=dim_theta, use_rbf_kernel=False, active_dims=list(range(dim_theta))
+    )
+    control = get_covar_module_with_dim_scaled_prior(
+        ard_num_dims=PSI_DIM, use_rbf_kernel=False, active_dims=list(range(dim_theta, d))
+    )
+    return ScaleKernel(shape * control).to(DTYPE)
+
+
+def _inputs(theta: Tensor, psi: Tensor) -> Tensor:
+    """Concatenate broadcast ``theta`` (`... x k`) and ``psi`` (`... x 6`)."""
+    theta = torch.as_tensor(theta, dtype=DTYPE)
+    psi = torch.as_tensor(psi, dtype=DTYPE)
+    if psi.dim() == 0 or psi.shape[-1] != PSI_DIM:
+        raise InputDataError(f"psi must have shape `batch_shape x 6`; got {tuple(psi.shape)}.")
+    if theta.dim() == 0:
+        raise InputDataError("theta must have shape `batch_shape x k`; got a scalar.")
+    batch = torch.broadcast_shapes(theta.shape[:-1], psi.shape[:-1])
+    theta = theta.expand(*batch, theta.shape[-1])
+    psi = psi.expand(*batch, PSI_DIM)
+    return torch.cat([theta, psi], dim=-1)
+
+
+class CostModel:
+    r"""GP cost model ``C(theta, psi)`` with fixed normalisation bounds.
+
+    Example:
+        >>> model = CostModel(psi_bounds=env_psi_bounds, theta_bounds=latent_bounds(Z))
+        >>> model.fit(theta, psi, cost)        # `n x k`, `n x 6`, `n`
+        >>> mean, std = model.predict(theta_new, psi_candidates)   # `k`, `N x 6`
+
+    Args:
+        psi_bounds: A `2 x 6` tensor of control bounds (metric, from the env).
+        theta_bounds: A `2 x k` tensor of latent bounds, e.g. :func:`latent_bounds` of
+            the shape space's training latents. When None, they are derived from the
+            theta of the first fit, with :attr:`CostModelConfig.theta_margin`, and then
+            kept fixed.
+        config: Settings; None means :class:`CostModelConfig` defaults.
+        covar_module: A kernel over `n x (k + 6)` to use instead of the configured one.
+            It is deep-copied for every fit. A model with a custom kernel saves, but
+            :meth:`load` then needs the same kernel passed again.
+        likelihood: A likelihood to use instead of BoTorch's default Gaussian
+            likelihood (deep-copied for every fit).
+    """
+
+    def __init__(
+        self,
+        *,
+        psi_bounds: Tensor,
+        theta_bounds: Tensor | None = None,
+        config: CostModelConfig | None = None,
+        covar_module: Kernel | None = None,
+        likelihood: Likelihood | None = None,
+    ) -> None:
+        self.config = config if config is not None else CostModelConfig()
+        if not isinstance(self.config, CostModelConfig):
+            raise TypeError(f"config must be a CostModelConfig; got {type(config).__name__}.")
+        self.psi_bounds = _as_bounds(psi_bounds, dim=PSI_DIM, name="psi_bounds")
+        self.theta_bounds = (
+            None if theta_bounds is None else _as_bounds(theta_bounds, dim=None, name="theta_bounds")
+        )
+        self._covar_template = covar_module
+        self._likelihood_template = likelihood
+        self.model: SingleTaskGP | None = None
+        self.train_X = torch.empty(0, 0, dtype=DTYPE)
+        self.train_Y = torch.empty(0, dtype=DTYPE)
+        #: GP inputs `m x (k + 6)` whose cost was NaN or inf, dropped from training.
+        self.dropped_X = torch.empty(0, 0, dtype=DTYPE)
+        self._all_X = torch.empty(0, 0, dtype=DTYPE)
+        self._all_y = torch.empty(0, dtype=DTYPE)
+        #: Number of fits that failed (the previous model was kept each time).
+        self.fit_failures = 0
+        #: Whether the latest call to :meth:`fit` optimised the hyperparameters.
+        self.last_fit_ok = False
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def dim_theta(self) -> int:
+        """``k``, the latent dimension (known once bounds or data are set)."""
+        if self.theta_bounds is None:
+            raise NotFittedError("dim_theta is unknown until theta_bounds are set or fit is called.")
+        return self.theta_bounds.shape[1]
+
+    @property
+    def bounds(self) -> Tensor:
+        """A `2 x (k + 6)` tensor: theta bounds, then psi bounds."""
+        if self.theta_bounds is None:
+            raise NotFittedError("bounds are unknown until theta_bounds are set or fit is called.")
+        return torch.cat([self.theta_bounds, self.psi_bounds], dim=1)
+
+    @property
+    def is_fitted(self) -> bool:
+        """Whether a model is available for prediction."""
+        return self.model is not None
+
+    @property
+    def num_data(self) -> int:
+        """Number of training points (finite costs)."""
+        return self.train_Y.shape[0]
+
+    # ------------------------------------------------------------------ fitting
+    def _check_data(self, theta: Tensor, psi: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:
+        X = _inputs(theta, psi)
+        cost = torch.as_tensor(cost, dtype=DTYPE).reshape(-1)
+        if X.dim() != 2 or X.shape[0] != cost.shape[0]:
+            raise InputDataError(
+                f"theta `n x k`, psi `n x 6` and cost `n` must agree in n; got inputs "
+                f"{tuple(X.shape)} and cost {tuple(cost.shape)}."
+            )
+        if not torch.isfinite(X).all():
+            raise InputDataError(
+                "theta or psi contain NaN or inf; only costs may be non-finite (they are "
+                "dropped). Check the shape encoding and the controls."
+            )
+        if self.theta_bounds is not None and X.shape[1] != self.theta_bounds.shape[1] + PSI_DIM:
+            raise InputDataError(
+                f"theta has {X.shape[1] - PSI_DIM} dims but theta_bounds has "
+                f"{self.theta_bounds.shape[1]}; encode with the same shape space."
+            )
+        return X, cost
+
+    def fit(self, theta: Tensor, psi: Tensor, cost: Tensor) -> CostModel:
+        r"""Fit the GP to all of the given executions (replacing earlier data).
+
+        NaN or inf costs (failed simulations) are dropped with a
+        :class:`~sst_torch.errors.DroppedDataWarning` and kept in :attr:`dropped_X`.
+        Duplicate points are fine. If the hyperparameter fit fails, the previous model
+        is kept (or, on a first fit, the initial hyperparameters), all data is kept,
+        :attr:`fit_failures` grows and a :class:`~sst_torch.errors.ModelFitWarning` is
+        issued.
+
+        Args:
+            theta: A `n x k` tensor of latents (or `k`, broadcast over n).
+            psi: A `n x 6` tensor of metric controls.
+            cost: A `n` tensor of costs.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            InputDataError: If there are no finite costs, or the shapes disagree.
+        """
+        X, cost = self._check_data(theta, psi, cost)
+        finite = torch.isfinite(cost)
+        if not finite.all():
+            bad = (~finite).nonzero().flatten().tolist()
+            warnings.warn(
+                f"Dropped {len(bad)} of {cost.shape[0]} points with NaN or inf cost "
+                f"(indices {bad[:10]}{'...' if len(bad) > 10 else ''}): failed simulations.",
+                DroppedDataWarning,
+                stacklevel=2,
+            )
+        if not finite.any():
+            raise InputDataError(
+                f"The cost model needs at least one point with a finite cost; got none of "
+                f"{cost.shape[0]}. Collect demonstrations or executions first."
+            )
+        self._all_X, self._all_y = X, cost
+        self.dropped_X = X[~finite]
+        X, cost = X[finite], cost[finite]
+        if self.theta_bounds is None:
+            self.theta_bounds = latent_bounds(X[:, :-PSI_DIM], margin=self.config.theta_margin)
+        self.train_X, self.train_Y = X, cost
+        model = self._build(X, cost)
+        mll = ExactMarginalLogLikelihood(model.likelihood, model)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", category=UserWarning)
+                fit_gpytorch_mll(mll, max_attempts=self.config.max_fit_attempts)
+        except (ModelFittingError, NotPSDError, torch.linalg.LinAlgError, ValueError) as exc:
+            self.fit_failures += 1
+            self.last_fit_ok = False
+            kept = "the previous model" if self.model is not None else "the initial hyperparameters"
+            warnings.warn(
+                f"Fitting the cost model on {X.shape[0]} points failed ({exc!r}); keeping "
+                f"{kept} and all data. Check for extreme costs or use kernel='rbf'.",
+                ModelFitWarning,
+                stacklevel=2,
+            )
+            if self.model is None:
+                model.load_state_dict(self._build(X, cost).state_dict())
+                self.model = model.eval()
+            return self
+        self.model = model.eval()
+        self.last_fit_ok = True
+        return self
+
+    def update(self, theta: Tensor, psi: Tensor, cost: Tensor) -> CostModel:
+        r"""Add executions to the training data and refit on all of it.
+
+        Args:
+            theta: A `n x k` tensor of latents (or `k`).
+            psi: A `n x 6` tensor of metric controls.
+            cost: A `n` tensor of costs (non-finite ones are dropped).
+
+        Returns:
+            ``self``.
+        """
+        X, cost = self._check_data(theta, psi, cost)
+        if self._all_X.numel():
+            X, cost = torch.cat([self._all_X, X]), torch.cat([self._all_y, cost])
+        k = X.shape[1] - PSI_DIM
+        return self.fit(X[:, :k], X[:, k:], cost)
+
+    def _build(self, X: Tensor, y: Tensor) -> SingleTaskGP:
+        k = X.shape[1] - PSI_DIM
+        if self._covar_template is not None:
+            covar = copy.deepcopy(self._covar_template)
+        else:
+            covar = build_kernel(self.config.kernel, dim_theta=k)
+        likelihood = (
+            copy.deepcopy(self._likelihood_template) if self._likelihood_template is not None else None
+        )
+        return SingleTaskGP(
+            X,
+            y.unsqueeze(-1),
+            likelihood=likelihood,
+            covar_module=covar,
+            input_transform=Normalize(d=X.shape[1], bounds=self.bounds),
+            outcome_transform=Standardize(m=1),
+        ).to(DTYPE)
+
+    # ------------------------------------------------------------------ prediction
+    def predict(self, theta: Tensor, psi: Tensor) -> tuple[Tensor, Tensor]:
+        r"""Posterior mean and standard deviation of the cost (latent f, no noise).
+
+        Differentiable with respect to ``theta`` and ``psi``.
+
+        Args:
+            theta: A `batch_shape x k` tensor of latents (broadcast against psi).
+            psi: A `batch_shape x 6` tensor of metric controls.
+
+        Returns:
+            ``(mean, std)``, each a `batch_shape` tensor in cost units.
+        """
+        if self.model is None:
+            raise NotFittedError("The cost model is not fitted; call fit(theta, psi, cost) first.")
+        X = _inputs(theta, psi)
+        if X.shape[-1] != self.bounds.shape[1]:
+            raise InputDataError(
+                f"theta has {X.shape[-1] - PSI_DIM} dims; this model expects {self.dim_theta}."
+            )
+        batch = X.shape[:-1]
+        post = self.model.posterior(X.reshape(-1, X.shape[-1]))
+        mean = post.mean.reshape(batch)
+        std = post.variance.clamp_min(0).sqrt().reshape(batch)
+        return mean, std
+
+    # ------------------------------------------------------------------ persistence
+    def state(self) -> dict[str, object]:
+        """Everything :meth:`from_state` needs, as tensors and plain values."""
+        if self.model is None:
+            raise NotFittedError("Only a fitted cost model can be saved; call fit first.")
+        return {
+            "format": _FORMAT,
+            "config": asdict(self.config),
+            "custom_kernel": self._covar_template is not None,
+            "custom_likelihood": self._likelihood_template is not None,
+            "theta_bounds": self.theta_bounds,
+            "psi_bounds": self.psi_bounds,
+            "train_X": self.train_X,
+            "train_Y": self.train_Y,
+            "all_X": self._all_X,
+            "all_y": self._all_y,
+            "fit_failures": self.fit_failures,
+            "model_state": self.model.state_dict(),
+        }
+
+    @classmethod
+    def from_state(
+        cls,
+        state: dict[str, object],
+        *,
+        covar_module: Kernel | None = None,
+        likelihood: Likelihood | None = None,
+    ) -> CostModel:
+        """Rebuild a model saved by :meth:`state` (no refit: same predictions)."""
+        if not isinstance(state, dict) or state.get("format") != _FORMAT:
+            raise InputDataError(f"Not a saved CostModel (expected format {_FORMAT!r}).")
+        if state["custom_kernel"] and covar_module is None:
+            raise InputDataError(
+                "This cost model was saved with a custom kernel; pass the same covar_module to load it."
+            )
+        if state["custom_likelihood"] and likelihood is None:
+            raise InputDataError(
+                "This cost model was saved with a custom likelihood; pass the same likelihood to load it."
+            )
+        out = cls(
+            psi_bounds=state["psi_bounds"],
+            theta_bounds=state["theta_bounds"],
+            config=CostModelConfig(**state["config"]),
+            covar_module=covar_module,
+            likelihood=likelihood,
+        )
+        out.train_X, out.train_Y = state["train_X"], state["train_Y"]
+        out._all_X, out._all_y = state["all_X"], state["all_y"]
+        out.dropped_X = out._all_X[~torch.isfinite(out._all_y)]
+        out.fit_failures = int(state["fit_failures"])
+        model = out._build(out.train_X, out.train_Y)
+        model.load_state_dict(state["model_state"])
+        out.model = model.eval()
+        out.last_fit_ok = True
+        return out
+
+    def save(self, path: str | PathLike[str]) -> None:
+        """Save training data, state dict and configuration to one file (atomically)."""
+        from sst_torch.atomic import atomic_torch_save
+
+        atomic_torch_save(self.state(), Path(path))
+
+    @classmethod
+    def load(
+        cls,
+        path: str | PathLike[str],
+        *,
+        covar_module: Kernel | None = None,
+        likelihood: Likelihood | None = None,
+    ) -> CostModel:
+        """Load a model saved by :meth:`save` (uses ``torch.load(weights_only=True)``)."""
+        state = torch.load(Path(path), weights_only=True)
+        return cls.from_state(state, covar_module=covar_module, likelihood=likelihood)
+
+
+def compare_kernels(
+    theta: Tensor,
+    psi: Tensor,
+    cost: Tensor,
+    *,
+    psi_bounds: Tensor,
+    kernels: tuple[KernelName, ...] = _KERNELS,
+    n_folds: int = 5,
+    group: Tensor | None = None,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    r"""Compare kernels by cross-validation on held-out data.
+
+    Args:
+        theta: A `n x k` tensor of latents.
+        psi: A `n x 6` tensor of controls.
+        cost: A `n` tensor of costs (finite).
+        psi_bounds: A `2 x 6` tensor of control bounds.
+        kernels: Names of the kernels to compare.
+        n_folds: Number of folds (random folds, or one fold per group when ``group``
+            is given: leave-one-object-out).
+        group: Optional `n` integer tensor, e.g. the object index of each point.
+        seed: Seed of the random fold assignment.
+
+    Returns:
+        For each kernel: ``rmse``, ``nlpd`` (mean negative log predictive density, with
+        the fitted noise) and ``spearman`` of the held-out predictions.
+    """
+    X = _inputs(theta, psi)
+    cost = torch.as_tensor(cost, dtype=DTYPE).reshape(-1)
+    k = X.shape[1] - PSI_DIM
+    n = X.shape[0]
+    if group is None:
+        gen = torch.Generator().manual_seed(seed)
+        folds = torch.randperm(n, generator=gen) % n_folds
+    else:
+        folds = torch.unique(torch.as_tensor(group), return_inverse=True)[1]
+    tb = latent_bounds(X[:, :k])
+    out: dict[str, dict[str, float]] = {}
+    for name in kernels:
+        mus, sds, noises, ys = [], [], [], []
+        for f in folds.unique():
+            test = folds == f
+            m = CostModel(psi_bounds=psi_bounds, theta_bounds=tb, config=CostModelConfig(kernel=name))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ModelFitWarning)
+                m.fit(X[~test, :k], X[~test, k:], cost[~test])
+            with torch.no_grad():
+                mu, sd = m.predict(X[test, :k], X[test, k:])
+                noise = m.model.likelihood.noise.reshape(()) * m.model.outcome_transform.stdvs.reshape(()) ** 2
+            mus.append(mu)
+            sds.append(sd)
+            noises.append(noise.expand_as(mu))
+            ys.append(cost[test])
+        mu, sd, noise, y = map(torch.cat, (mus, sds, noises, ys))
+        var = sd**2 + noise
+        nlpd = 0.5 * (torch.log(2 * math.pi * var) + (y - mu) ** 2 / var)
+        out[name] = {
+            "rmse": float(((y - mu) ** 2).mean().sqrt()),
+            "nlpd": float(nlpd.mean()),
+            "spearman": spearman(mu, y),
+        }
+    return out
+
+
+def spearman(a: Tensor, b: Tensor) -> float:
+    r"""Spearman rank correlation of two `n` tensors (average ranks for ties)."""
+    a = torch.as_tensor(a, dtype=DTYPE).reshape(-1)
+    b = torch.as_tensor(b, dtype=DTYPE).reshape(-1)
+    if a.shape != b.shape or a.numel() < 2:
+        raise InputDataError(f"spearman needs two tensors of the same size >= 2; got {a.shape}, {b.shape}.")
+
+    def rank(x: Tensor) -> Tensor:
+        order = x.argsort()
+        r = torch.empty_like(x)
+        r[order] = torch.arange(x.numel(), dtype=DTYPE)
+        # average the ranks of ties
+        uniq, inv = torch.unique(x, return_inverse=True)
+        sums = torch.zeros(uniq.numel(), dtype=DTYPE).index_add_(0, inv, r)
+        counts = torch.zeros(uniq.numel(), dtype=DTYPE).index_add_(0, inv, torch.ones_like(r))
+        return (sums / counts)[inv]
+
+    ra, rb = rank(a), rank(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denom = (ra.norm() * rb.norm()).item()
+    return float((ra * rb).sum() / denom) if denom > 0 else float("nan")

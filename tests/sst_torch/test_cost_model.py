@@ -1,0 +1,179 @@
+"""Tests of :mod:`sst_torch.cost_model` with the real BoTorch/GPyTorch stack."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+from gpytorch.kernels import RBFKernel
+
+from sst_torch.cost_model import (
+    CostModel,
+    CostModelConfig,
+    compare_kernels,
+    latent_bounds,
+    spearman,
+)
+from sst_torch.errors import (
+    ConfigError,
+    DroppedDataWarning,
+    InputDataError,
+    ModelFitWarning,
+    NotFittedError,
+)
+
+D = torch.float64
+PSI_BOUNDS = torch.tensor([[-0.1] * 6, [0.1] * 6], dtype=D)
+
+
+def data(n: int, *, k: int = 2, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    theta = torch.rand(n, k, generator=g, dtype=D)
+    psi = (torch.rand(n, 6, generator=g, dtype=D) - 0.5) * 0.2
+    cost = 1 - torch.exp(-((psi[:, :3] - 0.04 * theta[:, :1]) ** 2).sum(-1) / 0.005)
+    return theta, psi, cost
+
+
+class FlakyKernel(RBFKernel):
+    """A real kernel that turns non-PSD (negated) when ``broken`` is set."""
+
+    broken = False
+
+    def forward(self, x1, x2, **params):  # type: ignore[override]
+        out = super().forward(x1, x2, **params)
+        return -out - 10.0 if self.broken else out
+
+
+@pytest.mark.parametrize("kernel", ["product", "rbf"])
+def test_fits_and_predicts_held_out_cost(kernel: str) -> None:
+    theta, psi, cost = data(100)
+    model = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(kernel=kernel))
+    model.fit(theta[:80], psi[:80], cost[:80])
+    mean, std = model.predict(theta[80:], psi[80:])
+    assert mean.shape == std.shape == (20,) and mean.dtype == D
+    rmse = (mean - cost[80:]).pow(2).mean().sqrt()
+    assert rmse < 0.5 * cost[80:].std()
+    assert (std > 0).all()
+    # std grows away from the data
+    far = model.predict(theta[0], torch.full((6,), 0.1, dtype=D))[1]
+    near = model.predict(theta[0], psi[0])[1]
+    assert far > near
+
+
+def test_bounds_are_fixed_and_broadcasting_and_grad() -> None:
+    theta, psi, cost = data(30)
+    model = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
+    expected = latent_bounds(theta, margin=0.1)
+    torch.testing.assert_close(model.theta_bounds, expected)
+    tf = model.model.input_transform
+    assert not tf.learn_bounds
+    torch.testing.assert_close(tf.bounds, torch.cat([expected, PSI_BOUNDS], 1))
+    # theta `k` broadcasts against psi `b1 x b2 x 6`
+    p = psi[:6].reshape(2, 3, 6).clone().requires_grad_(True)
+    mean, std = model.predict(theta[0], p)
+    assert mean.shape == (2, 3)
+    (mean + std).sum().backward()
+    assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
+    with pytest.raises(InputDataError, match="dims"):
+        model.predict(torch.zeros(3, dtype=D), psi[:2])
+
+
+def test_nan_costs_are_dropped_with_warning_and_recorded() -> None:
+    theta, psi, cost = data(20)
+    cost[[3, 7]] = torch.tensor([float("nan"), float("inf")], dtype=D)
+    model = CostModel(psi_bounds=PSI_BOUNDS)
+    with pytest.warns(DroppedDataWarning, match="Dropped 2 of 20"):
+        model.fit(theta, psi, cost)
+    assert model.num_data == 18 and model.dropped_X.shape == (2, 8)
+    torch.testing.assert_close(model.dropped_X[:, 2:], psi[[3, 7]])
+    assert torch.isfinite(model.predict(theta, psi)[0]).all()
+
+
+def test_zero_points_raise_and_duplicates_are_fine() -> None:
+    model = CostModel(psi_bounds=PSI_BOUNDS)
+    with pytest.raises(InputDataError, match="at least one"):
+        model.fit(torch.zeros(0, 2, dtype=D), torch.zeros(0, 6, dtype=D), torch.zeros(0, dtype=D))
+    with pytest.raises(InputDataError, match="at least one"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DroppedDataWarning)
+        model.fit(torch.zeros(2, 2, dtype=D), torch.zeros(2, 6, dtype=D), torch.full((2,), float("nan")))
+    with pytest.raises(NotFittedError):
+        model.predict(torch.zeros(2, dtype=D), torch.zeros(6, dtype=D))
+    theta, psi, cost = data(5)
+    rep = lambda t: t.repeat(4, *([1] * (t.dim() - 1)))  # noqa: E731
+    model.fit(rep(theta), rep(psi), rep(cost))
+    assert model.num_data == 20
+    mean, _ = model.predict(theta, psi)
+    assert (mean - cost).abs().max() < 0.1
+
+
+def test_fit_failure_keeps_previous_model_and_all_data() -> None:
+    theta, psi, cost = data(25)
+    kernel = FlakyKernel(ard_num_dims=8)
+    model = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(theta), covar_module=kernel)
+    model.fit(theta[:20], psi[:20], cost[:20])
+    before = model.predict(theta, psi)[0].detach()
+    old = model.model
+    kernel.broken = True  # every later fit deep-copies the now non-PSD kernel
+    with pytest.warns(ModelFitWarning, match="keeping the previous model"):
+        model.update(theta[20:], psi[20:], cost[20:])
+    assert model.model is old and model.fit_failures == 1 and not model.last_fit_ok
+    assert model.num_data == 25  # all data kept for the next fit
+    torch.testing.assert_close(model.predict(theta, psi)[0].detach(), before)
+    kernel.broken = False
+    model.update(theta[:0], psi[:0], cost[:0])
+    assert model.last_fit_ok and model.model.train_inputs[0].shape[0] == 25
+
+
+def test_save_load_roundtrip_weights_only(tmp_path: Path) -> None:
+    theta, psi, cost = data(30)
+    cost[0] = float("nan")
+    model = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(kernel="rbf", theta_margin=0.2))
+    with pytest.warns(DroppedDataWarning):
+        model.fit(theta, psi, cost)
+    path = tmp_path / "cost.pt"
+    model.save(path)
+    torch.load(path, weights_only=True)  # loadable with the safe loader
+    loaded = CostModel.load(path)
+    assert loaded.config == model.config
+    torch.testing.assert_close(loaded.train_X, model.train_X)
+    torch.testing.assert_close(loaded.dropped_X, model.dropped_X)
+    for a, b in zip(model.predict(theta, psi), loaded.predict(theta, psi)):
+        torch.testing.assert_close(a, b)
+    custom = CostModel(psi_bounds=PSI_BOUNDS, covar_module=RBFKernel(ard_num_dims=8)).fit(theta[1:], psi[1:], cost[1:])
+    custom.save(path)
+    with pytest.raises(InputDataError, match="custom kernel"):
+        CostModel.load(path)
+    torch.testing.assert_close(
+        CostModel.load(path, covar_module=RBFKernel(ard_num_dims=8)).predict(theta, psi)[0],
+        custom.predict(theta, psi)[0],
+    )
+
+
+def test_bad_settings_raise() -> None:
+    with pytest.raises(InputDataError, match="out of order"):
+        CostModel(psi_bounds=PSI_BOUNDS.flip(0))
+    with pytest.raises(InputDataError, match="2 x 6"):
+        CostModel(psi_bounds=torch.zeros(2, 5))
+    with pytest.raises(ConfigError, match="kernel"):
+        CostModelConfig(kernel="linear")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="theta_margin"):
+        CostModelConfig(theta_margin=-1.0)
+    theta, psi, cost = data(5)
+    psi[0, 0] = float("nan")
+    with pytest.raises(InputDataError, match="only costs"):
+        CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
+
+
+def test_compare_kernels_and_spearman() -> None:
+    theta, psi, cost = data(60)
+    group = torch.arange(60) % 3
+    res = compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=group)
+    assert set(res) == {"product", "rbf"}
+    for r in res.values():
+        assert r["rmse"] < cost.std() and r["spearman"] > 0.5
+    x = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    assert spearman(x, x**3) == pytest.approx(1.0)
+    assert spearman(x, -x) == pytest.approx(-1.0)
+    assert spearman(torch.tensor([1.0, 1.0, 2.0]), torch.tensor([0.0, 0.0, 5.0])) == pytest.approx(1.0)
