@@ -1,0 +1,174 @@
+"""The paper's evaluation protocol: object splits and paired statistics against WARP.
+
+Use :func:`protocol_splits` to draw the repetitions (shape set, policy set, test set),
+and :func:`relative_to_baseline` to turn per-execution costs into the paper's table:
+each method's cost minus the baseline's mean cost on the same test object in the same
+repetition, as a mean with a 95 % confidence interval (Student t).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from sst_torch.errors import ConfigError, InputDataError
+
+__all__ = ["Execution", "Split", "mean_ci", "protocol_splits", "relative_to_baseline"]
+
+
+@dataclass(frozen=True)
+class Split:
+    """One repetition of the protocol.
+
+    Attributes:
+        repetition: Index of the repetition.
+        shape_set: Objects whose clouds train the shape space.
+        policy_set: Objects (a subset of ``shape_set``) with collected policy data.
+        test_set: Held-out objects, in none of the above.
+    """
+
+    repetition: int
+    shape_set: tuple[str, ...]
+    policy_set: tuple[str, ...]
+    test_set: tuple[str, ...]
+
+
+def protocol_splits(
+    objects: Sequence[str],
+    *,
+    n_repetitions: int = 5,
+    n_shape: int = 7,
+    n_policy: int = 4,
+    seed: int = 0,
+) -> list[Split]:
+    """Draw the paper's repetitions: 7 shape objects, 4 of them policy objects, the rest test.
+
+    Args:
+        objects: The catalogue, e.g. 12 names.
+        n_repetitions: Number of repetitions.
+        n_shape: Size of the shape data set.
+        n_policy: Size of the policy set, drawn from the shape set.
+        seed: Seed of the draws; the same seed gives the same splits.
+
+    Returns:
+        One :class:`Split` per repetition; every object not in the shape set is a test
+        object.
+    """
+    objects = tuple(objects)
+    if len(set(objects)) != len(objects):
+        raise InputDataError(f"object names must be unique; got {objects}")
+    if not 0 < n_policy <= n_shape < len(objects):
+        raise ConfigError(
+            f"need 0 < n_policy ({n_policy}) <= n_shape ({n_shape}) < number of objects "
+            f"({len(objects)}), so that at least one object is left to test on"
+        )
+    if n_repetitions < 1:
+        raise ConfigError(f"n_repetitions must be at least 1; got {n_repetitions}")
+    rng = np.random.default_rng(seed)
+    splits = []
+    for rep in range(n_repetitions):
+        order = rng.permutation(len(objects))
+        shape = tuple(objects[i] for i in order[:n_shape])
+        policy = tuple(shape[i] for i in sorted(rng.choice(n_shape, n_policy, replace=False)))
+        test = tuple(objects[i] for i in order[n_shape:])
+        splits.append(Split(rep, shape, policy, test))
+    return splits
+
+
+def mean_ci(values: Iterable[float], *, confidence: float = 0.95) -> tuple[float, float]:
+    """Mean and half-width of its Student-t confidence interval.
+
+    Args:
+        values: At least one finite value.
+        confidence: The interval's coverage, in ``(0, 1)``.
+
+    Returns:
+        ``(mean, half_width)``; the half-width is 0 for a single value.
+    """
+    x = np.asarray(list(values), dtype=float)
+    if x.size == 0:
+        raise InputDataError("mean_ci needs at least one value; got none")
+    if not np.isfinite(x).all():
+        raise InputDataError(f"mean_ci got {int((~np.isfinite(x)).sum())} NaN/inf values")
+    if not 0 < confidence < 1:
+        raise ConfigError(f"confidence must lie in (0, 1); got {confidence}")
+    if x.size == 1:
+        return float(x[0]), 0.0
+    sem = x.std(ddof=1) / math.sqrt(x.size)
+    return float(x.mean()), float(stats.t.ppf(0.5 + confidence / 2, x.size - 1) * sem)
+
+
+@dataclass(frozen=True)
+class Execution:
+    """One execution of a method on a test object.
+
+    Attributes:
+        repetition: The protocol repetition.
+        object: The test object's name.
+        method: The method's name, e.g. ``"SST"`` or ``"WARP"``.
+        seed: The simulation seed.
+        cost: The simulated cost.
+    """
+
+    repetition: int
+    object: str
+    method: str
+    seed: int
+    cost: float
+
+
+def relative_to_baseline(
+    executions: Sequence[Execution],
+    *,
+    baseline: str = "WARP",
+    confidence: float = 0.95,
+) -> dict[str, tuple[float, float, int]]:
+    """Each method's cost minus the baseline's mean, paired per repetition and object.
+
+    For every execution of a method, the baseline's mean cost on the same object in the
+    same repetition is subtracted; the differences are then summarised by
+    :func:`mean_ci`. Negative values mean the method beats the baseline.
+
+    Args:
+        executions: All executions, the baseline's included. Executions with a
+            non-finite cost are skipped.
+        baseline: The baseline method's name.
+        confidence: The interval's coverage.
+
+    Returns:
+        ``{method: (mean, half_width, n)}`` for every method other than the baseline.
+
+    Raises:
+        InputDataError: If some (repetition, object) of a method has no baseline run.
+    """
+    base: dict[tuple[int, str], list[float]] = {}
+    for e in executions:
+        if e.method == baseline and math.isfinite(e.cost):
+            base.setdefault((e.repetition, e.object), []).append(e.cost)
+    if not base:
+        raise InputDataError(f"no finite executions of the baseline {baseline!r}")
+    diffs: dict[str, list[float]] = {}
+    for e in executions:
+        if e.method == baseline or not math.isfinite(e.cost):
+            continue
+        key = (e.repetition, e.object)
+        if key not in base:
+            raise InputDataError(
+                f"{e.method} ran on {e.object!r} in repetition {e.repetition}, but the "
+                f"baseline {baseline!r} did not; run the baseline there too"
+            )
+        diffs.setdefault(e.method, []).append(e.cost - float(np.mean(base[key])))
+    return {m: (*mean_ci(d, confidence=confidence), len(d)) for m, d in diffs.items()}
+
+
+def summarise(results: Mapping[str, tuple[float, float, int]], *, baseline: str = "WARP") -> str:
+    """The paper's table for one task as Markdown: ``method-W | mean ± ci``."""
+    short = baseline[0]
+    lines = ["| | mean ± 95% CI | n |", "|---|---|---|"]
+    for method, (mean, ci, n) in results.items():
+        lines.append(f"| {method}-{short} | {mean:+.3f} ± {ci:.3f} | {n} |")
+    return "\n".join(lines)

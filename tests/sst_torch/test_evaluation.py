@@ -1,0 +1,69 @@
+"""Tests of the evaluation protocol's splits and paired statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sst_torch.errors import ConfigError, InputDataError
+from sst_torch.evaluation import Execution, mean_ci, protocol_splits, relative_to_baseline, summarise
+
+NAMES = [f"obj{i}" for i in range(12)]
+
+
+def test_splits_follow_the_protocol_and_are_seeded():
+    splits = protocol_splits(NAMES, seed=3)
+    assert len(splits) == 5
+    for s in splits:
+        assert len(s.shape_set) == 7 and len(s.policy_set) == 4 and len(s.test_set) == 5
+        assert set(s.policy_set) <= set(s.shape_set)
+        assert not set(s.test_set) & set(s.shape_set)
+        assert set(s.shape_set) | set(s.test_set) == set(NAMES)
+    assert splits == protocol_splits(NAMES, seed=3)
+    assert splits != protocol_splits(NAMES, seed=4)
+    assert len({s.test_set for s in splits}) > 1
+
+
+@pytest.mark.parametrize("kw", [{"n_shape": 12}, {"n_policy": 8}, {"n_policy": 0}, {"n_repetitions": 0}])
+def test_bad_split_settings(kw):
+    with pytest.raises(ConfigError):
+        protocol_splits(NAMES, **kw)
+
+
+def test_mean_ci_matches_the_t_interval():
+    x = np.array([0.1, 0.4, 0.35, 0.8, 0.2])
+    mean, half = mean_ci(x)
+    lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
+    assert mean == pytest.approx(x.mean())
+    assert half == pytest.approx((hi - lo) / 2)
+    assert mean_ci([0.3]) == (0.3, 0.0)
+    with pytest.raises(InputDataError, match="at least one"):
+        mean_ci([])
+    with pytest.raises(InputDataError, match="NaN"):
+        mean_ci([0.1, float("nan")])
+
+
+def test_relative_to_baseline_pairs_per_object_and_repetition():
+    ex = []
+    # WARP costs 0.8 on A and 0.2 on B; SST costs 0.1 less on each, FSST the same as WARP.
+    for obj, warp in [("A", 0.8), ("B", 0.2)]:
+        for s in range(4):
+            ex.append(Execution(0, obj, "WARP", s, warp + (0.01 if s % 2 else -0.01)))
+            ex.append(Execution(0, obj, "SST", 100 + s, warp - 0.1))
+            ex.append(Execution(0, obj, "FSST", 200 + s, warp))
+    ex.append(Execution(0, "A", "SST", 999, float("nan")))  # skipped
+    out = relative_to_baseline(ex)
+    assert set(out) == {"SST", "FSST"}
+    assert out["SST"][0] == pytest.approx(-0.1) and out["SST"][2] == 8
+    assert out["SST"][1] == pytest.approx(0.0, abs=1e-12)
+    assert out["FSST"][0] == pytest.approx(0.0, abs=1e-12)
+    assert "SST-W | -0.100" in summarise(out)
+
+
+def test_missing_baseline_is_an_error():
+    ex = [Execution(0, "A", "WARP", 0, 0.5), Execution(0, "B", "SST", 1, 0.1)]
+    with pytest.raises(InputDataError, match="'B'"):
+        relative_to_baseline(ex)
+    with pytest.raises(InputDataError, match="baseline"):
+        relative_to_baseline([Execution(0, "A", "SST", 0, 0.5)])
