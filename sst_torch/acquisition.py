@@ -1,0 +1,372 @@
+"""BoTorch UCB acquisition and the self-supervised data-collection loop (GP-UCB).
+
+Use :func:`propose_controls` to pick the next control(s) ``psi`` for an object of known
+latent shape ``theta``: BoTorch's ``UpperConfidenceBound(model, beta, maximize=False)``
+(or ``qUpperConfidenceBound`` on the negated cost for a batch of ``q``), optimised with
+``optimize_acqf(..., fixed_features=...)`` so that only the 6 psi dims move. Use
+:func:`collect` to run the whole loop of the paper (section V.A): start from each
+object's expert demonstrations, then, round after round, propose by UCB for every
+object, execute the batch through the :class:`~sst_torch.runner.Runner`, and refit the
+:class:`~sst_torch.cost_model.CostModel` on all data. The :class:`Dataset` is saved
+atomically after every batch, and ``resume=True`` continues it.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from botorch.acquisition import UpperConfidenceBound, qUpperConfidenceBound
+from botorch.acquisition.objective import LinearMCObjective
+from botorch.optim import optimize_acqf
+from botorch.sampling import SobolQMCNormalSampler
+from torch import Tensor
+
+from sst_torch.atomic import atomic_torch_save
+from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig
+from sst_torch.errors import ConfigError, InputDataError
+from sst_torch.runner import Job, JobResult, Runner
+
+__all__ = [
+    "AcquisitionConfig",
+    "CollectionConfig",
+    "Dataset",
+    "collect",
+    "job_seed",
+    "propose_controls",
+]
+
+DTYPE = torch.float64
+_FORMAT = "sst_torch.Dataset/1"
+
+
+@dataclass(frozen=True)
+class AcquisitionConfig:
+    """Settings of :func:`propose_controls`.
+
+    Attributes:
+        beta: UCB trade-off; the bound is ``mu - sqrt(beta) * sigma`` on the cost.
+        batch: ``q``, the controls proposed at once (``q > 1`` uses qUCB).
+        num_restarts: Restarts of the acquisition optimiser.
+        raw_samples: Raw samples for the optimiser's initial conditions.
+        mc_samples: Quasi-MC samples of qUCB (``batch > 1`` only).
+    """
+
+    beta: float = 2.0
+    batch: int = 1
+    num_restarts: int = 8
+    raw_samples: int = 256
+    mc_samples: int = 256
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.beta, (int, float)) and math.isfinite(self.beta) and self.beta >= 0):
+            raise ConfigError(f"beta={self.beta} must be a finite number >= 0 (e.g. 2.0).")
+        for name in ("batch", "num_restarts", "raw_samples", "mc_samples"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name}={value!r} must be an integer >= 1.")
+
+
+def propose_controls(
+    model: CostModel,
+    theta: Tensor,
+    *,
+    config: AcquisitionConfig | None = None,
+    seed: int = 0,
+) -> Tensor:
+    r"""The next control(s) to try on an object of latent shape ``theta``, by UCB.
+
+    Args:
+        model: A fitted cost model.
+        theta: A `k` latent, held fixed while psi is optimised.
+        config: Settings; None means defaults (``q = config.batch``).
+        seed: Seed of the optimiser's random initial conditions and qUCB's samples.
+
+    Returns:
+        A `q x 6` float64 tensor of metric controls inside the model's psi bounds.
+    """
+    config = config if config is not None else AcquisitionConfig()
+    if model.model is None:
+        raise InputDataError("propose_controls needs a fitted cost model; call model.fit first.")
+    theta = torch.as_tensor(theta, dtype=DTYPE).reshape(-1)
+    k = model.dim_theta
+    if theta.shape[0] != k or not torch.isfinite(theta).all():
+        raise InputDataError(f"theta must be a finite `k` tensor with k={k}; got {theta.tolist()}.")
+    q = config.batch
+    if q == 1:
+        acq = UpperConfidenceBound(model.model, beta=config.beta, maximize=False)
+    else:
+        acq = qUpperConfidenceBound(
+            model.model,
+            beta=config.beta,
+            sampler=SobolQMCNormalSampler(torch.Size([config.mc_samples]), seed=seed),
+            objective=LinearMCObjective(weights=-torch.ones(1, dtype=DTYPE)),
+        )
+    bounds = model.bounds.clone()
+    bounds[0, :k] = torch.minimum(bounds[0, :k], theta)
+    bounds[1, :k] = torch.maximum(bounds[1, :k], theta)
+    with torch.random.fork_rng(), warnings.catch_warnings():
+        torch.manual_seed(seed)
+        warnings.simplefilter("ignore", category=RuntimeWarning)
+        candidates, _ = optimize_acqf(
+            acq,
+            bounds=bounds,
+            q=q,
+            num_restarts=config.num_restarts,
+            raw_samples=config.raw_samples,
+            fixed_features={i: float(theta[i]) for i in range(k)},
+        )
+    psi = candidates.detach().reshape(q, -1)[:, k:]
+    return torch.clamp(psi, model.psi_bounds[0], model.psi_bounds[1])
+
+
+def job_seed(seed: int, object_index: int, execution: int) -> int:
+    """A reproducible, well-mixed 31-bit env seed for one execution."""
+    return int(np.random.SeedSequence([seed, object_index, execution]).generate_state(1)[0] >> 1)
+
+
+@dataclass
+class Dataset:
+    """Executions ``(object, theta, psi, cost)`` collected for the cost model.
+
+    Attributes:
+        objects: Object name of each row.
+        theta: A `n x k` float64 tensor of latents.
+        psi: A `n x 6` float64 tensor of metric controls.
+        cost: A `n` float64 tensor; NaN where the simulation failed (kept on record,
+            dropped by the cost model).
+        seeds: The env seed of each row.
+        source: ``"demo"`` or ``"ucb"`` for each row.
+        rounds: The collection round of each row (0: demonstrations).
+        errors: The runner's error for each row, or None.
+        config: The collection configuration, as plain values.
+    """
+
+    objects: list[str] = field(default_factory=list)
+    theta: Tensor = field(default_factory=lambda: torch.empty(0, 0, dtype=DTYPE))
+    psi: Tensor = field(default_factory=lambda: torch.empty(0, PSI_DIM, dtype=DTYPE))
+    cost: Tensor = field(default_factory=lambda: torch.empty(0, dtype=DTYPE))
+    seeds: list[int] = field(default_factory=list)
+    source: list[str] = field(default_factory=list)
+    rounds: list[int] = field(default_factory=list)
+    errors: list[str | None] = field(default_factory=list)
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.objects)
+
+    def append(
+        self,
+        *,
+        objects: Sequence[str],
+        theta: Tensor,
+        psi: Tensor,
+        results: Sequence[JobResult],
+        seeds: Sequence[int],
+        source: str,
+        round_index: int,
+    ) -> None:
+        """Add one batch of executions (one row per result)."""
+        theta = torch.as_tensor(theta, dtype=DTYPE).reshape(len(results), -1)
+        psi = torch.as_tensor(psi, dtype=DTYPE).reshape(len(results), PSI_DIM)
+        cost = torch.tensor([r.cost for r in results], dtype=DTYPE)
+        self.theta = theta if len(self) == 0 else torch.cat([self.theta, theta])
+        self.psi = torch.cat([self.psi, psi])
+        self.cost = torch.cat([self.cost, cost])
+        self.objects += list(objects)
+        self.seeds += [int(s) for s in seeds]
+        self.source += [source] * len(results)
+        self.rounds += [round_index] * len(results)
+        self.errors += [r.error for r in results]
+
+    def count(self, name: str, *, source: str | None = None) -> int:
+        """Rows of object ``name`` (optionally of one source)."""
+        return sum(o == name and (source is None or s == source) for o, s in zip(self.objects, self.source))
+
+    def save(self, path: str | PathLike[str]) -> None:
+        """Save atomically (temp file, fsync, rename); loadable with ``weights_only=True``."""
+        atomic_torch_save({"format": _FORMAT, **asdict(self)}, Path(path))
+
+    @classmethod
+    def load(cls, path: str | PathLike[str]) -> Dataset:
+        """Load a dataset written by :meth:`save`."""
+        state = torch.load(Path(path), weights_only=True)
+        if not isinstance(state, dict) or state.pop("format", None) != _FORMAT:
+            raise InputDataError(f"{path} is not a saved SST dataset (format {_FORMAT!r}).")
+        return cls(**state)
+
+
+@dataclass(frozen=True)
+class CollectionConfig:
+    """Settings of :func:`collect`.
+
+    Attributes:
+        env_id: The Gymnasium id of the skill.
+        iterations: UCB executions per object, after its demonstrations (50 in the paper).
+        seed: Seed of every random choice (env seeds and the acquisition optimiser).
+        acquisition: UCB settings (``beta``, ``batch`` q, optimiser effort).
+        cost_model: Cost-model settings.
+        env_module: The module that registers ``env_id`` (imported by the workers).
+        env_kwargs: ``gymnasium.make`` keyword arguments (JSON values).
+    """
+
+    env_id: str
+    iterations: int = 50
+    seed: int = 0
+    acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
+    cost_model: CostModelConfig = field(default_factory=CostModelConfig)
+    env_module: str = "envs"
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.iterations, int) or self.iterations < 0:
+            raise ConfigError(f"iterations={self.iterations!r} must be an integer >= 0.")
+        if not isinstance(self.acquisition, AcquisitionConfig):
+            raise TypeError("acquisition must be an AcquisitionConfig.")
+        if not isinstance(self.cost_model, CostModelConfig):
+            raise TypeError("cost_model must be a CostModelConfig.")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values, for the dataset's record."""
+        out = asdict(self)
+        out["env_kwargs"] = dict(self.env_kwargs)
+        return out
+
+
+def _check_bounds(bounds: Tensor, dim: int, name: str) -> Tensor:
+    bounds = torch.as_tensor(bounds, dtype=DTYPE)
+    if bounds.shape != (2, dim):
+        raise InputDataError(f"{name} must have shape `2 x {dim}`; got {tuple(bounds.shape)}.")
+    if not (bounds[0] < bounds[1]).all():
+        raise InputDataError(f"{name} are out of order (need lower < upper): {bounds.tolist()}.")
+    return bounds
+
+
+def collect(
+    *,
+    objects: Sequence[str],
+    thetas: Tensor,
+    demonstrations: Mapping[str, Tensor],
+    psi_bounds: Tensor,
+    theta_bounds: Tensor,
+    runner: Runner,
+    config: CollectionConfig,
+    output: str | PathLike[str] | None = None,
+    resume: bool = False,
+    on_batch: Callable[[Dataset, CostModel], None] | None = None,
+) -> tuple[Dataset, CostModel]:
+    r"""Self-supervised GP-UCB data collection over the policy objects.
+
+    Round 0 executes every object's demonstrations. Each later round proposes, for every
+    object that has UCB executions left, ``q`` controls by UCB with its theta fixed,
+    runs them all as one runner batch, saves the dataset and refits the cost model on
+    all data. The model of a round depends only on the data of earlier rounds, so a
+    resumed run proposes the same controls (and hits the runner's cache).
+
+    Args:
+        objects: Names of the policy objects.
+        thetas: A `n_objects x k` tensor of their latents.
+        demonstrations: Each object's expert demonstrations, a `d x 6` metric tensor.
+        psi_bounds: A `2 x 6` tensor of control bounds (from the env).
+        theta_bounds: A `2 x k` tensor of latent bounds (from the shape space).
+        runner: Executes the simulations.
+        config: Collection settings.
+        output: Where the dataset is saved after every batch (None: not saved).
+        resume: Continue the dataset at ``output`` if it exists.
+        on_batch: Called after every batch with the dataset and the refitted model.
+
+    Returns:
+        The dataset and the cost model fitted on all of it.
+    """
+    thetas = torch.as_tensor(thetas, dtype=DTYPE)
+    if thetas.dim() != 2 or thetas.shape[0] != len(objects) or len(objects) == 0:
+        raise InputDataError(
+            f"thetas must be `n_objects x k` with n_objects={len(objects)} >= 1; got {tuple(thetas.shape)}."
+        )
+    psi_bounds = _check_bounds(psi_bounds, PSI_DIM, "psi_bounds")
+    theta_bounds = _check_bounds(theta_bounds, thetas.shape[1], "theta_bounds")
+    missing = [o for o in objects if o not in demonstrations]
+    if missing:
+        raise InputDataError(f"No demonstrations for objects {missing}; every object needs at least one.")
+    out_path = None if output is None else Path(output)
+    record = {"collection": config.to_dict(), "objects": list(objects)}
+
+    if resume and out_path is not None and out_path.exists():
+        data = Dataset.load(out_path)
+        if data.config.get("collection", {}).get("env_id") != config.env_id or data.config.get("objects") != list(objects):
+            raise ConfigError(
+                f"--resume: {out_path} was collected with a different task or objects "
+                f"({data.config.get('collection', {}).get('env_id')}, {data.config.get('objects')}); "
+                "use a new output path or the same settings."
+            )
+    else:
+        data = Dataset(config=record)
+    data.config = record
+
+    def job(i: int, psi: Tensor, execution: int) -> Job:
+        return Job(
+            config.env_id,
+            objects[i],
+            tuple(psi.tolist()),
+            seed=job_seed(config.seed, i, execution),
+            env_kwargs=config.env_kwargs,
+            env_module=config.env_module,
+        )
+
+    def run_round(batch: list[tuple[int, Tensor]], source: str, round_index: int) -> None:
+        jobs = []
+        for i, psi in batch:
+            # execution index: rows of this object so far plus earlier ones in this batch
+            done = data.count(objects[i]) + sum(1 for j in jobs if j.object == objects[i])
+            jobs.append(job(i, psi, done))
+        results = runner.run(jobs)
+        data.append(
+            objects=[objects[i] for i, _ in batch],
+            theta=thetas[[i for i, _ in batch]],
+            psi=torch.stack([p for _, p in batch]),
+            results=results,
+            seeds=[j.seed for j in jobs],
+            source=source,
+            round_index=round_index,
+        )
+        if out_path is not None:
+            data.save(out_path)
+
+    model = CostModel(psi_bounds=psi_bounds, theta_bounds=theta_bounds, config=config.cost_model)
+    if len(data) == 0:
+        demos = []
+        for i, name in enumerate(objects):
+            d = torch.as_tensor(demonstrations[name], dtype=DTYPE).reshape(-1, PSI_DIM)
+            demos += [(i, p) for p in d]
+        run_round(demos, "demo", 0)
+    model.fit(data.theta, data.psi, data.cost)
+    if on_batch is not None:
+        on_batch(data, model)
+    round_index = max(data.rounds) + 1
+    while True:
+        batch = []
+        for i, name in enumerate(objects):
+            left = config.iterations - data.count(name, source="ucb")
+            if left <= 0:
+                continue
+            q = min(config.acquisition.batch, left)
+            acq = config.acquisition if q == config.acquisition.batch else AcquisitionConfig(
+                **{**asdict(config.acquisition), "batch": q}
+            )
+            seed = job_seed(config.seed, i, 1_000_000 + round_index)
+            batch += [(i, p) for p in propose_controls(model, thetas[i], config=acq, seed=seed)]
+        if not batch:
+            break
+        run_round(batch, "ucb", round_index)
+        model.fit(data.theta, data.psi, data.cost)
+        if on_batch is not None:
+            on_batch(data, model)
+        round_index += 1
+    return data, model

@@ -1,0 +1,125 @@
+"""Tests of :mod:`sst_torch.acquisition`: UCB proposals and the collection loop."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+import sst_toy_env  # noqa: E402
+from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv, toy_cost  # noqa: E402
+
+from sst_torch.acquisition import (  # noqa: E402
+    AcquisitionConfig,
+    CollectionConfig,
+    Dataset,
+    collect,
+    propose_controls,
+)
+from sst_torch.cost_model import CostModel, latent_bounds  # noqa: E402
+from sst_torch.errors import ConfigError, InputDataError  # noqa: E402
+from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
+
+D = torch.float64
+PSI_BOUNDS = torch.tensor(np.stack([PSI_LOW, PSI_HIGH]), dtype=D)
+THETA = {name: torch.tensor(rh, dtype=D) * 10 for name, rh in OBJECTS.items()}  # (radius, height)
+FAST = AcquisitionConfig(num_restarts=2, raw_samples=64, mc_samples=64)
+
+
+def fitted_model(n: int = 80, seed: int = 0) -> CostModel:
+    rng = np.random.default_rng(seed)
+    names = list(OBJECTS)[:3]
+    obj = rng.integers(0, 3, n)
+    psi = rng.uniform(PSI_LOW, PSI_HIGH, (n, 6))
+    psi[: 2 * 3] = np.concatenate([ToyPourEnv().demonstrations(m) for m in names])
+    obj[: 2 * 3] = np.repeat(np.arange(3), 2)
+    cost = [toy_cost(names[o], p) for o, p in zip(obj, psi)]
+    theta = torch.stack([THETA[names[o]] for o in obj])
+    return CostModel(psi_bounds=PSI_BOUNDS).fit(theta, torch.tensor(psi), torch.tensor(cost))
+
+
+def test_settings_are_validated() -> None:
+    with pytest.raises(ConfigError, match="beta=-1"):
+        AcquisitionConfig(beta=-1.0)
+    with pytest.raises(ConfigError, match="beta"):
+        AcquisitionConfig(beta=float("nan"))
+    with pytest.raises(ConfigError, match="batch=0"):
+        AcquisitionConfig(batch=0)
+    with pytest.raises(ConfigError, match="iterations"):
+        CollectionConfig(env_id=ENV_ID, iterations=-1)
+    with pytest.raises(InputDataError, match="out of order"):
+        collect(
+            objects=["cup_a"], thetas=THETA["cup_a"][None], demonstrations={"cup_a": torch.zeros(1, 6)},
+            psi_bounds=PSI_BOUNDS.flip(0), theta_bounds=torch.tensor([[0.0, 0.0], [1.0, 1.0]]),
+            runner=Runner(RunnerConfig(progress=False)), config=CollectionConfig(env_id=ENV_ID),
+        )
+
+
+def test_ucb_proposals_fix_theta_stay_in_bounds_and_exploit() -> None:
+    model = fitted_model()
+    theta = THETA["cup_b"]
+    exploit = AcquisitionConfig(beta=0.0, num_restarts=4, raw_samples=128)
+    psi = propose_controls(model, theta, config=exploit, seed=1)
+    assert psi.shape == (1, 6) and psi.dtype == D
+    assert (psi >= PSI_BOUNDS[0]).all() and (psi <= PSI_BOUNDS[1]).all()
+    # beta = 0 minimises the posterior mean: no demo or random control predicts lower
+    g = torch.Generator().manual_seed(0)
+    others = torch.cat([
+        torch.tensor(ToyPourEnv().demonstrations("cup_b")),
+        PSI_BOUNDS[0] + torch.rand(512, 6, generator=g, dtype=D) * (PSI_BOUNDS[1] - PSI_BOUNDS[0]),
+    ])
+    with torch.no_grad():
+        assert model.predict(theta, psi)[0] <= model.predict(theta, others)[0].min() + 1e-6
+    torch.testing.assert_close(psi, propose_controls(model, theta, config=exploit, seed=1))
+    # exploration: a large beta picks a point with a larger posterior std
+    explore = propose_controls(model, theta, config=AcquisitionConfig(beta=100.0, num_restarts=4), seed=1)
+    assert model.predict(theta, explore)[1] > model.predict(theta, psi)[1]
+
+
+def test_qucb_batch_gives_q_distinct_controls() -> None:
+    model = fitted_model()
+    psi = propose_controls(model, THETA["cup_c"], config=AcquisitionConfig(batch=3, num_restarts=2, raw_samples=64, mc_samples=64), seed=0)
+    assert psi.shape == (3, 6)
+    assert torch.pdist(psi).min() > 1e-3
+
+
+def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
+    names = ["cup_a", "cup_c"]
+    env = ToyPourEnv()
+    demos = {n: torch.tensor(env.demonstrations(n)) for n in names}
+    thetas = torch.stack([THETA[n] for n in names])
+    tb = latent_bounds(torch.stack(list(THETA.values())))
+    out = tmp_path / "data.pt"
+    cache = tmp_path / "cache"
+    kw = dict(objects=names, thetas=thetas, demonstrations=demos, psi_bounds=PSI_BOUNDS, theta_bounds=tb, output=out)
+    cfg = lambda it: CollectionConfig(env_id=ENV_ID, iterations=it, seed=3, acquisition=AcquisitionConfig(batch=2, **{  # noqa: E731
+        k: getattr(FAST, k) for k in ("num_restarts", "raw_samples", "mc_samples")}), env_module="sst_toy_env")
+    with Runner(RunnerConfig(n_workers=2, progress=False, cache_dir=str(cache))) as runner:
+        data, model = collect(runner=runner, config=cfg(3), **kw)
+        first = runner.n_executed
+        assert len(data) == 4 + 2 * 3 and first == len(data)
+        assert data.source == ["demo"] * 4 + ["ucb"] * 6
+        assert data.rounds == [0] * 4 + [1] * 4 + [2] * 2  # q=2, then the one left
+        assert [data.count(n, source="ucb") for n in names] == [3, 3]
+        for o, p, c in zip(data.objects, data.psi, data.cost):
+            assert c.item() == pytest.approx(toy_cost(o, p.numpy()), abs=1e-5)
+        assert model.num_data == len(data)
+        saved = Dataset.load(out)
+        assert saved.objects == data.objects and torch.equal(saved.cost, data.cost)
+        assert saved.config["collection"]["iterations"] == 3 and len(set(saved.seeds)) == len(saved)
+        # resume with a larger budget: only the new executions run
+        more, _ = collect(runner=runner, config=cfg(5), resume=True, **kw)
+        assert runner.n_executed - first == 4
+        assert more.objects[:10] == data.objects and torch.equal(more.psi[:10], data.psi)
+        assert [more.count(n, source="ucb") for n in names] == [5, 5]
+        # the demos and UCB found good pours on both cups
+        for n in names:
+            rows = [c for o, c in zip(more.objects, more.cost.tolist()) if o == n]
+            assert min(rows) < 0.2
