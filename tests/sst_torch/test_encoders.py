@@ -1,0 +1,175 @@
+"""Tests of the ShapeEncoder interface (one mixin, run for PCA and the autoencoder)."""
+
+from __future__ import annotations
+
+import io
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sst_torch.encoders import (
+    AutoencoderConfig,
+    AutoencoderEncoder,
+    PCAEncoder,
+    ShapeEncoder,
+    encoder_from_state,
+)
+from sst_torch.errors import ConfigError, InputDataError, NotFittedError
+
+
+def low_dim_warps(n: int, *, m: int = 40, k: int = 3, seed: int = 0) -> torch.Tensor:
+    """`n x 3m` warps that lie on a k-dimensional linear subspace plus small noise."""
+    gen = torch.Generator().manual_seed(seed)
+    basis = torch.randn(k, 3 * m, generator=gen, dtype=torch.float64)
+    coef = torch.randn(n, k, generator=gen, dtype=torch.float64)
+    return 0.01 * (coef @ basis + 0.01 * torch.randn(n, 3 * m, generator=gen, dtype=torch.float64))
+
+
+class ShapeEncoderTestMixin:
+    """Interface tests every ShapeEncoder must pass; subclasses set ``make``."""
+
+    rel_tol: float = 0.05  # relative reconstruction error allowed on k-dim data
+
+    def make(self, n_components: int) -> ShapeEncoder:
+        raise NotImplementedError
+
+    def test_shapes_and_reconstruction(self):
+        warps = low_dim_warps(30)
+        enc = self.make(3).fit(warps)
+        assert enc.is_fitted and enc.dim == warps.shape[1] and enc.n_components == 3
+        latent = enc.encode(warps)
+        assert latent.shape == (30, 3)
+        recon = enc.decode(latent)
+        assert recon.shape == warps.shape
+        rel = (recon - warps).norm() / (warps - warps.mean(0)).norm()
+        assert rel < self.rel_tol
+
+    def test_batch_shapes(self):
+        warps = low_dim_warps(20)
+        enc = self.make(2).fit(warps)
+        batched = warps[:6].reshape(2, 3, -1)
+        assert enc.encode(batched).shape == (2, 3, 2)
+        assert enc.decode(torch.zeros(4, 5, 2, dtype=torch.float64)).shape == (4, 5, warps.shape[1])
+        assert enc.encode(warps[0]).shape == (2,)
+
+    def test_decode_is_differentiable(self):
+        enc = self.make(2).fit(low_dim_warps(20))
+        theta = torch.zeros(3, 2, dtype=torch.float64, requires_grad=True)
+        enc.decode(theta).pow(2).sum().backward()
+        assert theta.grad is not None and torch.isfinite(theta.grad).all()
+        assert theta.grad.abs().sum() > 0
+
+    def test_state_dict_round_trip_through_torch_load_weights_only(self):
+        warps = low_dim_warps(25)
+        enc = self.make(3).fit(warps)
+        buf = io.BytesIO()
+        torch.save(enc.state_dict(), buf)
+        buf.seek(0)
+        state = torch.load(buf, weights_only=True)
+        fresh = type(enc)(3).load_state_dict(state)
+        rebuilt = encoder_from_state(state)
+        for other in (fresh, rebuilt):
+            assert type(other) is type(enc)
+            assert torch.equal(other.encode(warps), enc.encode(warps))
+            theta = enc.encode(warps[:4])
+            assert torch.equal(other.decode(theta), enc.decode(theta))
+
+    def test_same_data_same_result(self):
+        warps = low_dim_warps(25)
+        a, b = self.make(3).fit(warps), self.make(3).fit(warps)
+        assert torch.equal(a.encode(warps), b.encode(warps))
+
+    def test_not_fitted_raises(self):
+        enc = self.make(2)
+        with pytest.raises(NotFittedError, match="fit"):
+            enc.encode(low_dim_warps(3))
+        with pytest.raises(NotFittedError):
+            enc.decode(torch.zeros(1, 2))
+        with pytest.raises(NotFittedError):
+            enc.state_dict()
+
+    def test_too_many_components_raises(self):
+        with pytest.raises(InputDataError, match="n_components=8"):
+            self.make(8).fit(low_dim_warps(5))
+
+    def test_wrong_size_at_encode_raises(self):
+        enc = self.make(2).fit(low_dim_warps(10, m=40))
+        with pytest.raises(InputDataError, match="120"):
+            enc.encode(low_dim_warps(3, m=41))
+        with pytest.raises(InputDataError, match="Flatten"):
+            enc.encode(torch.zeros(40, 3, dtype=torch.float64))
+        with pytest.raises(InputDataError, match="latent"):
+            enc.decode(torch.zeros(3, 5, dtype=torch.float64))
+
+    def test_bad_training_data_raises(self):
+        warps = low_dim_warps(10)
+        warps[2, 5] = float("nan")
+        with pytest.raises(InputDataError, match="NaN"):
+            self.make(2).fit(warps)
+        with pytest.raises(InputDataError, match="n x 3M"):
+            self.make(2).fit(torch.zeros(2, 3, 4))
+        with pytest.raises(InputDataError):
+            self.make(2).fit(torch.zeros(0, 12))
+
+    def test_bad_n_components_raises(self):
+        for bad in (0, -1, 2.5):
+            with pytest.raises(ConfigError, match="n_components"):
+                self.make(bad)  # type: ignore[arg-type]
+
+    def test_load_into_wrong_type_raises(self):
+        enc = self.make(2).fit(low_dim_warps(10))
+        other = AutoencoderEncoder(2) if isinstance(enc, PCAEncoder) else PCAEncoder(2)
+        with pytest.raises(InputDataError, match="state dict"):
+            other.load_state_dict(enc.state_dict())
+
+
+class TestPCAEncoder(ShapeEncoderTestMixin):
+    rel_tol = 0.02
+
+    def make(self, n_components: int) -> ShapeEncoder:
+        return PCAEncoder(n_components)
+
+    def test_full_rank_is_exact(self):
+        warps = low_dim_warps(8, m=10)
+        enc = PCAEncoder(8).fit(warps)
+        assert torch.allclose(enc.decode(enc.encode(warps)), warps, atol=1e-12)
+
+    @settings(max_examples=15, deadline=None)
+    @given(seed=st.integers(0, 10_000), n=st.integers(4, 12))
+    def test_error_does_not_increase_with_k(self, seed, n):
+        gen = torch.Generator().manual_seed(seed)
+        warps = torch.randn(n, 30, generator=gen, dtype=torch.float64)
+        errors = []
+        for k in range(1, n + 1):
+            enc = PCAEncoder(k).fit(warps)
+            errors.append(float((enc.decode(enc.encode(warps)) - warps).pow(2).sum()))
+        assert all(b <= a + 1e-9 for a, b in zip(errors, errors[1:]))
+        assert errors[-1] < 1e-12 * errors[0]  # k = n is full rank: exact
+
+
+class TestAutoencoderEncoder(ShapeEncoderTestMixin):
+    rel_tol = 0.15
+
+    def make(self, n_components: int) -> ShapeEncoder:
+        return AutoencoderEncoder(n_components, config=AutoencoderConfig(epochs=400, hidden=32))
+
+    def test_seed_changes_initialisation(self):
+        warps = low_dim_warps(20)
+        a = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=5, seed=0)).fit(warps)
+        b = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=5, seed=1)).fit(warps)
+        assert not torch.equal(a.encode(warps), b.encode(warps))
+
+    def test_training_lowers_the_loss(self):
+        warps = low_dim_warps(20)
+        short = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=1)).fit(warps)
+        long = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=300)).fit(warps)
+        assert long.final_loss < 0.5 * short.final_loss
+
+    @pytest.mark.parametrize(
+        "kwargs", [{"hidden": 0}, {"epochs": -1}, {"lr": 0.0}, {"weight_decay": -1.0}]
+    )
+    def test_bad_config_raises(self, kwargs):
+        with pytest.raises(ConfigError, match=next(iter(kwargs))):
+            AutoencoderConfig(**kwargs)
