@@ -1,0 +1,265 @@
+"""The SST policy: encode the cloud to ``theta``, then minimise ``mu + kappa * sigma``.
+
+Use :class:`SSTPolicy` to act on a new object once a
+:class:`~sst_torch.shape_space.ShapeSpace` and a
+:class:`~sst_torch.cost_model.CostModel` are trained (section III.C of the paper):
+``act`` samples ``N`` random controls in the bounds (seeded), scores them by the upper
+bound ``mu + kappa * sigma`` of the predicted cost (``kappa = 0.25`` as in the paper),
+optionally refines the best ones by gradient steps, and returns the best. ``propose``
+returns ``k`` low-cost candidates that are spread apart (distinct modes, such as a left
+and a right pour) for a planner to choose among.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from os import PathLike
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from sst_torch.atomic import atomic_torch_save
+from sst_torch.cost_model import PSI_DIM, CostModel
+from sst_torch.errors import ConfigError, InputDataError
+from sst_torch.policies.base import Policy
+from sst_torch.shape_space import LatentFitConfig, ShapeSpace
+
+__all__ = ["SSTPolicy", "SSTPolicyConfig"]
+
+DTYPE = torch.float64
+_FORMAT = "sst_torch.SSTPolicy/1"
+
+
+@dataclass(frozen=True)
+class SSTPolicyConfig:
+    """Settings of :class:`SSTPolicy`.
+
+    Attributes:
+        n_samples: ``N``, random controls scored per decision.
+        kappa: Weight of the posterior std in the score ``mu + kappa * sigma``.
+        refine_steps: Adam steps of gradient refinement on the best candidates (0: off).
+        refine_top: How many of the best samples are refined.
+        refine_lr: Adam step size, as a fraction of each psi range.
+        min_separation: In :meth:`SSTPolicy.propose`, the smallest distance between two
+            candidates, in psi normalised to the unit box (the box diagonal is
+            ``sqrt(6) ~ 2.45``).
+        seed: Seed of the random controls.
+        latent_fit: Settings of the latent fit for partial clouds.
+    """
+
+    n_samples: int = 4096
+    kappa: float = 0.25
+    refine_steps: int = 0
+    refine_top: int = 8
+    refine_lr: float = 0.02
+    min_separation: float = 0.3
+    seed: int = 0
+    latent_fit: LatentFitConfig = field(default_factory=LatentFitConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("n_samples", "refine_top"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name}={value!r} must be an integer >= 1.")
+        if not isinstance(self.refine_steps, int) or self.refine_steps < 0:
+            raise ConfigError(f"refine_steps={self.refine_steps!r} must be an integer >= 0.")
+        for name in ("kappa", "min_separation"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name}={value} must be a finite number >= 0.")
+        if not (math.isfinite(self.refine_lr) and self.refine_lr > 0):
+            raise ConfigError(f"refine_lr={self.refine_lr} must be > 0, e.g. 0.02.")
+
+
+class SSTPolicy(Policy):
+    r"""Shape-based skill transfer: ``argmin_psi mu(theta, psi) + kappa * sigma(theta, psi)``.
+
+    Example:
+        >>> policy = SSTPolicy(shape_space=space, cost_model=model)
+        >>> psi = policy.act(cloud)                     # `6`
+        >>> candidates = policy.propose(cloud, 2)       # `2 x 6`: e.g. left and right
+
+    Args:
+        shape_space: The fitted shape space that encodes clouds to ``theta``.
+        cost_model: The fitted cost model over ``(theta, psi)``.
+        psi_bounds: A `2 x 6` tensor of the bounds random controls are drawn in; None
+            uses the cost model's psi bounds.
+        config: Settings; None means :class:`SSTPolicyConfig` defaults.
+    """
+
+    name = "SST"
+
+    def __init__(
+        self,
+        *,
+        shape_space: ShapeSpace,
+        cost_model: CostModel,
+        psi_bounds: Tensor | None = None,
+        config: SSTPolicyConfig | None = None,
+    ) -> None:
+        if not cost_model.is_fitted:
+            raise InputDataError("SSTPolicy needs a fitted cost model; call cost_model.fit first.")
+        if shape_space.n_components != cost_model.dim_theta:
+            raise InputDataError(
+                f"The shape space has k={shape_space.n_components} but the cost model was "
+                f"trained on k={cost_model.dim_theta}; use the shape space of the collection."
+            )
+        self.shape_space = shape_space
+        self.cost_model = cost_model
+        bounds = cost_model.psi_bounds if psi_bounds is None else torch.as_tensor(psi_bounds, dtype=DTYPE)
+        if bounds.shape != (2, PSI_DIM) or not (bounds[0] < bounds[1]).all():
+            raise InputDataError(
+                f"psi_bounds must be `2 x 6` with lower < upper; got {bounds.tolist()}."
+            )
+        self.psi_bounds = bounds.clone()
+        self.config = config if config is not None else SSTPolicyConfig()
+
+    # ------------------------------------------------------------------ scoring
+    def latent(self, cloud: Tensor, *, partial: bool = False) -> Tensor:
+        r"""The `k` latent of a `n x 3` cloud (full: CPD; partial: latent fit)."""
+        cloud = torch.as_tensor(cloud)
+        if cloud.dim() != 2:
+            raise InputDataError(f"cloud must be one `n x 3` cloud; got shape {tuple(cloud.shape)}.")
+        cloud = cloud.to(self.shape_space.canonical.dtype)
+        theta = self.shape_space.encode(cloud, partial=partial, fit=self.config.latent_fit)
+        return theta.to(DTYPE).reshape(-1)
+
+    def score(self, theta: Tensor, psi: Tensor) -> Tensor:
+        r"""The upper bound ``mu + kappa * sigma`` of the cost.
+
+        Args:
+            theta: A `k` latent.
+            psi: A `batch_shape x 6` tensor of controls.
+
+        Returns:
+            A `batch_shape` tensor (differentiable in ``psi``).
+        """
+        mean, std = self.cost_model.predict(theta, psi)
+        return mean + self.config.kappa * std
+
+    def _samples(self) -> Tensor:
+        gen = torch.Generator().manual_seed(self.config.seed)
+        u = torch.rand(self.config.n_samples, PSI_DIM, generator=gen, dtype=DTYPE)
+        lo, hi = self.psi_bounds
+        return lo + u * (hi - lo)
+
+    def _scored(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        psi = self._samples()
+        with torch.no_grad():
+            scores = torch.cat([self.score(theta, chunk) for chunk in psi.split(1024)])
+        order = scores.argsort()
+        return psi[order], scores[order]
+
+    def _refine(self, theta: Tensor, psi: Tensor) -> tuple[Tensor, Tensor]:
+        """Adam on ``psi`` (`m x 6`) in the unit box; returns refined psi and scores."""
+        lo, hi = self.psi_bounds
+        u = ((psi - lo) / (hi - lo)).detach().clone().requires_grad_(True)
+        opt = torch.optim.Adam([u], lr=self.config.refine_lr)
+        with torch.enable_grad():
+            for _ in range(self.config.refine_steps):
+                opt.zero_grad()
+                self.score(theta, lo + u * (hi - lo)).sum().backward()
+                opt.step()
+                with torch.no_grad():
+                    u.clamp_(0.0, 1.0)
+        out = (lo + u * (hi - lo)).detach()
+        with torch.no_grad():
+            return out, self.score(theta, out)
+
+    # ------------------------------------------------------------------ acting
+    def act_latent(self, theta: Tensor) -> Tensor:
+        r"""The best control for a `k` latent: a `6` float64 tensor."""
+        theta = torch.as_tensor(theta, dtype=DTYPE).reshape(-1)
+        psi, scores = self._scored(theta)
+        if self.config.refine_steps == 0:
+            return psi[0].clone()
+        top = psi[: self.config.refine_top]
+        refined, new = self._refine(theta, top)
+        candidates = torch.cat([psi[:1], refined])
+        values = torch.cat([scores[:1], new])
+        return candidates[values.argmin()].clone()
+
+    def act(self, cloud: Tensor, *, partial: bool = False) -> Tensor:
+        r"""The control with the lowest ``mu + kappa * sigma`` for a `n x 3` cloud.
+
+        Returns:
+            A `6` float64 tensor, the metric control in the object frame.
+        """
+        return self.act_latent(self.latent(cloud, partial=partial))
+
+    def propose_latent(self, theta: Tensor, k: int) -> Tensor:
+        r"""``k`` low-score controls at least ``min_separation`` apart, best first.
+
+        Seeds are picked greedily from the ranked samples, each at least half of
+        ``min_separation`` from the others (``max(k, refine_top)`` of them); they are
+        refined by gradient steps when ``refine_steps > 0``, so each descends into its own
+        basin of the cost; then the best are kept greedily, ``min_separation`` apart, so
+        the candidates are distinct modes (e.g. a left and a right pour). If fewer than
+        ``k`` are far enough apart, the best remaining ones fill the list.
+
+        Returns:
+            A `k x 6` float64 tensor.
+        """
+        if not isinstance(k, int) or k < 1:
+            raise ConfigError(f"k={k!r} must be an integer >= 1.")
+        if k > self.config.n_samples:
+            raise ConfigError(f"k={k} exceeds n_samples={self.config.n_samples}; raise n_samples.")
+        theta = torch.as_tensor(theta, dtype=DTYPE).reshape(-1)
+        psi, scores = self._scored(theta)
+        seeds = self._spread(psi, self.config.min_separation / 2, max(k, self.config.refine_top))
+        psi, scores = psi[seeds], scores[seeds]
+        if self.config.refine_steps:
+            psi, scores = self._refine(theta, psi)
+            order = scores.argsort()
+            psi, scores = psi[order], scores[order]
+        keep = self._spread(psi, self.config.min_separation, k)
+        rest = [i for i in range(psi.shape[0]) if i not in keep][: k - len(keep)]
+        return psi[keep + rest].clone()
+
+    def _spread(self, psi: Tensor, separation: float, k: int) -> list[int]:
+        """Greedy picks (in the given order) at least ``separation`` apart in the unit box."""
+        lo, hi = self.psi_bounds
+        unit = (psi - lo) / (hi - lo)
+        keep: list[int] = []
+        for i in range(psi.shape[0]):
+            if not keep or (unit[keep] - unit[i]).norm(dim=-1).min() >= separation:
+                keep.append(i)
+                if len(keep) == k:
+                    break
+        return keep
+
+    def propose(self, cloud: Tensor, k: int, *, partial: bool = False) -> Tensor:
+        r"""``k`` spread-apart low-cost candidates for a `n x 3` cloud: a `k x 6` tensor."""
+        return self.propose_latent(self.latent(cloud, partial=partial), k)
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | PathLike[str]) -> None:
+        """Save shape space, cost model, bounds and settings to one file (atomically)."""
+        config = asdict(self.config)
+        atomic_torch_save(
+            {
+                "format": _FORMAT,
+                "shape_space": self.shape_space.state_dict(),
+                "cost_model": self.cost_model.state(),
+                "psi_bounds": self.psi_bounds,
+                "config": config,
+            },
+            Path(path),
+        )
+
+    @classmethod
+    def load(cls, path: str | PathLike[str]) -> SSTPolicy:
+        """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``)."""
+        state = torch.load(Path(path), weights_only=True)
+        if not isinstance(state, dict) or state.get("format") != _FORMAT:
+            raise InputDataError(f"{path} is not a saved SSTPolicy (format {_FORMAT!r}).")
+        config = dict(state["config"])
+        config["latent_fit"] = LatentFitConfig(**config["latent_fit"])
+        return cls(
+            shape_space=ShapeSpace.from_state_dict(state["shape_space"]),
+            cost_model=CostModel.from_state(state["cost_model"]),
+            psi_bounds=state["psi_bounds"],
+            config=SSTPolicyConfig(**config),
+        )

@@ -1,0 +1,115 @@
+"""Tests of :class:`sst_torch.policies.SSTPolicy` with a real shape space and GP."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+from sst_toy_env import OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv, targets, toy_cost  # noqa: E402
+
+from sst_torch.cost_model import CostModel, latent_bounds  # noqa: E402
+from sst_torch.errors import ConfigError, InputDataError  # noqa: E402
+from sst_torch.policies import Policy, SSTPolicy, SSTPolicyConfig  # noqa: E402
+from sst_torch.registration import CPDConfig  # noqa: E402
+from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig  # noqa: E402
+
+D = torch.float64
+PSI_BOUNDS = torch.tensor(np.stack([PSI_LOW, PSI_HIGH]), dtype=D)
+TRAIN = ["cup_a", "cup_b", "cup_c", "cup_d", "cup_e"]
+HELD_OUT = "cup_f"
+
+
+def cloud(name: str, seed: int = 0) -> torch.Tensor:
+    return torch.tensor(ToyPourEnv(n_points=120).cloud(name, np.random.default_rng(seed)))
+
+
+@pytest.fixture(scope="module")
+def trained() -> tuple[ShapeSpace, CostModel]:
+    config = ShapeSpaceConfig(n_components=2, cpd=CPDConfig(low_rank=None))
+    space = ShapeSpace.fit([cloud(n) for n in OBJECTS], config=config, canonical=0)
+    rng = np.random.default_rng(0)
+    theta, psi, cost = [], [], []
+    for name in TRAIN:
+        t = space.encode(cloud(name, seed=1))
+        for scale, n in ((0.0, 1), (0.01, 6), (0.03, 6)):
+            for p in targets(name):
+                p = np.clip(p + scale * rng.standard_normal((n, 6)), PSI_LOW, PSI_HIGH)
+                psi.append(p)
+        psi.append(rng.uniform(PSI_LOW, PSI_HIGH, (16, 6)))
+        theta.append(t)
+    # one theta per row
+    per = 2 * (1 + 6 + 6) + 16
+    psi = torch.tensor(np.concatenate(psi))
+    theta = torch.stack(theta).repeat_interleave(per, 0)
+    names = [n for n in TRAIN for _ in range(per)]
+    cost = torch.tensor([toy_cost(n, p.numpy()) for n, p in zip(names, psi)])
+    model = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(space.training_latents))
+    return space, model.fit(theta, psi, cost)
+
+
+def test_act_transfers_to_a_held_out_cup(trained: tuple[ShapeSpace, CostModel]) -> None:
+    space, model = trained
+    policy = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=2048, seed=1))
+    assert isinstance(policy, Policy)
+    obs = cloud(HELD_OUT, seed=5)
+    psi = policy.act(obs)
+    assert psi.shape == (6,) and psi.dtype == D
+    assert (psi >= PSI_BOUNDS[0]).all() and (psi <= PSI_BOUNDS[1]).all()
+    # far better than a random control (whose cost is ~1)
+    assert toy_cost(HELD_OUT, psi.numpy()) < 0.5
+    torch.testing.assert_close(policy.act(obs), psi)  # seeded
+    # gradient refinement never makes the chosen score worse
+    refined = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=2048, seed=1, refine_steps=30))
+    theta = policy.latent(obs)
+    better = refined.act_latent(theta)
+    with torch.no_grad():
+        assert refined.score(theta, better) <= policy.score(theta, psi) + 1e-9
+
+
+def test_propose_returns_distinct_modes(trained: tuple[ShapeSpace, CostModel]) -> None:
+    space, model = trained
+    policy = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=2048, min_separation=0.3, refine_steps=40, refine_top=16))
+    cands = policy.propose(cloud(HELD_OUT, seed=5), 2)
+    assert cands.shape == (2, 6)
+    # a left pour and a right pour
+    assert torch.sign(cands[0, 0]) != torch.sign(cands[1, 0])
+    unit = (cands - PSI_BOUNDS[0]) / (PSI_BOUNDS[1] - PSI_BOUNDS[0])
+    assert (unit[0] - unit[1]).norm() >= 0.3
+    for c in cands:
+        assert toy_cost(HELD_OUT, c.numpy()) < 0.5
+    with pytest.raises(ConfigError, match="k=0"):
+        policy.propose(cloud(HELD_OUT), 0)
+
+
+def test_save_load_one_file(trained: tuple[ShapeSpace, CostModel], tmp_path: Path) -> None:
+    space, model = trained
+    policy = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=512, kappa=0.5, seed=2))
+    path = tmp_path / "sst.pt"
+    policy.save(path)
+    assert [p.name for p in tmp_path.iterdir()] == ["sst.pt"]
+    torch.load(path, weights_only=True)
+    loaded = SSTPolicy.load(path)
+    assert loaded.config == policy.config
+    torch.testing.assert_close(loaded.psi_bounds, policy.psi_bounds)
+    obs = cloud(HELD_OUT, seed=3)
+    torch.testing.assert_close(loaded.act(obs), policy.act(obs))
+
+
+def test_bad_settings_raise(trained: tuple[ShapeSpace, CostModel]) -> None:
+    space, model = trained
+    with pytest.raises(ConfigError, match="kappa"):
+        SSTPolicyConfig(kappa=-0.1)
+    with pytest.raises(ConfigError, match="n_samples"):
+        SSTPolicyConfig(n_samples=0)
+    with pytest.raises(InputDataError, match="lower < upper"):
+        SSTPolicy(shape_space=space, cost_model=model, psi_bounds=PSI_BOUNDS.flip(0))
+    with pytest.raises(InputDataError, match="fitted"):
+        SSTPolicy(shape_space=space, cost_model=CostModel(psi_bounds=PSI_BOUNDS))
