@@ -1,0 +1,458 @@
+"""The learned shape space: canonical cloud, CPD warps and a shape encoder.
+
+Use :meth:`ShapeSpace.fit` once per object category (offline), then
+:meth:`ShapeSpace.encode` to get the latent ``theta`` of a new object from a full or
+a partial cloud, :meth:`ShapeSpace.decode` to turn a latent back into a cloud, and
+:meth:`ShapeSpace.displacement_at` to warp other points (demonstrations, meshes).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+from sst_torch.encoders import (
+    AutoencoderConfig,
+    AutoencoderEncoder,
+    PCAEncoder,
+    ShapeEncoder,
+    encoder_from_state,
+)
+from sst_torch.errors import ConfigError, InputDataError, NotFittedError
+from sst_torch.geometry import _as_cloud_list, as_cloud, nn_distances, select_canonical
+from sst_torch.registration import CPDConfig, LowRankG, gaussian_kernel, pad_clouds, register
+
+__all__ = ["LatentFitConfig", "ShapeSpace", "ShapeSpaceConfig"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ShapeSpaceConfig:
+    """How a :class:`ShapeSpace` is fitted.
+
+    Attributes:
+        n_components: Latent dimension ``k``.
+        encoder: ``"pca"`` or ``"autoencoder"``; ignored when an encoder instance is
+            passed to :meth:`ShapeSpace.fit`.
+        cpd: CPD settings for the warps (default: float32, rank-150 kernel).
+        autoencoder: Training settings used when ``encoder == "autoencoder"``.
+        batch_size: Number of targets registered in one batched CPD call.
+    """
+
+    n_components: int = 5
+    encoder: Literal["pca", "autoencoder"] = "pca"
+    cpd: CPDConfig = field(default_factory=lambda: CPDConfig(low_rank=150, dtype=torch.float32))
+    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)
+    batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.n_components, int) and self.n_components >= 1):
+            raise ConfigError(
+                f"ShapeSpaceConfig.n_components must be an integer >= 1; got {self.n_components!r}."
+            )
+        if self.encoder not in ("pca", "autoencoder"):
+            raise ConfigError(
+                f"ShapeSpaceConfig.encoder must be 'pca' or 'autoencoder'; got {self.encoder!r}."
+            )
+        if not (isinstance(self.batch_size, int) and self.batch_size >= 1):
+            raise ConfigError(
+                f"ShapeSpaceConfig.batch_size must be an integer >= 1; got {self.batch_size!r}."
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
+class LatentFitConfig:
+    r"""Settings of the latent fit to a partial cloud.
+
+    The fit minimises ``mean_n min_m ||x_n - (s_C + decode(theta))_m|| / r_C`` (``r_C``
+    is the canonical cloud's RMS radius) plus ``prior_weight * relu(d(theta) - radius)^2``,
+    where ``d`` is the Mahalanobis distance of ``theta`` under the training latents and
+    ``radius`` the largest such distance among the training shapes: the prior is flat
+    inside the training distribution and keeps shapes from growing outside it.
+
+    Attributes:
+        n_restarts: Number of starts: the training mean, then draws from the training
+            Gaussian.
+        n_steps: Adam steps per start.
+        lr: Adam learning rate, in whitened latent units.
+        prior_weight: Weight of the prior term; 0 disables it.
+        seed: Seed of the random starts.
+    """
+
+    n_restarts: int = 5
+    n_steps: int = 150
+    lr: float = 0.05
+    prior_weight: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("n_restarts", "n_steps"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"LatentFitConfig.{name} must be an integer >= 1; got {value!r}.")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
+            raise ConfigError(f"LatentFitConfig.lr must be positive; got {self.lr!r}.")
+        if not (isinstance(self.prior_weight, (int, float)) and self.prior_weight >= 0):
+            raise ConfigError(
+                f"LatentFitConfig.prior_weight must be >= 0; got {self.prior_weight!r}."
+            )
+
+
+class ShapeSpace:
+    r"""Canonical cloud ``s_C`` (`M x 3`), warps ``W_i`` and an encoder ``theta <-> W``.
+
+    Build it with :meth:`fit` or :meth:`load`. All latents are float64; clouds come
+    back in the dtype of the canonical cloud.
+    """
+
+    def __init__(
+        self,
+        *,
+        canonical: Tensor,
+        encoder: ShapeEncoder,
+        cpd: CPDConfig,
+        low_rank: LowRankG | None,
+        training_latents: Tensor,
+        canonical_index: int = -1,
+    ) -> None:
+        self.canonical = canonical
+        self.encoder = encoder
+        self.cpd = cpd
+        self.low_rank = low_rank
+        self.canonical_index = canonical_index
+        #: The `N x M x 3` training warps (set by :meth:`fit`; ``None`` after :meth:`load`).
+        self.training_warps: Tensor | None = None
+        self._set_latents(training_latents)
+
+    # ----------------------------------------------------------------- fitting
+    @classmethod
+    def fit(
+        cls,
+        clouds: Sequence[Tensor] | Tensor,
+        *,
+        config: ShapeSpaceConfig = ShapeSpaceConfig(),
+        canonical: int | Tensor | None = None,
+        encoder: ShapeEncoder | None = None,
+    ) -> ShapeSpace:
+        r"""Fit the shape space to a set of training clouds.
+
+        Args:
+            clouds: A list of `n_i x 3` clouds (sizes may differ) or a `N x n x 3`
+                tensor, in metres.
+            config: The fit settings.
+            canonical: ``None`` selects the canonical cloud with
+                :func:`~sst_torch.geometry.select_canonical` (quadratic in ``N``); an
+                index picks one of ``clouds``; a `M x 3` tensor gives it directly.
+            encoder: An unfitted encoder to use; ``None`` builds the one named in
+                ``config.encoder`` with ``config.n_components``.
+
+        Returns:
+            The fitted shape space.
+        """
+        cloud_list = _as_cloud_list(clouds)
+        if canonical is None:
+            index = select_canonical(cloud_list)
+            s_c = cloud_list[index]
+        elif isinstance(canonical, int):
+            if not -len(cloud_list) <= canonical < len(cloud_list):
+                raise InputDataError(
+                    f"canonical={canonical} is not an index of the {len(cloud_list)} clouds."
+                )
+            index = canonical % len(cloud_list)
+            s_c = cloud_list[index]
+        else:
+            index = -1
+            s_c = as_cloud(canonical, name="canonical", min_points=2)
+            if s_c.dim() != 2:
+                raise InputDataError(f"canonical must be `M x 3`; got {tuple(s_c.shape)}.")
+        if encoder is None:
+            if config.encoder == "pca":
+                encoder = PCAEncoder(config.n_components)
+            else:
+                encoder = AutoencoderEncoder(config.n_components, config=config.autoencoder)
+        low_rank = None
+        if config.cpd.low_rank is not None:
+            low_rank = LowRankG.build(
+                s_c,
+                beta=config.cpd.beta,
+                k=config.cpd.low_rank,
+                seed=config.cpd.seed,
+                dtype=config.cpd.dtype or s_c.dtype,
+            )
+        warps = _register_all(s_c, cloud_list, cpd=config.cpd, low_rank=low_rank, batch_size=config.batch_size)
+        flat = warps.flatten(-2).to(torch.float64)
+        encoder.fit(flat)
+        latents = encoder.encode(flat).detach()
+        space = cls(
+            canonical=s_c,
+            encoder=encoder,
+            cpd=config.cpd,
+            low_rank=low_rank,
+            training_latents=latents,
+            canonical_index=index,
+        )
+        space.training_warps = warps
+        return space
+
+    # --------------------------------------------------------------- properties
+    @property
+    def n_points(self) -> int:
+        """``M``, the number of points of the canonical cloud."""
+        return int(self.canonical.shape[0])
+
+    @property
+    def n_components(self) -> int:
+        """``k``, the latent dimension."""
+        return self.encoder.n_components
+
+    @property
+    def training_latents(self) -> Tensor:
+        """The `N x k` float64 latents of the training clouds (e.g. for GP bounds)."""
+        return self._latents
+
+    @property
+    def latent_bounds(self) -> Tensor:
+        """A `2 x k` tensor: the per-dimension min and max of the training latents."""
+        return torch.stack([self._latents.min(0).values, self._latents.max(0).values])
+
+    # ----------------------------------------------------------- warps & clouds
+    def warp(self, cloud: Tensor, *, target_mask: Tensor | None = None) -> Tensor:
+        r"""CPD warp of the canonical cloud onto full clouds.
+
+        Args:
+            cloud: A `n x 3` cloud or a `B x n x 3` batch (with ``target_mask``).
+            target_mask: Optional `B x n` boolean mask of real points.
+
+        Returns:
+            Displacements `batch_shape x M x 3`, ordered like the canonical cloud.
+        """
+        return register(
+            self.canonical, cloud, config=self.cpd, target_mask=target_mask, low_rank=self.low_rank
+        ).displacements
+
+    def encode(
+        self,
+        cloud: Tensor,
+        *,
+        partial: bool = False,
+        target_mask: Tensor | None = None,
+        fit: LatentFitConfig = LatentFitConfig(),
+    ) -> Tensor:
+        r"""Latent of a full cloud (CPD, then the encoder) or of a partial one (fit).
+
+        Args:
+            cloud: A `n x 3` cloud or a `B x n x 3` batch, in metres, in the frame of
+                the training clouds.
+            partial: ``False``: the cloud covers the whole object and is registered
+                with CPD. ``True``: it may cover only part of the object (a depth
+                view), and ``theta`` is fitted by gradient descent on
+                ``D(cloud -> s_C + decode(theta))`` with restarts and a prior.
+            target_mask: Optional `B x n` boolean mask of real points.
+            fit: Settings of the partial fit (ignored when ``partial`` is False).
+
+        Returns:
+            A `batch_shape x k` float64 latent.
+        """
+        if not partial:
+            warps = self.warp(cloud, target_mask=target_mask)
+            return self.encoder.encode(warps.flatten(-2).to(torch.float64)).detach()
+        return self._fit_partial(cloud, target_mask=target_mask, config=fit)
+
+    def decode(self, theta: Tensor) -> Tensor:
+        r"""The cloud ``s_C + decode(theta)`` of latents; differentiable in ``theta``.
+
+        Args:
+            theta: A `batch_shape x k` tensor.
+
+        Returns:
+            A `batch_shape x M x 3` cloud (float64).
+        """
+        theta = torch.as_tensor(theta, dtype=torch.float64)
+        flat = self.encoder.decode(theta)
+        return self.canonical.to(flat) + flat.unflatten(-1, (self.n_points, 3))
+
+    def displacement_at(self, points: Tensor, theta: Tensor) -> Tensor:
+        r"""The displacement field of the warp that ``theta`` decodes to, at any points.
+
+        The decoded warp is split into an affine part (least squares) and a smooth
+        residual, which is interpolated with the CPD kernel (projected on the
+        low-rank basis of ``G`` when there is one, ridge-regularised otherwise).
+
+        Args:
+            points: A `P x 3` tensor in the canonical cloud's frame.
+            theta: A `batch_shape x k` tensor of latents.
+
+        Returns:
+            A `batch_shape x P x 3` float64 tensor; ``points + result`` are the warped
+            points. For a cloud rather than a latent, use
+            ``register(space.canonical, cloud, ...).displacement_at(points)``.
+        """
+        points = as_cloud(points, name="points").to(torch.float64)
+        if points.dim() != 2:
+            raise InputDataError(f"points must be `P x 3`; got {tuple(points.shape)}.")
+        theta = torch.as_tensor(theta, dtype=torch.float64)
+        warps = self.decode(theta) - self.canonical.to(torch.float64)  # `batch x M x 3`
+        y = self.canonical.to(torch.float64)
+        mean = y.mean(0)
+        scale = (y - mean).pow(2).sum(-1).mean().sqrt().clamp_min(1e-12)
+        y_n, z_n = (y - mean) / scale, (points - mean) / scale
+        y_aug = torch.cat([y_n, torch.ones_like(y_n[:, :1])], dim=-1)
+        z_aug = torch.cat([z_n, torch.ones_like(z_n[:, :1])], dim=-1)
+        affine = torch.linalg.lstsq(y_aug.expand(*warps.shape[:-2], -1, -1), warps).solution
+        resid = warps - y_aug @ affine
+        if self.low_rank is not None:
+            q = self.low_rank.q.to(torch.float64)
+            coeffs = self.low_rank.extend.to(torch.float64) @ (q.T @ resid)
+        else:
+            g = gaussian_kernel(y_n, y_n, self.cpd.beta)
+            coeffs = torch.linalg.solve(g + 1e-6 * torch.eye(len(y_n), dtype=g.dtype), resid)
+        return z_aug @ affine + gaussian_kernel(z_n, y_n, self.cpd.beta) @ coeffs
+
+    def reconstruction_error(self, cloud: Tensor) -> Tensor:
+        r"""Mean per-point error of ``decode(encode(cloud))`` against the cloud itself.
+
+        The error is the mean nearest-neighbour distance from the cloud's points to
+        the reconstruction (metres), the paper's reconstruction measure.
+
+        Args:
+            cloud: A `n x 3` cloud or `B x n x 3` batch.
+
+        Returns:
+            A `batch_shape` tensor.
+        """
+        cloud = as_cloud(cloud, name="cloud", min_points=2)
+        recon = self.decode(self.encode(cloud))
+        return nn_distances(cloud.to(recon), recon).mean(-1)
+
+    # --------------------------------------------------------------- partial fit
+    def _set_latents(self, latents: Tensor) -> None:
+        latents = latents.to(torch.float64)
+        self._latents = latents
+        k = latents.shape[-1]
+        self._prior_mean = latents.mean(0)
+        centred = latents - self._prior_mean
+        n = max(latents.shape[0] - 1, 1)
+        cov = centred.T @ centred / n
+        jitter = 1e-6 * cov.diagonal().mean().clamp_min(1e-12)
+        cov = cov + jitter * torch.eye(k, dtype=torch.float64)
+        self._prior_chol = torch.linalg.cholesky(cov)
+        white = torch.linalg.solve_triangular(self._prior_chol, centred.T, upper=False).T
+        self._prior_radius = white.norm(dim=-1).max()
+
+    def _fit_partial(self, cloud: Tensor, *, target_mask: Tensor | None, config: LatentFitConfig) -> Tensor:
+        cloud = as_cloud(cloud, name="cloud", min_points=1).to(torch.float64)
+        single = cloud.dim() == 2
+        if single:
+            cloud = cloud.unsqueeze(0)
+            target_mask = None if target_mask is None else torch.as_tensor(target_mask).unsqueeze(0)
+        if cloud.dim() != 3:
+            raise InputDataError(f"cloud must be `n x 3` or `B x n x 3`; got {tuple(cloud.shape)}.")
+        bsz, n, _ = cloud.shape
+        if target_mask is None:
+            weight = torch.ones(bsz, n, dtype=torch.float64)
+        else:
+            weight = target_mask.to(torch.float64)
+        weight = weight / weight.sum(-1, keepdim=True).clamp_min(1.0)
+        k, r = self.n_components, config.n_restarts
+        gen = torch.Generator(device="cpu").manual_seed(config.seed)
+        # The same starts for every cloud of the batch: the first is the training
+        # mean, the others are draws from the training Gaussian.
+        z0 = torch.randn(r, k, generator=gen, dtype=torch.float64)
+        z0[0] = 0.0
+        z = z0.expand(bsz, r, k).clone().requires_grad_(True)
+        y = self.canonical.to(torch.float64)
+        length = (y - y.mean(0)).pow(2).sum(-1).mean().sqrt().clamp_min(1e-12)
+        opt = torch.optim.Adam([z], lr=config.lr)
+
+        def objective(z_: Tensor) -> Tensor:
+            theta = self._prior_mean + z_ @ self._prior_chol.T
+            shape = self.decode(theta)  # `B x R x M x 3`
+            d = nn_distances(cloud.unsqueeze(1), shape)  # `B x R x n`
+            fit_term = (d * weight.unsqueeze(1)).sum(-1) / length
+            excess = torch.relu(z_.norm(dim=-1) - self._prior_radius)
+            return fit_term + config.prior_weight * excess.pow(2)
+
+        for _ in range(config.n_steps):
+            opt.zero_grad(set_to_none=True)
+            loss = objective(z)
+            loss.sum().backward()
+            opt.step()
+        with torch.no_grad():
+            final = objective(z)
+            best = final.argmin(dim=-1)
+            z_best = z.detach()[torch.arange(bsz), best]
+            theta = self._prior_mean + z_best @ self._prior_chol.T
+        return theta[0] if single else theta
+
+    # ------------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, Any]:
+        """Tensors and plain values that :meth:`from_state_dict` rebuilds the space from."""
+        cpd = asdict(self.cpd)
+        cpd["dtype"] = None if self.cpd.dtype is None else str(self.cpd.dtype).removeprefix("torch.")
+        state: dict[str, Any] = {
+            "canonical": self.canonical,
+            "canonical_index": self.canonical_index,
+            "encoder": self.encoder.state_dict(),
+            "cpd": cpd,
+            "training_latents": self._latents,
+        }
+        if self.low_rank is not None:
+            state["low_rank"] = {
+                "q": self.low_rank.q,
+                "lam": self.low_rank.lam,
+                "extend": self.low_rank.extend,
+                "beta": self.low_rank.beta,
+            }
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> ShapeSpace:
+        """Rebuild a shape space from :meth:`state_dict`."""
+        cpd = dict(state["cpd"])
+        cpd["dtype"] = None if cpd["dtype"] is None else getattr(torch, cpd["dtype"])
+        low_rank = None
+        if "low_rank" in state:
+            lr = state["low_rank"]
+            low_rank = LowRankG(
+                q=lr["q"], lam=lr["lam"], extend=lr["extend"], source=state["canonical"], beta=float(lr["beta"])
+            )
+        return cls(
+            canonical=state["canonical"],
+            encoder=encoder_from_state(state["encoder"]),
+            cpd=CPDConfig(**cpd),
+            low_rank=low_rank,
+            training_latents=state["training_latents"],
+            canonical_index=int(state["canonical_index"]),
+        )
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the space to ``path`` (atomically) for :meth:`load`."""
+        path = os.fspath(path)
+        tmp = f"{path}.tmp{os.getpid()}"
+        with open(tmp, "wb") as fh:
+            torch.save(self.state_dict(), fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> ShapeSpace:
+        """Read a space written by :meth:`save` (``torch.load(weights_only=True)``)."""
+        return cls.from_state_dict(torch.load(os.fspath(path), weights_only=True))
+
+
+def _register_all(
+    source: Tensor, clouds: list[Tensor], *, cpd: CPDConfig, low_rank: LowRankG | None, batch_size: int
+) -> Tensor:
+    """Warps `N x M x 3` of ``source`` onto every cloud, in batches."""
+    out = []
+    for start in range(0, len(clouds), batch_size):
+        batch, mask = pad_clouds(clouds[start : start + batch_size])
+        res = register(source, batch, config=cpd, target_mask=mask, low_rank=low_rank)
+        out.append(res.displacements)
+    return torch.cat(out, dim=0)

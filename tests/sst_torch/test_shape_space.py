@@ -1,0 +1,181 @@
+"""Tests of the shape space: fit, full and partial encode, decode, field, persistence."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sst_torch.encoders import AutoencoderConfig, PCAEncoder
+from sst_torch.errors import ConfigError, InputDataError
+from sst_torch.geometry import nn_distances
+from sst_torch.registration import CPDConfig
+from sst_torch.shape_space import LatentFitConfig, ShapeSpace, ShapeSpaceConfig
+
+
+def ellipsoid(params: tuple[float, float, float, float], n: int, seed: int) -> torch.Tensor:
+    """`n x 3` points filling a bent ellipsoid with semi-axes ``params[:3]`` (metres)."""
+    a, b, c, bend = params
+    gen = torch.Generator().manual_seed(seed)
+    pts = torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    pts = pts / pts.norm(dim=1, keepdim=True) * torch.rand(n, 1, generator=gen, dtype=torch.float64) ** (1 / 3)
+    pts = pts * torch.tensor([a, b, c], dtype=torch.float64)
+    pts[:, 2] += bend * pts[:, 0] ** 2
+    return pts
+
+
+def family(count: int, seed: int) -> list[tuple[float, float, float, float]]:
+    gen = torch.Generator().manual_seed(seed)
+    u = torch.rand(count, 3, generator=gen, dtype=torch.float64)
+    return [(0.08 + 0.08 * p[0].item(), 0.03 + 0.04 * p[1].item(), 0.02, 6.0 * p[2].item()) for p in u]
+
+
+PARAMS = family(12, seed=0)
+CLOUDS = [ellipsoid(p, 200, seed=i) for i, p in enumerate(PARAMS)]
+
+
+@pytest.fixture(scope="module")
+def space() -> ShapeSpace:
+    return ShapeSpace.fit(CLOUDS, config=ShapeSpaceConfig(n_components=3))
+
+
+def test_fit_exposes_canonical_latents_and_bounds(space):
+    assert 0 <= space.canonical_index < len(CLOUDS)
+    assert torch.equal(space.canonical, CLOUDS[space.canonical_index])
+    assert space.n_points == 200 and space.n_components == 3
+    assert space.training_latents.shape == (12, 3)
+    assert space.training_latents.dtype == torch.float64
+    assert space.training_warps.shape == (12, 200, 3)
+    lo, hi = space.latent_bounds
+    assert (lo <= space.training_latents).all() and (space.training_latents <= hi).all()
+
+
+def test_full_encode_is_cpd_then_encoder(space):
+    i = 4
+    theta = space.encode(CLOUDS[i])
+    assert theta.shape == (3,)
+    assert torch.allclose(theta, space.training_latents[i], atol=1e-6)
+    batch = space.encode(torch.stack(CLOUDS[:3]))
+    assert torch.allclose(batch, space.training_latents[:3], atol=1e-6)
+
+
+def test_decode_gives_clouds_close_to_the_training_shapes(space):
+    recon = space.decode(space.training_latents)
+    assert recon.shape == (12, 200, 3)
+    errors = torch.stack([nn_distances(c, r).mean() for c, r in zip(CLOUDS, recon)])
+    canonical_only = torch.stack([nn_distances(c, space.canonical).mean() for c in CLOUDS])
+    # 200 random volume points are ~1 cm apart, so even a perfect model scores ~9 mm.
+    assert errors.mean() < 0.8 * canonical_only[canonical_only > 0].mean()
+    novel = torch.stack([ellipsoid(p, 200, seed=99 + i) for i, p in enumerate(family(4, seed=5))])
+    baseline = nn_distances(novel, space.canonical.expand(4, -1, -1)).mean()
+    assert space.reconstruction_error(novel).mean() < 0.85 * baseline
+
+
+@settings(max_examples=3, deadline=None)
+@given(index=st.integers(0, 11), axis=st.integers(0, 2), sign=st.sampled_from([-1.0, 1.0]))
+def test_partial_fit_recovers_a_training_theta_from_one_half(space, index, axis, sign):
+    theta_true = space.training_latents[index]
+    shape = space.decode(theta_true).detach()
+    side = sign * (shape[:, axis] - shape[:, axis].median()) > 0
+    half = shape[side]
+    assert 0.4 * len(shape) <= len(half) <= 0.6 * len(shape)
+    theta = space.encode(half, partial=True, fit=LatentFitConfig(n_restarts=5, n_steps=150, seed=index))
+    spread = space.training_latents.std(0)
+    assert ((theta - theta_true) / spread).norm() < 0.15
+
+
+def test_partial_fit_prior_keeps_theta_in_the_training_distribution(space):
+    # A few points far outside every training shape: without the prior the shape
+    # would grow to reach them.
+    far = torch.tensor([[0.6, 0.0, 0.0], [0.6, 0.05, 0.0], [0.6, 0.0, 0.05]], dtype=torch.float64)
+    cfg = LatentFitConfig(n_steps=150, prior_weight=10.0)
+    theta = space.encode(far, partial=True, fit=cfg)
+    free = space.encode(far, partial=True, fit=LatentFitConfig(n_steps=150, prior_weight=0.0))
+    lat = space.training_latents
+    white = torch.linalg.solve_triangular(space._prior_chol, (torch.stack([theta, free]) - lat.mean(0)).T, upper=False).T
+    radius = space._prior_radius
+    assert white[0].norm() < 1.2 * radius
+    assert white[1].norm() > white[0].norm()
+
+
+def test_partial_fit_is_seeded_and_batched(space):
+    half = CLOUDS[2][CLOUDS[2][:, 0] > 0]
+    cfg = LatentFitConfig(n_steps=30, seed=3)
+    a = space.encode(half, partial=True, fit=cfg)
+    b = space.encode(half, partial=True, fit=cfg)
+    assert torch.equal(a, b)
+    both = space.encode(torch.stack([half[:80], half[:80]]), partial=True, fit=cfg)
+    assert both.shape == (2, 3) and torch.allclose(both[0], both[1])
+
+
+def test_displacement_at_matches_decoded_warps(space):
+    theta = space.training_latents[:2]
+    field = space.displacement_at(space.canonical, theta)
+    assert field.shape == (2, 200, 3)
+    warps = space.decode(theta) - space.canonical
+    assert (field - warps).norm(dim=-1).mean() < 0.05 * warps.norm(dim=-1).mean() + 1e-4
+    # Points near the canonical cloud move like their neighbours.
+    near = space.displacement_at(space.canonical[:5] + 1e-3, theta)
+    assert (near - warps[:, :5]).norm(dim=-1).max() < 5e-3
+
+
+@pytest.mark.parametrize("kind", ["pca", "autoencoder"])
+def test_save_load_round_trip(tmp_path, kind):
+    cfg = ShapeSpaceConfig(
+        n_components=2,
+        encoder=kind,
+        cpd=CPDConfig(max_iter=30, low_rank=60, dtype=torch.float32),
+        autoencoder=AutoencoderConfig(epochs=50, hidden=16),
+    )
+    space = ShapeSpace.fit(CLOUDS[:6], config=cfg, canonical=0)
+    path = tmp_path / "space.pt"
+    space.save(path)
+    loaded = ShapeSpace.load(path)
+    assert torch.equal(loaded.training_latents, space.training_latents)
+    assert loaded.cpd == space.cpd
+    assert torch.equal(loaded.encode(CLOUDS[3]), space.encode(CLOUDS[3]))
+    theta = space.training_latents[:2]
+    assert torch.equal(loaded.decode(theta), space.decode(theta))
+    assert torch.allclose(loaded.displacement_at(CLOUDS[0][:4], theta), space.displacement_at(CLOUDS[0][:4], theta))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["space.pt"]  # no temp file left
+
+
+def test_canonical_can_be_given_and_encoder_swapped():
+    space = ShapeSpace.fit(CLOUDS[:5], canonical=2, encoder=PCAEncoder(2))
+    assert space.canonical_index == 2 and isinstance(space.encoder, PCAEncoder)
+    given_cloud = ShapeSpace.fit(CLOUDS[:5], canonical=CLOUDS[7], encoder=PCAEncoder(2))
+    assert given_cloud.canonical_index == -1 and torch.equal(given_cloud.canonical, CLOUDS[7])
+
+
+def test_bad_input_raises(space):
+    with pytest.raises(InputDataError, match="n_components=7"):
+        ShapeSpace.fit(CLOUDS[:4], config=ShapeSpaceConfig(n_components=7), canonical=0)
+    with pytest.raises(InputDataError, match="index"):
+        ShapeSpace.fit(CLOUDS[:4], canonical=9)
+    with pytest.raises(InputDataError):
+        ShapeSpace.fit([])
+    with pytest.raises(InputDataError, match="NaN"):
+        space.encode(torch.full((10, 3), float("nan")))
+    with pytest.raises(InputDataError):
+        space.encode(torch.zeros(10, 2))
+    with pytest.raises(InputDataError, match="latent"):
+        space.decode(torch.zeros(4))
+    with pytest.raises(InputDataError):
+        space.encode(torch.zeros(1, 3))  # one point cannot be registered
+
+
+@pytest.mark.parametrize(
+    ("cls", "kwargs"),
+    [
+        (ShapeSpaceConfig, {"n_components": 0}),
+        (ShapeSpaceConfig, {"encoder": "vae"}),
+        (ShapeSpaceConfig, {"batch_size": 0}),
+        (LatentFitConfig, {"n_restarts": 0}),
+        (LatentFitConfig, {"lr": -1.0}),
+        (LatentFitConfig, {"prior_weight": -1.0}),
+    ],
+)
+def test_bad_config_raises(cls, kwargs):
+    with pytest.raises(ConfigError, match=next(iter(kwargs))):
+        cls(**kwargs)
