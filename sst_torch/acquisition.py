@@ -39,8 +39,10 @@ __all__ = [
     "CollectionConfig",
     "Dataset",
     "collect",
+    "TaskSpec",
     "job_seed",
     "propose_controls",
+    "read_task",
 ]
 
 DTYPE = torch.float64
@@ -79,6 +81,7 @@ def propose_controls(
     theta: Tensor,
     *,
     config: AcquisitionConfig | None = None,
+    psi_bounds: Tensor | None = None,
     seed: int = 0,
 ) -> Tensor:
     r"""The next control(s) to try on an object of latent shape ``theta``, by UCB.
@@ -87,6 +90,8 @@ def propose_controls(
         model: A fitted cost model.
         theta: A `k` latent, held fixed while psi is optimised.
         config: Settings; None means defaults (``q = config.batch``).
+        psi_bounds: A `2 x 6` tensor of this object's control bounds (inside the
+            model's); None uses the model's psi bounds.
         seed: Seed of the optimiser's random initial conditions and qUCB's samples.
 
     Returns:
@@ -110,6 +115,8 @@ def propose_controls(
             objective=LinearMCObjective(weights=-torch.ones(1, dtype=DTYPE)),
         )
     bounds = model.bounds.clone()
+    if psi_bounds is not None:
+        bounds[:, k:] = _check_bounds(psi_bounds, PSI_DIM, "psi_bounds")
     bounds[0, :k] = torch.minimum(bounds[0, :k], theta)
     bounds[1, :k] = torch.maximum(bounds[1, :k], theta)
     with torch.random.fork_rng(), warnings.catch_warnings():
@@ -124,7 +131,7 @@ def propose_controls(
             fixed_features={i: float(theta[i]) for i in range(k)},
         )
     psi = candidates.detach().reshape(q, -1)[:, k:]
-    return torch.clamp(psi, model.psi_bounds[0], model.psi_bounds[1])
+    return torch.clamp(psi, bounds[0, k:], bounds[1, k:])
 
 
 def job_seed(seed: int, object_index: int, execution: int) -> int:
@@ -258,6 +265,7 @@ def collect(
     theta_bounds: Tensor,
     runner: Runner,
     config: CollectionConfig,
+    object_psi_bounds: Mapping[str, Tensor] | None = None,
     output: str | PathLike[str] | None = None,
     resume: bool = False,
     on_batch: Callable[[Dataset, CostModel], None] | None = None,
@@ -276,6 +284,8 @@ def collect(
         demonstrations: Each object's expert demonstrations, a `d x 6` metric tensor.
         psi_bounds: A `2 x 6` tensor of control bounds (from the env).
         theta_bounds: A `2 x k` tensor of latent bounds (from the shape space).
+        object_psi_bounds: Optional `2 x 6` control bounds of each object (the env's
+            action box for it); UCB proposals stay inside them.
         runner: Executes the simulations.
         config: Collection settings.
         output: Where the dataset is saved after every batch (None: not saved).
@@ -361,7 +371,8 @@ def collect(
                 **{**asdict(config.acquisition), "batch": q}
             )
             seed = job_seed(config.seed, i, 1_000_000 + round_index)
-            batch += [(i, p) for p in propose_controls(model, thetas[i], config=acq, seed=seed)]
+            ob = None if object_psi_bounds is None else object_psi_bounds.get(name)
+            batch += [(i, p) for p in propose_controls(model, thetas[i], config=acq, psi_bounds=ob, seed=seed)]
         if not batch:
             break
         run_round(batch, "ucb", round_index)
@@ -370,3 +381,88 @@ def collect(
             on_batch(data, model)
         round_index += 1
     return data, model
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What the env tells the library about a skill (the env <-> library contract).
+
+    Attributes:
+        env_id: The Gymnasium id.
+        catalogue: Every object name the env knows.
+        clouds: Each requested object's `M x 3` cloud (from ``reset``), float64.
+        demonstrations: Each requested object's `d x 6` metric demonstrations.
+        object_psi_bounds: Each requested object's `2 x 6` control bounds.
+        psi_bounds: The `2 x 6` union of the objects' bounds (for the cost model).
+    """
+
+    env_id: str
+    catalogue: tuple[str, ...]
+    clouds: dict[str, Tensor]
+    demonstrations: dict[str, Tensor]
+    object_psi_bounds: dict[str, Tensor]
+    psi_bounds: Tensor
+
+
+def _env_bounds(env: Any) -> Tensor:
+    if hasattr(env, "psi_low") and hasattr(env, "psi_high"):
+        lo, hi = env.psi_low, env.psi_high
+    else:
+        b = env.psi_bounds() if callable(getattr(env, "psi_bounds", None)) else getattr(env, "psi_bounds", None)
+        if b is None:
+            raise InputDataError(
+                f"{type(env).__name__} exposes neither psi_low/psi_high nor psi_bounds; the "
+                "env <-> library contract needs the metric control box of the current object."
+            )
+        lo, hi = b
+    return torch.stack([torch.as_tensor(np.asarray(lo), dtype=DTYPE), torch.as_tensor(np.asarray(hi), dtype=DTYPE)])
+
+
+def read_task(
+    env_id: str,
+    *,
+    objects: Sequence[str] | None = None,
+    env_module: str = "envs",
+    env_kwargs: Mapping[str, Any] | None = None,
+    seed: int = 0,
+) -> TaskSpec:
+    """Read the catalogue, clouds, demonstrations and control bounds from an env.
+
+    Only the Gymnasium API is used (``gymnasium.make`` after importing ``env_module``):
+    the unwrapped env's ``objects`` (catalogue), ``demonstrations(name)`` (metric `d x 6`)
+    and, after ``reset(options={"object": name})``, ``psi_low``/``psi_high`` (or
+    ``psi_bounds``).
+
+    Args:
+        env_id: The Gymnasium id.
+        objects: The objects to describe; None means the whole catalogue.
+        env_module: The module that registers ``env_id``.
+        env_kwargs: ``gymnasium.make`` keyword arguments.
+        seed: Seed of the ``reset`` that samples each cloud.
+    """
+    import importlib
+
+    import gymnasium
+
+    importlib.import_module(env_module)
+    env = gymnasium.make(env_id, **dict(env_kwargs or {}))
+    try:
+        u = env.unwrapped
+        catalogue = tuple(str(o) for o in getattr(u, "objects"))
+        names = list(catalogue if objects is None else objects)
+        unknown = [n for n in names if n not in catalogue]
+        if unknown:
+            raise InputDataError(f"Unknown objects {unknown} for {env_id}; the catalogue is {list(catalogue)}.")
+        clouds, demos, bounds = {}, {}, {}
+        for i, name in enumerate(names):
+            obs, _ = env.reset(seed=seed + i, options={"object": name})
+            cloud = obs["cloud"] if isinstance(obs, Mapping) else obs
+            clouds[name] = torch.as_tensor(np.asarray(cloud), dtype=DTYPE)
+            d = u.demonstrations(name) if callable(u.demonstrations) else u.demonstrations[name]
+            demos[name] = torch.as_tensor(np.asarray(d), dtype=DTYPE).reshape(-1, PSI_DIM)
+            bounds[name] = _env_bounds(u)
+    finally:
+        env.close()
+    allb = torch.stack(list(bounds.values()))
+    union = torch.stack([allb[:, 0].min(0).values, allb[:, 1].max(0).values])
+    return TaskSpec(env_id, catalogue, clouds, demos, bounds, union)

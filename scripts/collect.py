@@ -1,0 +1,172 @@
+"""Self-supervised GP-UCB data collection for the SST cost model.
+
+Use it to build the policy dataset ``(object, theta, psi, cost)`` of a skill: every
+policy object starts from its expert demonstrations, then gets ``--iterations`` UCB
+executions (BoTorch ``UpperConfidenceBound``, ``maximize=False``, theta fixed; qUCB with
+``--batch q``), run through the simulation runner. The dataset is saved atomically
+after every batch; ``--resume`` continues it (and the runner's cache skips finished
+simulations). The fitted cost model is saved beside it.
+
+    python scripts/collect.py --task pour --objects cup_0,cup_1,cup_2,cup_3 \\
+        --shape-space runs/pour_space.pt --output runs/pour_data.pt
+    python scripts/collect.py --task pour --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, collect, read_task
+from sst_torch.cost_model import latent_bounds
+from sst_torch.runner import Runner, RunnerConfig
+from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
+
+TASKS = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
+
+
+@dataclass
+class Args:
+    task: str = "pour"
+    """The skill: "pour" or "scoop"."""
+    env_id: str | None = None
+    """A Gymnasium id to use instead of the task's (e.g. a test env)."""
+    env_module: str = "envs"
+    """The module that registers the env id (imported by every worker)."""
+    objects: str | None = None
+    """Comma-separated policy objects; default: the first 4 of the catalogue (2 with --quick)."""
+    shape_space: str | None = None
+    """Shape-space file (ShapeSpace.save); default: fit one on the catalogue's clouds."""
+    n_components: int = 5
+    """Latent dimension when the shape space is fitted here (2 with --quick)."""
+    iterations: int = 50
+    """UCB executions per object after its demonstrations (3 with --quick)."""
+    beta: float = 2.0
+    """UCB exploration weight (bound: mu - sqrt(beta) * sigma)."""
+    batch: int = 1
+    """q: simulations proposed per object and round (qUCB when > 1)."""
+    kernel: str = "product"
+    """Cost-model kernel: "product" or "rbf"."""
+    seed: int = 0
+    """Seed of every random choice."""
+    output: str | None = None
+    """Dataset file; default runs/collect_<task>.pt. The cost model goes to <stem>_cost_model.pt."""
+    backend: str = "local"
+    """Runner backend: "local" (process pool) or "ray"."""
+    ray_address: str | None = None
+    """Address for ray.init; default: a local instance."""
+    workers: int | None = None
+    """Local worker processes; default: the CPU count."""
+    resume: bool = False
+    """Continue the dataset at --output (finished simulations come from the cache)."""
+    quick: bool = False
+    """A tiny end-to-end run (2 objects, 3 iterations, small optimiser budget)."""
+    no_progress: bool = False
+    """Hide the progress bars."""
+
+
+def parse_args() -> Args:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    docs = _field_docs()
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type == "bool":
+            parser.add_argument(flag, action="store_true", help=docs[f.name])
+        else:
+            kind = {"int": int, "float": float, "int | None": int}.get(f.type, str)
+            parser.add_argument(flag, type=kind, default=f.default, help=docs[f.name])
+    return Args(**vars(parser.parse_args()))
+
+
+def _field_docs() -> dict[str, str]:
+    """The docstring under each field of :class:`Args` (for --help)."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(Args))
+    body = tree.body[0].body
+    docs = {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr):
+            docs[a.target.id] = b.value.value
+    return docs
+
+
+def main() -> None:
+    args = parse_args()
+    if args.task not in TASKS and args.env_id is None:
+        raise SystemExit(f"--task {args.task!r} is unknown; use one of {list(TASKS)}.")
+    env_id = args.env_id or TASKS[args.task]
+    if args.quick:
+        args.iterations = min(args.iterations, 3)
+        args.n_components = min(args.n_components, 2)
+
+    # seeding: one block, every random choice below derives from args.seed
+    torch.manual_seed(args.seed)
+
+    start = time.monotonic()
+    task = read_task(env_id, env_module=args.env_module, seed=args.seed)  # the whole catalogue
+    default_n = 2 if args.quick else 4
+    objects = args.objects.split(",") if args.objects else list(task.catalogue[:default_n])
+    unknown = [o for o in objects if o not in task.catalogue]
+    if unknown:
+        raise SystemExit(f"--objects {unknown} are not in the catalogue {list(task.catalogue)}.")
+    if args.shape_space:
+        space = ShapeSpace.load(args.shape_space)
+    else:
+        clouds = list(task.clouds.values())
+        space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))
+    thetas = torch.stack([space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects])
+    acq = AcquisitionConfig(beta=args.beta, batch=args.batch)
+    if args.quick:
+        acq = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64, mc_samples=64)
+    config = CollectionConfig(
+        env_id=env_id,
+        iterations=args.iterations,
+        seed=args.seed,
+        acquisition=acq,
+        cost_model=dataclasses.replace(CollectionConfig(env_id=env_id).cost_model, kernel=args.kernel),
+        env_module=args.env_module,
+    )
+    output = Path(args.output or f"runs/collect_{args.task}.pt")
+    runner_config = RunnerConfig(
+        backend=args.backend,
+        n_workers=args.workers,
+        cache_dir=str(output.with_name(output.stem + "_cache")),
+        progress=not args.no_progress,
+        ray_address=args.ray_address,
+    )
+    with Runner(runner_config) as runner:
+        data, model = collect(
+            objects=objects,
+            thetas=thetas,
+            demonstrations=task.demonstrations,
+            psi_bounds=task.psi_bounds,
+            theta_bounds=latent_bounds(space.training_latents),
+            object_psi_bounds=task.object_psi_bounds,
+            runner=runner,
+            config=config,
+            output=output,
+            resume=args.resume,
+        )
+        executed = runner.n_executed
+    model.save(output.with_name(output.stem + "_cost_model.pt"))
+    summary = {
+        "output": str(output),
+        "rows": len(data),
+        "executed": executed,
+        "failed": int((~torch.isfinite(data.cost)).sum()),
+        "best_cost": {o: min(c for n, c in zip(data.objects, data.cost.tolist()) if n == o) for o in objects},
+        "wall_s": round(time.monotonic() - start, 1),
+    }
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

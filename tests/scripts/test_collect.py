@@ -1,0 +1,50 @@
+"""``scripts/collect.py`` end to end in a subprocess (``--quick``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+TOY = ROOT / "tests" / "sst_torch"
+
+
+def run(*argv: str, timeout: float = 180) -> dict:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOY), str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "collect.py"), *argv, "--no-progress"],
+        capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
+    from sst_torch.acquisition import Dataset
+    from sst_torch.cost_model import CostModel
+
+    output = tmp_path / "data.pt"
+    common = ("--env-id", "sst_test/ToyPour-v0", "--env-module", "sst_toy_env", "--quick", "--output", str(output), "--workers", "2")
+    first = run(*common, "--batch", "2")
+    data = Dataset.load(output)
+    assert first["rows"] == len(data) == 2 * 2 + 2 * 3 == first["executed"]
+    assert data.config["collection"]["acquisition"]["batch"] == 2 and len(set(data.objects)) == 2
+    assert torch.isfinite(data.cost).all() and data.theta.shape == (10, 2)
+    model = CostModel.load(tmp_path / "data_cost_model.pt")
+    assert model.num_data == 10
+    again = run(*common, "--batch", "2", "--resume")
+    assert again["executed"] == 0 and again["rows"] == 10  # nothing left, nothing re-run
+
+
+def test_collect_quick_on_pour(tmp_path: Path) -> None:
+    envs = pytest.importorskip("envs")
+    if "sst/Pour-v0" not in getattr(envs, "ENV_IDS", ()):
+        pytest.skip("sst/Pour-v0 is not registered yet")
+    summary = run("--task", "pour", "--quick", "--output", str(tmp_path / "pour.pt"))
+    assert summary["rows"] >= 2 * 3 and summary["wall_s"] < 180
