@@ -17,6 +17,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
+from sst_torch.atomic import atomic_torch_save
 from sst_torch.encoders import (
     AutoencoderConfig,
     AutoencoderEncoder,
@@ -28,7 +29,7 @@ from sst_torch.errors import ConfigError, InputDataError, NotFittedError
 from sst_torch.geometry import _as_cloud_list, as_cloud, nn_distances, select_canonical
 from sst_torch.registration import CPDConfig, LowRankG, gaussian_kernel, pad_clouds, register
 
-__all__ = ["LatentFitConfig", "ShapeSpace", "ShapeSpaceConfig"]
+__all__ = ["LatentFitConfig", "ShapeSpace", "ShapeSpaceConfig", "register_all"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -184,17 +185,54 @@ class ShapeSpace:
                 seed=config.cpd.seed,
                 dtype=config.cpd.dtype or s_c.dtype,
             )
-        warps = _register_all(s_c, cloud_list, cpd=config.cpd, low_rank=low_rank, batch_size=config.batch_size)
+        warps = register_all(s_c, cloud_list, cpd=config.cpd, low_rank=low_rank, batch_size=config.batch_size)
+        return cls.from_warps(
+            s_c, warps, encoder=encoder, cpd=config.cpd, low_rank=low_rank, canonical_index=index
+        )
+
+    @classmethod
+    def from_warps(
+        cls,
+        canonical: Tensor,
+        warps: Tensor,
+        *,
+        encoder: ShapeEncoder,
+        cpd: CPDConfig,
+        low_rank: LowRankG | None = None,
+        canonical_index: int = -1,
+    ) -> ShapeSpace:
+        r"""Fit only the encoder, on warps computed before (e.g. shared by several fits).
+
+        Args:
+            canonical: The `M x 3` canonical cloud.
+            warps: A `N x M x 3` tensor of CPD displacements of ``canonical``.
+            encoder: An unfitted encoder.
+            cpd: The CPD settings the warps were computed with (used by :meth:`encode`).
+            low_rank: The low-rank kernel of ``canonical``, if ``cpd.low_rank`` is set.
+            canonical_index: Index of the canonical cloud in the training set, or -1.
+
+        Returns:
+            The fitted shape space.
+        """
+        canonical = as_cloud(canonical, name="canonical", min_points=2)
+        if warps.dim() != 3 or warps.shape[1:] != canonical.shape:
+            raise InputDataError(
+                f"warps must have shape `N x {canonical.shape[0]} x 3` to match the canonical "
+                f"cloud; got {tuple(warps.shape)}."
+            )
+        if cpd.low_rank is not None and low_rank is None:
+            low_rank = LowRankG.build(
+                canonical, beta=cpd.beta, k=cpd.low_rank, seed=cpd.seed, dtype=cpd.dtype or canonical.dtype
+            )
         flat = warps.flatten(-2).to(torch.float64)
         encoder.fit(flat)
-        latents = encoder.encode(flat).detach()
         space = cls(
-            canonical=s_c,
+            canonical=canonical,
             encoder=encoder,
-            cpd=config.cpd,
+            cpd=cpd,
             low_rank=low_rank,
-            training_latents=latents,
-            canonical_index=index,
+            training_latents=encoder.encode(flat).detach(),
+            canonical_index=canonical_index,
         )
         space.training_warps = warps
         return space
@@ -431,14 +469,8 @@ class ShapeSpace:
         )
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the space to ``path`` (atomically) for :meth:`load`."""
-        path = os.fspath(path)
-        tmp = f"{path}.tmp{os.getpid()}"
-        with open(tmp, "wb") as fh:
-            torch.save(self.state_dict(), fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        """Write the space to ``path`` atomically (temp file, fsync, rename) for :meth:`load`."""
+        atomic_torch_save(self.state_dict(), path)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ShapeSpace:
@@ -446,10 +478,31 @@ class ShapeSpace:
         return cls.from_state_dict(torch.load(os.fspath(path), weights_only=True))
 
 
-def _register_all(
-    source: Tensor, clouds: list[Tensor], *, cpd: CPDConfig, low_rank: LowRankG | None, batch_size: int
+def register_all(
+    source: Tensor,
+    clouds: Sequence[Tensor],
+    *,
+    cpd: CPDConfig,
+    low_rank: LowRankG | None = None,
+    batch_size: int = 16,
 ) -> Tensor:
-    """Warps `N x M x 3` of ``source`` onto every cloud, in batches."""
+    r"""CPD displacements of ``source`` onto every cloud, registered in batches.
+
+    Args:
+        source: The `M x 3` canonical cloud.
+        clouds: A list of `n_i x 3` clouds (sizes may differ).
+        cpd: CPD settings.
+        low_rank: A prebuilt low-rank kernel of ``source`` (built here if ``None`` and
+            ``cpd.low_rank`` is set).
+        batch_size: Number of targets per batched CPD call.
+
+    Returns:
+        A `N x M x 3` tensor of displacements, ordered like ``source``.
+    """
+    if cpd.low_rank is not None and low_rank is None:
+        low_rank = LowRankG.build(
+            source, beta=cpd.beta, k=cpd.low_rank, seed=cpd.seed, dtype=cpd.dtype or source.dtype
+        )
     out = []
     for start in range(0, len(clouds), batch_size):
         batch, mask = pad_clouds(clouds[start : start + batch_size])

@@ -60,7 +60,7 @@ class CPDConfig:
     beta: float = 0.3
     lambda_: float = 2.0
     w: float = 0.0
-    tol: float = 1e-4
+    tol: float = 1e-2
     max_iter: int = 100
     sigma2_min: float = 1e-6
     low_rank: int | None = None

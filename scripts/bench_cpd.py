@@ -1,0 +1,152 @@
+"""Benchmark our batched torch CPD against pycpd 2.0.0 and print JSON.
+
+Both register the same pair of default cups (``envs.CUPS[0]`` onto ``envs.CUPS[1]``,
+1500 points each, in metres) with the same iteration budget. pycpd gets its data in
+centimetres, where its defaults (beta=2, alpha=2, tolerance=1e-3 on sigma2) converge;
+in metres it stops after 2 iterations. Ours normalises internally and runs in float32
+with a rank-150 kernel; its time includes building that kernel. Then the canonical
+cup (``select_canonical`` over the 12 cups) is registered onto the other 11 in one
+batch, sharing one low-rank kernel.
+
+    python scripts/bench_cpd.py --json runs/bench_cpd.json
+    python scripts/bench_cpd.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+import envs
+from sst_torch.atomic import atomic_json_dump
+from sst_torch.geometry import nn_distances, select_canonical
+from sst_torch.registration import CPDConfig, LowRankG, register
+
+
+@dataclass
+class Args:
+    """Command-line arguments."""
+
+    n_points: int = 1500
+    """Points sampled from each cup's volume."""
+    max_iter: int = 100
+    """EM iteration budget of both implementations."""
+    rank: int = 150
+    """Rank of our low-rank kernel (0: exact solve)."""
+    repeats: int = 3
+    """Timed runs of each implementation; the median is reported."""
+    threads: int = 2
+    """torch intra-op threads."""
+    seed: int = 0
+    """Seed of the point sampling and of the randomised eigen-solver."""
+    json: str = ""
+    """Write the JSON to this path (atomically) as well as printing it."""
+    quick: bool = False
+    """Tiny run for the tests: 300 points, 20 iterations, 1 repeat, 4 cups in the batch."""
+
+
+def parse_args() -> Args:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--n-points", type=int, default=Args.n_points, help="points per cup")
+    parser.add_argument("--max-iter", type=int, default=Args.max_iter, help="EM iteration budget")
+    parser.add_argument("--rank", type=int, default=Args.rank, help="low-rank K (0: exact)")
+    parser.add_argument("--repeats", type=int, default=Args.repeats, help="timed runs (median)")
+    parser.add_argument("--threads", type=int, default=Args.threads, help="torch threads")
+    parser.add_argument("--seed", type=int, default=Args.seed, help="seed")
+    parser.add_argument("--json", type=str, default=Args.json, help="JSON output path")
+    parser.add_argument("--quick", action="store_true", help="tiny run for the tests")
+    return Args(**{k.replace("-", "_"): v for k, v in vars(parser.parse_args()).items()})
+
+
+def _cloud(name: str, n: int, seed: int) -> torch.Tensor:
+    return torch.as_tensor(envs.get_object(name).sample_volume(n, seed=seed), dtype=torch.float64)
+
+
+def main() -> None:
+    args = parse_args()
+    if args.quick:
+        args.n_points, args.max_iter, args.repeats = 300, 20, 1
+    torch.set_num_threads(args.threads)
+
+    # seeding: one block; the samples and the eigen-solver derive from args.seed
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+
+    import pycpd
+
+    source = _cloud(envs.CUPS[0], args.n_points, args.seed)
+    target = _cloud(envs.CUPS[1], args.n_points, args.seed + 1)
+    config = CPDConfig(max_iter=args.max_iter, low_rank=args.rank or None, dtype=torch.float32, seed=args.seed)
+
+    ours_times, ours_res = [], None
+    register(source, target, config=config)  # warm-up (allocator, kernels)
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        ours_res = register(source, target, config=config)
+        ours_times.append(time.perf_counter() - start)
+    build_start = time.perf_counter()
+    if args.rank:
+        LowRankG.build(source, beta=config.beta, k=args.rank, seed=args.seed, dtype=torch.float32)
+    build_s = time.perf_counter() - build_start
+
+    pycpd_times, pycpd_warped, pycpd_iters = [], None, 0
+    for _ in range(args.repeats):
+        reg = pycpd.DeformableRegistration(
+            X=target.numpy() * 100.0, Y=source.numpy() * 100.0, max_iterations=args.max_iter
+        )
+        start = time.perf_counter()
+        warped_cm, _ = reg.register()
+        pycpd_times.append(time.perf_counter() - start)
+        pycpd_warped, pycpd_iters = torch.as_tensor(warped_cm / 100.0), int(reg.iteration)
+
+    cups = list(envs.CUPS) if not args.quick else list(envs.CUPS[:5])
+    clouds = [_cloud(name, args.n_points, args.seed + 10 + i) for i, name in enumerate(cups)]
+    canon = select_canonical(clouds)
+    others = torch.stack([c for i, c in enumerate(clouds) if i != canon]).float()
+    batch_cfg = CPDConfig(max_iter=args.max_iter, low_rank=args.rank or None, dtype=torch.float32, seed=args.seed)
+    start = time.perf_counter()
+    lr = None
+    if args.rank:
+        lr = LowRankG.build(clouds[canon].float(), beta=batch_cfg.beta, k=args.rank, seed=args.seed)
+    batch_res = register(clouds[canon].float(), others, config=batch_cfg, low_rank=lr)
+    batch_s = time.perf_counter() - start
+
+    ours_s, pycpd_s = statistics.median(ours_times), statistics.median(pycpd_times)
+    result = {
+        "ours_s": ours_s,
+        "pycpd_s": pycpd_s,
+        "speedup": pycpd_s / ours_s,
+        "ours_iters": int(ours_res.n_iter),
+        "pycpd_iters": pycpd_iters,
+        "ours_nn": float(nn_distances(target, ours_res.warped.double()).mean()),
+        "pycpd_nn": float(nn_distances(target, pycpd_warped).mean()),
+        "batched_per_shape_s": batch_s / len(others),
+        "batched_iters": batch_res.n_iter.tolist(),
+        "batched_nn": [float(nn_distances(o.double(), w.double()).mean()) for o, w in zip(others, batch_res.warped)],
+        "ours_lowrank_build_s": build_s,
+        "ours_config": {"beta": config.beta, "lambda": config.lambda_, "tol": config.tol, "rank": args.rank, "dtype": "float32"},
+        "pycpd_units": "centimetres (pycpd defaults beta=2, alpha=2, tolerance=1e-3 converge there; in metres it stops after 2 iterations)",
+        "ours_units": "metres (normalised internally)",
+        "n_points": args.n_points,
+        "max_iter": args.max_iter,
+        "pair": [envs.CUPS[0], envs.CUPS[1]],
+        "canonical_cup": cups[canon],
+        "batch_size": len(others),
+        "threads": args.threads,
+        "repeats": args.repeats,
+        "device": "cpu",
+    }
+    if args.json:
+        atomic_json_dump(result, args.json)
+    import json
+
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

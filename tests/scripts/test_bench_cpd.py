@@ -1,0 +1,37 @@
+"""``scripts/bench_cpd.py --quick`` in a subprocess: the JSON has every key, sane values."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+KEYS = {
+    "ours_s", "pycpd_s", "speedup", "ours_iters", "pycpd_iters", "ours_nn", "pycpd_nn",
+    "batched_per_shape_s", "pycpd_units",
+}
+
+
+def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
+    out_path = tmp_path / "bench.json"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "bench_cpd.py"), "--quick", "--threads", "1", "--json", str(out_path)],
+        capture_output=True, text=True, timeout=300, env=env, cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out_path.read_text())
+    assert KEYS <= set(result)
+    assert result == json.loads(proc.stdout)
+    assert "centimetres" in result["pycpd_units"]
+    for key in ("ours_s", "pycpd_s", "batched_per_shape_s"):
+        assert result[key] > 0
+    assert abs(result["speedup"] - result["pycpd_s"] / result["ours_s"]) < 1e-9
+    assert 1 <= result["ours_iters"] <= result["max_iter"] and 1 <= result["pycpd_iters"] <= result["max_iter"]
+    # Both registrations actually fit the target: a few mm on cups ~10 cm tall.
+    assert 0 < result["ours_nn"] < 0.01 and 0 < result["pycpd_nn"] < 0.01
+    assert len(result["batched_nn"]) == result["batch_size"] and max(result["batched_nn"]) < 0.01

@@ -1,0 +1,32 @@
+"""``scripts/reconstruction_table.py --quick`` in a subprocess: table and JSON layout."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_reconstruction_table_quick(tmp_path: Path) -> None:
+    out_path = tmp_path / "table.json"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reconstruction_table.py"), "--quick", "--threads", "1",
+         "--json", str(out_path)],
+        capture_output=True, text=True, timeout=300, env=env, cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = json.loads(out_path.read_text())
+    assert set(table) == {"pca", "autoencoder"}
+    for row in table.values():
+        assert set(row) == {"6", "8"}
+        for mean, std in row.values():
+            # Spatulas are ~0.3 m long: a reconstruction is off by millimetres to centimetres.
+            assert 0 < mean < 0.05 and math.isfinite(std) and std >= 0
+    assert "| pca |" in proc.stdout and "| autoencoder |" in proc.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["table.json"]
