@@ -1,0 +1,115 @@
+"""The FSST ablation: SST with hand-picked features in place of the learned latent.
+
+Use :class:`FeatureEncoder` to standardise an object's features (the paper's cup and
+spatula measurements) once, from the policy objects, and :class:`FSSTPolicy` to choose
+controls from them with SST's second phase unchanged (``argmin mu + kappa * sigma``).
+It stands for an "upper bound" on what the learned shape space can achieve.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+from sst_torch.cost_model import CostModel
+from sst_torch.errors import InputDataError
+from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
+
+__all__ = ["FeatureEncoder", "FSSTPolicy"]
+
+DTYPE = torch.float64
+
+
+class FeatureEncoder:
+    r"""Standardise named features: ``theta = (f - mean) / std``, fitted once.
+
+    Args:
+        names: The feature names, in the order of ``theta``'s dimensions.
+        features: The training objects' features, one mapping per object (at least one).
+    """
+
+    def __init__(self, names: Sequence[str], features: Sequence[Mapping[str, float]]) -> None:
+        self.names = tuple(names)
+        if not self.names:
+            raise InputDataError("FeatureEncoder needs at least one feature name")
+        if not features:
+            raise InputDataError("FeatureEncoder needs the features of at least one object")
+        table = torch.stack([self._row(f) for f in features])
+        self.mean = table.mean(0)
+        std = table.std(0, unbiased=False) if len(table) > 1 else torch.ones_like(self.mean)
+        # A feature that does not vary among the training objects keeps unit scale.
+        self.std = torch.where(std > 1e-12, std, torch.ones_like(std))
+
+    def _row(self, features: Mapping[str, float]) -> Tensor:
+        missing = [n for n in self.names if n not in features]
+        if missing:
+            raise InputDataError(
+                f"features {missing} are missing; the object has {sorted(features)}"
+            )
+        row = torch.tensor([float(features[n]) for n in self.names], dtype=DTYPE)
+        if not torch.isfinite(row).all():
+            raise InputDataError(f"features contain NaN or inf: {dict(features)}")
+        return row
+
+    def encode(self, features: Mapping[str, float]) -> Tensor:
+        r"""The standardised `k` feature vector of one object."""
+        return (self._row(features) - self.mean) / self.std
+
+
+class FSSTPolicy(SSTPolicy):
+    r"""SST on standardised hand-picked features.
+
+    It acts on an object's features (:meth:`act_features`), which are ground truth,
+    not on its cloud: :meth:`act` raises, since the features cannot be measured from an
+    arbitrary cloud.
+
+    Args:
+        features: The fitted :class:`FeatureEncoder`.
+        cost_model: A cost model fitted on ``(features.encode(f), psi, cost)``.
+        psi_bounds: A `2 x 6` tensor of control bounds; None uses the cost model's.
+        config: Settings of the second phase; None means :class:`SSTPolicyConfig`.
+    """
+
+    name = "FSST"
+
+    def __init__(
+        self,
+        *,
+        features: FeatureEncoder,
+        cost_model: CostModel,
+        psi_bounds: Tensor | None = None,
+        config: SSTPolicyConfig | None = None,
+    ) -> None:
+        if cost_model.is_fitted and cost_model.dim_theta != len(features.names):
+            raise InputDataError(
+                f"the cost model was trained on k={cost_model.dim_theta} inputs but there "
+                f"are {len(features.names)} features; fit it on features.encode(...)"
+            )
+        # SST's second phase needs only the cost model and the bounds; the shape space
+        # is replaced by the feature encoder.
+        super().__init__(
+            shape_space=_FeatureSpace(len(features.names)),  # type: ignore[arg-type]
+            cost_model=cost_model,
+            psi_bounds=psi_bounds,
+            config=config,
+        )
+        self.features = features
+
+    def act_features(self, features: Mapping[str, float]) -> Tensor:
+        r"""The best control for an object with these features: a `6` float64 tensor."""
+        return self.act_latent(self.features.encode(features))
+
+    def act(self, cloud: Tensor, *, partial: bool = False) -> Tensor:
+        raise InputDataError(
+            "FSST acts on an object's hand-picked features, not on a cloud: call "
+            "act_features(info['features'])"
+        )
+
+
+class _FeatureSpace:
+    """Stands in for the shape space: it only reports the input dimension."""
+
+    def __init__(self, k: int) -> None:
+        self.n_components = k

@@ -1,0 +1,113 @@
+"""The Regress (R) ablation: a GP regression from shape straight to control.
+
+Use :class:`RegressPolicy` to show why SST learns a cost rather than a policy: it fits
+one BoTorch GP per control dimension from the latent ``theta`` of the policy objects to
+one demonstration each (for cups, a left or a right pour picked at random per object),
+then predicts ``psi`` for a new shape. With two distinct modes the regression averages
+them, which is the failure the paper reports.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+from botorch.fit import fit_gpytorch_mll
+from botorch.models import SingleTaskGP
+from botorch.models.transforms import Normalize, Standardize
+from gpytorch.mlls import ExactMarginalLogLikelihood
+from torch import Tensor
+
+from sst_torch.cost_model import PSI_DIM, latent_bounds
+from sst_torch.errors import InputDataError
+from sst_torch.policies.base import Policy
+from sst_torch.shape_space import LatentFitConfig, ShapeSpace
+
+__all__ = ["RegressPolicy", "pick_demonstrations"]
+
+DTYPE = torch.float64
+
+
+def pick_demonstrations(demos: list[Tensor], *, seed: int) -> Tensor:
+    r"""One demonstration per object, picked uniformly at random (seeded).
+
+    Args:
+        demos: For each object, a `d_i x 6` tensor of demonstrations.
+        seed: The seed of the picks.
+
+    Returns:
+        A `n x 6` tensor.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    rows = []
+    for i, d in enumerate(demos):
+        d = torch.as_tensor(d, dtype=DTYPE).reshape(-1, PSI_DIM)
+        if d.shape[0] == 0:
+            raise InputDataError(f"object {i} has no demonstrations")
+        rows.append(d[torch.randint(d.shape[0], (1,), generator=gen).item()])
+    return torch.stack(rows)
+
+
+class RegressPolicy(Policy):
+    r"""``psi = GP(theta)``: regression from the latent to the demonstrated control.
+
+    Args:
+        shape_space: The fitted shape space that encodes clouds.
+        theta: A `n x k` tensor of the policy objects' latents (n >= 1).
+        psi: A `n x 6` tensor of one demonstration per object.
+        latent_fit: Settings of the latent fit for partial clouds.
+    """
+
+    name = "R"
+
+    def __init__(
+        self,
+        *,
+        shape_space: ShapeSpace,
+        theta: Tensor,
+        psi: Tensor,
+        latent_fit: LatentFitConfig | None = None,
+    ) -> None:
+        theta = torch.as_tensor(theta, dtype=DTYPE)
+        psi = torch.as_tensor(psi, dtype=DTYPE)
+        if theta.dim() != 2 or psi.shape != (theta.shape[0], PSI_DIM) or theta.shape[0] < 1:
+            raise InputDataError(
+                f"theta must be `n x k` and psi `n x 6` with n >= 1; got {tuple(theta.shape)} "
+                f"and {tuple(psi.shape)}"
+            )
+        if not (torch.isfinite(theta).all() and torch.isfinite(psi).all()):
+            raise InputDataError("theta or psi contain NaN or inf")
+        self.shape_space = shape_space
+        self.latent_fit = latent_fit if latent_fit is not None else LatentFitConfig()
+        self.theta, self.psi = theta, psi
+        bounds = latent_bounds(theta)
+        self.model = SingleTaskGP(
+            theta,
+            psi,
+            input_transform=Normalize(d=theta.shape[1], bounds=bounds),
+            outcome_transform=Standardize(m=PSI_DIM),
+        )
+        mll = ExactMarginalLogLikelihood(self.model.likelihood, self.model)
+        with warnings.catch_warnings():
+            # With a handful of points the optimiser may stop early; the GP then keeps
+            # its prior hyperparameters, which is the honest small-data regression.
+            warnings.simplefilter("ignore")
+            try:
+                fit_gpytorch_mll(mll)
+            except Exception:  # noqa: BLE001 - botorch raises several types on failure
+                pass
+        self.model.eval()
+
+    def act_latent(self, theta: Tensor) -> Tensor:
+        r"""The predicted control for a `k` latent: a `6` float64 tensor."""
+        theta = torch.as_tensor(theta, dtype=DTYPE).reshape(1, -1)
+        with torch.no_grad():
+            return self.model.posterior(theta).mean.reshape(PSI_DIM)
+
+    def act(self, cloud: Tensor, *, partial: bool = False) -> Tensor:
+        theta = self.shape_space.encode(
+            torch.as_tensor(cloud).to(self.shape_space.canonical.dtype),
+            partial=partial,
+            fit=self.latent_fit,
+        )
+        return self.act_latent(theta)

@@ -1,0 +1,122 @@
+"""Tests of the baselines WARP, FSST and Regress on small real shape spaces and GPs."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from sst_torch.cost_model import CostModel
+from sst_torch.errors import InputDataError
+from sst_torch.policies.fsst import FeatureEncoder, FSSTPolicy
+from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
+from sst_torch.policies.sst import SSTPolicyConfig
+from sst_torch.policies.warp import WarpPolicy
+from sst_torch.registration import CPDConfig
+from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
+
+DTYPE = torch.float64
+
+
+def _blob(n: int, scale: tuple[float, float, float], seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, 3, generator=g, dtype=DTYPE)
+    x = x / x.norm(dim=1, keepdim=True) * torch.rand(n, 1, generator=g, dtype=DTYPE) ** (1 / 3)
+    return x * torch.tensor(scale, dtype=DTYPE) * 0.05
+
+
+SCALES = [(1.0, 1.0, 1.0), (1.2, 1.0, 1.0), (1.0, 1.3, 1.0), (1.0, 1.0, 1.4), (0.8, 0.9, 1.1), (1.3, 1.2, 0.9)]
+
+
+@pytest.fixture(scope="module")
+def space() -> ShapeSpace:
+    clouds = [_blob(150, s, i) for i, s in enumerate(SCALES)]
+    config = ShapeSpaceConfig(n_components=3, cpd=CPDConfig(max_iter=100, dtype=DTYPE))
+    return ShapeSpace.fit(clouds, config=config, canonical=0)
+
+
+def test_warp_carries_demo_points_with_the_shape(space):
+    demo = torch.tensor([[0.03, 0.0, 0.0, 0.03, 0.0, 0.02]], dtype=DTYPE)
+    warp = WarpPolicy(shape_space=space, demonstrations=demo)
+    # The same object: the demonstration comes back unchanged.
+    same = warp.act(space.canonical)
+    assert torch.allclose(same, demo[0], atol=2e-3)
+    # An object stretched 1.5x along x: p1 moves outwards along x.
+    stretched = space.canonical * torch.tensor([1.5, 1.0, 1.0], dtype=DTYPE)
+    moved = warp.act(stretched)
+    assert moved[0] > demo[0, 0] + 0.008
+    assert abs(moved[1]) < 5e-3
+
+
+def test_warp_gives_one_candidate_per_demonstration(space):
+    demos = torch.tensor([[0.02, 0, 0, 0.02, 0, 0.02], [-0.02, 0, 0, -0.02, 0, 0.02]], dtype=DTYPE)
+    warp = WarpPolicy(shape_space=space, demonstrations=demos, demonstration=1)
+    cands = warp.candidates(space.canonical * 1.1)
+    assert cands.shape == (2, 6)
+    assert torch.equal(warp.act(space.canonical * 1.1), cands[1])
+    assert cands[0, 0] > 0 > cands[1, 0]
+
+
+def test_warp_bad_input(space):
+    with pytest.raises(InputDataError, match="d x 6"):
+        WarpPolicy(shape_space=space, demonstrations=torch.zeros(2, 5))
+    with pytest.raises(InputDataError, match="NaN"):
+        WarpPolicy(shape_space=space, demonstrations=torch.full((1, 6), float("nan")))
+    with pytest.raises(InputDataError, match="demonstration=3"):
+        WarpPolicy(shape_space=space, demonstrations=torch.zeros(1, 6), demonstration=3)
+
+
+def test_regress_interpolates_one_mode(space):
+    theta = space.training_latents[:4]
+    # psi's first coordinate follows theta's first; fine for one mode.
+    psi = torch.zeros(4, 6, dtype=DTYPE)
+    psi[:, 0] = 0.01 * theta[:, 0] / theta[:, 0].abs().max()
+    policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
+    pred = policy.act_latent(theta[1])
+    assert pred.shape == (6,)
+    assert pred[0].item() == pytest.approx(psi[1, 0].item(), abs=4e-3)
+    assert policy.act(space.canonical).shape == (6,)
+
+
+def test_regress_averages_two_modes(space):
+    # Similar shapes demonstrated from opposite sides: the regression predicts their
+    # average, a control in neither mode (the paper's failure of R).
+    theta = space.training_latents[:4]
+    psi = torch.zeros(4, 6, dtype=DTYPE)
+    psi[:, 0] = torch.tensor([0.04, -0.04, 0.04, -0.04], dtype=DTYPE)
+    policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
+    pred = policy.act_latent(theta.mean(0))
+    assert abs(pred[0].item()) < 0.03
+
+
+def test_pick_demonstrations_is_seeded():
+    demos = [torch.stack([torch.full((6,), 1.0), torch.full((6,), -1.0)]) for _ in range(20)]
+    a = pick_demonstrations(demos, seed=1)
+    assert torch.equal(a, pick_demonstrations(demos, seed=1))
+    assert {a[i, 0].item() for i in range(20)} == {1.0, -1.0}
+    with pytest.raises(InputDataError, match="no demonstrations"):
+        pick_demonstrations([torch.zeros(0, 6)], seed=0)
+
+
+def test_fsst_acts_on_standardised_features():
+    feats = [{"height": h, "width": 0.05} for h in (0.06, 0.08, 0.10, 0.12)]
+    enc = FeatureEncoder(["height", "width"], feats)
+    z = torch.stack([enc.encode(f) for f in feats])
+    assert z[:, 0].mean().abs() < 1e-12 and z[:, 0].std(unbiased=False) == pytest.approx(1.0)
+    assert torch.all(z[:, 1] == 0)  # constant feature keeps unit scale
+    # Cost: the best x1 equals the height; a GP learns it from a grid of executions.
+    g = torch.Generator().manual_seed(0)
+    rows_t, rows_p, rows_c = [], [], []
+    for f, zi in zip(feats, z):
+        psi = torch.rand(25, 6, generator=g, dtype=DTYPE) * 0.2
+        rows_t.append(zi.expand(25, -1))
+        rows_p.append(psi)
+        rows_c.append((psi[:, 0] - f["height"]).abs() * 5)
+    bounds = torch.tensor([[0.0] * 6, [0.2] * 6], dtype=DTYPE)
+    model = CostModel(psi_bounds=bounds).fit(torch.cat(rows_t), torch.cat(rows_p), torch.cat(rows_c))
+    policy = FSSTPolicy(features=enc, cost_model=model, config=SSTPolicyConfig(n_samples=2048))
+    psi = policy.act_features({"height": 0.09, "width": 0.05})
+    assert psi[0].item() == pytest.approx(0.09, abs=0.025)
+    with pytest.raises(InputDataError, match="act_features"):
+        policy.act(torch.zeros(10, 3))
+    with pytest.raises(InputDataError, match="missing"):
+        enc.encode({"height": 0.1})
