@@ -78,14 +78,15 @@ def test_regress_interpolates_one_mode(space):
 
 
 def test_regress_averages_two_modes(space):
-    # Similar shapes demonstrated from opposite sides: the regression predicts their
-    # average, a control in neither mode (the paper's failure of R).
-    theta = space.training_latents[:4]
+    # Each shape demonstrated from both sides: the regression predicts the average,
+    # a control in neither mode (the paper's failure of R).
+    t = space.training_latents[:2]
+    theta = torch.cat([t, t])
     psi = torch.zeros(4, 6, dtype=DTYPE)
-    psi[:, 0] = torch.tensor([0.04, -0.04, 0.04, -0.04], dtype=DTYPE)
+    psi[:, 0] = torch.tensor([0.04, 0.04, -0.04, -0.04], dtype=DTYPE)
     policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
-    pred = policy.act_latent(theta.mean(0))
-    assert abs(pred[0].item()) < 0.03
+    pred = policy.act_latent(t[0])
+    assert abs(pred[0].item()) < 0.01
 
 
 def test_pick_demonstrations_is_seeded():
