@@ -29,3 +29,7 @@ class MeshError(EnvError, ValueError):
 
 class ParameterError(EnvError, ValueError):
     """A procedural family parameter is outside its valid range."""
+
+
+class ResetNeededError(EnvError, ValueError):
+    """An environment was stepped before ``reset``, or again after its episode ended."""

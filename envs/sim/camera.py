@@ -1,0 +1,107 @@
+"""A simulated depth camera that gives an object's partial point cloud in its own frame.
+
+Use :class:`DepthCamera` for the ``observation_mode="partial"`` clouds: it renders
+TinyRenderer depth and segmentation images of the world, keeps the pixels that see
+the object, back-projects them to 3-D, expresses them in the object frame and
+resamples them to exactly ``M`` points.
+
+Viewpoint (documented, fixed): the camera looks at the centre of the object's
+bounding box from ``distance`` metres away, from the azimuth ``azimuth_deg`` (measured
+in the object's x-y plane from its ``-y`` axis towards ``+x``) and ``elevation_deg``
+above that plane, with the object's ``z`` axis up in the image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet
+
+from envs.sim.poses import to_local, to_world
+from envs.sim.world import World
+
+
+@dataclass(frozen=True)
+class DepthCamera:
+    """A pinhole depth camera with TinyRenderer.
+
+    Attributes:
+        width: Image width, pixels.
+        height: Image height, pixels.
+        fov_deg: Vertical field of view, degrees.
+        distance: Distance from the bounding-box centre, m.
+        azimuth_deg: Azimuth of the eye, degrees (0 is the object's ``-y`` side).
+        elevation_deg: Elevation of the eye above the object's x-y plane, degrees.
+        near: Near clipping plane, m.
+        far: Far clipping plane, m.
+    """
+
+    width: int = 96
+    height: int = 96
+    fov_deg: float = 50.0
+    distance: float = 0.5
+    azimuth_deg: float = -30.0
+    elevation_deg: float = 35.0
+    near: float = 0.05
+    far: float = 2.0
+
+    def eye_in_object(self, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The eye and the target point in the object frame, from the `2 x 3` bounds."""
+        centre = 0.5 * (bounds[0] + bounds[1])
+        az, el = np.deg2rad(self.azimuth_deg), np.deg2rad(self.elevation_deg)
+        direction = np.array([np.sin(az) * np.cos(el), -np.cos(az) * np.cos(el), np.sin(el)])
+        return centre + self.distance * direction, centre
+
+    def capture(
+        self,
+        world: World,
+        body: int,
+        object_pose: tuple[np.ndarray, np.ndarray],
+        bounds: np.ndarray,
+        num_points: int,
+        rng: np.random.Generator,
+    ) -> np.ndarray:
+        """The object's visible surface, `num_points x 3`, in the object frame.
+
+        Args:
+            world: The world holding the object.
+            body: The object's body id (its segmentation label).
+            object_pose: The object frame's world position `3` and quaternion `4`.
+            bounds: The object's `2 x 3` bounds in its frame (to aim the camera).
+            num_points: ``M``.
+            rng: Resampling generator (subsampling without replacement when the
+                camera sees more than ``M`` pixels, else with replacement).
+
+        Raises:
+            ValueError: If the camera sees no pixel of the object.
+        """
+        pos, quat = object_pose
+        eye_o, target_o = self.eye_in_object(bounds)
+        eye, target = to_world(np.stack([eye_o, target_o]), pos, quat)
+        up = to_world(np.array([[0.0, 0.0, 1.0]]), np.zeros(3), quat)[0]
+        c = world.client
+        view = c.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist())
+        proj = c.computeProjectionMatrixFOV(self.fov_deg, self.width / self.height, self.near, self.far)
+        _, _, _, depth, seg = c.getCameraImage(
+            self.width, self.height, view, proj, renderer=pybullet.ER_TINY_RENDERER,
+        )
+        depth = np.asarray(depth, dtype=np.float64).reshape(self.height, self.width)
+        seg = np.asarray(seg, dtype=np.int64).reshape(self.height, self.width)
+        vs, us = np.nonzero(seg == body)
+        if len(us) == 0:
+            raise ValueError(
+                "the depth camera sees no pixel of the object; widen fov_deg or increase distance"
+            )
+        x = 2.0 * (us + 0.5) / self.width - 1.0
+        y = 1.0 - 2.0 * (vs + 0.5) / self.height
+        z = 2.0 * depth[vs, us] - 1.0
+        ndc = np.stack([x, y, z, np.ones_like(x)], axis=0)
+        v_m = np.asarray(view, dtype=np.float64).reshape(4, 4, order="F")
+        p_m = np.asarray(proj, dtype=np.float64).reshape(4, 4, order="F")
+        homo = np.linalg.inv(p_m @ v_m) @ ndc
+        pts_world = (homo[:3] / homo[3]).T
+        pts = to_local(pts_world, pos, quat)
+        replace = len(pts) < num_points
+        idx = rng.choice(len(pts), size=num_points, replace=replace)
+        return pts[idx]

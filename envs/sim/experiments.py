@@ -1,0 +1,199 @@
+"""Measurements over the environments: the demo-transfer grid and simulation speed.
+
+Use :func:`transfer_grid` to execute each object's demonstration unchanged (the same
+metric ``psi``) on every object, and :func:`bench_episodes` / :func:`bench_parallel`
+for the speed figures that ``scripts/bench_sim.py`` reports. The scripts are thin
+wrappers around these functions.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from typing import Any
+
+import numpy as np
+
+ENV_OF_TASK = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
+
+
+def make_env(task: str, **kwargs):
+    """An unwrapped env of ``task`` (``"pour"`` or ``"scoop"``)."""
+    import gymnasium as gym
+
+    import envs.registration  # noqa: F401
+
+    if task not in ENV_OF_TASK:
+        raise ValueError(f"unknown task {task!r}; use one of {sorted(ENV_OF_TASK)}")
+    return gym.make(ENV_OF_TASK[task], **kwargs).unwrapped
+
+
+def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, label: str = "left") -> dict[str, Any]:
+    """Cost of each object's ``label`` demonstration executed on every object.
+
+    Args:
+        task: ``"pour"`` or ``"scoop"``.
+        names: Objects (default: the catalogue).
+        seed: Reset seed of every execution.
+        label: Which demonstration of each source object.
+
+    Returns:
+        ``{"task", "objects", "cost"}`` (``cost[i][j]``: source ``i``'s demo on target
+        ``j``), ``"diagonal_mean"``, ``"off_diagonal_mean"``, ``"off_diagonal_std"``,
+        ``"off_diagonal_min"``, ``"off_diagonal_max"``; for scooping also
+        ``"leave_on_table_cost"`` (mean over runs of the cost the patty would have had
+        had it stayed where it started) and its half, ``"target"``.
+    """
+    env = make_env(task)
+    try:
+        names = list(names) if names else list(env.object_names)
+        demos = {}
+        for n in names:
+            matches = [d for d in env.demonstration_records(n) if d["label"] == label]
+            if not matches:
+                raise ValueError(f"{n!r} has no {label!r} demonstration")
+            demos[n] = matches[0]["psi"]
+        cost = np.zeros((len(names), len(names)))
+        left = []
+        for i, src in enumerate(names):
+            for j, dst in enumerate(names):
+                env.reset(seed=seed, options={"object": dst})
+                info = env.execute_psi(demos[src])
+                cost[i, j] = info["cost"]
+                if "cost_if_left" in info:
+                    left.append(info["cost_if_left"])
+    finally:
+        env.close()
+    off = cost[~np.eye(len(names), dtype=bool)]
+    out: dict[str, Any] = {
+        "task": task,
+        "label": label,
+        "seed": seed,
+        "objects": names,
+        "cost": cost.round(4).tolist(),
+        "diagonal_mean": float(np.diag(cost).mean()),
+        "off_diagonal_mean": float(off.mean()) if off.size else float("nan"),
+        "off_diagonal_std": float(off.std()) if off.size else float("nan"),
+        "off_diagonal_min": float(off.min()) if off.size else float("nan"),
+        "off_diagonal_max": float(off.max()) if off.size else float("nan"),
+    }
+    if task == "pour":
+        out["target"] = 0.3
+    if left:
+        out["leave_on_table_cost"] = float(np.mean(left))
+        out["target"] = 0.5 * out["leave_on_table_cost"]
+    out["meets_target"] = bool(out["off_diagonal_mean"] >= out["target"])
+    return out
+
+
+def _episode_plan(env, n: int, seed: int) -> list[tuple[str, np.ndarray, int]]:
+    names = env.object_names
+    plan = []
+    for k in range(n):
+        name = names[k % len(names)]
+        demo = env.demonstrations(name)[0]
+        action = np.clip(env.psi_to_action(demo, name), -1.0, 1.0).astype(np.float32)
+        plan.append((name, action, seed + k))
+    return plan
+
+
+def bench_episodes(task: str, episodes: int, *, seed: int = 0, warmup: bool = True) -> list[float]:
+    """Wall seconds of each of ``episodes`` episodes (``reset`` + ``step``) in this process.
+
+    Episodes cycle through the catalogue, each executing the object's first demonstration
+    (through the normalised action). With ``warmup``, one untimed episode per object
+    first fills the per-object caches (cavity lattice, mesh files).
+    """
+    env = make_env(task)
+    try:
+        if warmup:
+            for name, action, s in _episode_plan(env, len(env.object_names), seed):
+                env.reset(seed=s, options={"object": name})
+                env.step(action)
+        times = []
+        for name, action, s in _episode_plan(env, episodes, seed):
+            t0 = time.perf_counter()
+            env.reset(seed=s, options={"object": name})
+            env.step(action)
+            times.append(time.perf_counter() - t0)
+    finally:
+        env.close()
+    return times
+
+
+def _worker(task: str, episodes: int, seed: int, barrier, queue) -> None:
+    env = make_env(task)
+    plan = _episode_plan(env, episodes, seed)
+    for name, action, s in _episode_plan(env, len(env.object_names), seed):
+        env.reset(seed=s, options={"object": name})
+        env.step(action)
+    barrier.wait()
+    t0 = time.perf_counter()
+    for name, action, s in plan:
+        env.reset(seed=s, options={"object": name})
+        env.step(action)
+    queue.put(time.perf_counter() - t0)
+    env.close()
+
+
+def bench_parallel(task: str, episodes_per_worker: int, workers: int, *, seed: int = 0) -> float:
+    """Episodes per second of ``workers`` spawned processes running together.
+
+    Each worker warms up, waits at a barrier, then times ``episodes_per_worker``
+    episodes; the throughput is all episodes over the slowest worker's time.
+    """
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(workers)
+    queue = ctx.Queue()
+    procs = [
+        ctx.Process(target=_worker, args=(task, episodes_per_worker, seed + 1000 * w, barrier, queue))
+        for w in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    elapsed = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return workers * episodes_per_worker / max(elapsed)
+
+
+def rss_growth_mb(task: str, cycles: int) -> float:
+    """Resident-memory growth, MB, over ``cycles`` create/reset/close cycles (after one
+    warm-up cycle)."""
+    import resource  # noqa: F401  (Linux only: read /proc below)
+
+    def rss() -> float:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        import os
+
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    def cycle():
+        env = make_env(task)
+        env.reset(seed=0, options={"object": 0})
+        env.close()
+
+    cycle()
+    before = rss()
+    for _ in range(cycles):
+        cycle()
+    return rss() - before
+
+
+def parse_dataclass_args(cls, description: str, argv: list[str] | None = None):
+    """Parse command-line flags ``--field-name`` into the dataclass ``cls`` (str, int,
+    float and store-true bool fields), as the scripts' thin ``main()`` do."""
+    import argparse
+    import dataclasses
+
+    parser = argparse.ArgumentParser(description=description)
+    types = {"str": str, "int": int, "float": float}
+    for field in dataclasses.fields(cls):
+        name = f"--{field.name.replace('_', '-')}"
+        kind = field.type if isinstance(field.type, str) else field.type.__name__
+        if kind == "bool":
+            parser.add_argument(name, action="store_true")
+        else:
+            parser.add_argument(name, type=types[kind], default=field.default)
+    return cls(**vars(parser.parse_args(argv)))

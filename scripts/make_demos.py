@@ -1,0 +1,80 @@
+"""Make the expert demonstrations stored in ``envs/data/<task>_demos.json``.
+
+The experts are scripted from each object's geometry and verified in simulation; see
+:func:`envs.demos.find_pour_demo` and :func:`envs.demos.find_scoop_demo`. Example::
+
+    python scripts/make_demos.py --task pour
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import envs.registration  # noqa: F401  (registers the ids)
+from envs import demos
+from envs.sim.experiments import parse_dataclass_args
+
+
+@dataclass
+class Args:
+    task: str = "pour"
+    """Which task: "pour" or "scoop"."""
+    objects: str = ""
+    """Comma-separated object names; empty for the whole catalogue."""
+    out: str = ""
+    """Output JSON path; empty for the package's envs/data/<task>_demos.json."""
+    seed: int = 0
+    """Seed of the first verification run (the next ones use seed + 1, ...)."""
+    num_seeds: int = 2
+    """Verification runs per demonstration."""
+
+
+def parse_args() -> Args:
+    return parse_dataclass_args(Args, __doc__.splitlines()[0])
+
+
+def main() -> None:
+    args = parse_args()
+    # seeding: every random choice below comes from these reset seeds
+    seeds = tuple(args.seed + i for i in range(args.num_seeds))
+    np.random.seed(args.seed)
+
+    import gymnasium as gym
+
+    env_id = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}[args.task]
+    env = gym.make(env_id).unwrapped
+    names = [n for n in args.objects.split(",") if n] or list(env.object_names)
+    out = Path(args.out) if args.out else Path(demos.__file__).parent / "data" / f"{args.task}_demos.json"
+    result: dict[str, list] = {}
+    t0 = time.time()
+    for name in names:
+        if args.task == "pour":
+            found = [demos.best_effort(demos.find_pour_demo, env, name, s, seeds=seeds) for s in ("left", "right")]
+        else:
+            found = [demos.best_effort(demos.find_scoop_demo, env, name, seeds=seeds)]
+        failed = [d for d in found if not d["meets_bound"]]
+        for d in failed:
+            print(f"FAILED {name}: {d['error']}", flush=True)
+        result[name] = [d for d in found if d["meets_bound"]]
+        if not result[name]:
+            del result[name]
+        print(name, [(d["label"], round(d["cost"], 3), [round(x, 4) for x in d["psi"]]) for d in found if d["meets_bound"]],
+              f"{time.time() - t0:.0f}s", flush=True)
+    env.close()
+    payload = {
+        "task": args.task,
+        "frame": "object frame, metres; psi = (x1, y1, z1, x2, y2, z2)",
+        "made_by": "scripts/make_demos.py (scripted expert from the object's geometry, verified in simulation)",
+        "verification_seeds": list(seeds),
+        "demos": result,
+    }
+    demos.write_json_atomic(out, payload)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

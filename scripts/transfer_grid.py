@@ -1,0 +1,53 @@
+"""Execute each object's demonstration unchanged on every other object ("shape must matter").
+
+Prints the cost matrix and writes it, with its off-diagonal statistics, as JSON.
+Example::
+
+    python scripts/transfer_grid.py --task pour --json transfer_pour.json
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from envs.demos import write_json_atomic
+from envs.sim.experiments import parse_dataclass_args, transfer_grid
+
+
+@dataclass
+class Args:
+    task: str = "pour"
+    """Which task: "pour" or "scoop"."""
+    objects: str = ""
+    """Comma-separated object names; empty for the whole catalogue."""
+    label: str = "left"
+    """Which demonstration of each source object to transfer."""
+    seed: int = 0
+    """Reset seed of every execution."""
+    json: str = ""
+    """Where to write the JSON result; empty to only print it."""
+
+
+def parse_args() -> Args:
+    return parse_dataclass_args(Args, __doc__.splitlines()[0])
+
+
+def main() -> None:
+    args = parse_args()
+    np.random.seed(args.seed)  # seeding: every execution resets with args.seed
+    names = [n for n in args.objects.split(",") if n] or None
+    result = transfer_grid(args.task, names=names, seed=args.seed, label=args.label)
+    width = max(len(n) for n in result["objects"])
+    for name, row in zip(result["objects"], result["cost"]):
+        print(f"{name:>{width}} " + " ".join(f"{c:6.3f}" for c in row))
+    summary = {k: v for k, v in result.items() if k not in ("cost", "objects")}
+    print(json.dumps(summary, indent=1))
+    if args.json:
+        write_json_atomic(args.json, result)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""Gymnasium conventions, tested once for every registered SST environment."""
+
+from __future__ import annotations
+
+import functools
+import pickle
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import envs.registration
+from envs.errors import InvalidActionError, UnknownObjectError
+from envs.registration import ENV_IDS
+from envs.sim.experiments import rss_growth_mb
+
+M = 32
+
+
+def make(env_id, **kwargs):
+    return gym.make(env_id, num_points=M, **kwargs)
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_check_env_passes_without_warnings(env_id):
+    env = make(env_id)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+    assert [str(w.message) for w in caught] == []
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_same_seed_gives_same_cost(env_id):
+    costs, clouds = [], []
+    for _ in range(2):
+        env = make(env_id)
+        obs, _ = env.reset(seed=3, options={"object": 1})
+        action = np.full(6, 0.1, dtype=np.float32)
+        _, reward, terminated, truncated, info = env.step(action)
+        assert terminated and not truncated and reward == -info["cost"]
+        costs.append(info["cost"])
+        clouds.append(obs)
+        env.close()
+    assert costs[0] == costs[1]
+    np.testing.assert_array_equal(clouds[0], clouds[1])
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_close_twice(env_id):
+    env = make(env_id)
+    env.reset(seed=0)
+    env.close()
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_pickle_round_trip(env_id):
+    env = make(env_id).unwrapped
+    env.reset(seed=0, options={"object": 0})
+    clone = pickle.loads(pickle.dumps(env))
+    obs_a, _ = env.reset(seed=5, options={"object": 2})
+    obs_b, _ = clone.reset(seed=5, options={"object": 2})
+    np.testing.assert_array_equal(obs_a, obs_b)
+    a = np.zeros(6, dtype=np.float32)
+    assert env.step(a)[4]["cost"] == clone.step(a)[4]["cost"]
+    env.close()
+    clone.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("mode", ["SAME_STEP", "DISABLED"])
+def test_async_vector_env_with_spawn(env_id, mode):
+    fn = functools.partial(gym.make, f"envs.registration:{env_id}", num_points=M)
+    vec = gym.vector.AsyncVectorEnv(
+        [fn, fn], context="spawn", autoreset_mode=getattr(gym.vector.AutoresetMode, mode)
+    )
+    try:
+        obs, infos = vec.reset(seed=[0, 1], options={"object": 0})
+        assert obs.shape == (2, M, 3)
+        _, rewards, terminated, _, infos = vec.step(np.zeros((2, 6), dtype=np.float32))
+        assert terminated.all()
+        np.testing.assert_allclose(rewards, -infos["cost"])
+    finally:
+        vec.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_bad_actions_raise_clear_errors(env_id):
+    env = make(env_id)
+    env.reset(seed=0)
+    with pytest.raises(InvalidActionError, match="NaN"):
+        env.step(np.array([np.nan, 0, 0, 0, 0, 0], dtype=np.float32))
+    with pytest.raises(InvalidActionError, match="outside the action space"):
+        env.step(np.array([1.5, 0, 0, 0, 0, 0], dtype=np.float32))
+    with pytest.raises(InvalidActionError, match="shape"):
+        env.step(np.zeros(5, dtype=np.float32))
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_unknown_object_lists_valid_names(env_id):
+    env = make(env_id)
+    names = env.unwrapped.object_names
+    with pytest.raises(UnknownObjectError) as err:
+        env.reset(seed=0, options={"object": "no_such_thing"})
+    assert all(n in str(err.value) for n in names)
+    with pytest.raises(KeyError):
+        env.reset(seed=0, options={"object": len(names)})
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_partial_observation_is_m_points_in_object_frame(env_id):
+    env = make(env_id, observation_mode="partial")
+    obs, info = env.reset(seed=0, options={"object": 0})
+    assert obs.shape == (M, 3) and obs.dtype == np.float32
+    lo, hi = env.unwrapped.get_object(info["object"]).bounds
+    assert np.all(obs >= lo - 0.005) and np.all(obs <= hi + 0.005)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_rgb_array_render(env_id):
+    env = make(env_id, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_action_psi_mapping_round_trip(env_id):
+    env = make(env_id).unwrapped
+    env.reset(seed=0, options={"object": 0})
+    a = np.random.default_rng(0).uniform(-1, 1, (5, 6))
+    np.testing.assert_allclose(env.psi_to_action(env.action_to_psi(a)), a, atol=1e-12)
+    lo, hi = env.psi_low, env.psi_high
+    np.testing.assert_allclose(env.action_to_psi(-np.ones(6)), lo)
+    np.testing.assert_allclose(env.action_to_psi(np.ones(6)), hi)
+    env.close()
+
+
+def test_create_close_cycles_keep_memory_flat():
+    # 200 cycles are measured by scripts/bench_sim.py (rss_growth_mb); 20 here.
+    assert rss_growth_mb("pour", 20) < 10.0
