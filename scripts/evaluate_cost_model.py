@@ -1,0 +1,194 @@
+"""Check the cost model on held-out objects, and UCB against random sampling.
+
+Use it after (or instead of) ``scripts/collect.py`` to measure what the GP cost model
+has learned: collect on 4 policy objects, then execute 100 random controls on each of 2
+held-out objects and report the Spearman correlation between predicted and simulated
+cost (``spearman``, target >= 0.6). It also runs GP-UCB and random sampling at the same
+budget on each held-out object, from its demonstrations, and reports the best cost each
+found among its new executions (``ucb_best``, ``random_best``; target: UCB's mean best <= random's), and a
+leave-one-object-out comparison of the kernels on the collected data (``kernels``).
+
+    python scripts/evaluate_cost_model.py --task pour --json runs/eval_pour.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, Dataset, collect, job_seed, read_task
+from sst_torch.atomic import atomic_json_dump
+from sst_torch.cost_model import CostModel, CostModelConfig, compare_kernels, latent_bounds, spearman
+from sst_torch.runner import Job, Runner, RunnerConfig
+from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
+
+TASKS = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
+
+
+@dataclass
+class Args:
+    task: str = "pour"
+    """The skill: "pour" or "scoop"."""
+    env_id: str | None = None
+    """A Gymnasium id to use instead of the task's (e.g. a test env)."""
+    env_module: str = "envs"
+    """The module that registers the env id."""
+    json: str = "runs/eval_cost_model.json"
+    """Where the JSON report is written."""
+    objects: str | None = None
+    """Comma-separated policy objects (default: 4 drawn by --seed)."""
+    held_out: str | None = None
+    """Comma-separated held-out objects (default: 2 others drawn by --seed)."""
+    shape_space: str | None = None
+    """Shape-space file; default: fit on the catalogue without the held-out objects."""
+    n_components: int = 5
+    """Latent dimension when the shape space is fitted here."""
+    dataset: str | None = None
+    """A dataset from collect.py on the policy objects; default: collect here."""
+    iterations: int = 50
+    """UCB executions per policy object when collecting here."""
+    n_random: int = 100
+    """Random controls executed on each held-out object."""
+    budget: int = 20
+    """Executions per held-out object for the UCB-versus-random comparison."""
+    beta: float = 2.0
+    """UCB exploration weight."""
+    kernel: str = "product"
+    """Cost-model kernel: "product" or "rbf"."""
+    seed: int = 0
+    """Seed of every random choice."""
+    workers: int | None = None
+    """Local worker processes; default: the CPU count."""
+    backend: str = "local"
+    """Runner backend: "local" or "ray"."""
+    cache_dir: str = "runs/eval_cache"
+    """The runner's result cache (reruns skip finished simulations)."""
+    quick: bool = False
+    """A tiny run: 5 iterations, 20 random controls, budget 5."""
+    no_progress: bool = False
+    """Hide the progress bars."""
+
+
+def parse_args() -> Args:
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(Args)).body[0].body
+    docs = {a.target.id: b.value.value for a, b in zip(body, body[1:]) if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)}
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type == "bool":
+            parser.add_argument(flag, action="store_true", help=docs[f.name])
+        else:
+            kind = {"int": int, "float": float, "int | None": int}.get(f.type, str)
+            parser.add_argument(flag, type=kind, default=f.default, help=docs[f.name])
+    return Args(**vars(parser.parse_args()))
+
+
+def main() -> None:
+    args = parse_args()
+    env_id = args.env_id or TASKS[args.task]
+    if args.quick:
+        args.iterations, args.n_random, args.budget = min(args.iterations, 5), min(args.n_random, 20), min(args.budget, 5)
+
+    # seeding: one block; every random choice below derives from args.seed
+    gen = torch.Generator().manual_seed(args.seed)
+    torch.manual_seed(args.seed)
+
+    start = time.monotonic()
+    task = read_task(env_id, env_module=args.env_module, seed=args.seed)
+    order = [task.catalogue[i] for i in torch.randperm(len(task.catalogue), generator=gen).tolist()]
+    objects = args.objects.split(",") if args.objects else order[:4]
+    held_out = args.held_out.split(",") if args.held_out else [o for o in order if o not in objects][:2]
+    if args.shape_space:
+        space = ShapeSpace.load(args.shape_space)
+    else:
+        clouds = [c for n, c in task.clouds.items() if n not in held_out]
+        space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))
+    theta = {o: space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects + held_out}
+    tb = latent_bounds(torch.cat([space.training_latents, torch.stack(list(theta.values()))]))
+    fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
+    config = CollectionConfig(
+        env_id=env_id, iterations=args.iterations, seed=args.seed, env_module=args.env_module,
+        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(kernel=args.kernel),
+    )
+    runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
+    with Runner(runner_config) as runner:
+        # 1. the cost model from the policy objects
+        if args.dataset:
+            data = Dataset.load(args.dataset)
+            model = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=config.cost_model)
+            model.fit(data.theta, data.psi, data.cost)
+        else:
+            data, model = collect(
+                objects=objects, thetas=torch.stack([theta[o] for o in objects]),
+                demonstrations=task.demonstrations, psi_bounds=task.psi_bounds, theta_bounds=tb,
+                object_psi_bounds=task.object_psi_bounds, runner=runner, config=config,
+            )
+        # 2. random controls on the held-out objects: predicted against simulated
+        random_psi, random_cost = {}, {}
+        for h, o in enumerate(held_out):
+            lo, hi = task.object_psi_bounds[o]
+            psi = lo + torch.rand(args.n_random, 6, generator=gen, dtype=torch.float64) * (hi - lo)
+            jobs = [Job(env_id, o, tuple(p.tolist()), seed=job_seed(args.seed, 100 + h, i), env_module=args.env_module) for i, p in enumerate(psi)]
+            random_psi[o] = psi
+            random_cost[o] = torch.tensor([r.cost for r in runner.run(jobs)], dtype=torch.float64)
+        pred, sim, per_object = [], [], {}
+        with torch.no_grad():
+            for o in held_out:
+                ok = torch.isfinite(random_cost[o])
+                mu = model.predict(theta[o], random_psi[o][ok])[0]
+                per_object[o] = spearman(mu, random_cost[o][ok])
+                pred.append(mu)
+                sim.append(random_cost[o][ok])
+        # 3. GP-UCB against random sampling, same budget, from the same demonstrations
+        ucb_best, random_best, demo_best = {}, {}, {}
+        for o in held_out:
+            ucb_data, _ = collect(
+                objects=[o], thetas=theta[o][None], demonstrations=task.demonstrations,
+                psi_bounds=task.object_psi_bounds[o], theta_bounds=tb,
+                runner=runner, config=dataclasses.replace(config, iterations=args.budget),
+            )
+            demo_costs = [c for c, s in zip(ucb_data.cost.tolist(), ucb_data.source) if s == "demo"]
+            ucb_costs = [c for c, s in zip(ucb_data.cost.tolist(), ucb_data.source) if s == "ucb"]
+            rand = random_cost[o][: args.budget].tolist()
+            # best of the new executions only: the demonstrations are shared by both
+            ucb_best[o] = min((x for x in ucb_costs if x == x), default=float("nan"))
+            random_best[o] = min((x for x in rand if x == x), default=float("nan"))
+            demo_best[o] = min((x for x in demo_costs if x == x), default=float("nan"))
+        executed = runner.n_executed
+    finite = torch.isfinite(data.cost)
+    group = torch.tensor([objects.index(o) if o in objects else 0 for o in data.objects])
+    kernels = compare_kernels(
+        data.theta[finite], data.psi[finite], data.cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed
+    )
+    report = {
+        "task": args.task, "env_id": env_id, "objects": objects, "held_out": held_out,
+        "spearman": spearman(torch.cat(pred), torch.cat(sim)),
+        "spearman_per_object": per_object,
+        "ucb_best": ucb_best, "random_best": random_best, "demo_best": demo_best,
+        "ucb_best_mean": sum(ucb_best.values()) / len(ucb_best),
+        "random_best_mean": sum(random_best.values()) / len(random_best),
+        "kernels_leave_one_object_out": kernels,
+        "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,
+        "iterations": args.iterations, "seed": args.seed, "executed": executed,
+        "wall_s": round(time.monotonic() - start, 1),
+    }
+    report["targets_met"] = {
+        "spearman>=0.6": report["spearman"] >= 0.6,
+        "ucb_best<=random_best": report["ucb_best_mean"] <= report["random_best_mean"],
+    }
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    atomic_json_dump(report, args.json)
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
