@@ -33,7 +33,7 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
 
     Args:
         task: ``"pour"`` or ``"scoop"``.
-        names: Objects (default: the catalogue).
+        names: Objects (default: the catalogue objects that have a stored demonstration).
         seed: Reset seed of every execution.
         label: Which demonstration of each source object.
 
@@ -46,7 +46,12 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
     """
     env = make_env(task)
     try:
-        names = list(names) if names else list(env.object_names)
+        if not names:
+            from envs.demos import load_demos
+
+            stored = load_demos(task)
+            names = [n for n in env.object_names if n in stored]  # objects that have a demo
+        names = list(names)
         demos = {}
         for n in names:
             matches = [d for d in env.demonstration_records(n) if d["label"] == label]

@@ -1,0 +1,63 @@
+"""The scooping environment: demonstrations, controller geometry and info."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from envs.objects import SPATULAS
+from envs.scoop import SCOOP_PHYSICS, ScoopEnv
+from envs.sim.poses import psi_frame
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = ScoopEnv(num_points=32)
+    yield e
+    e.close()
+
+
+@pytest.mark.parametrize("name", SPATULAS)
+def test_every_catalogue_demo_costs_at_most_5_cm(env, name):
+    from envs.errors import UnknownObjectError
+
+    try:
+        records = env.demonstration_records(name)
+    except UnknownObjectError:
+        pytest.xfail(
+            f"the scripted expert found no scoop of {name} within 5 cm (see the issue note: "
+            "the head is thicker or shorter than the 8 cm patty allows)"
+        )
+    assert [r["label"] for r in records] == ["left"]
+    env.reset(seed=0, options={"object": name})
+    info = env.execute_psi(records[0]["psi"])
+    assert info["cost"] <= 0.05, (name, info["cost"])
+    assert info["on_head"] and not info["anomaly"]
+
+
+def test_leaving_the_patty_costs_about_its_distance_to_the_goal(env):
+    env.reset(seed=0, options={"object": "spatula_turner"})
+    psi = np.array([0.0, 0.0, -0.05, 0.0, 0.0, -0.02])  # head 5 cm above the table: misses
+    info = env.execute_psi(psi)
+    assert not info["on_head"]
+    assert info["cost"] == pytest.approx(info["cost_if_left"], abs=0.01)
+    assert info["cost"] > 0.4
+
+
+def test_controller_stages_reach_intermediate_and_target(env):
+    env.reset(seed=0, options={"object": "spatula_wide"})
+    psi = np.array([0.01, 0.0, 0.002, 0.012, 0.0, 0.03])
+    pos, quat = env.controller_waypoints(psi)
+    n = SCOOP_PHYSICS.stage_steps
+    assert len(pos) == 2 * n
+    p1, r_psi = psi_frame(psi)
+    rots = Rotation.from_quat(quat)
+    world_p1 = pos + rots.apply(p1)
+    f = np.asarray(SCOOP_PHYSICS.target_offset)
+    np.testing.assert_allclose(world_p1[n - 1], [f[0], f[1], 0.0], atol=1e-9)
+    np.testing.assert_allclose((rots[n - 1] * r_psi).apply([0, 0, 1.0]), [0, 0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(world_p1[-1], f, atol=1e-9)
+    np.testing.assert_allclose(
+        (rots[-1] * r_psi).as_matrix(), SCOOP_PHYSICS.target_rotation.as_matrix(), atol=1e-9
+    )
