@@ -1,14 +1,13 @@
 """SST's Gymnasium environments and object families (PyBullet, trimesh, numpy).
 
-Importing this package registers the environments listed in :data:`ENV_IDS`; it has no
-other side effects. It never imports :mod:`sst_torch`.
+Importing this package registers the environments listed in :data:`ENV_IDS`
+(``sst/Pour-v0`` and ``sst/Scoop-v0``); it has no other side effects. It never imports
+:mod:`sst_torch`.
 """
 
 from __future__ import annotations
 
 from envs.objects import CUPS, SPATULAS, get_object
+from envs.registration import ENV_IDS
 
 __all__ = ["CUPS", "ENV_IDS", "SPATULAS", "get_object"]
-
-#: Ids of the registered environments (filled by :mod:`envs.registration`).
-ENV_IDS: tuple[str, ...] = ()

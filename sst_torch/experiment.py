@@ -1,0 +1,396 @@
+"""The paper's experiment (section V): WARP, SST, FSST, R and SST on partial clouds.
+
+Use :func:`run_protocol` to reproduce the results table for any skill that follows the
+env <-> library contract (``scripts/reproduce.py`` is its command line). Each
+repetition draws a shape set of 7 catalogue objects, 4 of them policy objects, and
+tests on the 5 held-out objects:
+
+1. the shape space is fitted on the shape set's full clouds;
+2. every policy object starts from its demonstrations and gets ``iterations`` GP-UCB
+   executions (:func:`~sst_torch.acquisition.collect`);
+3. SST uses the resulting cost model; FSST fits the same executions with the objects'
+   standardised hand-picked features as ``theta``; R regresses ``psi`` on ``theta``
+   from one demonstration per policy object; WARP warps the canonical object's
+   demonstrations onto each test object;
+4. each method executes ``executions`` times on each test object, with fresh seeds
+   (SST draws its random candidate controls anew for each execution).
+
+Every simulation goes through the :class:`~sst_torch.runner.Runner`, so a run resumes
+from its cache and can use Ray.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from torch import Tensor
+
+from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, TaskSpec, collect, read_task
+from sst_torch.cost_model import PSI_DIM, CostModel, latent_bounds
+from sst_torch.errors import ConfigError, InputDataError
+from sst_torch.evaluation import Execution, Split, protocol_splits, relative_to_baseline
+from sst_torch.policies.fsst import FeatureEncoder, FSSTPolicy
+from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
+from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
+from sst_torch.policies.warp import WarpPolicy
+from sst_torch.runner import Job, Runner
+from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
+
+__all__ = [
+    "METHODS",
+    "ProtocolConfig",
+    "ProtocolResult",
+    "TaskData",
+    "read_task_data",
+    "run_protocol",
+    "run_repetition",
+    "warp_grid",
+]
+
+DTYPE = torch.float64
+
+#: The methods of the paper's table, WARP (the baseline) first.
+METHODS: tuple[str, ...] = ("WARP", "SST", "FSST", "R", "SSTpartial")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProtocolConfig:
+    """Settings of :func:`run_protocol`.
+
+    Attributes:
+        env_id: The skill's Gymnasium id.
+        env_module: The module that registers ``env_id``.
+        env_kwargs: ``gymnasium.make`` keyword arguments of the full-cloud env.
+        partial_env_kwargs: Extra keyword arguments of the env that gives partial clouds.
+        n_repetitions: Repetitions of the protocol (5 in the paper).
+        n_shape: Size of the shape data set (7).
+        n_policy: Policy objects, drawn from the shape set (4).
+        iterations: GP-UCB executions per policy object after its demonstrations (50).
+        executions: Executions of each method on each test object (20).
+        n_components: Latent dimension of the shape space.
+        shape_space: How the shape space is fitted (its ``n_components`` is replaced by
+            the field above).
+        acquisition: The UCB settings of the collection.
+        policy: Settings of SST's (and FSST's) second phase; the seed is replaced per
+            execution.
+        methods: Which methods to run; WARP is always run, as the baseline.
+        seed: Seed of the splits, the collection and every execution.
+    """
+
+    env_id: str
+    env_module: str = "envs"
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    partial_env_kwargs: Mapping[str, Any] = field(
+        default_factory=lambda: {"observation_mode": "partial"}
+    )
+    n_repetitions: int = 5
+    n_shape: int = 7
+    n_policy: int = 4
+    iterations: int = 50
+    executions: int = 20
+    n_components: int = 5
+    shape_space: ShapeSpaceConfig = field(default_factory=ShapeSpaceConfig)
+    acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
+    policy: SSTPolicyConfig = field(default_factory=SSTPolicyConfig)
+    methods: tuple[str, ...] = METHODS
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown:
+            raise ConfigError(f"unknown methods {unknown}; choose from {list(METHODS)}")
+        for name in ("n_repetitions", "executions", "n_components"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"{name}={value!r} must be an integer >= 1")
+        if not isinstance(self.iterations, int) or self.iterations < 0:
+            raise ConfigError(f"iterations={self.iterations!r} must be an integer >= 0")
+
+
+@dataclass(frozen=True)
+class TaskData:
+    """What the protocol reads from the env once.
+
+    Attributes:
+        spec: Full clouds, demonstrations and control bounds of every catalogue object.
+        partial_clouds: Each object's partial (depth-camera) cloud, `n x 3`.
+        features: Each object's hand-picked features (``info["features"]``).
+    """
+
+    spec: TaskSpec
+    partial_clouds: dict[str, Tensor]
+    features: dict[str, dict[str, float]]
+
+    @property
+    def objects(self) -> tuple[str, ...]:
+        return tuple(self.spec.clouds)
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return tuple(next(iter(self.features.values())))
+
+
+def _read_features(config: ProtocolConfig, names: Sequence[str]) -> dict[str, dict[str, float]]:
+    importlib.import_module(config.env_module)
+    env = gymnasium.make(config.env_id, **dict(config.env_kwargs))
+    try:
+        out = {}
+        for name in names:
+            _, info = env.reset(seed=config.seed, options={"object": name})
+            out[name] = {k: float(v) for k, v in dict(info["features"]).items()}
+        return out
+    finally:
+        env.close()
+
+
+def read_task_data(config: ProtocolConfig) -> TaskData:
+    """Read the catalogue's clouds (full and partial), demonstrations, bounds and features."""
+    spec = read_task(
+        config.env_id, env_module=config.env_module, env_kwargs=config.env_kwargs, seed=config.seed
+    )
+    partial: dict[str, Tensor] = {}
+    if "SSTpartial" in config.methods:
+        kwargs = {**dict(config.env_kwargs), **dict(config.partial_env_kwargs)}
+        partial = read_task(
+            config.env_id, env_module=config.env_module, env_kwargs=kwargs, seed=config.seed
+        ).clouds
+    return TaskData(spec, partial, _read_features(config, spec.catalogue))
+
+
+def _seed(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] >> 1)
+
+
+def _clip(psi: Tensor, bounds: Tensor) -> Tensor:
+    return torch.minimum(torch.maximum(psi, bounds[0]), bounds[1])
+
+
+@dataclass
+class RepetitionOutput:
+    """The outcome of one repetition: executions and the trained models."""
+
+    split: Split
+    executions: list[Execution]
+    shape_space: ShapeSpace
+    cost_model: CostModel
+    canonical: str
+    clipped: dict[str, int]
+
+
+def run_repetition(
+    split: Split,
+    data: TaskData,
+    *,
+    config: ProtocolConfig,
+    runner: Runner,
+    out_dir: str | Path | None = None,
+    log: Callable[[str], None] = print,
+) -> RepetitionOutput:
+    """Run one repetition of the protocol (see the module docstring).
+
+    Args:
+        split: The repetition's shape, policy and test objects.
+        data: The task data from :func:`read_task_data`.
+        config: The protocol settings.
+        runner: Executes every simulation.
+        out_dir: Where the collected dataset is saved (and resumed from).
+        log: Receives one line per stage.
+
+    Returns:
+        The executions of every method on every test object, and the models.
+    """
+    spec, rep = data.spec, split.repetition
+    space_config = replace(config.shape_space, n_components=config.n_components)
+    space = ShapeSpace.fit([spec.clouds[n] for n in split.shape_set], config=space_config)
+    canonical = split.shape_set[space.canonical_index]
+    log(f"[rep {rep}] shape space on {len(split.shape_set)} objects, canonical {canonical}")
+    index = {n: i for i, n in enumerate(split.shape_set)}
+    policy_theta = space.training_latents[[index[n] for n in split.policy_set]]
+    dataset, model = collect(
+        objects=split.policy_set,
+        thetas=policy_theta,
+        demonstrations=spec.demonstrations,
+        psi_bounds=spec.psi_bounds,
+        theta_bounds=latent_bounds(space.training_latents),
+        runner=runner,
+        config=CollectionConfig(
+            env_id=config.env_id,
+            iterations=config.iterations,
+            seed=_seed(config.seed, rep),
+            acquisition=config.acquisition,
+            env_module=config.env_module,
+            env_kwargs=dict(config.env_kwargs),
+        ),
+        object_psi_bounds={n: spec.object_psi_bounds[n] for n in split.policy_set},
+        output=None if out_dir is None else Path(out_dir) / f"rep{rep}_dataset.pt",
+        resume=True,
+    )
+    log(f"[rep {rep}] collected {len(dataset)} executions on {list(split.policy_set)}")
+
+    # FSST: the same executions, with standardised features in place of theta.
+    features = FeatureEncoder(data.feature_names, [data.features[n] for n in split.policy_set])
+    feature_theta = torch.stack([features.encode(data.features[n]) for n in dataset.objects])
+    fsst_model = CostModel(
+        psi_bounds=spec.psi_bounds,
+        theta_bounds=latent_bounds(
+            torch.stack([features.encode(data.features[n]) for n in split.policy_set])
+        ),
+    ).fit(feature_theta, dataset.psi, dataset.cost)
+    regress = RegressPolicy(
+        shape_space=space,
+        theta=policy_theta,
+        psi=pick_demonstrations(
+            [spec.demonstrations[n] for n in split.policy_set], seed=_seed(config.seed, rep, 7)
+        ),
+    )
+    warp = WarpPolicy(shape_space=space, demonstrations=spec.demonstrations[canonical])
+
+    jobs: list[Job] = []
+    labels: list[tuple[str, str, int]] = []
+    clipped: dict[str, int] = {}
+    for t, name in enumerate(split.test_set):
+        bounds = spec.object_psi_bounds[name]
+        cloud = spec.clouds[name]
+        theta = space.encode(cloud.to(space.canonical.dtype))
+        psis: dict[str, list[Tensor]] = {}
+        warped = warp.candidates(cloud)
+        psis["WARP"] = [warped[e % len(warped)] for e in range(config.executions)]
+        if "R" in config.methods:
+            psis["R"] = [regress.act_latent(theta)] * config.executions
+        if "SSTpartial" in config.methods:
+            theta_partial = space.encode(
+                data.partial_clouds[name].to(space.canonical.dtype),
+                partial=True,
+                fit=config.policy.latent_fit,
+            )
+        for method in ("SST", "FSST", "SSTpartial"):
+            if method not in config.methods:
+                continue
+            psis[method] = []
+            for e in range(config.executions):
+                pc = replace(config.policy, seed=_seed(config.seed, rep, t, e, 11))
+                if method == "FSST":
+                    policy = FSSTPolicy(
+                        features=features, cost_model=fsst_model, psi_bounds=bounds, config=pc
+                    )
+                    psis[method].append(policy.act_features(data.features[name]))
+                else:
+                    policy = SSTPolicy(
+                        shape_space=space, cost_model=model, psi_bounds=bounds, config=pc
+                    )
+                    psis[method].append(
+                        policy.act_latent(theta if method == "SST" else theta_partial)
+                    )
+        for method, values in psis.items():
+            for e, psi in enumerate(values):
+                inside = _clip(psi, bounds)
+                if not torch.equal(inside, psi):
+                    clipped[method] = clipped.get(method, 0) + 1
+                seed = _seed(config.seed, rep, t, e, 3)  # the same seeds for every method
+                jobs.append(
+                    Job(
+                        config.env_id,
+                        name,
+                        tuple(inside.tolist()),
+                        seed=seed,
+                        env_kwargs=dict(config.env_kwargs),
+                        env_module=config.env_module,
+                    )
+                )
+                labels.append((name, method, seed))
+    results = runner.run(jobs)
+    executions = [
+        Execution(rep, name, method, seed, float(r.cost))
+        for (name, method, seed), r in zip(labels, results)
+    ]
+    failed = sum(not math.isfinite(e.cost) for e in executions)
+    log(f"[rep {rep}] {len(executions)} test executions ({failed} failed), clipped {clipped}")
+    return RepetitionOutput(split, executions, space, model, canonical, clipped)
+
+
+@dataclass
+class ProtocolResult:
+    """All executions and the summary table of a protocol run."""
+
+    executions: list[Execution]
+    table: dict[str, tuple[float, float, int]]
+    repetitions: list[RepetitionOutput]
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"SST-W": [mean, ci], ..., "n": ...}`` as in the issue's format."""
+        out: dict[str, Any] = {f"{m}-W": [mean, ci] for m, (mean, ci, _) in self.table.items()}
+        out["n"] = {f"{m}-W": n for m, (_, _, n) in self.table.items()}
+        return out
+
+
+def run_protocol(
+    config: ProtocolConfig,
+    *,
+    runner: Runner,
+    out_dir: str | Path | None = None,
+    data: TaskData | None = None,
+    log: Callable[[str], None] = print,
+) -> ProtocolResult:
+    """Run every repetition and summarise each method against WARP."""
+    data = data if data is not None else read_task_data(config)
+    splits = protocol_splits(
+        data.spec.catalogue,
+        n_repetitions=config.n_repetitions,
+        n_shape=config.n_shape,
+        n_policy=config.n_policy,
+        seed=config.seed,
+    )
+    reps = [
+        run_repetition(s, data, config=config, runner=runner, out_dir=out_dir, log=log)
+        for s in splits
+    ]
+    executions = [e for r in reps for e in r.executions]
+    return ProtocolResult(executions, relative_to_baseline(executions, baseline="WARP"), reps)
+
+
+def warp_grid(
+    data: TaskData,
+    *,
+    config: ProtocolConfig,
+    runner: Runner,
+    source: str | None = None,
+) -> dict[str, float]:
+    """The paper's Fig. 3: the cost of warping one object's first demonstration onto each object.
+
+    The shape space is fitted on the whole catalogue with ``source`` (default: the first
+    catalogue object) as the canonical shape.
+
+    Returns:
+        ``{object: cost}`` for every catalogue object, the source included.
+    """
+    spec = data.spec
+    names = list(spec.catalogue)
+    source = names[0] if source is None else source
+    if source not in names:
+        raise InputDataError(f"source {source!r} is not in the catalogue {names}")
+    space = ShapeSpace.fit(
+        [spec.clouds[n] for n in names],
+        config=replace(config.shape_space, n_components=min(config.n_components, len(names) - 1)),
+        canonical=names.index(source),
+    )
+    warp = WarpPolicy(shape_space=space, demonstrations=spec.demonstrations[source][:1])
+    jobs = [
+        Job(
+            config.env_id,
+            n,
+            tuple(_clip(warp.act(spec.clouds[n]), spec.object_psi_bounds[n]).tolist()),
+            seed=_seed(config.seed, i, 5),
+            env_kwargs=dict(config.env_kwargs),
+            env_module=config.env_module,
+        )
+        for i, n in enumerate(names)
+    ]
+    return {n: float(r.cost) for n, r in zip(names, runner.run(jobs))}

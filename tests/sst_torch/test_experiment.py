@@ -1,0 +1,90 @@
+"""Tests of the experiment protocol on the toy contract env, with real GPs and CPD."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+from sst_toy_env import ENV_ID  # noqa: E402
+
+from sst_torch.acquisition import AcquisitionConfig  # noqa: E402
+from sst_torch.errors import ConfigError  # noqa: E402
+from sst_torch.experiment import (  # noqa: E402
+    METHODS,
+    ProtocolConfig,
+    read_task_data,
+    run_protocol,
+    warp_grid,
+)
+from sst_torch.policies.sst import SSTPolicyConfig  # noqa: E402
+from sst_torch.registration import CPDConfig  # noqa: E402
+from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
+from sst_torch.shape_space import LatentFitConfig, ShapeSpaceConfig  # noqa: E402
+
+
+def _config(**kw) -> ProtocolConfig:
+    base = dict(
+        env_id=ENV_ID,
+        env_module="sst_toy_env",
+        partial_env_kwargs={},
+        n_repetitions=1,
+        n_shape=4,
+        n_policy=2,
+        iterations=2,
+        executions=2,
+        n_components=2,
+        shape_space=ShapeSpaceConfig(cpd=CPDConfig(max_iter=30, dtype=torch.float64)),
+        acquisition=AcquisitionConfig(num_restarts=2, raw_samples=32),
+        policy=SSTPolicyConfig(n_samples=256, latent_fit=LatentFitConfig(n_restarts=1, n_steps=20)),
+        seed=1,
+    )
+    base.update(kw)
+    return ProtocolConfig(**base)
+
+
+def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
+    config = _config()
+    runner = Runner(RunnerConfig(n_workers=1, cache_dir=str(tmp_path / "cache"), progress=False))
+    data = read_task_data(config)
+    result = run_protocol(config, runner=runner, out_dir=tmp_path, data=data, log=lambda s: None)
+    rep = result.repetitions[0]
+    assert len(rep.split.test_set) == 2
+    # 5 methods x 2 test objects x 2 executions.
+    assert len(result.executions) == len(METHODS) * 2 * 2
+    assert {e.method for e in result.executions} == set(METHODS)
+    assert all(math.isfinite(e.cost) and 0 <= e.cost <= 1 for e in result.executions)
+    assert set(result.table) == set(METHODS) - {"WARP"}
+    out = result.to_json()
+    assert set(out) == {"SST-W", "FSST-W", "R-W", "SSTpartial-W", "n"}
+    assert out["n"]["SST-W"] == 4
+    # Every method runs on the same objects with the same seeds: the pairing.
+    pairs = {}
+    for e in result.executions:
+        pairs.setdefault(e.method, []).append((e.object, e.seed))
+    assert all(p == pairs["WARP"] for p in pairs.values())
+    # The collection: 2 policy objects x (2 demonstrations + 2 UCB executions).
+    assert (tmp_path / "rep0_dataset.pt").is_file()
+    assert rep.cost_model.num_data == 8
+    # A second run with the same settings gives the same numbers, from the cache.
+    again = run_protocol(config, runner=runner, out_dir=tmp_path, data=data, log=lambda s: None)
+    assert [e.cost for e in again.executions] == [e.cost for e in result.executions]
+    assert [e.seed for e in again.executions] == [e.seed for e in result.executions]
+    # Fig. 3: the first object's demonstration warped onto every object.
+    grid = warp_grid(data, config=config, runner=runner)
+    assert list(grid) == list(data.spec.catalogue)
+    assert all(0 <= c <= 1 for c in grid.values())
+
+
+def test_bad_protocol_settings():
+    with pytest.raises(ConfigError, match="unknown methods"):
+        _config(methods=("WARP", "MAGIC"))
+    with pytest.raises(ConfigError, match="executions"):
+        _config(executions=0)
