@@ -1,0 +1,56 @@
+"""Shared command-line parsing for the scripts: a dataclass of arguments becomes flags.
+
+Each field ``some_name: T = default`` becomes ``--some-name`` (``bool`` fields are
+store-true flags), and the docstring under the field becomes its ``--help`` text.
+Supported types: ``str``, ``int``, ``float``, ``bool`` and their ``| None`` forms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import textwrap
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+_TYPES = {"str": str, "int": int, "float": float}
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of the dataclass ``cls``."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for a, b in zip(body, body[1:]):
+        if (
+            isinstance(a, ast.AnnAssign)
+            and isinstance(a.target, ast.Name)
+            and isinstance(b, ast.Expr)
+            and isinstance(b.value, ast.Constant)
+        ):
+            docs[a.target.id] = str(b.value.value)
+    return docs
+
+
+def parse_dataclass_args(cls: type[T], description: str | None, argv: list[str] | None = None) -> T:
+    """Parse ``argv`` (default: ``sys.argv[1:]``) into an instance of the dataclass ``cls``."""
+    parser = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    docs = field_docs(cls)
+    for field in dataclasses.fields(cls):
+        flag = "--" + field.name.replace("_", "-")
+        kind = field.type if isinstance(field.type, str) else field.type.__name__
+        kind = kind.replace(" | None", "").replace("None | ", "")
+        help_text = docs.get(field.name, "")
+        if kind == "bool":
+            parser.add_argument(flag, action="store_true", help=help_text)
+        elif kind in _TYPES:
+            default: Any = field.default
+            parser.add_argument(flag, type=_TYPES[kind], default=default, help=help_text)
+        else:  # pragma: no cover - guards against a new field type
+            raise TypeError(f"unsupported argument type {field.type!r} for --{field.name}")
+    return cls(**vars(parser.parse_args(argv)))

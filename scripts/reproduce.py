@@ -1,0 +1,210 @@
+"""Reproduce the paper's results table (section V) for one task.
+
+Runs the protocol of :mod:`sst_torch.experiment` (5 repetitions; 7 shape objects, 4 of
+them policy objects with 50 GP-UCB executions each; 20 executions of WARP, SST, FSST,
+R and SST-on-partial-clouds on each of the 5 test objects) and writes, under --out:
+
+- ``table.md``: the table in the paper's layout (each method's cost minus WARP's);
+- ``results.json`` (and --json PATH): {"SST-W": [mean, ci], ..., "n": ...};
+- ``bars.png``: the differences with their 95 % confidence intervals;
+- ``executions.csv``: every execution (repetition, object, method, seed, cost);
+- ``warp_grid.json`` / ``warp_grid.png``: Fig. 3, the first object's demonstration
+  warped onto every object.
+
+Every simulation goes through the runner's cache under --out, so an interrupted run
+resumes where it stopped (run the same command again), and --backend ray sends the
+simulations to a Ray cluster.
+
+    python scripts/reproduce.py --task pour --json results/pour.json
+    python scripts/reproduce.py --task scoop --quick
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import subprocess
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from _cli import parse_dataclass_args
+from sst_torch.acquisition import AcquisitionConfig
+from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
+from sst_torch.evaluation import Execution
+from sst_torch.experiment import ProtocolConfig, ProtocolResult, read_task_data, run_protocol, warp_grid
+from sst_torch.policies.sst import SSTPolicyConfig
+from sst_torch.runner import Runner, RunnerConfig
+from sst_torch.shape_space import LatentFitConfig
+
+TASKS = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
+
+
+@dataclass
+class Args:
+    task: str = "pour"
+    """The skill: "pour" or "scoop"."""
+    out: str | None = None
+    """Output folder (default runs/reproduce_<task>, or runs/reproduce_<task>_quick)."""
+    json: str | None = None
+    """Also write the summary JSON here."""
+    repetitions: int = 5
+    """Repetitions of the protocol."""
+    iterations: int = 50
+    """GP-UCB executions per policy object."""
+    executions: int = 20
+    """Executions of each method on each test object."""
+    n_components: int = 5
+    """Latent dimension of the shape space."""
+    beta: float = 2.0
+    """UCB exploration weight."""
+    batch: int = 1
+    """q: UCB proposals per object and round (qUCB when > 1)."""
+    seed: int = 0
+    """Seed of every random choice."""
+    backend: str = "local"
+    """Runner backend: "local" or "ray"."""
+    ray_address: str | None = None
+    """Address for ray.init (default: a local instance)."""
+    workers: int | None = None
+    """Local worker processes (default: the CPU count)."""
+    quick: bool = False
+    """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
+    no_progress: bool = False
+    """Hide the progress bars."""
+
+
+def write_csv(executions: list[Execution], path: Path) -> None:
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["repetition", "object", "method", "seed", "cost"])
+    for e in executions:
+        writer.writerow([e.repetition, e.object, e.method, e.seed, f"{e.cost:.6g}"])
+    atomic_write_bytes(buf.getvalue().encode(), path)
+
+
+def markdown_table(task: str, result: ProtocolResult) -> str:
+    lines = [f"| | {task.capitalize()} |", "|---|---|"]
+    for method in ("SST", "FSST", "R", "SSTpartial"):
+        if method in result.table:
+            mean, ci, n = result.table[method]
+            lines.append(f"| {method}-W | {mean:+.3f} ± {ci:.3f} (n={n}) |")
+    return "\n".join(lines)
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    return buf.getvalue()
+
+
+def plot_bars(task: str, result: ProtocolResult, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(result.table)
+    means = [result.table[m][0] for m in methods]
+    cis = [result.table[m][1] for m in methods]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.bar([f"{m}-W" for m in methods], means, yerr=cis, capsize=5, color="#4c72b0")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_ylabel("cost minus WARP's (95% CI)")
+    ax.set_title(f"{task}: each method against WARP")
+    atomic_write_bytes(_png(fig), path)
+    plt.close(fig)
+
+
+def plot_grid(task: str, grid: dict[str, float], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(grid)
+    fig, ax = plt.subplots(figsize=(0.7 * len(names) + 1, 1.8))
+    ax.imshow([[grid[n] for n in names]], cmap="viridis_r", vmin=0.0, aspect="auto")
+    for i, n in enumerate(names):
+        ax.text(i, 0, f"{grid[n]:.2f}", ha="center", va="center", color="w", fontsize=8)
+    ax.set_xticks(range(len(names)), [n.split("_", 1)[-1] for n in names], rotation=45, ha="right")
+    ax.set_yticks([])
+    ax.set_title(f"{task}: cost of warping {names[0]}'s demonstration (Fig. 3)")
+    atomic_write_bytes(_png(fig), path)
+    plt.close(fig)
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main() -> None:
+    args = parse_dataclass_args(Args, __doc__)
+    if args.task not in TASKS:
+        raise SystemExit(f"--task {args.task!r} is unknown; use one of {list(TASKS)}")
+    if args.quick:
+        args.repetitions, args.iterations, args.executions = 1, 3, 2
+    out = Path(args.out or f"runs/reproduce_{args.task}{'_quick' if args.quick else ''}")
+
+    # seeding: one block; every random choice below derives from args.seed
+    torch.manual_seed(args.seed)
+
+    acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch)
+    policy = SSTPolicyConfig()
+    if args.quick:
+        acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64)
+        policy = SSTPolicyConfig(n_samples=1024, latent_fit=LatentFitConfig(n_restarts=2, n_steps=60))
+    config = ProtocolConfig(
+        env_id=TASKS[args.task],
+        n_repetitions=args.repetitions,
+        iterations=args.iterations,
+        executions=args.executions,
+        n_components=args.n_components,
+        acquisition=acquisition,
+        policy=policy,
+        seed=args.seed,
+    )
+    runner_config = RunnerConfig(
+        backend=args.backend,
+        n_workers=args.workers,
+        cache_dir=str(out / "cache"),
+        progress=not args.no_progress,
+        ray_address=args.ray_address,
+    )
+    start = time.monotonic()
+    with Runner(runner_config) as runner:
+        data = read_task_data(config)
+        result = run_protocol(config, runner=runner, out_dir=out, data=data)
+        grid = warp_grid(data, config=config, runner=runner)
+    wall = time.monotonic() - start
+
+    summary = result.to_json()
+    summary["task"] = args.task
+    summary["wall_s"] = round(wall, 1)
+    summary["commit"] = _commit()
+    summary["args"] = asdict(args)
+    summary["clipped_to_action_box"] = {
+        str(r.split.repetition): r.clipped for r in result.repetitions
+    }
+    table = markdown_table(args.task, result)
+    atomic_write_bytes((table + "\n").encode(), out / "table.md")
+    atomic_json_dump(summary, out / "results.json")
+    if args.json:
+        atomic_json_dump(summary, args.json)
+    write_csv(result.executions, out / "executions.csv")
+    plot_bars(args.task, result, out / "bars.png")
+    atomic_json_dump(grid, out / "warp_grid.json")
+    plot_grid(args.task, grid, out / "warp_grid.png")
+    print(table)
+    print(f"wall time {wall:.0f} s; outputs in {out}")
+
+
+if __name__ == "__main__":
+    main()
