@@ -12,11 +12,11 @@ from typing import Any
 
 import numpy as np
 import pybullet
-from scipy.spatial import ConvexHull
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from envs.sim.carrier import Carrier
-from envs.sim.loading import Material, apply_material, load_object
+from envs.sim.loading import Material, apply_material, load_object, mesh_file
 from envs.sim.poses import lerp_positions, psi_frame, slerp, to_world
 from envs.sim.render import View
 from envs.sim.skill_env import SkillEnv
@@ -193,9 +193,8 @@ class ScoopEnv(SkillEnv):
         self._carrier = Carrier(world, spatula, max_force=ph.carrier_force)
         verts = patty_vertices(ph)
         col = c.createCollisionShape(pybullet.GEOM_MESH, vertices=verts.tolist())
-        hull = ConvexHull(verts)
         vis = c.createVisualShape(
-            pybullet.GEOM_MESH, vertices=verts.tolist(), indices=hull.simplices.ravel().tolist(),
+            pybullet.GEOM_MESH, fileName=mesh_file(trimesh.convex.convex_hull(verts)),
             rgbaColor=[0.45, 0.25, 0.15, 1.0],
         )
         shift = self.np_random.uniform(-0.002, 0.002, size=2)

@@ -92,7 +92,10 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
 
 
 def _episode_plan(env, n: int, seed: int) -> list[tuple[str, np.ndarray, int]]:
-    names = env.object_names
+    from envs.demos import load_demos
+
+    stored = load_demos(env.task)
+    names = [n for n in env.object_names if n in stored]  # objects that have a demo
     plan = []
     for k in range(n):
         name = names[k % len(names)]
@@ -112,7 +115,7 @@ def bench_episodes(task: str, episodes: int, *, seed: int = 0, warmup: bool = Tr
     env = make_env(task)
     try:
         if warmup:
-            for name, action, s in _episode_plan(env, len(env.object_names), seed):
+            for name, action, s in _episode_plan(env, 12, seed):
                 env.reset(seed=s, options={"object": name})
                 env.step(action)
         times = []
@@ -129,7 +132,7 @@ def bench_episodes(task: str, episodes: int, *, seed: int = 0, warmup: bool = Tr
 def _worker(task: str, episodes: int, seed: int, barrier, queue) -> None:
     env = make_env(task)
     plan = _episode_plan(env, episodes, seed)
-    for name, action, s in _episode_plan(env, len(env.object_names), seed):
+    for name, action, s in _episode_plan(env, 12, seed):
         env.reset(seed=s, options={"object": name})
         env.step(action)
     barrier.wait()

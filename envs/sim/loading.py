@@ -46,6 +46,30 @@ def piece_file(vertices: np.ndarray) -> str:
     return path
 
 
+def mesh_file(mesh) -> str:
+    """Path of an OBJ file holding ``mesh`` (a trimesh), written once (atomically).
+
+    Visual shapes are made from files because PyBullet 3.2.7 does not free visual shapes
+    made from vertex lists when a client disconnects (about 1 MB per create/close).
+    """
+    v = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
+    f = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
+    digest = hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:20]
+    path = os.path.join(_CACHE_DIR, f"mesh_{digest}.obj")
+    if os.path.exists(path):
+        return path
+    os.makedirs(_CACHE_DIR, exist_ok=True)
+    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in v]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
+    fd, tmp = tempfile.mkstemp(dir=_CACHE_DIR, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
 @dataclass(frozen=True)
 class Material:
     """Contact properties of a body.
@@ -121,12 +145,7 @@ def load_object(
         if col < 0:
             raise ValueError(f"PyBullet could not build the collision shape of {obj.name!r}")
         cols.append(col)
-    vis = c.createVisualShape(
-        pybullet.GEOM_MESH,
-        vertices=np.asarray(obj.mesh.vertices, float).tolist(),
-        indices=np.asarray(obj.mesh.faces, int).ravel().tolist(),
-        rgbaColor=list(rgba),
-    )
+    vis = c.createVisualShape(pybullet.GEOM_MESH, fileName=mesh_file(obj.mesh), rgbaColor=list(rgba))
     share = mass / len(cols)
     n_links = len(cols) - 1
     body = c.createMultiBody(

@@ -210,7 +210,7 @@ class SkillEnv(gym.Env, EzPickle):
         obs = self._observe(obj)
         self._ready = True
         self._last_obs = obs
-        return obs, self._info(obj)
+        return obs.copy(), self._info(obj)
 
     def _info(self, obj) -> dict[str, Any]:
         return {"object": obj.name, "features": dict(obj.features)}
@@ -243,7 +243,7 @@ class SkillEnv(gym.Env, EzPickle):
             )
         psi = self.action_to_psi(np.clip(a, -1.0, 1.0))
         info = self.execute_psi(psi)
-        return self._last_obs, -float(info["cost"]), True, False, info
+        return self._last_obs.copy(), -float(info["cost"]), True, False, info
 
     def execute_psi(self, psi: np.ndarray, *, frame_every: int = 0) -> dict[str, Any]:
         """Execute metric ``psi`` (`6`, object frame) once on the current episode.

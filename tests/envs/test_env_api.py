@@ -83,7 +83,8 @@ def test_async_vector_env_with_spawn(env_id, mode):
         assert obs.shape == (2, M, 3)
         _, rewards, terminated, _, infos = vec.step(np.zeros((2, 6), dtype=np.float32))
         assert terminated.all()
-        np.testing.assert_allclose(rewards, -infos["cost"])
+        step_info = infos["final_info"] if mode == "SAME_STEP" else infos  # SAME_STEP resets
+        np.testing.assert_allclose(rewards, -step_info["cost"])
     finally:
         vec.close()
 
