@@ -1,53 +1,131 @@
-"""The end-to-end demo (``make demo``).
+"""The end-to-end transfer demo (``make demo``): pour from a cup the system never saw.
 
-For now it runs the first stage of the method on the default catalogue: it samples a
-volume point cloud of every cup, measures the paper's summed distance ``D`` between
-every pair, and prints the canonical cup (the one closest to all others).
+1. fit the shape space (PCA over CPD warps) on the catalogue cups but one;
+2. collect a small self-supervised data set with GP-UCB on a few of them;
+3. transfer a pour to the held-out cup with SST and with WARP, and print both costs;
+4. write a PNG strip of rendered frames of the SST pour.
+
+It takes a few minutes on 2 cores. Everything is seeded.
+
+    python scripts/demo.py --novel cup_tulip --out runs/demo
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
+import numpy as np
 import torch
 
-import envs
-from sst_torch.geometry import pairwise_summed_distance
+from _cli import parse_dataclass_args
+from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, collect, read_task
+from sst_torch.cost_model import latent_bounds
+from sst_torch.policies import SSTPolicy
+from sst_torch.policies.warp import WarpPolicy
+from sst_torch.runner import Job, Runner, RunnerConfig
+from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
+
+ENV_ID = "sst/Pour-v0"
 
 
-@dataclass(frozen=True)
+@dataclass
 class Args:
-    n_points: int = 1500
-    """Number of volume samples per cup."""
+    novel: str = "cup_tulip"
+    """The held-out cup the pour is transferred to."""
+    policy_objects: int = 4
+    """How many of the other cups get self-supervised executions."""
+    iterations: int = 10
+    """GP-UCB executions per policy cup, after its two demonstrations."""
+    frames: int = 6
+    """Frames in the PNG strip."""
     seed: int = 0
-    """Seed for the point sampling."""
+    """Seed of every random choice."""
+    out: str = "runs/demo"
+    """Output folder (the PNG strip and the runner's cache)."""
 
 
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n-points", type=int, default=Args.n_points)
-    parser.add_argument("--seed", type=int, default=Args.seed)
-    ns = parser.parse_args()
-    return Args(n_points=ns.n_points, seed=ns.seed)
+def _elapsed(start: float) -> str:
+    return f"[{time.monotonic() - start:5.0f} s]"
+
+
+def save_strip(frames: list[np.ndarray], n: int, path: Path) -> None:
+    """A horizontal strip of ``n`` evenly spaced frames, written as PNG."""
+    from PIL import Image
+
+    picks = np.linspace(0, len(frames) - 1, n).round().astype(int)
+    strip = np.concatenate([frames[i] for i in picks], axis=1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.png")
+    Image.fromarray(strip).save(tmp)
+    tmp.replace(path)
 
 
 def main() -> None:
-    args = parse_args()
+    args = parse_dataclass_args(Args, __doc__)
+    out = Path(args.out)
+    # seeding: one block; every random choice below derives from args.seed
     torch.manual_seed(args.seed)
-    start = time.perf_counter()
-    clouds = [
-        torch.as_tensor(envs.get_object(name).sample_volume(args.n_points, seed=args.seed + i))
-        for i, name in enumerate(envs.CUPS)
-    ]
-    print(f"sampled {len(clouds)} cups x {args.n_points} points")
-    dist = pairwise_summed_distance(clouds)
-    totals = dist.sum(dim=1)
-    order = torch.argsort(totals)
-    for i in order.tolist():
-        print(f"  {envs.CUPS[i]:<12} sum_j D(s, s_j) = {totals[i].item():8.3f} m")
-    print(f"canonical cup: {envs.CUPS[order[0].item()]} ({time.perf_counter() - start:.1f} s)")
+    np.random.seed(args.seed)
+
+    start = time.monotonic()
+    print(f"{_elapsed(start)} reading the pouring task's catalogue (clouds, demos, bounds)")
+    task = read_task(ENV_ID, seed=args.seed)
+    if args.novel not in task.catalogue:
+        raise SystemExit(f"--novel {args.novel!r} is not a catalogue cup: {list(task.catalogue)}")
+    known = [n for n in task.catalogue if n != args.novel]
+    space = ShapeSpace.fit([task.clouds[n] for n in known], config=ShapeSpaceConfig(n_components=5))
+    canonical = known[space.canonical_index]
+    print(f"{_elapsed(start)} shape space: {len(known)} cups, canonical {canonical}, k=5")
+
+    policy_set = [n for n in known if n != canonical][: args.policy_objects]
+    thetas = space.training_latents[[known.index(n) for n in policy_set]]
+    print(f"{_elapsed(start)} GP-UCB collection on {policy_set}")
+    with Runner(RunnerConfig(cache_dir=str(out / "cache"), progress=True)) as runner:
+        data, model = collect(
+            objects=policy_set,
+            thetas=thetas,
+            demonstrations=task.demonstrations,
+            psi_bounds=task.psi_bounds,
+            theta_bounds=latent_bounds(space.training_latents),
+            object_psi_bounds={n: task.object_psi_bounds[n] for n in policy_set},
+            runner=runner,
+            config=CollectionConfig(
+                env_id=ENV_ID,
+                iterations=args.iterations,
+                seed=args.seed,
+                acquisition=AcquisitionConfig(num_restarts=4, raw_samples=128),
+            ),
+            on_batch=lambda d, m: print(f"{_elapsed(start)}   {len(d)} executions, mean cost {float(d.cost.nanmean()):.2f}"),
+        )
+        cloud = task.clouds[args.novel]
+        bounds = task.object_psi_bounds[args.novel]
+        sst = SSTPolicy(shape_space=space, cost_model=model, psi_bounds=bounds)
+        psi_sst = sst.act(cloud)
+        warp = WarpPolicy(shape_space=space, demonstrations=task.demonstrations[canonical])
+        psi_warp = torch.minimum(torch.maximum(warp.act(cloud), bounds[0]), bounds[1])
+        jobs = [Job(ENV_ID, args.novel, tuple(p.tolist()), seed=args.seed) for p in (psi_sst, psi_warp)]
+        res_sst, res_warp = runner.run(jobs)
+    print(f"{_elapsed(start)} transfer to the novel cup {args.novel}:")
+    print(f"    SST  psi = {np.round(psi_sst.numpy(), 3).tolist()}  cost = {res_sst.cost:.3f}")
+    print(f"    WARP psi = {np.round(psi_warp.numpy(), 3).tolist()}  cost = {res_warp.cost:.3f}")
+    print("    (cost = fraction of the 40 particles that miss the receptacle)")
+
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the ids)
+
+    env = gym.make(ENV_ID, render_mode="rgb_array")
+    env.reset(seed=args.seed, options={"object": args.novel})
+    u = env.unwrapped
+    # The same path as the runner's step: metric psi -> float32 action -> metric psi.
+    executed = u.action_to_psi(u.psi_to_action(psi_sst.numpy()))
+    info = u.execute_psi(executed, frame_every=4)
+    env.close()
+    strip = out / "sst_pour.png"
+    save_strip(info["frames"], args.frames, strip)
+    print(f"{_elapsed(start)} wrote {strip} ({args.frames} frames of the SST pour, cost {info['cost']:.3f})")
 
 
 if __name__ == "__main__":
