@@ -437,8 +437,21 @@ def register(
 _BATCHED = ("warped", "displacements", "coeffs", "sigma2", "n_iter", "converged", "target_mean", "target_scale")
 
 
+def _block_shape(b: int, n: int, m: int, *, cuda: bool) -> tuple[int, int]:
+    """Targets and rows of the posterior block handled at once (bounded memory)."""
+    budget = _BLOCK_CUDA if cuda else _BLOCK_CPU
+    rows = max(1, min(n, budget // max(1, m)))
+    return max(1, min(b, budget // (rows * m))), rows
+
+
 def _estep(
-    x: Tensor, x_sq: Tensor, mask: Tensor | None, t: Tensor, sigma2: Tensor, log_c: Tensor
+    x: Tensor,
+    x_sq: Tensor,
+    mask: Tensor | None,
+    t: Tensor,
+    sigma2: Tensor,
+    log_c: Tensor,
+    buf: Tensor,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Posterior statistics for targets ``x`` (`b x N x 3`) and means ``t`` (`b x M x 3`).
 
@@ -453,30 +466,31 @@ def _estep(
     ones_m = torch.ones(b, m, 1, dtype=dtype, device=x.device)
     # l[n, m] = -(|x|^2 - 2 x.t + |t|^2) / (2 sigma2) as one matmul of augmented rows.
     t_aug = torch.cat([t, ones_m, -0.5 * t.pow(2).sum(-1, keepdim=True) * inv], dim=-1)
-    budget = _BLOCK_CUDA if x.is_cuda else _BLOCK_CPU
-    rows = max(1, min(n, budget // max(1, m)))
     stats = torch.zeros(b, 4, m, dtype=dtype, device=x.device)
     xpx = torch.zeros(b, dtype=dtype, device=x.device)
-    buf = torch.empty(b, min(rows, n), m, dtype=dtype, device=x.device)
-    for start in range(0, n, rows):
-        xs = x[:, start : start + rows]
-        r = xs.shape[1]
-        block = buf[:, :r]
-        x_aug = torch.cat(
-            [xs * inv, -0.5 * x_sq[:, start : start + r, None] * inv, torch.ones_like(xs[..., :1])],
-            dim=-1,
-        )
-        torch.bmm(x_aug, t_aug.transpose(1, 2), out=block)
-        a = block.amax(dim=-1)
-        block.sub_(a.unsqueeze(-1)).clamp_(min=clamp).exp_()
-        s = block.sum(dim=-1)  # >= 1: the row maximum contributes exp(0)
-        log_denom = torch.logaddexp(a + s.log(), log_c[:, None])
-        row_w = torch.exp(a - log_denom)
-        if mask is not None:
-            row_w = row_w * mask[:, start : start + r]
-        xpx += (s * row_w * x_sq[:, start : start + r]).sum(-1)
-        lhs = torch.cat([xs * row_w.unsqueeze(-1), row_w.unsqueeze(-1)], dim=-1).transpose(1, 2)
-        stats.baddbmm_(lhs, block)  # `b x 4 x M`: [PX^T; P1^T], reading the block row-wise
+    targets, rows = buf.shape[0], buf.shape[1]
+    for b0 in range(0, b, targets):
+        b1 = min(b, b0 + targets)
+        for start in range(0, n, rows):
+            stop = min(n, start + rows)
+            xs = x[b0:b1, start:stop]
+            block = buf[: b1 - b0, : stop - start]
+            x_aug = torch.cat(
+                [xs * inv[b0:b1], -0.5 * x_sq[b0:b1, start:stop, None] * inv[b0:b1], torch.ones_like(xs[..., :1])],
+                dim=-1,
+            )
+            torch.bmm(x_aug, t_aug[b0:b1].transpose(1, 2), out=block)
+            a = block.amax(dim=-1)
+            block.sub_(a.unsqueeze(-1)).clamp_(min=clamp).exp_()
+            s = block.sum(dim=-1)  # >= 1: the row maximum contributes exp(0)
+            log_denom = torch.logaddexp(a + s.log(), log_c[b0:b1, None])
+            row_w = torch.exp(a - log_denom)
+            if mask is not None:
+                row_w = row_w * mask[b0:b1, start:stop]
+            xpx[b0:b1] += (s * row_w * x_sq[b0:b1, start:stop]).sum(-1)
+            lhs = torch.cat([xs * row_w.unsqueeze(-1), row_w.unsqueeze(-1)], dim=-1).transpose(1, 2)
+            # `b x 4 x M`: [PX^T; P1^T], reading the block row-wise
+            stats[b0:b1].baddbmm_(lhs, block)
     return stats[:, 3], stats[:, :3].transpose(1, 2), xpx
 
 
@@ -521,6 +535,8 @@ def _em(
     n_iter = torch.zeros(bsz, dtype=torch.long, device=device)
     converged = torch.zeros(bsz, dtype=torch.bool, device=device)
     active = torch.arange(bsz, device=device)
+    # One posterior buffer for all iterations: re-allocating it costs page faults.
+    buf = torch.empty(*_block_shape(bsz, n, m, cuda=x.is_cuda), m, dtype=dtype, device=device)
     lam_reg = config.lambda_
     for _ in range(config.max_iter):
         if active.numel() == 0:
@@ -528,7 +544,7 @@ def _em(
         xa, s2 = x[active], sigma2[active]
         ma = None if mask is None else mask[active]
         log_c = log_w[active] + 1.5 * torch.log(2.0 * math.pi * s2)
-        p1, px, xpx = _estep(xa, x_sq[active], ma, t[active], s2, log_c)
+        p1, px, xpx = _estep(xa, x_sq[active], ma, t[active], s2, log_c, buf)
         # M-step: (diag(P1) G + lambda sigma2 I) C = PX - diag(P1) Y.
         f = px - p1.unsqueeze(-1) * y
         ls2 = (lam_reg * s2)[:, None, None]

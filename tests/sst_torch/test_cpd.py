@@ -265,3 +265,14 @@ def test_cuda_matches_cpu():
     assert gpu.warped.is_cuda
     assert (gpu.warped.cpu() - cpu.warped).abs().max() < 1e-4
     assert math.isfinite(float(gpu.displacement_at(SRC.cuda()[:5]).abs().sum()))
+
+
+def test_blocked_estep_matches_one_block(monkeypatch):
+    import sst_torch.registration.cpd as cpd_module
+
+    targets = [TGT, blob(120, seed=2)]
+    batch, mask = pad_clouds(targets)
+    whole = register(SRC, batch, config=CFG, target_mask=mask)
+    monkeypatch.setattr(cpd_module, "_BLOCK_CPU", 7 * len(SRC) + 5)  # 7 rows of one target
+    blocked = register(SRC, batch, config=CFG, target_mask=mask)
+    assert torch.allclose(blocked.warped, whole.warped, atol=1e-9)
