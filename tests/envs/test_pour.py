@@ -71,19 +71,21 @@ def test_step_after_the_episode_needs_reset(env):
         env.step(np.zeros(6, dtype=np.float32))
 
 
-def test_user_mesh_cup_can_be_poured(env):
+def test_user_mesh_cup_can_be_poured(tmp_path):
     import trimesh
 
     from envs.objects import load_mesh_object
 
     outline = np.array([[0, 0], [0.035, 0], [0.035, 0.09], [0.031, 0.09], [0.031, 0.006], [0, 0.006]])
-    mesh = trimesh.creation.revolve(outline, sections=32)
-    try:
-        obj = load_mesh_object(mesh, name="user_cup", family="cup")
-    except TypeError:
-        pytest.skip("load_mesh_object has another signature")
+    path = tmp_path / "user_cup.stl"
+    trimesh.creation.revolve(outline, sections=32).export(path)
+    obj = load_mesh_object(path, name="user_cup", family="cup", cache_dir=tmp_path)
+    assert len(obj.convex_pieces) > 1  # CoACD keeps the cavity open
     e = PourEnv(num_points=16, objects=[obj])
     e.reset(seed=0)
     info = e.execute_psi(np.array([0.0, 0, 0.09, -0.026, 0, 0.105]))
-    assert 0.0 <= info["cost"] <= 1.0
+    # The imported cup holds its particles and pours them like a catalogue cup.
+    assert info["landed"] + info["spilled"] + info["in_cup"] == 40
+    assert not info["anomaly"]
+    assert info["cost"] <= 0.2
     e.close()
