@@ -134,15 +134,9 @@ def scoop_candidate(x: float, z: float, pitch_deg: float) -> np.ndarray:
     return np.concatenate([p1, p1 + DIRECTION_LENGTH * np.array([np.sin(a), 0.0, np.cos(a)])])
 
 
-def find_scoop_demo(env, name: str, *, seeds=(0, 1), bound: float = 0.05) -> dict[str, Any]:
-    """The scripted scoop (from the left) with the lowest worst-case cost over ``seeds``.
-
-    Every candidate of the grid :data:`SCOOP_X` x :data:`SCOOP_Z` x
-    :data:`SCOOP_PITCH_DEG` is simulated on each seed; ties keep the earlier candidate.
-
-    Raises:
-        ValueError: If the best candidate costs more than ``bound`` on some seed.
-    """
+def _scoop_grid(env, name: str, seeds) -> tuple[float, tuple[float, float, float]]:
+    """The grid candidate ``(x, z, pitch_deg)`` with the lowest worst-case cost over
+    ``seeds``, and that cost; ties keep the earlier candidate."""
     best = None
     for x in SCOOP_X:
         for z in SCOOP_Z:
@@ -155,10 +149,113 @@ def find_scoop_demo(env, name: str, *, seeds=(0, 1), bound: float = 0.05) -> dic
                     if best is not None and worst >= best[0]:
                         break
                 if best is None or worst < best[0]:
-                    best = (worst, psi)
+                    best = (worst, (x, z, pitch))
+    return best
+
+
+def find_scoop_demo(env, name: str, *, seeds=(0, 1), bound: float = 0.05) -> dict[str, Any]:
+    """The scripted scoop (from the left) with the lowest worst-case cost over ``seeds``.
+
+    Every candidate of the grid :data:`SCOOP_X` x :data:`SCOOP_Z` x
+    :data:`SCOOP_PITCH_DEG` is simulated on each seed; ties keep the earlier candidate.
+
+    Raises:
+        ValueError: If the best candidate costs more than ``bound`` on some seed.
+    """
+    worst, (x, z, pitch) = _scoop_grid(env, name, seeds)
+    if worst > bound:
+        raise ValueError(f"the best scripted scoop of {name!r} costs {worst:.3f} m > {bound} m")
+    return {"label": "left", "psi": [float(v) for v in scoop_candidate(x, z, pitch)], "cost": float(worst)}
+
+
+#: Bounds of the searched scoop parameters ``(x, y, z, pitch_deg, roll_deg)`` beyond the
+#: env's psi box: the pivot's height above the head's bottom face (m) and the tilts of
+#: ``p2 - p1`` from the head's normal (degrees). Tilts of at most 30 degrees keep the
+#: meaning of "from the left": the head stays face up with its tip leading towards ``+y``.
+SCOOP_SEARCH_Z = (-0.005, 0.02)
+SCOOP_SEARCH_TILT_DEG = 30.0
+
+
+def scoop_search_candidate(u: np.ndarray) -> np.ndarray:
+    """The scooping ``psi`` (`6`) of search parameters ``u = (x, y, z, pitch_deg, roll_deg)``:
+    ``p1 = (x, y, z)`` and a direction tilted by ``pitch`` towards the tip (as in
+    :func:`scoop_candidate`) and by ``roll`` towards ``-y``."""
+    x, y, z, pitch, roll = (float(v) for v in u)
+    a, b = np.deg2rad(pitch), np.deg2rad(roll)
+    d = np.array([np.sin(a) * np.cos(b), -np.sin(b), np.cos(a) * np.cos(b)])
+    p1 = np.array([x, y, z])
+    return np.concatenate([p1, p1 + DIRECTION_LENGTH * d])
+
+
+def search_scoop_demo(
+    env,
+    name: str,
+    *,
+    seeds=(0, 1),
+    bound: float = 0.05,
+    seed: int = 0,
+    iterations: int = 8,
+    population: int = 32,
+    elites: int = 8,
+) -> dict[str, Any]:
+    """A scoop (from the left) found by a seeded cross-entropy search, for spatulas whose
+    scripted grid (:func:`find_scoop_demo`) finds none.
+
+    The search runs over ``u = (x, y, z, pitch_deg, roll_deg)`` (see
+    :func:`scoop_search_candidate`), ``p1`` inside the env's psi box (``z`` also inside
+    :data:`SCOOP_SEARCH_Z`) and both tilts within :data:`SCOOP_SEARCH_TILT_DEG`. It starts
+    from the grid's best candidate (Gaussian mean) with standard deviations of a quarter
+    of each range; each iteration draws ``population`` candidates (the mean included),
+    scores each by its worst cost over ``seeds``, and refits the mean and standard
+    deviation to the ``elites`` best. Budget: ``iterations * population * len(seeds)``
+    simulated episodes plus the grid's. Every draw comes from ``np.random.default_rng(seed)``.
+
+    With the fixed physics it finds nothing for ``spatula_thick``, ``spatula_short`` and
+    ``spatula_mini`` (best about 0.33 m, also with 16 iterations of 64): the thick head's
+    6 mm, 40-degree bevel (the heads that pass are at most 4 mm and 30 degrees) kicks the
+    patty forwards on first contact instead of sliding under it, and the 65 and 60 mm heads, shorter than the 80 mm patty, carry it
+    overhanging the tip, so it slides off when the sweep stops at the start of stage 2.
+
+    Returns:
+        ``{"label": "left", "psi", "cost": worst cost over seeds, "method": "cem"}``.
+
+    Raises:
+        ValueError: If the best candidate found costs more than ``bound`` on some seed.
+    """
+    lo, hi = env.psi_bounds(name)
+    t = SCOOP_SEARCH_TILT_DEG
+    u_lo = np.array([lo[0], lo[1], max(lo[2], SCOOP_SEARCH_Z[0]), -t, -t])
+    u_hi = np.array([hi[0], hi[1], min(hi[2], SCOOP_SEARCH_Z[1]), t, t])
+    _, (x, z, pitch) = _scoop_grid(env, name, seeds)
+    mean = np.clip(np.array([x, 0.0, z, pitch, 0.0]), u_lo, u_hi)
+    std = (u_hi - u_lo) / 4.0
+    rng = np.random.default_rng(seed)
+
+    def score(u: np.ndarray) -> float:
+        psi = scoop_search_candidate(u)
+        worst = 0.0
+        for s in seeds:
+            env.reset(seed=s, options={"object": name})
+            worst = max(worst, env.execute_psi(psi)["cost"])
+        return worst
+
+    best = (np.inf, mean)
+    for _ in range(iterations):
+        draws = np.clip(mean + std * rng.standard_normal((population - 1, 5)), u_lo, u_hi)
+        draws = np.concatenate([mean[None], draws])
+        costs = np.array([score(u) for u in draws])
+        order = np.argsort(costs, kind="stable")
+        if costs[order[0]] < best[0]:
+            best = (float(costs[order[0]]), draws[order[0]])
+        elite = draws[order[:elites]]
+        mean, std = elite.mean(0), np.maximum(elite.std(0), 1e-3 * (u_hi - u_lo))
     if best[0] > bound:
-        raise ValueError(f"the best scripted scoop of {name!r} costs {best[0]:.3f} m > {bound} m")
-    return {"label": "left", "psi": [float(v) for v in best[1]], "cost": float(best[0])}
+        raise ValueError(
+            f"the cross-entropy search found no scoop of {name!r} within {bound} m "
+            f"(best {best[0]:.3f} m at u={np.round(best[1], 4).tolist()})"
+        )
+    psi = scoop_search_candidate(best[1])
+    return {"label": "left", "psi": [float(v) for v in psi], "cost": best[0], "method": "cem"}
 
 
 def best_effort(find, *args, **kwargs) -> dict[str, Any]:

@@ -1,7 +1,10 @@
 """Make the expert demonstrations stored in ``envs/data/<task>_demos.json``.
 
 The experts are scripted from each object's geometry and verified in simulation; see
-:func:`envs.demos.find_pour_demo` and :func:`envs.demos.find_scoop_demo`. Example::
+:func:`envs.demos.find_pour_demo` and :func:`envs.demos.find_scoop_demo`. A spatula whose
+scripted scoop grid finds nothing within the bound gets a seeded cross-entropy search
+over psi from the grid's best (:func:`envs.demos.search_scoop_demo`, seed ``--seed``);
+objects that still fail are listed under ``"failed"`` in the JSON. Example::
 
     python scripts/make_demos.py --task pour
 """
@@ -50,15 +53,19 @@ def main() -> None:
     names = [n for n in args.objects.split(",") if n] or list(env.object_names)
     out = Path(args.out) if args.out else Path(demos.__file__).parent / "data" / f"{args.task}_demos.json"
     result: dict[str, list] = {}
+    failures: dict[str, list[str]] = {}
     t0 = time.time()
     for name in names:
         if args.task == "pour":
             found = [demos.best_effort(demos.find_pour_demo, env, name, s, seeds=seeds) for s in ("left", "right")]
         else:
             found = [demos.best_effort(demos.find_scoop_demo, env, name, seeds=seeds)]
+            if not found[0]["meets_bound"]:
+                found = [demos.best_effort(demos.search_scoop_demo, env, name, seeds=seeds, seed=args.seed)]
         failed = [d for d in found if not d["meets_bound"]]
         for d in failed:
             print(f"FAILED {name}: {d['error']}", flush=True)
+            failures.setdefault(name, []).append(d["error"])
         result[name] = [d for d in found if d["meets_bound"]]
         if not result[name]:
             del result[name]
@@ -68,9 +75,11 @@ def main() -> None:
     payload = {
         "task": args.task,
         "frame": "object frame, metres; psi = (x1, y1, z1, x2, y2, z2)",
-        "made_by": "scripts/make_demos.py (scripted expert from the object's geometry, verified in simulation)",
+        "made_by": "scripts/make_demos.py (scripted expert from the object's geometry, verified in simulation;"
+        " scoop: a seeded cross-entropy search over psi where the scripted grid fails)",
         "verification_seeds": list(seeds),
         "demos": result,
+        "failed": failures,
     }
     demos.write_json_atomic(out, payload)
     print(f"wrote {out}")

@@ -11,6 +11,25 @@ from envs.scoop import SCOOP_PHYSICS, ScoopEnv
 from envs.sim.poses import psi_frame
 
 
+#: Why neither the scripted grid nor the cross-entropy search over psi (see
+#: envs.demos.search_scoop_demo) finds a scoop of these spatulas with the fixed physics.
+NO_SCOOP_REASONS = {
+    "spatula_thick": (
+        "its head is 6 mm thick with a 40-degree bevel (the heads that pass are at most 4 mm "
+        "and 30 degrees): on first contact the bevel kicks the patty forwards, which is then "
+        "pushed along the table, never onto the head"
+    ),
+    "spatula_short": (
+        "its 65 mm head is shorter than the 80 mm patty: the patty is scooped but rides "
+        "overhanging the tip, and slides off it when the 0.4 m/s sweep stops at stage 2"
+    ),
+    "spatula_mini": (
+        "its 60 mm head is shorter than the 80 mm patty: the patty is scooped but creeps past "
+        "the tip during the sweep and falls off when the sweep stops at stage 2"
+    ),
+}
+
+
 @pytest.fixture(scope="module")
 def env():
     e = ScoopEnv(num_points=32)
@@ -25,10 +44,7 @@ def test_every_catalogue_demo_costs_at_most_5_cm(env, name):
     try:
         records = env.demonstration_records(name)
     except UnknownObjectError:
-        pytest.xfail(
-            f"the scripted expert found no scoop of {name} within 5 cm (see the issue note: "
-            "the head is thicker or shorter than the 8 cm patty allows)"
-        )
+        pytest.xfail(f"no scoop of {name} within 5 cm: {NO_SCOOP_REASONS[name]}")
     assert [r["label"] for r in records] == ["left"]
     env.reset(seed=0, options={"object": name})
     info = env.execute_psi(records[0]["psi"])
