@@ -14,13 +14,13 @@ batch, sharing one low-rank kernel.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from _cli import parse_dataclass_args
 
 import envs
 from sst_torch.atomic import atomic_json_dump
@@ -50,21 +50,12 @@ class Args:
     """Tiny run for the tests: 300 points, 20 iterations, 1 repeat, 4 cups in the batch."""
 
 
-def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--n-points", type=int, default=Args.n_points, help="points per cup")
-    parser.add_argument("--max-iter", type=int, default=Args.max_iter, help="EM iteration budget")
-    parser.add_argument("--rank", type=int, default=Args.rank, help="low-rank K (0: exact)")
-    parser.add_argument("--repeats", type=int, default=Args.repeats, help="timed runs (median)")
-    parser.add_argument("--threads", type=int, default=Args.threads, help="torch threads")
-    parser.add_argument("--seed", type=int, default=Args.seed, help="seed")
-    parser.add_argument("--json", type=str, default=Args.json, help="JSON output path")
-    parser.add_argument("--quick", action="store_true", help="tiny run for the tests")
-    return Args(**{k.replace("-", "_"): v for k, v in vars(parser.parse_args()).items()})
-
-
 def _cloud(name: str, n: int, seed: int) -> torch.Tensor:
     return torch.as_tensor(envs.get_object(name).sample_volume(n, seed=seed), dtype=torch.float64)
+
+
+def parse_args() -> Args:
+    return parse_dataclass_args(Args, __doc__)
 
 
 def main() -> None:

@@ -14,12 +14,12 @@ from dataclasses import dataclass
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per process, spawned workers too
 
 import numpy as np  # noqa: E402
+from _cli import parse_dataclass_args
 
 from envs.demos import write_json_atomic  # noqa: E402
 from envs.sim.experiments import (  # noqa: E402
     bench_episodes,
     bench_parallel,
-    parse_dataclass_args,
     rss_growth_mb,
 )
 
@@ -43,7 +43,7 @@ class Args:
 
 
 def parse_args() -> Args:
-    return parse_dataclass_args(Args, __doc__.splitlines()[0])
+    return parse_dataclass_args(Args, __doc__)
 
 
 def main() -> None:

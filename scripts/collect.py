@@ -14,7 +14,6 @@ simulations). The fitted cost model is saved beside it.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import time
@@ -22,8 +21,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from _cli import parse_dataclass_args
 
-from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, collect, read_task
+from sst_torch.acquisition import (
+    AcquisitionConfig,
+    CollectionConfig,
+    collect,
+    read_task,
+)
 from sst_torch.cost_model import latent_bounds
 from sst_torch.runner import Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
@@ -72,30 +77,7 @@ class Args:
 
 
 def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    docs = _field_docs()
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type == "bool":
-            parser.add_argument(flag, action="store_true", help=docs[f.name])
-        else:
-            kind = {"int": int, "float": float, "int | None": int}.get(f.type, str)
-            parser.add_argument(flag, type=kind, default=f.default, help=docs[f.name])
-    return Args(**vars(parser.parse_args()))
-
-
-def _field_docs() -> dict[str, str]:
-    """The docstring under each field of :class:`Args` (for --help)."""
-    import ast
-    import inspect
-
-    tree = ast.parse(inspect.getsource(Args))
-    body = tree.body[0].body
-    docs = {}
-    for a, b in zip(body, body[1:]):
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr):
-            docs[a.target.id] = b.value.value
-    return docs
+    return parse_dataclass_args(Args, __doc__)
 
 
 def main() -> None:

@@ -18,9 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from _cli import parse_dataclass_args
-from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, collect, read_task
+
+from sst_torch.acquisition import (
+    AcquisitionConfig,
+    CollectionConfig,
+    collect,
+    read_task,
+)
 from sst_torch.cost_model import latent_bounds
 from sst_torch.policies import SSTPolicy
 from sst_torch.policies.warp import WarpPolicy

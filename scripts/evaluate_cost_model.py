@@ -13,7 +13,6 @@ leave-one-object-out comparison of the kernels on the collected data (``kernels`
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import time
@@ -21,10 +20,24 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from _cli import parse_dataclass_args
 
-from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, Dataset, collect, job_seed, read_task
+from sst_torch.acquisition import (
+    AcquisitionConfig,
+    CollectionConfig,
+    Dataset,
+    collect,
+    job_seed,
+    read_task,
+)
 from sst_torch.atomic import atomic_json_dump
-from sst_torch.cost_model import CostModel, CostModelConfig, compare_kernels, latent_bounds, spearman
+from sst_torch.cost_model import (
+    CostModel,
+    CostModelConfig,
+    compare_kernels,
+    latent_bounds,
+    spearman,
+)
 from sst_torch.runner import Job, Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 
@@ -76,20 +89,7 @@ class Args:
 
 
 def parse_args() -> Args:
-    import ast
-    import inspect
-
-    body = ast.parse(inspect.getsource(Args)).body[0].body
-    docs = {a.target.id: b.value.value for a, b in zip(body, body[1:]) if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)}
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type == "bool":
-            parser.add_argument(flag, action="store_true", help=docs[f.name])
-        else:
-            kind = {"int": int, "float": float, "int | None": int}.get(f.type, str)
-            parser.add_argument(flag, type=kind, default=f.default, help=docs[f.name])
-    return Args(**vars(parser.parse_args()))
+    return parse_dataclass_args(Args, __doc__)
 
 
 def main() -> None:

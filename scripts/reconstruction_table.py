@@ -15,13 +15,13 @@ Prints a Markdown table; ``--json PATH`` writes
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from _cli import parse_dataclass_args
 
 from envs.objects import generate_spatulas
 from sst_torch.atomic import atomic_json_dump
@@ -64,15 +64,7 @@ class Args:
 
 
 def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for name, kind in [
-        ("train_sizes", str), ("n_novel", int), ("n_points", int), ("n_components", int),
-        ("restarts", int), ("fit_steps", int), ("fit_points", int), ("ae_epochs", int),
-        ("rank", int), ("threads", int), ("seed", int), ("json", str),
-    ]:
-        parser.add_argument("--" + name.replace("_", "-"), type=kind, default=getattr(Args, name))
-    parser.add_argument("--quick", action="store_true")
-    return Args(**vars(parser.parse_args()))
+    return parse_dataclass_args(Args, __doc__)
 
 
 def main() -> None:

@@ -10,8 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from _cli import parse_dataclass_args
 
-from envs.sim.experiments import make_env, parse_dataclass_args
+from envs.sim.experiments import make_env
 
 
 @dataclass
@@ -29,7 +30,7 @@ class Args:
 
 
 def parse_args() -> Args:
-    return parse_dataclass_args(Args, __doc__.splitlines()[0])
+    return parse_dataclass_args(Args, __doc__)
 
 
 def main() -> None:

@@ -29,12 +29,18 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-
 from _cli import parse_dataclass_args
+
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
 from sst_torch.evaluation import Execution
-from sst_torch.experiment import ProtocolConfig, ProtocolResult, read_task_data, run_protocol, warp_grid
+from sst_torch.experiment import (
+    ProtocolConfig,
+    ProtocolResult,
+    read_task_data,
+    run_protocol,
+    warp_grid,
+)
 from sst_torch.policies.sst import SSTPolicyConfig
 from sst_torch.runner import Runner, RunnerConfig
 from sst_torch.shape_space import LatentFitConfig

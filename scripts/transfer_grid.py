@@ -12,9 +12,10 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
+from _cli import parse_dataclass_args
 
 from envs.demos import write_json_atomic
-from envs.sim.experiments import parse_dataclass_args, transfer_grid
+from envs.sim.experiments import transfer_grid
 
 
 @dataclass
@@ -32,7 +33,7 @@ class Args:
 
 
 def parse_args() -> Args:
-    return parse_dataclass_args(Args, __doc__.splitlines()[0])
+    return parse_dataclass_args(Args, __doc__)
 
 
 def main() -> None:

@@ -187,21 +187,3 @@ def rss_growth_mb(task: str, cycles: int) -> float:
     for _ in range(cycles):
         cycle()
     return rss() - before
-
-
-def parse_dataclass_args(cls, description: str, argv: list[str] | None = None):
-    """Parse command-line flags ``--field-name`` into the dataclass ``cls`` (str, int,
-    float and store-true bool fields), as the scripts' thin ``main()`` do."""
-    import argparse
-    import dataclasses
-
-    parser = argparse.ArgumentParser(description=description)
-    types = {"str": str, "int": int, "float": float}
-    for field in dataclasses.fields(cls):
-        name = f"--{field.name.replace('_', '-')}"
-        kind = field.type if isinstance(field.type, str) else field.type.__name__
-        if kind == "bool":
-            parser.add_argument(name, action="store_true")
-        else:
-            parser.add_argument(name, type=types[kind], default=field.default)
-    return cls(**vars(parser.parse_args(argv)))
