@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from _cli import parse_dataclass_args
 
 import envs.registration  # noqa: F401  (registers the ids)
 from envs import demos
-from envs.sim.experiments import parse_dataclass_args
 
 
 @dataclass
@@ -37,7 +37,7 @@ class Args:
 
 
 def parse_args() -> Args:
-    return parse_dataclass_args(Args, __doc__.splitlines()[0])
+    return parse_dataclass_args(Args, __doc__)
 
 
 def main() -> None:
