@@ -41,10 +41,11 @@ def main() -> None:
     np.random.seed(args.seed)  # seeding: every execution resets with args.seed
     names = [n for n in args.objects.split(",") if n] or None
     result = transfer_grid(args.task, names=names, seed=args.seed, label=args.label)
-    width = max(len(n) for n in result["objects"])
+    width = max(len(n) for n in result["targets"])
+    print(" " * width + " " + " ".join(f"{n[-6:]:>6}" for n in result["targets"]))
     for name, row in zip(result["objects"], result["cost"]):
         print(f"{name:>{width}} " + " ".join(f"{c:6.3f}" for c in row))
-    summary = {k: v for k, v in result.items() if k not in ("cost", "objects")}
+    summary = {k: v for k, v in result.items() if k not in ("cost", "objects", "targets")}
     print(json.dumps(summary, indent=1))
     if args.json:
         write_json_atomic(args.json, result)

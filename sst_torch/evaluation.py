@@ -9,7 +9,7 @@ repetition, as a mean with a 95 % confidence interval (Student t).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +44,7 @@ def protocol_splits(
     n_shape: int = 7,
     n_policy: int = 4,
     seed: int = 0,
+    policy_candidates: Collection[str] | None = None,
 ) -> list[Split]:
     """Draw the paper's repetitions: 7 shape objects, 4 of them policy objects, the rest test.
 
@@ -53,6 +54,9 @@ def protocol_splits(
         n_shape: Size of the shape data set.
         n_policy: Size of the policy set, drawn from the shape set.
         seed: Seed of the draws; the same seed gives the same splits.
+        policy_candidates: Objects that may be policy objects (those with expert
+            demonstrations); None allows every object. Each shape set is drawn so that
+            it holds at least ``n_policy`` of them.
 
     Returns:
         One :class:`Split` per repetition; every object not in the shape set is a test
@@ -68,12 +72,23 @@ def protocol_splits(
         )
     if n_repetitions < 1:
         raise ConfigError(f"n_repetitions must be at least 1; got {n_repetitions}")
+    eligible = set(objects) if policy_candidates is None else set(policy_candidates)
+    if len(eligible & set(objects)) < n_policy:
+        raise ConfigError(
+            f"only {sorted(eligible & set(objects))} may be policy objects, fewer than "
+            f"n_policy={n_policy}; lower n_policy or add demonstrations"
+        )
     rng = np.random.default_rng(seed)
     splits = []
     for rep in range(n_repetitions):
-        order = rng.permutation(len(objects))
-        shape = tuple(objects[i] for i in order[:n_shape])
-        policy = tuple(shape[i] for i in sorted(rng.choice(n_shape, n_policy, replace=False)))
+        while True:  # redraw shape sets that hold too few possible policy objects
+            order = rng.permutation(len(objects))
+            shape = tuple(objects[i] for i in order[:n_shape])
+            able = [i for i, n in enumerate(shape) if n in eligible]
+            if len(able) >= n_policy:
+                break
+        picks = sorted(rng.choice(able, n_policy, replace=False))
+        policy = tuple(shape[i] for i in picks)
         test = tuple(objects[i] for i in order[n_shape:])
         splits.append(Split(rep, shape, policy, test))
     return splits

@@ -34,9 +34,10 @@ import torch
 from torch import Tensor
 
 from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, TaskSpec, collect, read_task
-from sst_torch.cost_model import PSI_DIM, CostModel, latent_bounds
+from sst_torch.cost_model import CostModel, latent_bounds
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.evaluation import Execution, Split, protocol_splits, relative_to_baseline
+from sst_torch.geometry import select_canonical
 from sst_torch.policies.fsst import FeatureEncoder, FSSTPolicy
 from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
 from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
@@ -134,6 +135,11 @@ class TaskData:
         return tuple(self.spec.clouds)
 
     @property
+    def demonstrated(self) -> tuple[str, ...]:
+        """The objects with at least one expert demonstration."""
+        return tuple(n for n, d in self.spec.demonstrations.items() if len(d) > 0)
+
+    @property
     def feature_names(self) -> tuple[str, ...]:
         return tuple(next(iter(self.features.values())))
 
@@ -209,8 +215,14 @@ def run_repetition(
     """
     spec, rep = data.spec, split.repetition
     space_config = replace(config.shape_space, n_components=config.n_components)
-    space = ShapeSpace.fit([spec.clouds[n] for n in split.shape_set], config=space_config)
-    canonical = split.shape_set[space.canonical_index]
+    clouds = [spec.clouds[n] for n in split.shape_set]
+    # WARP needs a demonstration on the canonical object, so it is chosen among the
+    # shape objects that have one.
+    index = select_canonical(
+        clouds, candidates=[i for i, n in enumerate(split.shape_set) if n in data.demonstrated]
+    )
+    space = ShapeSpace.fit(clouds, config=space_config, canonical=index)
+    canonical = split.shape_set[index]
     log(f"[rep {rep}] shape space on {len(split.shape_set)} objects, canonical {canonical}")
     index = {n: i for i, n in enumerate(split.shape_set)}
     policy_theta = space.training_latents[[index[n] for n in split.policy_set]]
@@ -347,6 +359,7 @@ def run_protocol(
         n_shape=config.n_shape,
         n_policy=config.n_policy,
         seed=config.seed,
+        policy_candidates=None if len(data.demonstrated) == len(data.objects) else data.demonstrated,
     )
     reps = [
         run_repetition(s, data, config=config, runner=runner, out_dir=out_dir, log=log)
@@ -366,16 +379,18 @@ def warp_grid(
     """The paper's Fig. 3: the cost of warping one object's first demonstration onto each object.
 
     The shape space is fitted on the whole catalogue with ``source`` (default: the first
-    catalogue object) as the canonical shape.
+    catalogue object with a demonstration) as the canonical shape.
 
     Returns:
         ``{object: cost}`` for every catalogue object, the source included.
     """
     spec = data.spec
     names = list(spec.catalogue)
-    source = names[0] if source is None else source
-    if source not in names:
-        raise InputDataError(f"source {source!r} is not in the catalogue {names}")
+    source = data.demonstrated[0] if source is None else source
+    if source not in data.demonstrated:
+        raise InputDataError(
+            f"source {source!r} has no demonstration; choose one of {list(data.demonstrated)}"
+        )
     space = ShapeSpace.fit(
         [spec.clouds[n] for n in names],
         config=replace(config.shape_space, n_components=min(config.n_components, len(names) - 1)),

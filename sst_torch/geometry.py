@@ -139,18 +139,32 @@ def pairwise_summed_distance(clouds: Sequence[Tensor] | Tensor) -> Tensor:
     return dist
 
 
-def select_canonical(clouds: Sequence[Tensor] | Tensor) -> int:
+def select_canonical(
+    clouds: Sequence[Tensor] | Tensor, *, candidates: Sequence[int] | None = None
+) -> int:
     r"""Index of the canonical shape: ``argmin_s sum_i D(s, s_i)``.
 
     Args:
         clouds: A list of `n_i x 3` tensors or a `N x n x 3` tensor, at least one.
+        candidates: Indices the canonical shape may be chosen from (for example the
+            objects that carry a demonstration); None allows every cloud. The sum
+            still runs over all clouds.
 
     Returns:
         The index of the cloud with the smallest summed distance to all others. Ties
         go to the lowest index.
     """
     dist = pairwise_summed_distance(clouds)
-    return int(torch.argmin(dist.sum(dim=1)).item())
+    totals = dist.sum(dim=1)
+    if candidates is None:
+        return int(torch.argmin(totals).item())
+    allowed = sorted({int(c) for c in candidates})
+    if not allowed or allowed[0] < 0 or allowed[-1] >= len(totals):
+        raise InputDataError(
+            f"candidates must be a non-empty list of indices into the {len(totals)} clouds; "
+            f"got {list(candidates)}"
+        )
+    return allowed[int(torch.argmin(totals[allowed]).item())]
 
 
 def _as_cloud_list(clouds: Sequence[Tensor] | Tensor) -> list[Tensor]:

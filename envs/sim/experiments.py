@@ -29,39 +29,38 @@ def make_env(task: str, **kwargs):
 
 
 def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, label: str = "left") -> dict[str, Any]:
-    """Cost of each object's ``label`` demonstration executed on every object.
+    """Cost of each object's ``label`` demonstration executed unchanged on every object.
 
     Args:
         task: ``"pour"`` or ``"scoop"``.
-        names: Objects (default: the catalogue objects that have a stored demonstration).
+        names: Objects (default: the whole catalogue). Those with a stored ``label``
+            demonstration are the sources (rows); all of them are targets (columns).
         seed: Reset seed of every execution.
         label: Which demonstration of each source object.
 
     Returns:
-        ``{"task", "objects", "cost"}`` (``cost[i][j]``: source ``i``'s demo on target
-        ``j``), ``"diagonal_mean"``, ``"off_diagonal_mean"``, ``"off_diagonal_std"``,
-        ``"off_diagonal_min"``, ``"off_diagonal_max"``; for scooping also
-        ``"leave_on_table_cost"`` (mean over runs of the cost the patty would have had
-        had it stayed where it started) and its half, ``"target"``.
+        ``{"task", "objects", "targets", "cost"}`` (``cost[i][j]``: source ``objects[i]``'s
+        demo on ``targets[j]``), ``"diagonal_mean"``, ``"off_diagonal_mean"``,
+        ``"off_diagonal_std"``, ``"off_diagonal_min"``, ``"off_diagonal_max"`` (over
+        pairs of different objects); for scooping also ``"leave_on_table_cost"`` (mean
+        over runs of the cost the patty would have had had it stayed where it started)
+        and its half, ``"target"``.
     """
     env = make_env(task)
     try:
-        if not names:
-            from envs.demos import load_demos
-
-            stored = load_demos(task)
-            names = [n for n in env.object_names if n in stored]  # objects that have a demo
-        names = list(names)
+        targets = list(names) if names else list(env.object_names)
         demos = {}
-        for n in names:
+        for n in targets:
             matches = [d for d in env.demonstration_records(n) if d["label"] == label]
-            if not matches:
-                raise ValueError(f"{n!r} has no {label!r} demonstration")
-            demos[n] = matches[0]["psi"]
-        cost = np.zeros((len(names), len(names)))
+            if matches:
+                demos[n] = matches[0]["psi"]
+        sources = [n for n in targets if n in demos]
+        if not sources:
+            raise ValueError(f"none of {targets} has a {label!r} demonstration")
+        cost = np.zeros((len(sources), len(targets)))
         left = []
-        for i, src in enumerate(names):
-            for j, dst in enumerate(names):
+        for i, src in enumerate(sources):
+            for j, dst in enumerate(targets):
                 env.reset(seed=seed, options={"object": dst})
                 info = env.execute_psi(demos[src])
                 cost[i, j] = info["cost"]
@@ -69,14 +68,16 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
                     left.append(info["cost_if_left"])
     finally:
         env.close()
-    off = cost[~np.eye(len(names), dtype=bool)]
+    same = np.array([[s == t for t in targets] for s in sources])
+    off = cost[~same]
     out: dict[str, Any] = {
         "task": task,
         "label": label,
         "seed": seed,
-        "objects": names,
+        "objects": sources,
+        "targets": targets,
         "cost": cost.round(4).tolist(),
-        "diagonal_mean": float(np.diag(cost).mean()),
+        "diagonal_mean": float(cost[same].mean()),
         "off_diagonal_mean": float(off.mean()) if off.size else float("nan"),
         "off_diagonal_std": float(off.std()) if off.size else float("nan"),
         "off_diagonal_min": float(off.min()) if off.size else float("nan"),

@@ -139,25 +139,28 @@ class SkillEnv(gym.Env, EzPickle):
         Returns:
             A list of ``{"label": str, "psi": np.ndarray (6,), "cost": float}``; ``psi`` is
             metric, in the object frame; ``cost`` is the worst verified simulated cost.
+            The list is empty for an object without a verified demonstration (a user
+            mesh, or a catalogue object the expert could not solve; see
+            ``envs/data/<task>_demos.json``, key ``"failed"``).
+
+        Raises:
+            UnknownObjectError: If ``name`` is not one of :attr:`object_names`.
         """
         from envs.demos import load_demos
 
         name = self._name_or_current(name)
         self.get_object(name)
-        demos = load_demos(self.task)
-        if name not in demos:
-            raise UnknownObjectError(
-                f"no stored demonstrations for {name!r}; they exist for {sorted(demos)}; "
-                "make some with scripts/make_demos.py"
-            )
-        return [dict(d, psi=np.asarray(d["psi"], dtype=np.float64)) for d in demos[name]]
+        records = load_demos(self.task).get(name, [])
+        return [dict(d, psi=np.asarray(d["psi"], dtype=np.float64)) for d in records]
 
     def demonstrations(self, name: str | None = None) -> np.ndarray:
         """Expert demonstrations of an object as metric ``psi``, `d x 6` (object frame).
 
-        Rows follow :meth:`demonstration_records` (pouring: left, then right).
+        Rows follow :meth:`demonstration_records` (pouring: left, then right); an object
+        without demonstrations gives a `0 x 6` array.
         """
-        return np.stack([d["psi"] for d in self.demonstration_records(name)])
+        records = self.demonstration_records(name)
+        return np.stack([d["psi"] for d in records]) if records else np.zeros((0, 6))
 
     # ------------------------------------------------------------------ psi mapping
     def _name_or_current(self, name: str | None) -> str:

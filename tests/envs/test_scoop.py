@@ -39,17 +39,22 @@ def env():
 
 @pytest.mark.parametrize("name", SPATULAS)
 def test_every_catalogue_demo_costs_at_most_5_cm(env, name):
-    from envs.errors import UnknownObjectError
-
-    try:
-        records = env.demonstration_records(name)
-    except UnknownObjectError:
+    records = env.demonstration_records(name)
+    if not records:
+        assert env.demonstrations(name).shape == (0, 6)
         pytest.xfail(f"no scoop of {name} within 5 cm: {NO_SCOOP_REASONS[name]}")
     assert [r["label"] for r in records] == ["left"]
     env.reset(seed=0, options={"object": name})
     info = env.execute_psi(records[0]["psi"])
     assert info["cost"] <= 0.05, (name, info["cost"])
     assert info["on_head"] and not info["anomaly"]
+
+
+def test_demonstrations_of_unknown_objects_raise(env):
+    from envs.errors import UnknownObjectError
+
+    with pytest.raises(UnknownObjectError, match="spatula_turner"):
+        env.demonstrations("spatula_nonexistent")
 
 
 def test_missing_the_patty_costs_as_much_as_leaving_it(env):

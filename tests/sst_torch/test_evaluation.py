@@ -25,6 +25,14 @@ def test_splits_follow_the_protocol_and_are_seeded():
     assert len({s.test_set for s in splits}) > 1
 
 
+def test_policy_objects_come_from_the_candidates():
+    able = NAMES[:6]
+    for s in protocol_splits(NAMES, seed=2, policy_candidates=able):
+        assert set(s.policy_set) <= set(able) & set(s.shape_set)
+    with pytest.raises(ConfigError, match="n_policy"):
+        protocol_splits(NAMES, policy_candidates=NAMES[:3])
+
+
 @pytest.mark.parametrize("kw", [{"n_shape": 12}, {"n_policy": 8}, {"n_policy": 0}, {"n_repetitions": 0}])
 def test_bad_split_settings(kw):
     with pytest.raises(ConfigError):

@@ -61,6 +61,19 @@ def test_canonical_is_the_central_shape():
     assert select_canonical(torch.stack(clouds)) == 1
 
 
+def test_canonical_can_be_restricted_to_candidates():
+    base = _cloud(100, 5)
+    # base + 0.5 is central but may not be chosen; of the two allowed, base - 1 is
+    # nearer to the others than base + 3.
+    clouds = [base + 3.0, base + 0.5, base - 1.0, base]
+    assert select_canonical(clouds) in (1, 3)
+    assert select_canonical(clouds, candidates=[0, 2]) == 2
+    with pytest.raises(InputDataError, match="candidates"):
+        select_canonical(clouds, candidates=[7])
+    with pytest.raises(InputDataError, match="candidates"):
+        select_canonical(clouds, candidates=[])
+
+
 def test_canonical_accepts_clouds_of_different_sizes():
     assert select_canonical([_cloud(30, 1), _cloud(50, 2) * 0.1, _cloud(40, 3)]) == 1
 
