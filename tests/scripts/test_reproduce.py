@@ -1,0 +1,55 @@
+"""Smoke tests of scripts/reproduce.py (--quick) and of the demo, in subprocesses."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_reproduce_quick_writes_every_output(tmp_path):
+    out = tmp_path / "repro"
+    summary_path = tmp_path / "scoop.json"
+    subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick",
+         "--no-progress", "--workers", "2", "--out", str(out), "--json", str(summary_path)],
+        check=True, cwd=ROOT, timeout=600,
+    )
+    summary = json.loads(summary_path.read_text())
+    for key in ("SST-W", "FSST-W", "R-W", "SSTpartial-W"):
+        mean, ci = summary[key]
+        assert -1.0 <= mean <= 1.0 and ci >= 0.0
+        assert summary["n"][key] == 5 * 2  # 5 test objects x 2 executions
+    assert summary["task"] == "scoop" and summary["wall_s"] > 0
+    rows = list(csv.DictReader((out / "executions.csv").open()))
+    assert len(rows) == 5 * 5 * 2
+    assert {r["method"] for r in rows} == {"WARP", "SST", "FSST", "R", "SSTpartial"}
+    for name in ("table.md", "bars.png", "warp_grid.png", "warp_grid.json", "results.json"):
+        assert (out / name).stat().st_size > 0
+    assert "SST-W" in (out / "table.md").read_text()
+    grid = json.loads((out / "warp_grid.json").read_text())
+    assert len(grid) == 12
+    # A second run resumes: every simulation comes from the cache.
+    cached = len(list((out / "cache").glob("*.json")))
+    subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick",
+         "--no-progress", "--workers", "2", "--out", str(out)],
+        check=True, cwd=ROOT, timeout=600,
+    )
+    assert len(list((out / "cache").glob("*.json"))) == cached
+    again = json.loads((out / "results.json").read_text())
+    assert again["SST-W"] == summary["SST-W"]
+
+
+def test_demo_runs_end_to_end_on_a_small_budget(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "demo.py"), "--iterations", "1",
+         "--policy-objects", "2", "--frames", "3", "--out", str(tmp_path)],
+        check=True, cwd=ROOT, timeout=600, capture_output=True, text=True,
+    )
+    assert "SST  psi" in proc.stdout and "WARP psi" in proc.stdout
+    assert (tmp_path / "sst_pour.png").stat().st_size > 0
