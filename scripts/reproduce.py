@@ -143,12 +143,18 @@ def plot_grid(task: str, grid: dict[str, float], path: Path) -> None:
 
 
 def _commit() -> str:
+    """The checked-out commit, with ``+dirty`` when tracked files have changed."""
     try:
-        return subprocess.run(
+        head = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, check=True,
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+    return head + ("+dirty" if dirty else "")
 
 
 def main() -> None:
@@ -184,6 +190,7 @@ def main() -> None:
         progress=not args.no_progress,
         ray_address=args.ray_address,
     )
+    commit = _commit()  # the code this run starts with
     start = time.monotonic()
     with Runner(runner_config) as runner:
         data = read_task_data(config)
@@ -194,7 +201,7 @@ def main() -> None:
     summary = result.to_json()
     summary["task"] = args.task
     summary["wall_s"] = round(wall, 1)
-    summary["commit"] = _commit()
+    summary["commit"] = commit
     summary["args"] = asdict(args)
     summary["clipped_to_action_box"] = {
         str(r.split.repetition): r.clipped for r in result.repetitions

@@ -91,11 +91,18 @@ class CostModelConfig:
             from data.
         max_fit_attempts: Attempts :func:`botorch.fit.fit_gpytorch_mll` makes before a
             fit counts as failed.
+        warm_start: Start each fit's hyperparameter search from the previous fit's
+            hyperparameters (kernel, likelihood and mean; the outcome standardisation is
+            always recomputed). In a collection loop each fit adds a few points, so the
+            optimum moves little and L-BFGS needs far fewer steps. The first fit, and a
+            fit whose shapes do not match the previous one, start from BoTorch's
+            defaults.
     """
 
     kernel: KernelName = "product"
     theta_margin: float = 0.1
     max_fit_attempts: int = 5
+    warm_start: bool = True
 
     def __post_init__(self) -> None:
         if self.kernel not in _KERNELS:
@@ -328,6 +335,8 @@ class CostModel:
             self.theta_bounds = latent_bounds(X[:, :-PSI_DIM], margin=self.config.theta_margin)
         self.train_X, self.train_Y = X, cost
         model = self._build(X, cost)
+        if self.config.warm_start and self.model is not None:
+            _copy_hyperparameters(self.model, model)
         mll = ExactMarginalLogLikelihood(model.likelihood, model)
         try:
             with warnings.catch_warnings():
@@ -485,6 +494,19 @@ class CostModel:
         """Load a model saved by :meth:`save` (uses ``torch.load(weights_only=True)``)."""
         state = torch.load(Path(path), weights_only=True)
         return cls.from_state(state, covar_module=covar_module, likelihood=likelihood)
+
+
+def _copy_hyperparameters(source: SingleTaskGP, target: SingleTaskGP) -> None:
+    """Copy the kernel, likelihood and mean hyperparameters of ``source`` into ``target``."""
+    parts = ("covar_module", "likelihood", "mean_module")
+    states = [getattr(source, p).state_dict() for p in parts]
+    backup = [getattr(target, p).state_dict() for p in parts]
+    try:
+        for part, state in zip(parts, states):
+            getattr(target, part).load_state_dict(state)
+    except (RuntimeError, KeyError):  # another kernel or latent size: start from defaults
+        for part, state in zip(parts, backup):
+            getattr(target, part).load_state_dict(state)
 
 
 def compare_kernels(

@@ -62,6 +62,23 @@ def test_fits_and_predicts_held_out_cost(kernel: str) -> None:
     assert far > near
 
 
+def test_warm_started_refit_matches_a_cold_fit() -> None:
+    theta, psi, cost = data(120, seed=3)
+    warm = CostModel(psi_bounds=PSI_BOUNDS).fit(theta[:60], psi[:60], cost[:60])
+    before = warm.model.covar_module.state_dict()
+    warm.fit(theta[:100], psi[:100], cost[:100])
+    cold = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(warm_start=False))
+    cold.fit(theta[:100], psi[:100], cost[:100])
+    # The refit optimised the hyperparameters (they moved from the previous fit's) ...
+    after = warm.model.covar_module.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    # ... to a model as good as the one fitted from BoTorch's defaults.
+    truth = cost[100:]
+    rmse = {m: (m.predict(theta[100:], psi[100:])[0] - truth).pow(2).mean().sqrt() for m in (warm, cold)}
+    assert rmse[warm] < 0.5 * truth.std()
+    assert rmse[warm] < rmse[cold] + 0.1 * truth.std()
+
+
 def test_bounds_are_fixed_and_broadcasting_and_grad() -> None:
     theta, psi, cost = data(30)
     model = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
