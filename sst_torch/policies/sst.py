@@ -47,6 +47,15 @@ class SSTPolicyConfig:
             ``sqrt(6) ~ 2.45``).
         seed: Seed of the random controls.
         latent_fit: Settings of the latent fit for partial clouds.
+        data_candidates: Besides the ``N`` uniform samples, score the controls the cost
+            model was trained on (clipped to the bounds) and this many Gaussian
+            perturbations of the best observed ones (std 5 % of each psi range). In a
+            6-d control space a narrow low-cost region, such as the few centimetres of
+            pivot placement in which a scoop succeeds, is almost never hit by uniform
+            samples, while the executed controls mark where such regions were found
+            (the paper's "more informed approach" for higher-dimensional psi). 0 (the
+            default, and what the committed reproduction used) gives uniform samples
+            only, as in the paper.
     """
 
     n_samples: int = 4096
@@ -57,8 +66,11 @@ class SSTPolicyConfig:
     min_separation: float = 0.3
     seed: int = 0
     latent_fit: LatentFitConfig = field(default_factory=LatentFitConfig)
+    data_candidates: int = 0
 
     def __post_init__(self) -> None:
+        if not isinstance(self.data_candidates, int) or self.data_candidates < 0:
+            raise ConfigError(f"data_candidates={self.data_candidates!r} must be an integer >= 0.")
         for name in ("n_samples", "refine_top"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -143,7 +155,16 @@ class SSTPolicy(Policy):
         gen = torch.Generator().manual_seed(self.config.seed)
         u = torch.rand(self.config.n_samples, PSI_DIM, generator=gen, dtype=DTYPE)
         lo, hi = self.psi_bounds
-        return lo + u * (hi - lo)
+        uniform = lo + u * (hi - lo)
+        n_local = self.config.data_candidates
+        data_psi = self.cost_model.train_X[:, -PSI_DIM:]
+        if n_local == 0 or data_psi.shape[0] == 0:
+            return uniform
+        best = data_psi[self.cost_model.train_Y.argsort()[:16]]
+        picks = torch.randint(best.shape[0], (n_local,), generator=gen)
+        noise = torch.randn(n_local, PSI_DIM, generator=gen, dtype=DTYPE) * 0.05 * (hi - lo)
+        local = best[picks] + noise
+        return torch.minimum(torch.maximum(torch.cat([uniform, data_psi, local]), lo), hi)
 
     def _scored(self, theta: Tensor) -> tuple[Tensor, Tensor]:
         psi = self._samples()

@@ -113,3 +113,24 @@ def test_bad_settings_raise(trained: tuple[ShapeSpace, CostModel]) -> None:
         SSTPolicy(shape_space=space, cost_model=model, psi_bounds=PSI_BOUNDS.flip(0))
     with pytest.raises(InputDataError, match="fitted"):
         SSTPolicy(shape_space=space, cost_model=CostModel(psi_bounds=PSI_BOUNDS))
+
+
+def test_data_candidates_find_narrow_low_cost_regions(trained: tuple[ShapeSpace, CostModel]) -> None:
+    space, model = trained
+    theta = space.encode(cloud(HELD_OUT, seed=5))
+    uniform_only = SSTPolicy(
+        shape_space=space, cost_model=model,
+        config=SSTPolicyConfig(n_samples=16, data_candidates=0, seed=2),
+    )
+    informed = SSTPolicy(
+        shape_space=space, cost_model=model,
+        config=SSTPolicyConfig(n_samples=16, data_candidates=256, seed=2),
+    )
+    a, b = uniform_only.act_latent(theta), informed.act_latent(theta)
+    # The informed candidates contain the same uniform samples, and more.
+    with torch.no_grad():
+        assert informed.score(theta, b) <= uniform_only.score(theta, a) + 1e-12
+    assert (b >= PSI_BOUNDS[0]).all() and (b <= PSI_BOUNDS[1]).all()
+    assert toy_cost(HELD_OUT, b.numpy()) < 0.5
+    with pytest.raises(ConfigError, match="data_candidates"):
+        SSTPolicyConfig(data_candidates=-1)
