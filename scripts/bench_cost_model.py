@@ -1,8 +1,8 @@
 """Benchmark the cost model's refit in a collection loop: warm start against cold.
 
 Each of ``--rounds`` rounds adds ``--add`` points to ``--start`` synthetic points over
-``k + 6 = 11`` inputs and refits, once with ``warm_start=True`` (the default) and once
-with ``False``. Prints JSON: median seconds per refit of each, their ratio, and the
+``k + 6 = 11`` inputs and refits, once with ``warm_start=True`` and once with ``False``
+(the default). Prints JSON: median seconds per refit of each, their ratio, and the
 held-out RMSE of the final models (so the speed does not come at a loss of fit).
 
     python scripts/bench_cost_model.py --json bench_cost_model.json

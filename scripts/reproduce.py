@@ -33,6 +33,7 @@ from _cli import parse_dataclass_args
 
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
+from sst_torch.cost_model import CostModelConfig
 from sst_torch.evaluation import Execution
 from sst_torch.experiment import (
     ProtocolConfig,
@@ -76,6 +77,8 @@ class Args:
     """Address for ray.init (default: a local instance)."""
     workers: int | None = None
     """Local worker processes (default: the CPU count)."""
+    warm_start: bool = False
+    """Warm-start the GP refits (7.4x faster refits; the committed results/ used it; a resumed run then does not repeat the controls exactly)."""
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
     no_progress: bool = False
@@ -180,6 +183,7 @@ def main() -> None:
         executions=args.executions,
         n_components=args.n_components,
         acquisition=acquisition,
+        cost_model=CostModelConfig(warm_start=args.warm_start),
         policy=policy,
         seed=args.seed,
     )

@@ -94,15 +94,18 @@ class CostModelConfig:
         warm_start: Start each fit's hyperparameter search from the previous fit's
             hyperparameters (kernel, likelihood and mean; the outcome standardisation is
             always recomputed). In a collection loop each fit adds a few points, so the
-            optimum moves little and L-BFGS needs far fewer steps. The first fit, and a
-            fit whose shapes do not match the previous one, start from BoTorch's
-            defaults.
+            optimum moves little and L-BFGS needs far fewer steps (7.4x in
+            ``scripts/bench_cost_model.py``). The first fit, and a fit whose shapes do
+            not match the previous one, start from BoTorch's defaults. Off by default:
+            a warm-started fit depends on the history of fits, not only on the data, so
+            a resumed collection (which refits from scratch) would not repeat the
+            uninterrupted run's models and controls exactly.
     """
 
     kernel: KernelName = "product"
     theta_margin: float = 0.1
     max_fit_attempts: int = 5
-    warm_start: bool = True
+    warm_start: bool = False
 
     def __post_init__(self) -> None:
         if self.kernel not in _KERNELS:

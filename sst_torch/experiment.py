@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, TaskSpec, collect, read_task
-from sst_torch.cost_model import CostModel, latent_bounds
+from sst_torch.cost_model import CostModel, CostModelConfig, latent_bounds
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.evaluation import Execution, Split, protocol_splits, relative_to_baseline
 from sst_torch.geometry import select_canonical
@@ -80,6 +80,7 @@ class ProtocolConfig:
         shape_space: How the shape space is fitted (its ``n_components`` is replaced by
             the field above).
         acquisition: The UCB settings of the collection.
+        cost_model: Settings of the SST and FSST cost models.
         policy: Settings of SST's (and FSST's) second phase; the seed is replaced per
             execution.
         methods: Which methods to run; WARP is always run, as the baseline.
@@ -100,6 +101,7 @@ class ProtocolConfig:
     n_components: int = 5
     shape_space: ShapeSpaceConfig = field(default_factory=ShapeSpaceConfig)
     acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
+    cost_model: CostModelConfig = field(default_factory=CostModelConfig)
     policy: SSTPolicyConfig = field(default_factory=SSTPolicyConfig)
     methods: tuple[str, ...] = METHODS
     seed: int = 0
@@ -238,6 +240,7 @@ def run_repetition(
             iterations=config.iterations,
             seed=_seed(config.seed, rep),
             acquisition=config.acquisition,
+            cost_model=config.cost_model,
             env_module=config.env_module,
             env_kwargs=dict(config.env_kwargs),
         ),
@@ -251,6 +254,7 @@ def run_repetition(
     features = FeatureEncoder(data.feature_names, [data.features[n] for n in split.policy_set])
     feature_theta = torch.stack([features.encode(data.features[n]) for n in dataset.objects])
     fsst_model = CostModel(
+        config=config.cost_model,
         psi_bounds=spec.psi_bounds,
         theta_bounds=latent_bounds(
             torch.stack([features.encode(data.features[n]) for n in split.policy_set])

@@ -64,7 +64,8 @@ def test_fits_and_predicts_held_out_cost(kernel: str) -> None:
 
 def test_warm_started_refit_matches_a_cold_fit() -> None:
     theta, psi, cost = data(120, seed=3)
-    warm = CostModel(psi_bounds=PSI_BOUNDS).fit(theta[:60], psi[:60], cost[:60])
+    warm = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(warm_start=True))
+    warm.fit(theta[:60], psi[:60], cost[:60])
     before = warm.model.covar_module.state_dict()
     warm.fit(theta[:100], psi[:100], cost[:100])
     cold = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(warm_start=False))
