@@ -16,6 +16,9 @@ from typing import Any, TypeVar
 
 T = TypeVar("T")
 
+#: The Gymnasium id of each task name the scripts accept.
+TASKS: dict[str, str] = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
+
 _TYPES = {"str": str, "int": int, "float": float}
 
 

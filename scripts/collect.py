@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import parse_dataclass_args
+from _cli import TASKS, parse_dataclass_args
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -32,8 +32,6 @@ from sst_torch.acquisition import (
 from sst_torch.cost_model import latent_bounds
 from sst_torch.runner import Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
-
-TASKS = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
 
 
 @dataclass

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import parse_dataclass_args
+from _cli import TASKS, parse_dataclass_args
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -40,8 +40,6 @@ from sst_torch.cost_model import (
 )
 from sst_torch.runner import Job, Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
-
-TASKS = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
 
 
 @dataclass

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from _cli import parse_dataclass_args
+from _cli import TASKS, parse_dataclass_args
 
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
@@ -45,8 +45,6 @@ from sst_torch.experiment import (
 from sst_torch.policies.sst import SSTPolicyConfig
 from sst_torch.runner import Runner, RunnerConfig
 from sst_torch.shape_space import LatentFitConfig
-
-TASKS = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
 
 
 @dataclass
