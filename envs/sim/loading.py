@@ -26,6 +26,23 @@ MAX_COMPOUND_CHILDREN = 16
 _CACHE_DIR = os.path.join(tempfile.gettempdir(), f"sst_convex_pieces_{os.getuid()}")
 
 
+def _cached_obj(name: str, vertices: np.ndarray, faces: np.ndarray) -> str:
+    """Path of ``_CACHE_DIR/name``, an OBJ of ``vertices`` and ``faces``, written once (atomically)."""
+    path = os.path.join(_CACHE_DIR, name)
+    if os.path.exists(path):
+        return path
+    os.makedirs(_CACHE_DIR, exist_ok=True)
+    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in vertices]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    fd, tmp = tempfile.mkstemp(dir=_CACHE_DIR, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
 def piece_file(vertices: np.ndarray) -> str:
     """Path of an OBJ file holding the convex hull of ``vertices`` `(v, 3)`, written once."""
     v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64))
@@ -33,17 +50,7 @@ def piece_file(vertices: np.ndarray) -> str:
     path = os.path.join(_CACHE_DIR, f"{digest}.obj")
     if os.path.exists(path):
         return path
-    os.makedirs(_CACHE_DIR, exist_ok=True)
-    hull = ConvexHull(v)
-    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in v]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in hull.simplices]
-    fd, tmp = tempfile.mkstemp(dir=_CACHE_DIR, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write("\n".join(lines) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
+    return _cached_obj(f"{digest}.obj", v, ConvexHull(v).simplices)
 
 
 def mesh_file(mesh) -> str:
@@ -55,19 +62,7 @@ def mesh_file(mesh) -> str:
     v = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
     f = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
     digest = hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:20]
-    path = os.path.join(_CACHE_DIR, f"mesh_{digest}.obj")
-    if os.path.exists(path):
-        return path
-    os.makedirs(_CACHE_DIR, exist_ok=True)
-    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in v]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
-    fd, tmp = tempfile.mkstemp(dir=_CACHE_DIR, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    return path
+    return _cached_obj(f"mesh_{digest}.obj", v, f)
 
 
 @dataclass(frozen=True)
