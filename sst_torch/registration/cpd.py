@@ -39,6 +39,12 @@ _BLOCK_CUDA = 1 << 27
 class CPDConfig:
     """Settings of non-rigid CPD, in normalised (unit RMS radius) units.
 
+    The defaults of ``beta`` and ``lambda_`` are Myronenko & Song's published ones for
+    the same normalisation. Narrower or weaker kernels fit a little closer but fold
+    thin parts: with ``beta=0.3, lambda_=2`` a spatula registered onto itself keeps
+    displacements of 4-5 cm. ``scripts/cpd_settings.py`` measures this trade-off on
+    generated shapes.
+
     Attributes:
         beta: Width of the Gaussian kernel ``G`` that couples the displacements of
             nearby source points; larger is smoother. Must be positive.
@@ -57,8 +63,8 @@ class CPDConfig:
         seed: Seed of the randomised eigen-solver used when ``low_rank`` is set.
     """
 
-    beta: float = 0.3
-    lambda_: float = 2.0
+    beta: float = 2.0
+    lambda_: float = 3.0
     w: float = 0.0
     tol: float = 1e-2
     max_iter: int = 100

@@ -42,12 +42,17 @@ def mean_nn(target: torch.Tensor, warped: torch.Tensor) -> float:
     return float(nn_distances(target, warped).mean())
 
 
-def test_registration_reduces_distance_and_orders_like_source():
-    res = register(SRC, TGT, config=CFG)
+def test_registration_recovers_the_target_shape_and_orders_like_source():
+    # Judged against an independent, denser sample of the target's shape: matching the
+    # target's own sample points more closely than that would be over-fitting.
+    stretch = (2.0, 0.6, 1.3)
+    target, reference = blob(160, seed=1, stretch=stretch), blob(400, seed=7, stretch=stretch)
+    res = register(SRC, target, config=CFG)
     assert res.warped.shape == SRC.shape == res.displacements.shape
     assert torch.allclose(res.warped, SRC + res.displacements)
-    before, after = mean_nn(TGT, SRC), mean_nn(TGT, res.warped)
-    assert after < 0.35 * before
+    floor = mean_nn(reference, target)  # two samples of the same shape
+    before, after = mean_nn(reference, SRC), mean_nn(reference, res.warped)
+    assert after - floor < 0.1 * (before - floor)
     assert int(res.n_iter) == 60 and not bool(res.converged)
 
 
@@ -139,6 +144,18 @@ def test_identical_source_and_target_give_zero_warp():
     res = register(SRC, SRC.clone(), config=CPDConfig(max_iter=100))
     assert torch.isfinite(res.displacements).all()
     assert res.displacements.norm(dim=-1).max() < 1e-3 * 0.05
+
+
+@pytest.mark.parametrize("name", ["spatula_turner", "spatula_narrow", "cup_tumbler"])
+def test_real_shape_registered_onto_itself_is_the_identity(name):
+    # Thin parts (a spatula's head) fold under a narrow, weak kernel (beta=0.3,
+    # lambda=2 left 4-5 cm); the defaults must leave the shape where it is.
+    import envs
+
+    cloud = torch.as_tensor(envs.get_object(name).sample_volume(800, seed=0), dtype=torch.float32)
+    res = register(cloud, cloud, config=CPDConfig(low_rank=150, dtype=torch.float32))
+    assert torch.isfinite(res.displacements).all()
+    assert res.displacements.norm(dim=-1).max() < 1e-3
 
 
 def test_all_coincident_points_are_handled():
