@@ -3,7 +3,11 @@
 Both register the same pair of default cups (``envs.CUPS[0]`` onto ``envs.CUPS[1]``,
 1500 points each, in metres) with the same iteration budget. pycpd gets its data in
 centimetres, where its defaults (beta=2, alpha=2, tolerance=1e-3 on sigma2) converge;
-in metres it stops after 2 iterations. Ours normalises internally and runs in float32
+in metres it stops after 2 iterations. ``*_nn`` is the mean distance from the target's
+points to the warped source; ``*_nn_reference`` the same from an independent sample
+of the target cup four times denser (``reference_floor_nn`` is the target's own sample
+against it), and ``*_self_max_w`` the largest displacement when the source is
+registered onto itself (ideally 0). Ours normalises internally and runs in float32
 with a rank-150 kernel; its time includes building that kernel. Then the canonical
 cup (``select_canonical`` over the 12 cups) is registered onto the other 11 in one
 batch, sharing one low-rank kernel.
@@ -95,6 +99,16 @@ def main() -> None:
         pycpd_times.append(time.perf_counter() - start)
         pycpd_warped, pycpd_iters = torch.as_tensor(warped_cm / 100.0), int(reg.iteration)
 
+    # The fit judged against an independent, denser sample of the target cup (matching
+    # the target's own sample points more closely than two samples match each other is
+    # over-fitting), and the warp of the source onto itself (ideally the identity).
+    reference = _cloud(envs.CUPS[1], 4 * args.n_points, args.seed + 2)
+    ours_self = register(source, source, config=config).displacements.norm(dim=-1).max()
+    reg = pycpd.DeformableRegistration(
+        X=source.numpy() * 100.0, Y=source.numpy() * 100.0, max_iterations=args.max_iter
+    )
+    pycpd_self = np.linalg.norm(reg.register()[0] / 100.0 - source.numpy(), axis=1).max()
+
     cups = list(envs.CUPS) if not args.quick else list(envs.CUPS[:5])
     clouds = [_cloud(name, args.n_points, args.seed + 10 + i) for i, name in enumerate(cups)]
     canon = select_canonical(clouds)
@@ -116,6 +130,11 @@ def main() -> None:
         "pycpd_iters": pycpd_iters,
         "ours_nn": float(nn_distances(target, ours_res.warped.double()).mean()),
         "pycpd_nn": float(nn_distances(target, pycpd_warped).mean()),
+        "ours_nn_reference": float(nn_distances(reference, ours_res.warped.double()).mean()),
+        "pycpd_nn_reference": float(nn_distances(reference, pycpd_warped).mean()),
+        "reference_floor_nn": float(nn_distances(reference, target).mean()),
+        "ours_self_max_w": float(ours_self),
+        "pycpd_self_max_w": float(pycpd_self),
         "batched_per_shape_s": batch_s / len(others),
         "batched_iters": batch_res.n_iter.tolist(),
         "batched_nn": [float(nn_distances(o.double(), w.double()).mean()) for o, w in zip(others, batch_res.warped)],

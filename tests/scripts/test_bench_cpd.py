@@ -12,7 +12,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 KEYS = {
     "ours_s", "pycpd_s", "speedup", "ours_iters", "pycpd_iters", "ours_nn", "pycpd_nn",
-    "batched_per_shape_s", "pycpd_units",
+    "batched_per_shape_s", "pycpd_units", "ours_nn_reference", "pycpd_nn_reference", "reference_floor_nn",
+    "ours_self_max_w", "pycpd_self_max_w",
 }
 
 
@@ -34,4 +35,6 @@ def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
     assert 1 <= result["ours_iters"] <= result["max_iter"] and 1 <= result["pycpd_iters"] <= result["max_iter"]
     # Both registrations actually fit the target: a few mm on cups ~10 cm tall.
     assert 0 < result["ours_nn"] < 0.01 and 0 < result["pycpd_nn"] < 0.01
+    assert result["ours_self_max_w"] >= 0 and result["pycpd_self_max_w"] >= 0
+    assert result["reference_floor_nn"] > 0 and result["ours_nn_reference"] >= 0.5 * result["reference_floor_nn"]
     assert len(result["batched_nn"]) == result["batch_size"] and max(result["batched_nn"]) < 0.01
