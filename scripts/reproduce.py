@@ -75,6 +75,8 @@ class Args:
     """Address for ray.init (default: a local instance)."""
     workers: int | None = None
     """Local worker processes (default: the CPU count)."""
+    data_candidates: int = 0
+    """SST/FSST also score the controls in the cost model's data and this many perturbations of the best (SSTPolicyConfig.data_candidates; 0: uniform samples only, as in the paper)."""
     warm_start: bool = False
     """Warm-start the GP refits (7.4x faster refits; the committed results/ used it; a resumed run then does not repeat the controls exactly)."""
     quick: bool = False
@@ -170,10 +172,14 @@ def main() -> None:
     torch.manual_seed(args.seed)
 
     acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch)
-    policy = SSTPolicyConfig()
+    policy = SSTPolicyConfig(data_candidates=args.data_candidates)
     if args.quick:
         acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64)
-        policy = SSTPolicyConfig(n_samples=1024, latent_fit=LatentFitConfig(n_restarts=2, n_steps=60))
+        policy = SSTPolicyConfig(
+            n_samples=1024,
+            latent_fit=LatentFitConfig(n_restarts=2, n_steps=60),
+            data_candidates=args.data_candidates,
+        )
     config = ProtocolConfig(
         env_id=TASKS[args.task],
         n_repetitions=args.repetitions,
