@@ -134,38 +134,122 @@ def scoop_candidate(x: float, z: float, pitch_deg: float) -> np.ndarray:
     return np.concatenate([p1, p1 + DIRECTION_LENGTH * np.array([np.sin(a), 0.0, np.cos(a)])])
 
 
-def _scoop_grid(env, name: str, seeds) -> tuple[float, tuple[float, float, float]]:
-    """The grid candidate ``(x, z, pitch_deg)`` with the lowest worst-case cost over
-    ``seeds``, and that cost; ties keep the earlier candidate."""
-    best = None
-    for x in SCOOP_X:
-        for z in SCOOP_Z:
-            for pitch in SCOOP_PITCH_DEG:
-                psi = scoop_candidate(x, z, pitch)
-                worst = 0.0
-                for seed in seeds:
-                    env.reset(seed=seed, options={"object": name})
-                    worst = max(worst, env.execute_psi(psi)["cost"])
-                    if best is not None and worst >= best[0]:
-                        break
-                if best is None or worst < best[0]:
-                    best = (worst, (x, z, pitch))
+#: Reset seeds every scoop candidate is scored on (mean cost).
+SCOOP_SELECT_SEEDS = tuple(range(10))
+#: Further seeds the best :data:`SCOOP_RESCORE_TOP` candidates are re-scored on, which
+#: curbs the luck of the best of hundreds of 10-seed scores.
+SCOOP_RESCORE_SEEDS = tuple(range(10, 30))
+SCOOP_RESCORE_TOP = 8
+#: Held-out seeds the chosen demonstration is verified on, never used to choose it.
+SCOOP_VERIFY_SEEDS = tuple(range(1000, 1020))
+
+
+def _mean_cost(env, name: str, psi: np.ndarray, seeds, stop_above: float = np.inf) -> float:
+    """Mean cost of ``psi`` over the reset ``seeds``; ``inf`` as soon as the partial sum
+    shows that it cannot be below ``stop_above`` (costs are non-negative)."""
+    total = 0.0
+    for seed in seeds:
+        env.reset(seed=seed, options={"object": name})
+        total += env.execute_psi(psi)["cost"]
+        if total >= stop_above * len(seeds):
+            return np.inf
+    return total / len(seeds)
+
+
+def _top_candidates(env, name: str, psis, seeds, top: int) -> list[tuple[float, int]]:
+    """The ``top`` lowest ``(mean cost over seeds, index)`` of ``psis``; ties keep the
+    earlier candidate. Candidates that cannot enter the top are cut short."""
+    best: list[tuple[float, int]] = []
+    for i, psi in enumerate(psis):
+        bar = best[-1][0] if len(best) == top else np.inf
+        cost = _mean_cost(env, name, psi, seeds, stop_above=bar)
+        if cost < bar:
+            best = sorted([*best, (cost, i)])[:top]
     return best
 
 
-def find_scoop_demo(env, name: str, *, seeds=(0, 1), bound: float = 0.05) -> dict[str, Any]:
-    """The scripted scoop (from the left) with the lowest worst-case cost over ``seeds``.
+def _rescored(env, name: str, psis, scored, n_select: int, rescore_seeds) -> tuple[float, int]:
+    """The candidate of ``scored`` (``(mean, index)`` on ``n_select`` selection seeds)
+    with the lowest mean over the selection and the ``rescore_seeds`` together."""
+    best = (np.inf, scored[0][1])
+    for mean, i in scored:
+        extra = _mean_cost(env, name, psis[i], rescore_seeds)
+        total = (mean * n_select + extra * len(rescore_seeds)) / (n_select + len(rescore_seeds))
+        if total < best[0]:
+            best = (total, i)
+    return best
 
-    Every candidate of the grid :data:`SCOOP_X` x :data:`SCOOP_Z` x
-    :data:`SCOOP_PITCH_DEG` is simulated on each seed; ties keep the earlier candidate.
+
+def verify_scoop(env, name: str, psi, seeds=SCOOP_VERIFY_SEEDS, bound: float = 0.05) -> dict[str, Any]:
+    """Execute ``psi`` once per reset seed and summarise: ``cost`` (the lower median),
+    ``mean_cost``, ``worst_cost``, ``success_rate`` (share within ``bound``) and the seeds.
+    The lower median is within ``bound`` exactly when at least half the runs succeed."""
+    costs = []
+    for seed in seeds:
+        env.reset(seed=seed, options={"object": name})
+        costs.append(float(env.execute_psi(np.asarray(psi, float))["cost"]))
+    ordered = sorted(costs)
+    return {
+        "cost": ordered[(len(ordered) - 1) // 2],
+        "mean_cost": float(np.mean(costs)),
+        "worst_cost": ordered[-1],
+        "success_rate": float(np.mean([c <= bound for c in costs])),
+        "verify_seeds": [int(s) for s in seeds],
+    }
+
+
+def _choose_and_verify(
+    env, name, psis, scored, method, n_select, rescore_seeds, verify_seeds, bound
+) -> dict[str, Any]:
+    selection, i = _rescored(env, name, psis, scored, n_select, rescore_seeds)
+    check = verify_scoop(env, name, psis[i], verify_seeds, bound)
+    if check["cost"] > bound:
+        raise ValueError(
+            f"the best scoop of {name!r} found by {method} (mean {selection:.3f} m on the selection seeds) "
+            f"succeeds on {check['success_rate']:.0%} of the held-out seeds, fewer than half"
+        )
+    return {"label": "left", "psi": [float(v) for v in psis[i]], "method": method,
+            "selection_cost": float(selection), **check}
+
+
+def _grid_psis() -> list[np.ndarray]:
+    return [
+        scoop_candidate(x, z, pitch) for x in SCOOP_X for z in SCOOP_Z for pitch in SCOOP_PITCH_DEG
+    ]
+
+
+def find_scoop_demo(
+    env,
+    name: str,
+    *,
+    seeds=SCOOP_SELECT_SEEDS,
+    rescore_seeds=SCOOP_RESCORE_SEEDS,
+    verify_seeds=SCOOP_VERIFY_SEEDS,
+    bound: float = 0.05,
+) -> dict[str, Any]:
+    """The scripted scoop (from the left) that scores best on the reset seeds, verified
+    on held-out ones.
+
+    Every candidate of the grid :data:`SCOOP_X` x :data:`SCOOP_Z` x :data:`SCOOP_PITCH_DEG`
+    is scored by its mean cost over ``seeds``; the best :data:`SCOOP_RESCORE_TOP` are
+    re-scored on ``rescore_seeds`` as well, and the best of those is verified with
+    :func:`verify_scoop` on ``verify_seeds``. Scoops are sensitive to the patty's offset
+    (up to 2 mm) and yaw on reset: a demonstration chosen on two seeds succeeded on as
+    few as 0 of 20 others.
+
+    Returns:
+        ``{"label": "left", "psi", "method": "grid", "selection_cost", "cost" (lower
+        median over ``verify_seeds``), "mean_cost", "worst_cost", "success_rate",
+        "verify_seeds"}``.
 
     Raises:
-        ValueError: If the best candidate costs more than ``bound`` on some seed.
+        ValueError: If the chosen candidate succeeds on fewer than half of ``verify_seeds``.
     """
-    worst, (x, z, pitch) = _scoop_grid(env, name, seeds)
-    if worst > bound:
-        raise ValueError(f"the best scripted scoop of {name!r} costs {worst:.3f} m > {bound} m")
-    return {"label": "left", "psi": [float(v) for v in scoop_candidate(x, z, pitch)], "cost": float(worst)}
+    psis = _grid_psis()
+    scored = _top_candidates(env, name, psis, seeds, SCOOP_RESCORE_TOP)
+    return _choose_and_verify(
+        env, name, psis, scored, "grid", len(seeds), rescore_seeds, verify_seeds, bound
+    )
 
 
 #: Bounds of the searched scoop parameters ``(x, y, z, pitch_deg, roll_deg)`` beyond the
@@ -191,7 +275,9 @@ def search_scoop_demo(
     env,
     name: str,
     *,
-    seeds=(0, 1),
+    seeds=SCOOP_SELECT_SEEDS,
+    rescore_seeds=SCOOP_RESCORE_SEEDS,
+    verify_seeds=SCOOP_VERIFY_SEEDS,
     bound: float = 0.05,
     seed: int = 0,
     iterations: int = 8,
@@ -206,9 +292,11 @@ def search_scoop_demo(
     :data:`SCOOP_SEARCH_Z`) and both tilts within :data:`SCOOP_SEARCH_TILT_DEG`. It starts
     from the grid's best candidate (Gaussian mean) with standard deviations of a quarter
     of each range; each iteration draws ``population`` candidates (the mean included),
-    scores each by its worst cost over ``seeds``, and refits the mean and standard
-    deviation to the ``elites`` best. Budget: ``iterations * population * len(seeds)``
-    simulated episodes plus the grid's. Every draw comes from ``np.random.default_rng(seed)``.
+    scores each by its mean cost over ``seeds``, and refits the mean and standard
+    deviation to the ``elites`` best. The best :data:`SCOOP_RESCORE_TOP` candidates
+    drawn are re-scored and the best verified as in :func:`find_scoop_demo`. Budget:
+    ``iterations * population * len(seeds)`` simulated episodes plus the grid's. Every
+    draw comes from ``np.random.default_rng(seed)``.
 
     With the fixed physics it finds nothing for ``spatula_thick``, ``spatula_short`` and
     ``spatula_mini`` (best about 0.33 m, also with 16 iterations of 64): the thick head's
@@ -217,45 +305,37 @@ def search_scoop_demo(
     overhanging the tip, so it slides off when the sweep stops at the start of stage 2.
 
     Returns:
-        ``{"label": "left", "psi", "cost": worst cost over seeds, "method": "cem"}``.
+        As :func:`find_scoop_demo`, with ``"method": "cem"``.
 
     Raises:
-        ValueError: If the best candidate found costs more than ``bound`` on some seed.
+        ValueError: If the chosen candidate succeeds on fewer than half of ``verify_seeds``.
     """
     lo, hi = env.psi_bounds(name)
     t = SCOOP_SEARCH_TILT_DEG
     u_lo = np.array([lo[0], lo[1], max(lo[2], SCOOP_SEARCH_Z[0]), -t, -t])
     u_hi = np.array([hi[0], hi[1], min(hi[2], SCOOP_SEARCH_Z[1]), t, t])
-    _, (x, z, pitch) = _scoop_grid(env, name, seeds)
-    mean = np.clip(np.array([x, 0.0, z, pitch, 0.0]), u_lo, u_hi)
+    grid = _grid_psis()
+    start = grid[_top_candidates(env, name, grid, seeds, 1)[0][1]]
+    pitch = np.rad2deg(np.arctan2(start[3] - start[0], start[5] - start[2]))
+    mean = np.clip(np.array([start[0], 0.0, start[2], pitch, 0.0]), u_lo, u_hi)
     std = (u_hi - u_lo) / 4.0
     rng = np.random.default_rng(seed)
 
-    def score(u: np.ndarray) -> float:
-        psi = scoop_search_candidate(u)
-        worst = 0.0
-        for s in seeds:
-            env.reset(seed=s, options={"object": name})
-            worst = max(worst, env.execute_psi(psi)["cost"])
-        return worst
-
-    best = (np.inf, mean)
+    psis, scores = [], []
     for _ in range(iterations):
         draws = np.clip(mean + std * rng.standard_normal((population - 1, 5)), u_lo, u_hi)
         draws = np.concatenate([mean[None], draws])
-        costs = np.array([score(u) for u in draws])
+        costs = np.array([_mean_cost(env, name, scoop_search_candidate(u), seeds) for u in draws])
+        psis += [scoop_search_candidate(u) for u in draws]
+        scores += costs.tolist()
         order = np.argsort(costs, kind="stable")
-        if costs[order[0]] < best[0]:
-            best = (float(costs[order[0]]), draws[order[0]])
         elite = draws[order[:elites]]
         mean, std = elite.mean(0), np.maximum(elite.std(0), 1e-3 * (u_hi - u_lo))
-    if best[0] > bound:
-        raise ValueError(
-            f"the cross-entropy search found no scoop of {name!r} within {bound} m "
-            f"(best {best[0]:.3f} m at u={np.round(best[1], 4).tolist()})"
-        )
-    psi = scoop_search_candidate(best[1])
-    return {"label": "left", "psi": [float(v) for v in psi], "cost": best[0], "method": "cem"}
+    order = np.argsort(scores, kind="stable")[:SCOOP_RESCORE_TOP]
+    scored = [(scores[i], int(i)) for i in order]
+    return _choose_and_verify(
+        env, name, psis, scored, "cem", len(seeds), rescore_seeds, verify_seeds, bound
+    )
 
 
 def best_effort(find, *args, **kwargs) -> dict[str, Any]:

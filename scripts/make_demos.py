@@ -7,6 +7,12 @@ over psi from the grid's best (:func:`envs.demos.search_scoop_demo`, seed ``--se
 objects that still fail are listed under ``"failed"`` in the JSON. Example::
 
     python scripts/make_demos.py --task pour
+
+Scoops are sensitive to the patty's millimetre offset and yaw on reset (demonstrations
+chosen on 2 seeds succeeded on 0 to 100 % of 20 others, 49 % on average), so a scoop is
+chosen on 10 seeds, its best 8 re-scored on 20 more, and the chosen one verified on 20
+held-out seeds, on at least half of which it must succeed (see
+:func:`envs.demos.find_scoop_demo`).
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ class Args:
     seed: int = 0
     """Seed of the first verification run (the next ones use seed + 1, ...)."""
     num_seeds: int = 2
-    """Verification runs per demonstration."""
+    """Pour only: verification runs per demonstration (scoop: see envs.demos.SCOOP_*_SEEDS)."""
 
 
 def parse_args() -> Args:
@@ -59,9 +65,10 @@ def main() -> None:
         if args.task == "pour":
             found = [demos.best_effort(demos.find_pour_demo, env, name, s, seeds=seeds) for s in ("left", "right")]
         else:
-            found = [demos.best_effort(demos.find_scoop_demo, env, name, seeds=seeds)]
+            found = [demos.best_effort(demos.find_scoop_demo, env, name)]
             if not found[0]["meets_bound"]:
-                found = [demos.best_effort(demos.search_scoop_demo, env, name, seeds=seeds, seed=args.seed)]
+                print(f"{name}: grid failed ({found[0]['error']}); cross-entropy search", flush=True)
+                found = [demos.best_effort(demos.search_scoop_demo, env, name, seed=args.seed)]
         failed = [d for d in found if not d["meets_bound"]]
         for d in failed:
             print(f"FAILED {name}: {d['error']}", flush=True)
@@ -77,7 +84,15 @@ def main() -> None:
         "frame": "object frame, metres; psi = (x1, y1, z1, x2, y2, z2)",
         "made_by": "scripts/make_demos.py (scripted expert from the object's geometry, verified in simulation;"
         " scoop: a seeded cross-entropy search over psi where the scripted grid fails)",
-        "verification_seeds": list(seeds),
+        **(
+            {
+                "selection_seeds": list(demos.SCOOP_SELECT_SEEDS),
+                "rescore_seeds": list(demos.SCOOP_RESCORE_SEEDS),
+                "verify_seeds": list(demos.SCOOP_VERIFY_SEEDS),
+            }
+            if args.task == "scoop"
+            else {"verification_seeds": list(seeds)}
+        ),
         "demos": result,
         "failed": failures,
     }

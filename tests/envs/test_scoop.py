@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from envs.demos import verify_scoop
 from envs.objects import SPATULAS
 from envs.scoop import SCOOP_PHYSICS, ScoopEnv
 from envs.sim.poses import psi_frame
@@ -27,7 +28,22 @@ NO_SCOOP_REASONS = {
         "its 60 mm head is shorter than the 80 mm patty: the patty is scooped but creeps past "
         "the tip during the sweep and falls off when the sweep stops at stage 2"
     ),
+    "spatula_wide": (
+        "the best scoop found (grid, then search) succeeds on 15% of the held-out resets, "
+        "which differ only in the patty's offset (up to 2 mm) and yaw; why this 11 cm wide, "
+        "4 mm head is so sensitive is not isolated"
+    ),
+    "spatula_narrow": (
+        "the best scoop found succeeds on none of the held-out resets (the grid's best on "
+        "5%); why this 5 cm wide head is so sensitive to the patty's offset and yaw is not "
+        "isolated"
+    ),
 }
+
+
+def _cost(env, name, psi, seed):
+    env.reset(seed=seed, options={"object": name})
+    return env.execute_psi(psi)["cost"]
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +60,16 @@ def test_every_catalogue_demo_costs_at_most_5_cm(env, name):
         assert env.demonstrations(name).shape == (0, 6)
         pytest.xfail(f"no scoop of {name} within 5 cm: {NO_SCOOP_REASONS[name]}")
     assert [r["label"] for r in records] == ["left"]
-    env.reset(seed=0, options={"object": name})
-    info = env.execute_psi(records[0]["psi"])
-    assert info["cost"] <= 0.05, (name, info["cost"])
+    record = records[0]
+    # Judged on held-out reset seeds (the patty's offset and yaw), never used to choose
+    # it: at least half of them succeed, and the stored verification is reproduced.
+    check = verify_scoop(env, name, record["psi"], record["verify_seeds"])
+    assert check["cost"] <= 0.05 and check["success_rate"] >= 0.5, (name, check)
+    for key in ("cost", "mean_cost", "worst_cost", "success_rate"):
+        assert check[key] == pytest.approx(record[key], abs=1e-9), (name, key)
+    success = next(s for s in record["verify_seeds"] if _cost(env, name, record["psi"], s) <= 0.05)
+    env.reset(seed=success, options={"object": name})
+    info = env.execute_psi(record["psi"])
     assert info["on_head"] and not info["anomaly"]
 
 
@@ -81,3 +104,19 @@ def test_controller_stages_reach_intermediate_and_target(env):
     np.testing.assert_allclose(
         (rots[-1] * r_psi).as_matrix(), SCOOP_PHYSICS.target_rotation.as_matrix(), atol=1e-9
     )
+
+
+def test_scoop_expert_chooses_on_some_seeds_and_verifies_on_others(env):
+    from envs.demos import find_scoop_demo
+
+    found = find_scoop_demo(env, "spatula_pancake", seeds=(0,), rescore_seeds=(1,), verify_seeds=(2, 3))
+    assert found["label"] == "left" and found["method"] == "grid" and found["verify_seeds"] == [2, 3]
+    assert found["cost"] <= 0.05 and found["success_rate"] >= 0.5
+    assert found == {**found, **verify_scoop(env, "spatula_pancake", found["psi"], (2, 3))}
+
+
+def test_scoop_expert_reports_a_spatula_it_cannot_scoop(env):
+    from envs.demos import find_scoop_demo
+
+    with pytest.raises(ValueError, match="spatula_thick.*fewer than half"):
+        find_scoop_demo(env, "spatula_thick", seeds=(0,), rescore_seeds=(1,), verify_seeds=(2, 3))

@@ -1,0 +1,93 @@
+"""How often each stored demonstration succeeds on reset seeds it was not chosen on.
+
+A demonstration in ``envs/data/<task>_demos.json`` is verified on the reset seeds listed
+there (two). Each reset also draws small perturbations (pouring: the particles' lattice
+jitter; scooping: the patty's offset of up to 2 mm and its yaw), so this script
+executes every demonstration unchanged on ``--num-seeds`` other seeds (from
+``--first-seed``) and reports its mean and worst cost and its success rate (cost within
+``--bound``, by default the bound the demonstrations were made to: pour 0.1, scoop
+0.05). It prints a Markdown table and writes JSON with ``--json PATH``.
+
+    python scripts/demo_robustness.py --task scoop --json results/demo_robustness_scoop.json
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from _cli import TASKS, parse_dataclass_args
+
+import envs.registration  # noqa: F401  (registers the ids)
+from sst_torch.atomic import atomic_json_dump
+
+
+#: The cost bound each task's demonstrations were made to (envs.demos).
+BOUNDS = {"pour": 0.1, "scoop": 0.05}
+
+
+@dataclass
+class Args:
+    task: str = "scoop"
+    """The skill: "pour" or "scoop"."""
+    num_seeds: int = 20
+    """Reset seeds each demonstration is executed on."""
+    first_seed: int = 1000
+    """The first of those seeds (the stored demonstrations were verified on 0 and 1)."""
+    bound: float | None = None
+    """A run within this cost counts as a success (default: the task's demonstration bound, pour 0.1, scoop 0.05)."""
+    json: str = ""
+    """Write the JSON here (atomically) as well as printing the table."""
+    quick: bool = False
+    """Tiny run for the tests: 2 seeds, the first 2 objects with demonstrations."""
+
+
+def main() -> None:
+    args = parse_dataclass_args(Args, __doc__)
+    if args.task not in TASKS:
+        raise SystemExit(f"--task {args.task!r} is unknown; use one of {list(TASKS)}")
+    if args.num_seeds < 1:
+        raise SystemExit(f"--num-seeds must be >= 1; got {args.num_seeds}")
+    if args.quick:
+        args.num_seeds = 2
+    if args.bound is None:
+        args.bound = BOUNDS[args.task]
+    import gymnasium as gym
+
+    env = gym.make(TASKS[args.task]).unwrapped
+    seeds = [args.first_seed + i for i in range(args.num_seeds)]
+    names = [n for n in env.object_names if len(env.demonstration_records(n))]
+    if args.quick:
+        names = names[:2]
+    rows = {}
+    for name in names:
+        for record in env.demonstration_records(name):
+            costs = []
+            for seed in seeds:
+                env.reset(seed=seed, options={"object": name})
+                costs.append(float(env.execute_psi(np.asarray(record["psi"], float))["cost"]))
+            c = np.asarray(costs)
+            rows[f"{name}/{record['label']}"] = {
+                "stored_cost": float(record["cost"]),
+                "mean_cost": float(c.mean()),
+                "worst_cost": float(c.max()),
+                "success_rate": float((c <= args.bound).mean()),
+                "costs": costs,
+            }
+    env.close()
+    print(f"| demonstration | stored cost | mean cost | worst cost | success rate ({args.num_seeds} seeds) |")
+    print("|---|---|---|---|---|")
+    for key, r in rows.items():
+        print(f"| {key} | {r['stored_cost']:.3f} | {r['mean_cost']:.3f} | {r['worst_cost']:.3f} | {r['success_rate']:.2f} |")
+    rates = [r["success_rate"] for r in rows.values()]
+    print(f"\nmean success rate {np.mean(rates):.2f} over {len(rows)} demonstrations")
+    if args.json:
+        atomic_json_dump(
+            {"task": args.task, "seeds": seeds, "bound": args.bound, "demos": rows,
+             "mean_success_rate": float(np.mean(rates))},
+            args.json,
+        )
+
+
+if __name__ == "__main__":
+    main()
