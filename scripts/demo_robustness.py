@@ -1,14 +1,15 @@
 """How often each stored demonstration succeeds on reset seeds it was not chosen on.
 
 A demonstration in ``envs/data/<task>_demos.json`` is verified on the reset seeds listed
-there (two). Each reset also draws small perturbations (pouring: the particles' lattice
+there (pouring: two; scooping: 20 held-out seeds from 1000). Each reset also draws small perturbations (pouring: the particles' lattice
 jitter; scooping: the patty's offset of up to 2 mm and its yaw), so this script
 executes every demonstration unchanged on ``--num-seeds`` other seeds (from
 ``--first-seed``) and reports its mean and worst cost and its success rate (cost within
 ``--bound``, by default the bound the demonstrations were made to: pour 0.1, scoop
 0.05). It prints a Markdown table and writes JSON with ``--json PATH``.
 
-    python scripts/demo_robustness.py --task scoop --json results/demo_robustness_scoop.json
+    python scripts/demo_robustness.py --task scoop --first-seed 2000 --json results/demo_robustness_scoop.json
+    python scripts/demo_robustness.py --task pour --num-seeds 10 --json results/demo_robustness_pour.json
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class Args:
     num_seeds: int = 20
     """Reset seeds each demonstration is executed on."""
     first_seed: int = 1000
-    """The first of those seeds (the stored demonstrations were verified on 0 and 1)."""
+    """The first of those seeds (pour demonstrations were verified on 0 and 1, scoop ones on 1000-1019)."""
     bound: float | None = None
     """A run within this cost counts as a success (default: the task's demonstration bound, pour 0.1, scoop 0.05)."""
     json: str = ""
