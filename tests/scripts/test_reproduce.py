@@ -43,6 +43,22 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     assert len(list((out / "cache").glob("*.json"))) == cached
     again = json.loads((out / "results.json").read_text())
     assert again["SST-W"] == summary["SST-W"]
+    # The SST variant that also scores the data's controls reuses the collection: only
+    # SST's and FSST's test executions change, WARP's and R's come from the cache.
+    dataset = (out / "rep0_dataset.pt").read_bytes()
+    subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick",
+         "--no-progress", "--workers", "2", "--out", str(out), "--data-candidates", "64"],
+        check=True, cwd=ROOT, timeout=600,
+    )
+    assert (out / "rep0_dataset.pt").read_bytes() == dataset
+    variant = json.loads((out / "results.json").read_text())
+    assert variant["args"]["data_candidates"] == 64
+    rows_variant = list(csv.DictReader((out / "executions.csv").open()))
+    fixed = [(r["object"], r["method"], r["seed"], r["cost"]) for r in rows if r["method"] in ("WARP", "R")]
+    assert fixed == [
+        (r["object"], r["method"], r["seed"], r["cost"]) for r in rows_variant if r["method"] in ("WARP", "R")
+    ]
 
 
 def test_demo_runs_end_to_end_on_a_small_budget(tmp_path):
