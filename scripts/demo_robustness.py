@@ -22,7 +22,6 @@ from _cli import TASKS, parse_dataclass_args
 import envs.registration  # noqa: F401  (registers the ids)
 from sst_torch.atomic import atomic_json_dump
 
-
 #: The cost bound each task's demonstrations were made to (envs.demos).
 BOUNDS = {"pour": 0.1, "scoop": 0.05}
 

@@ -11,7 +11,6 @@ from envs.objects import SPATULAS
 from envs.scoop import SCOOP_PHYSICS, ScoopEnv
 from envs.sim.poses import psi_frame
 
-
 #: Why neither the scripted grid nor the cross-entropy search over psi (see
 #: envs.demos.search_scoop_demo) finds a scoop of these spatulas with the fixed physics.
 NO_SCOOP_REASONS = {
