@@ -24,8 +24,11 @@ The model is a BoTorch :class:`~botorch.models.SingleTaskGP` over GP inputs
   * ``"rbf"``: BoTorch's default, one RBF kernel with ARD over all `k + 6` dims and the
     dimension-scaled prior, no output scale.
 
-  The choice was checked on held-out data with :func:`compare_kernels` (numbers in the
-  project README); pass ``covar_module`` to use any other kernel.
+  The choice is checked on held-out data with :func:`compare_kernels` (numbers in the
+  project README): on pouring data collected with the current CPD settings, one RBF
+  kernel scored better than the product on every leave-one-object-out measure, so
+  ``"rbf"`` is worth trying; the default stays ``"product"`` because the committed
+  reproductions use it. Pass ``covar_module`` to use any other kernel.
 """
 
 from __future__ import annotations
