@@ -6,6 +6,7 @@ Use :func:`load_demos` to read ``envs/data/<task>_demos.json`` (written by
 
 from __future__ import annotations
 
+import itertools
 import json
 from functools import lru_cache
 from importlib import resources
@@ -14,6 +15,9 @@ from typing import Any
 import numpy as np
 
 TASKS = ("pour", "scoop")
+#: The largest cost a verified demonstration may have (pour: a fraction of the
+#: particles; scoop: metres from the goal).
+BOUNDS = {"pour": 0.1, "scoop": 0.05}
 
 
 @lru_cache(maxsize=None)
@@ -59,7 +63,7 @@ def pour_candidate(obj, side: str, tilt_deg: float, shift: float) -> np.ndarray:
     return np.concatenate([p1, p1 + DIRECTION_LENGTH * d])
 
 
-def find_pour_demo(env, name: str, side: str, *, seeds=(0, 1), bound: float = 0.1) -> dict[str, Any]:
+def find_pour_demo(env, name: str, side: str, *, seeds=(0, 1), bound: float = BOUNDS["pour"]) -> dict[str, Any]:
     """The first scripted pour, in preference order, that the simulation verifies.
 
     Candidates are tried tilt by tilt (:data:`POUR_TILTS_DEG`), pivot shift by shift
@@ -180,14 +184,20 @@ def _rescored(env, name: str, psis, scored, n_select: int, rescore_seeds) -> tup
     return best
 
 
-def verify_scoop(env, name: str, psi, seeds=SCOOP_VERIFY_SEEDS, bound: float = 0.05) -> dict[str, Any]:
-    """Execute ``psi`` once per reset seed and summarise: ``cost`` (the lower median),
-    ``mean_cost``, ``worst_cost``, ``success_rate`` (share within ``bound``) and the seeds.
-    The lower median is within ``bound`` exactly when at least half the runs succeed."""
+def costs_on_seeds(env, name: str, psi, seeds) -> list[float]:
+    """The cost of executing metric ``psi`` on ``name`` once after each reset seed."""
     costs = []
     for seed in seeds:
         env.reset(seed=seed, options={"object": name})
         costs.append(float(env.execute_psi(np.asarray(psi, float))["cost"]))
+    return costs
+
+
+def verify_scoop(env, name: str, psi, seeds=SCOOP_VERIFY_SEEDS, bound: float = BOUNDS["scoop"]) -> dict[str, Any]:
+    """Execute ``psi`` once per reset seed and summarise: ``cost`` (the lower median),
+    ``mean_cost``, ``worst_cost``, ``success_rate`` (share within ``bound``) and the seeds.
+    The lower median is within ``bound`` exactly when at least half the runs succeed."""
+    costs = costs_on_seeds(env, name, psi, seeds)
     ordered = sorted(costs)
     return {
         "cost": ordered[(len(ordered) - 1) // 2],
@@ -212,10 +222,12 @@ def _choose_and_verify(
             "selection_cost": float(selection), **check}
 
 
+#: Every ``(x, z, pitch_deg)`` of the scripted scoop grid, in the order they are tried.
+SCOOP_GRID = tuple(itertools.product(SCOOP_X, SCOOP_Z, SCOOP_PITCH_DEG))
+
+
 def _grid_psis() -> list[np.ndarray]:
-    return [
-        scoop_candidate(x, z, pitch) for x in SCOOP_X for z in SCOOP_Z for pitch in SCOOP_PITCH_DEG
-    ]
+    return [scoop_candidate(*params) for params in SCOOP_GRID]
 
 
 def find_scoop_demo(
@@ -225,7 +237,7 @@ def find_scoop_demo(
     seeds=SCOOP_SELECT_SEEDS,
     rescore_seeds=SCOOP_RESCORE_SEEDS,
     verify_seeds=SCOOP_VERIFY_SEEDS,
-    bound: float = 0.05,
+    bound: float = BOUNDS["scoop"],
 ) -> dict[str, Any]:
     """The scripted scoop (from the left) that scores best on the reset seeds, verified
     on held-out ones.
@@ -278,7 +290,7 @@ def search_scoop_demo(
     seeds=SCOOP_SELECT_SEEDS,
     rescore_seeds=SCOOP_RESCORE_SEEDS,
     verify_seeds=SCOOP_VERIFY_SEEDS,
-    bound: float = 0.05,
+    bound: float = BOUNDS["scoop"],
     seed: int = 0,
     iterations: int = 8,
     population: int = 32,
@@ -314,10 +326,8 @@ def search_scoop_demo(
     t = SCOOP_SEARCH_TILT_DEG
     u_lo = np.array([lo[0], lo[1], max(lo[2], SCOOP_SEARCH_Z[0]), -t, -t])
     u_hi = np.array([hi[0], hi[1], min(hi[2], SCOOP_SEARCH_Z[1]), t, t])
-    grid = _grid_psis()
-    start = grid[_top_candidates(env, name, grid, seeds, 1)[0][1]]
-    pitch = np.rad2deg(np.arctan2(start[3] - start[0], start[5] - start[2]))
-    mean = np.clip(np.array([start[0], 0.0, start[2], pitch, 0.0]), u_lo, u_hi)
+    x, z, pitch = SCOOP_GRID[_top_candidates(env, name, _grid_psis(), seeds, 1)[0][1]]
+    mean = np.clip(np.array([x, 0.0, z, pitch, 0.0]), u_lo, u_hi)
     std = (u_hi - u_lo) / 4.0
     rng = np.random.default_rng(seed)
 
@@ -325,8 +335,9 @@ def search_scoop_demo(
     for _ in range(iterations):
         draws = np.clip(mean + std * rng.standard_normal((population - 1, 5)), u_lo, u_hi)
         draws = np.concatenate([mean[None], draws])
-        costs = np.array([_mean_cost(env, name, scoop_search_candidate(u), seeds) for u in draws])
-        psis += [scoop_search_candidate(u) for u in draws]
+        drawn = [scoop_search_candidate(u) for u in draws]
+        costs = np.array([_mean_cost(env, name, psi, seeds) for psi in drawn])
+        psis += drawn
         scores += costs.tolist()
         order = np.argsort(costs, kind="stable")
         elite = draws[order[:elites]]

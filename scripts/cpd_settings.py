@@ -41,7 +41,7 @@ from envs.objects.cups import generate_cups
 from envs.objects.spatulas import HANDLE_THICKNESS, NECK_LENGTH, generate_spatulas
 from sst_torch.atomic import atomic_json_dump
 from sst_torch.geometry import nn_distances
-from sst_torch.registration import CPDConfig, LowRankG, register
+from sst_torch.registration import CPDConfig, register
 
 #: Myronenko & Song's (2010) defaults of (beta, lambda) for unit-RMS normalised data.
 PUBLISHED = (2.0, 3.0)
@@ -114,11 +114,8 @@ def evaluate(shapes: list, landmarks, config: CPDConfig, n_points: int, seed: in
     for cloud in clouds:
         res = register(cloud, cloud, config=config)
         self_w.append(float(res.displacements.norm(dim=-1).max()))
-    source = clouds[0]
-    low_rank = None
-    if config.low_rank is not None:
-        low_rank = LowRankG.build(source, beta=config.beta, k=config.low_rank, seed=config.seed, dtype=config.dtype)
-    res = register(source, torch.stack(clouds[1:]), config=config, low_rank=low_rank)
+    # one batch: register() builds the low-rank kernel of the source once for all targets
+    res = register(clouds[0], torch.stack(clouds[1:]), config=config)
     lm_src = torch.as_tensor(landmarks(shapes[0].params), dtype=torch.float64)
     moved = lm_src + res.displacement_at(lm_src).to(torch.float64)
     lm_err, nn = [], []

@@ -5,8 +5,8 @@ there (pouring: two; scooping: 20 held-out seeds from 1000). Each reset also dra
 jitter; scooping: the patty's offset of up to 2 mm and its yaw), so this script
 executes every demonstration unchanged on ``--num-seeds`` other seeds (from
 ``--first-seed``) and reports its mean and worst cost and its success rate (cost within
-``--bound``, by default the bound the demonstrations were made to: pour 0.1, scoop
-0.05). It prints a Markdown table and writes JSON with ``--json PATH``.
+``--bound``, by default the bound the demonstrations were made to,
+``envs.demos.BOUNDS``: pour 0.1, scoop 0.05). It prints a Markdown table and writes JSON with ``--json PATH``.
 
     python scripts/demo_robustness.py --task scoop --first-seed 2000 --json results/demo_robustness_scoop.json
     python scripts/demo_robustness.py --task pour --num-seeds 10 --json results/demo_robustness_pour.json
@@ -20,10 +20,8 @@ import numpy as np
 from _cli import TASKS, parse_dataclass_args
 
 import envs.registration  # noqa: F401  (registers the ids)
+from envs.demos import BOUNDS, costs_on_seeds
 from sst_torch.atomic import atomic_json_dump
-
-#: The cost bound each task's demonstrations were made to (envs.demos).
-BOUNDS = {"pour": 0.1, "scoop": 0.05}
 
 
 @dataclass
@@ -62,10 +60,7 @@ def main() -> None:
     rows = {}
     for name in names:
         for record in env.demonstration_records(name):
-            costs = []
-            for seed in seeds:
-                env.reset(seed=seed, options={"object": name})
-                costs.append(float(env.execute_psi(np.asarray(record["psi"], float))["cost"]))
+            costs = costs_on_seeds(env, name, record["psi"], seeds)
             c = np.asarray(costs)
             rows[f"{name}/{record['label']}"] = {
                 "stored_cost": float(record["cost"]),

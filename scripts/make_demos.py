@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from _cli import parse_dataclass_args
+from _cli import TASKS, parse_dataclass_args
 
 import envs.registration  # noqa: F401  (registers the ids)
 from envs import demos
@@ -54,8 +54,7 @@ def main() -> None:
 
     import gymnasium as gym
 
-    env_id = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}[args.task]
-    env = gym.make(env_id).unwrapped
+    env = gym.make(TASKS[args.task]).unwrapped
     names = [n for n in args.objects.split(",") if n] or list(env.object_names)
     out = Path(args.out) if args.out else Path(demos.__file__).parent / "data" / f"{args.task}_demos.json"
     result: dict[str, list] = {}

@@ -25,7 +25,7 @@ import csv
 import io
 import subprocess
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -175,11 +175,7 @@ def main() -> None:
     policy = SSTPolicyConfig(data_candidates=args.data_candidates)
     if args.quick:
         acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64)
-        policy = SSTPolicyConfig(
-            n_samples=1024,
-            latent_fit=LatentFitConfig(n_restarts=2, n_steps=60),
-            data_candidates=args.data_candidates,
-        )
+        policy = replace(policy, n_samples=1024, latent_fit=LatentFitConfig(n_restarts=2, n_steps=60))
     config = ProtocolConfig(
         env_id=TASKS[args.task],
         n_repetitions=args.repetitions,
