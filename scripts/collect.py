@@ -49,7 +49,9 @@ class Args:
     n_components: int = 5
     """Latent dimension when the shape space is fitted here (2 with --quick)."""
     iterations: int = 50
-    """UCB executions per object after its demonstrations (3 with --quick)."""
+    """Executions per object after its demonstrations (3 with --quick): --initial space-filling ones, then UCB."""
+    initial: int = 0
+    """Space-filling (Sobol) controls per object, counted in --iterations (0: UCB only, as in the paper)."""
     beta: float = 2.0
     """UCB exploration weight (bound: mu - sqrt(beta) * sigma)."""
     batch: int = 1
@@ -109,6 +111,7 @@ def main() -> None:
     config = CollectionConfig(
         env_id=env_id,
         iterations=args.iterations,
+        initial=min(args.initial, args.iterations),
         seed=args.seed,
         acquisition=acq,
         cost_model=dataclasses.replace(CollectionConfig(env_id=env_id).cost_model, kernel=args.kernel),

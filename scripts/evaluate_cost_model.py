@@ -8,6 +8,14 @@ budget on each held-out object, from its demonstrations, and reports the best co
 found among its new executions (``ucb_best``, ``random_best``; target: UCB's mean best <= random's), and a
 leave-one-object-out comparison of the kernels on the collected data (``kernels``).
 
+Three diagnostics say where a low ``spearman`` comes from: ``spearman_retest`` ranks the
+held-out objects' random controls against the same controls re-run with other reset
+seeds (the noise ceiling), ``spearman_policy_objects``
+scores 100 random controls on each policy object (shapes the model was trained on), and
+``spearman_own_half`` fits one held-out object's GP on half of its own random controls
+and scores the other half (no shape transfer). ``--initial N`` makes N of each policy
+object's executions space-filling (Sobol) instead of UCB.
+
     python scripts/evaluate_cost_model.py --task pour --json runs/eval_pour.json
 """
 
@@ -63,7 +71,9 @@ class Args:
     dataset: str | None = None
     """A dataset from collect.py on the policy objects; default: collect here."""
     iterations: int = 50
-    """UCB executions per policy object when collecting here."""
+    """Executions per policy object when collecting here (--initial of them space-filling, then UCB)."""
+    initial: int = 0
+    """Space-filling (Sobol) controls per policy object, counted in --iterations (0: UCB only, as in the paper)."""
     n_random: int = 100
     """Random controls executed on each held-out object."""
     budget: int = 20
@@ -116,7 +126,7 @@ def main() -> None:
     tb = latent_bounds(torch.cat([space.training_latents, torch.stack(list(theta.values()))]))
     fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
     config = CollectionConfig(
-        env_id=env_id, iterations=args.iterations, seed=args.seed, env_module=args.env_module,
+        env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
         acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(kernel=args.kernel, warm_start=args.warm_start),
     )
     runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
@@ -134,27 +144,50 @@ def main() -> None:
             )
         # 2. random controls on the held-out objects: predicted against simulated
         random_psi, random_cost = {}, {}
-        for h, o in enumerate(held_out):
+        # (and on the policy objects, which separates the shapes' generalisation from
+        # the controls' coverage; drawn after the held-out ones so those stay the same)
+        for h, o in enumerate(held_out + objects):
             lo, hi = task.object_psi_bounds[o]
             psi = lo + torch.rand(args.n_random, 6, generator=gen, dtype=torch.float64) * (hi - lo)
             jobs = [Job(env_id, o, tuple(p.tolist()), seed=job_seed(args.seed, 100 + h, i), env_module=args.env_module) for i, p in enumerate(psi)]
             random_psi[o] = psi
             random_cost[o] = torch.tensor([r.cost for r in runner.run(jobs)], dtype=torch.float64)
-        pred, sim, per_object = [], [], {}
+        per_object, pooled = {}, {}
         with torch.no_grad():
-            for o in held_out:
-                ok = torch.isfinite(random_cost[o])
-                mu = model.predict(theta[o], random_psi[o][ok])[0]
-                per_object[o] = spearman(mu, random_cost[o][ok])
-                pred.append(mu)
-                sim.append(random_cost[o][ok])
+            for group, names in (("held_out", held_out), ("policy", objects)):
+                pred, sim = [], []
+                for o in names:
+                    ok = torch.isfinite(random_cost[o])
+                    mu = model.predict(theta[o], random_psi[o][ok])[0]
+                    per_object[o] = spearman(mu, random_cost[o][ok])
+                    pred.append(mu)
+                    sim.append(random_cost[o][ok])
+                pooled[group] = spearman(torch.cat(pred), torch.cat(sim))
+        # the noise ceiling: the held-out objects' random controls again, other reset seeds
+        retest = {}
+        for h, o in enumerate(held_out):
+            jobs = [Job(env_id, o, tuple(p.tolist()), seed=job_seed(args.seed, 300 + h, i), env_module=args.env_module) for i, p in enumerate(random_psi[o])]
+            again = torch.tensor([r.cost for r in runner.run(jobs)], dtype=torch.float64)
+            ok = torch.isfinite(random_cost[o]) & torch.isfinite(again)
+            retest[o] = spearman(random_cost[o][ok], again[ok])
+        # a ceiling: one object's GP fitted on half of its random controls, scored on the
+        # other half (no shape transfer; controls from the same distribution)
+        ceiling = {}
+        for o in held_out:
+            ok = torch.isfinite(random_cost[o])
+            psi_o, cost_o = random_psi[o][ok], random_cost[o][ok]
+            half = len(cost_o) // 2
+            own = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=config.cost_model)
+            own.fit(theta[o].expand(half, -1), psi_o[:half], cost_o[:half])
+            with torch.no_grad():
+                ceiling[o] = spearman(own.predict(theta[o], psi_o[half:])[0], cost_o[half:])
         # 3. GP-UCB against random sampling, same budget, from the same demonstrations
         ucb_best, random_best, demo_best = {}, {}, {}
         for o in held_out:
             ucb_data, _ = collect(
                 objects=[o], thetas=theta[o][None], demonstrations=task.demonstrations,
                 psi_bounds=task.object_psi_bounds[o], theta_bounds=tb,
-                runner=runner, config=dataclasses.replace(config, iterations=args.budget),
+                runner=runner, config=dataclasses.replace(config, iterations=args.budget, initial=0),
             )
             demo_costs = [c for c, s in zip(ucb_data.cost.tolist(), ucb_data.source) if s == "demo"]
             ucb_costs = [c for c, s in zip(ucb_data.cost.tolist(), ucb_data.source) if s == "ucb"]
@@ -171,14 +204,18 @@ def main() -> None:
     )
     report = {
         "task": args.task, "env_id": env_id, "objects": objects, "held_out": held_out,
-        "spearman": spearman(torch.cat(pred), torch.cat(sim)),
+        "spearman": pooled["held_out"],
+        "spearman_policy_objects": pooled["policy"],
         "spearman_per_object": per_object,
+        "spearman_own_half": ceiling,
+        "spearman_retest": retest,
+        "random_cost_mean": {o: float(c[torch.isfinite(c)].mean()) for o, c in random_cost.items()},
         "ucb_best": ucb_best, "random_best": random_best, "demo_best": demo_best,
         "ucb_best_mean": sum(ucb_best.values()) / len(ucb_best),
         "random_best_mean": sum(random_best.values()) / len(random_best),
         "kernels_leave_one_object_out": kernels,
         "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,
-        "iterations": args.iterations, "seed": args.seed, "executed": executed,
+        "iterations": args.iterations, "initial": args.initial, "seed": args.seed, "executed": executed,
         "wall_s": round(time.monotonic() - start, 1),
     }
     report["targets_met"] = {

@@ -27,6 +27,7 @@ from botorch.acquisition import UpperConfidenceBound, qUpperConfidenceBound
 from botorch.acquisition.objective import LinearMCObjective
 from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
+from botorch.utils.sampling import draw_sobol_samples
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save
@@ -150,7 +151,7 @@ class Dataset:
         cost: A `n` float64 tensor; NaN where the simulation failed (kept on record,
             dropped by the cost model).
         seeds: The env seed of each row.
-        source: ``"demo"`` or ``"ucb"`` for each row.
+        source: ``"demo"``, ``"sobol"`` (space-filling) or ``"ucb"`` for each row.
         rounds: The collection round of each row (0: demonstrations).
         errors: The runner's error for each row, or None.
         config: The collection configuration, as plain values.
@@ -216,7 +217,13 @@ class CollectionConfig:
 
     Attributes:
         env_id: The Gymnasium id of the skill.
-        iterations: UCB executions per object, after its demonstrations (50 in the paper).
+        iterations: Executions per object after its demonstrations (50 in the paper):
+            ``initial`` space-filling ones, then UCB ones.
+        initial: Space-filling controls per object (a scrambled Sobol sequence in the
+            object's control bounds, seeded), executed with the demonstrations in
+            round 0 and counted in ``iterations``. 0 (the paper's protocol): UCB only.
+            They show the model the failures a random control meets, which
+            demonstrations and UCB, both near good controls, rarely do.
         seed: Seed of every random choice (env seeds and the acquisition optimiser).
         acquisition: UCB settings (``beta``, ``batch`` q, optimiser effort).
         cost_model: Cost-model settings.
@@ -226,6 +233,7 @@ class CollectionConfig:
 
     env_id: str
     iterations: int = 50
+    initial: int = 0
     seed: int = 0
     acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
     cost_model: CostModelConfig = field(default_factory=CostModelConfig)
@@ -235,6 +243,11 @@ class CollectionConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ConfigError(f"iterations={self.iterations!r} must be an integer >= 0.")
+        if not isinstance(self.initial, int) or not 0 <= self.initial <= self.iterations:
+            raise ConfigError(
+                f"initial={self.initial!r} must be an integer in [0, iterations={self.iterations}]: "
+                "the space-filling controls are counted in the iterations."
+            )
         if not isinstance(self.acquisition, AcquisitionConfig):
             raise TypeError("acquisition must be an AcquisitionConfig.")
         if not isinstance(self.cost_model, CostModelConfig):
@@ -272,7 +285,8 @@ def collect(
 ) -> tuple[Dataset, CostModel]:
     r"""Self-supervised GP-UCB data collection over the policy objects.
 
-    Round 0 executes every object's demonstrations. Each later round proposes, for every
+    Round 0 executes every object's demonstrations (and ``config.initial`` space-filling
+    controls per object, when set). Each later round proposes, for every
     object that has UCB executions left, ``q`` controls by UCB with its theta fixed,
     runs them all as one runner batch, saves the dataset and refits the cost model on
     all data. The model of a round depends only on the data of earlier rounds, so a
@@ -356,6 +370,8 @@ def collect(
             d = torch.as_tensor(demonstrations[name], dtype=DTYPE).reshape(-1, PSI_DIM)
             demos += [(i, p) for p in d]
         run_round(demos, "demo", 0)
+    if config.initial and "sobol" not in data.source:
+        run_round(_space_filling(objects, psi_bounds, object_psi_bounds, config), "sobol", 0)
     model.fit(data.theta, data.psi, data.cost)
     if on_batch is not None:
         on_batch(data, model)
@@ -363,7 +379,7 @@ def collect(
     while True:
         batch = []
         for i, name in enumerate(objects):
-            left = config.iterations - data.count(name, source="ucb")
+            left = config.iterations - data.count(name, source="ucb") - data.count(name, source="sobol")
             if left <= 0:
                 continue
             q = min(config.acquisition.batch, left)
@@ -381,6 +397,23 @@ def collect(
             on_batch(data, model)
         round_index += 1
     return data, model
+
+
+def _space_filling(
+    objects: Sequence[str],
+    psi_bounds: Tensor,
+    object_psi_bounds: Mapping[str, Tensor] | None,
+    config: CollectionConfig,
+) -> list[tuple[int, Tensor]]:
+    """``config.initial`` scrambled-Sobol controls per object, inside its bounds."""
+    batch = []
+    for i, name in enumerate(objects):
+        bounds = psi_bounds if object_psi_bounds is None else object_psi_bounds.get(name, psi_bounds)
+        bounds = torch.as_tensor(bounds, dtype=DTYPE)
+        seed = job_seed(config.seed, i, 2_000_000)
+        draws = draw_sobol_samples(bounds, n=config.initial, q=1, seed=seed).squeeze(1)
+        batch += [(i, p) for p in draws]
+    return batch
 
 
 @dataclass(frozen=True)

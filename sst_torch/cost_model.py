@@ -25,10 +25,11 @@ The model is a BoTorch :class:`~botorch.models.SingleTaskGP` over GP inputs
     dimension-scaled prior, no output scale.
 
   The choice is checked on held-out data with :func:`compare_kernels` (numbers in the
-  project README): on pouring data collected with the current CPD settings, one RBF
-  kernel scored better than the product on every leave-one-object-out measure, so
-  ``"rbf"`` is worth trying; the default stays ``"product"`` because the committed
-  reproductions use it. Pass ``covar_module`` to use any other kernel.
+  project README). On pouring data the winner follows the data: collected with the
+  product kernel, one RBF kernel scores better leave-one-object-out; collected with the
+  RBF kernel, the product has the better Spearman, and the product gives the better
+  held-out correlation over random controls (0.26 against 0.13). The default stays
+  ``"product"``. Pass ``covar_module`` to use any other kernel.
 """
 
 from __future__ import annotations

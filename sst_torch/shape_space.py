@@ -8,7 +8,6 @@ a partial cloud, :meth:`ShapeSpace.decode` to turn a latent back into a cloud, a
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -25,7 +24,7 @@ from sst_torch.encoders import (
     ShapeEncoder,
     encoder_from_state,
 )
-from sst_torch.errors import ConfigError, InputDataError, NotFittedError
+from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.geometry import _as_cloud_list, as_cloud, nn_distances, select_canonical
 from sst_torch.registration import CPDConfig, LowRankG, gaussian_kernel, pad_clouds, register
 

@@ -123,3 +123,32 @@ def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
         for n in names:
             rows = [c for o, c in zip(more.objects, more.cost.tolist()) if o == n]
             assert min(rows) < 0.2
+
+
+def test_collect_space_filling_controls_count_in_the_budget(tmp_path: Path) -> None:
+    names = ["cup_a", "cup_b"]
+    env = ToyPourEnv()
+    demos = {n: torch.tensor(env.demonstrations(n)) for n in names}
+    thetas = torch.stack([THETA[n] for n in names])
+    narrow = {"cup_b": torch.stack([PSI_BOUNDS[0], PSI_BOUNDS[0] + 0.5 * (PSI_BOUNDS[1] - PSI_BOUNDS[0])])}
+    cfg = CollectionConfig(env_id=ENV_ID, iterations=4, initial=3, seed=5, acquisition=FAST, env_module="sst_toy_env")
+    kw = dict(
+        objects=names, thetas=thetas, demonstrations=demos, psi_bounds=PSI_BOUNDS,
+        theta_bounds=latent_bounds(torch.stack(list(THETA.values()))), object_psi_bounds=narrow,
+    )
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner:
+        data, _ = collect(runner=runner, config=cfg, output=tmp_path / "a.pt", **kw)
+        again, _ = collect(runner=runner, config=cfg, output=tmp_path / "b.pt", **kw)
+    assert data.source == ["demo"] * 4 + ["sobol"] * 6 + ["ucb"] * 2
+    assert [data.count(n, source="sobol") for n in names] == [3, 3]
+    assert [data.count(n, source="ucb") for n in names] == [1, 1]
+    sobol = [(o, p) for o, p, s in zip(data.objects, data.psi, data.source) if s == "sobol"]
+    # spread over each object's own bounds (cup_b's are the lower half of the box)
+    for o, p in sobol:
+        lo, hi = narrow.get(o, PSI_BOUNDS)
+        assert ((p >= lo) & (p <= hi)).all()
+    a = torch.stack([p for o, p in sobol if o == "cup_a"])
+    assert torch.pdist(a).min() > 0.05 * (PSI_BOUNDS[1] - PSI_BOUNDS[0]).norm()
+    torch.testing.assert_close(again.psi, data.psi)  # seeded
+    with pytest.raises(ConfigError, match="initial=5"):
+        CollectionConfig(env_id=ENV_ID, iterations=4, initial=5)

@@ -1,0 +1,37 @@
+"""``scripts/evaluate_cost_model.py`` end to end on the toy env (``--quick``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+TOY = ROOT / "tests" / "sst_torch"
+
+
+def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOY), str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    out = tmp_path / "eval.json"
+    argv = [
+        sys.executable, str(ROOT / "scripts" / "evaluate_cost_model.py"), "--env-id", "sst_test/ToyPour-v0",
+        "--env-module", "sst_toy_env", "--quick", "--initial", "2", "--n-components", "2", "--workers", "2",
+        "--cache-dir", str(tmp_path / "cache"), "--json", str(out), "--no-progress",
+    ]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(out.read_text())
+    assert len(report["objects"]) == 4 and len(report["held_out"]) == 2
+    assert not set(report["objects"]) & set(report["held_out"])
+    # 4 objects x (2 demos + 5 executions, 2 of them space-filling)
+    assert report["n_train"] == 4 * (2 + 5) and report["initial"] == 2
+    for key in ("spearman", "spearman_policy_objects"):
+        assert -1.0 <= report[key] <= 1.0
+    assert set(report["spearman_per_object"]) == set(report["objects"] + report["held_out"])
+    assert set(report["spearman_own_half"]) == set(report["spearman_retest"]) == set(report["held_out"])
+    # the toy cost is deterministic, so a re-run with other seeds ranks identically
+    assert all(v > 0.999 for v in report["spearman_retest"].values())
+    assert set(report["kernels_leave_one_object_out"]) == {"product", "rbf"}
+    assert report["targets_met"]["ucb_best<=random_best"] == (report["ucb_best_mean"] <= report["random_best_mean"])
