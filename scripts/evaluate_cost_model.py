@@ -135,7 +135,7 @@ def main() -> None:
         if args.dataset:
             data = Dataset.load(args.dataset)
             model = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=config.cost_model)
-            model.fit(data.theta, data.psi, data.cost)
+            model.fit(data.theta, data.psi, data.model_cost)
         else:
             data, model = collect(
                 objects=objects, thetas=torch.stack([theta[o] for o in objects]),
@@ -197,10 +197,10 @@ def main() -> None:
             random_best[o] = min((x for x in rand if x == x), default=float("nan"))
             demo_best[o] = min((x for x in demo_costs if x == x), default=float("nan"))
         executed = runner.n_executed
-    finite = torch.isfinite(data.cost)
+    finite = torch.isfinite(data.model_cost)
     group = torch.tensor([objects.index(o) if o in objects else 0 for o in data.objects])
     kernels = compare_kernels(
-        data.theta[finite], data.psi[finite], data.cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed
+        data.theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed
     )
     report = {
         "task": args.task, "env_id": env_id, "objects": objects, "held_out": held_out,

@@ -25,6 +25,7 @@ import csv
 import io
 import subprocess
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -75,6 +76,8 @@ class Args:
     """Address for ray.init (default: a local instance)."""
     workers: int | None = None
     """Local worker processes (default: the CPU count)."""
+    kappa: float = 0.25
+    """SST/FSST's weight of the posterior std in mu + kappa * sigma (0.25 as in the paper)."""
     data_candidates: int = 0
     """SST/FSST also score the controls in the cost model's data and this many perturbations of the best (SSTPolicyConfig.data_candidates; 0: uniform samples only, as in the paper)."""
     warm_start: bool = False
@@ -88,9 +91,9 @@ class Args:
 def write_csv(executions: list[Execution], path: Path) -> None:
     buf = io.StringIO()
     writer = csv.writer(buf)
-    writer.writerow(["repetition", "object", "method", "seed", "cost"])
+    writer.writerow(["repetition", "object", "method", "seed", "cost", "anomaly"])
     for e in executions:
-        writer.writerow([e.repetition, e.object, e.method, e.seed, f"{e.cost:.6g}"])
+        writer.writerow([e.repetition, e.object, e.method, e.seed, f"{e.cost:.6g}", int(e.anomaly)])
     atomic_write_bytes(buf.getvalue().encode(), path)
 
 
@@ -172,7 +175,7 @@ def main() -> None:
     torch.manual_seed(args.seed)
 
     acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch)
-    policy = SSTPolicyConfig(data_candidates=args.data_candidates)
+    policy = SSTPolicyConfig(kappa=args.kappa, data_candidates=args.data_candidates)
     if args.quick:
         acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64)
         policy = replace(policy, n_samples=1024, latent_fit=LatentFitConfig(n_restarts=2, n_steps=60))
@@ -210,6 +213,8 @@ def main() -> None:
     summary["clipped_to_action_box"] = {
         str(r.split.repetition): r.clipped for r in result.repetitions
     }
+    # executions the env flagged as anomalous (simulator failures; their costs count)
+    summary["anomalous_executions"] = dict(sorted(Counter(e.method for e in result.executions if e.anomaly).items()))
     table = markdown_table(args.task, result)
     atomic_write_bytes((table + "\n").encode(), out / "table.md")
     atomic_json_dump(summary, out / "results.json")

@@ -154,6 +154,10 @@ class Dataset:
         source: ``"demo"``, ``"sobol"`` (space-filling) or ``"ucb"`` for each row.
         rounds: The collection round of each row (0: demonstrations).
         errors: The runner's error for each row, or None.
+        anomaly: Whether the env flagged each row's simulation as anomalous
+            (``info["anomaly"]``: e.g. the patty pushed through the table and launched
+            at 5 m/s, with a cost of 11-14 m). Such costs describe a simulator failure,
+            not the control, so :attr:`model_cost` leaves them out of the model.
         config: The collection configuration, as plain values.
     """
 
@@ -165,10 +169,20 @@ class Dataset:
     source: list[str] = field(default_factory=list)
     rounds: list[int] = field(default_factory=list)
     errors: list[str | None] = field(default_factory=list)
+    anomaly: list[bool] = field(default_factory=list)
     config: dict[str, Any] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.objects)
+
+    @property
+    def model_cost(self) -> Tensor:
+        """:attr:`cost` with NaN at anomalous rows: what the cost model is fitted on
+        (it drops NaN with a warning). Rows of datasets saved before the flag existed
+        count as not anomalous."""
+        flags = torch.zeros(len(self), dtype=torch.bool)
+        flags[: len(self.anomaly)] = torch.tensor(self.anomaly, dtype=torch.bool)
+        return torch.where(flags, torch.full_like(self.cost, math.nan), self.cost)
 
     def append(
         self,
@@ -193,6 +207,9 @@ class Dataset:
         self.source += [source] * len(results)
         self.rounds += [round_index] * len(results)
         self.errors += [r.error for r in results]
+        # rows saved before the flag existed: not anomalous
+        self.anomaly += [False] * (len(self.objects) - len(results) - len(self.anomaly))
+        self.anomaly += [bool(r.info.get("anomaly", False)) for r in results]
 
     def count(self, name: str, *, source: str | None = None) -> int:
         """Rows of object ``name`` (optionally of one source)."""
@@ -372,7 +389,7 @@ def collect(
         run_round(demos, "demo", 0)
     if config.initial and "sobol" not in data.source:
         run_round(_space_filling(objects, psi_bounds, object_psi_bounds, config), "sobol", 0)
-    model.fit(data.theta, data.psi, data.cost)
+    model.fit(data.theta, data.psi, data.model_cost)
     if on_batch is not None:
         on_batch(data, model)
     round_index = max(data.rounds) + 1
@@ -392,7 +409,7 @@ def collect(
         if not batch:
             break
         run_round(batch, "ucb", round_index)
-        model.fit(data.theta, data.psi, data.cost)
+        model.fit(data.theta, data.psi, data.model_cost)
         if on_batch is not None:
             on_batch(data, model)
         round_index += 1

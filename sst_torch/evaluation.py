@@ -127,6 +127,9 @@ class Execution:
         method: The method's name, e.g. ``"SST"`` or ``"WARP"``.
         seed: The simulation seed.
         cost: The simulated cost.
+        anomaly: Whether the env flagged the simulation as anomalous
+            (``info["anomaly"]``). The cost is kept as simulated (it counts in the
+            summaries); reports list how many executions of each method were anomalous.
     """
 
     repetition: int
@@ -134,6 +137,7 @@ class Execution:
     method: str
     seed: int
     cost: float
+    anomaly: bool = False
 
 
 def relative_to_baseline(

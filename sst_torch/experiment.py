@@ -259,7 +259,7 @@ def run_repetition(
         theta_bounds=latent_bounds(
             torch.stack([features.encode(data.features[n]) for n in split.policy_set])
         ),
-    ).fit(feature_theta, dataset.psi, dataset.cost)
+    ).fit(feature_theta, dataset.psi, dataset.model_cost)
     regress = RegressPolicy(
         shape_space=space,
         theta=policy_theta,
@@ -324,7 +324,7 @@ def run_repetition(
                 labels.append((name, method, seed))
     results = runner.run(jobs)
     executions = [
-        Execution(rep, name, method, seed, float(r.cost))
+        Execution(rep, name, method, seed, float(r.cost), bool(r.info.get("anomaly", False)))
         for (name, method, seed), r in zip(labels, results)
     ]
     failed = sum(not math.isfinite(e.cost) for e in executions)

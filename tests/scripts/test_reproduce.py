@@ -28,6 +28,9 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     rows = list(csv.DictReader((out / "executions.csv").open()))
     assert len(rows) == 5 * 5 * 2
     assert {r["method"] for r in rows} == {"WARP", "SST", "FSST", "R", "SSTpartial"}
+    assert {r["anomaly"] for r in rows} <= {"0", "1"}
+    flagged = {m: sum(r["anomaly"] == "1" for r in rows if r["method"] == m) for m in {r["method"] for r in rows}}
+    assert summary["anomalous_executions"] == {m: n for m, n in sorted(flagged.items()) if n}
     for name in ("table.md", "bars.png", "warp_grid.png", "warp_grid.json", "results.json"):
         assert (out / name).stat().st_size > 0
     assert "SST-W" in (out / "table.md").read_text()

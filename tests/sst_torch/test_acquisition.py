@@ -24,8 +24,8 @@ from sst_torch.acquisition import (  # noqa: E402
     propose_controls,
 )
 from sst_torch.cost_model import CostModel, latent_bounds  # noqa: E402
-from sst_torch.errors import ConfigError, InputDataError  # noqa: E402
-from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
+from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError  # noqa: E402
+from sst_torch.runner import JobResult, Runner, RunnerConfig  # noqa: E402
 
 D = torch.float64
 PSI_BOUNDS = torch.tensor(np.stack([PSI_LOW, PSI_HIGH]), dtype=D)
@@ -152,3 +152,24 @@ def test_collect_space_filling_controls_count_in_the_budget(tmp_path: Path) -> N
     torch.testing.assert_close(again.psi, data.psi)  # seeded
     with pytest.raises(ConfigError, match="initial=5"):
         CollectionConfig(env_id=ENV_ID, iterations=4, initial=5)
+
+
+def test_anomalous_executions_are_recorded_but_left_out_of_the_model(tmp_path: Path) -> None:
+    data = Dataset()
+    costs = [0.1, 14.0, 0.3, 0.2]
+    results = [JobResult(key=str(i), cost=c, info={"anomaly": c > 1.0}) for i, c in enumerate(costs)]
+    psi = torch.rand(4, 6, generator=torch.Generator().manual_seed(0), dtype=D) * 0.1
+    data.append(objects=["cup_a"] * 4, theta=THETA["cup_a"].expand(4, -1), psi=psi, results=results, seeds=[0, 1, 2, 3], source="ucb", round_index=1)
+    assert data.anomaly == [False, True, False, False]
+    assert data.cost[1] == 14.0  # the simulated cost stays on record
+    assert torch.isnan(data.model_cost[1]) and torch.equal(data.model_cost[[0, 2, 3]], data.cost[[0, 2, 3]])
+    data.save(tmp_path / "d.pt")
+    assert Dataset.load(tmp_path / "d.pt").anomaly == data.anomaly
+    with pytest.warns(DroppedDataWarning, match="Dropped 1 of 4"):
+        model = CostModel(psi_bounds=PSI_BOUNDS).fit(data.theta, data.psi, data.model_cost)
+    assert model.num_data == 3
+    # a dataset saved before the flag existed: its rows count as not anomalous
+    old = Dataset(objects=["cup_a"] * 2, theta=data.theta[:2], psi=data.psi[:2], cost=data.cost[:2], seeds=[0, 1], source=["ucb"] * 2, rounds=[1, 1], errors=[None, None])
+    torch.testing.assert_close(old.model_cost, old.cost)
+    old.append(objects=["cup_a"], theta=data.theta[:1], psi=data.psi[:1], results=results[1:2], seeds=[5], source="ucb", round_index=2)
+    assert old.anomaly == [False, False, True]
