@@ -40,6 +40,10 @@ class Args:
     """Seed of the first verification run (the next ones use seed + 1, ...)."""
     num_seeds: int = 2
     """Pour only: verification runs per demonstration (scoop: see envs.demos.SCOOP_*_SEEDS)."""
+    cem_iterations: int = 8
+    """Scoop only: iterations of the cross-entropy search."""
+    cem_population: int = 32
+    """Scoop only: candidates per cross-entropy iteration (the best quarter are the elites)."""
 
 
 def parse_args() -> Args:
@@ -67,7 +71,12 @@ def main() -> None:
             found = [demos.best_effort(demos.find_scoop_demo, env, name)]
             if not found[0]["meets_bound"]:
                 print(f"{name}: grid failed ({found[0]['error']}); cross-entropy search", flush=True)
-                found = [demos.best_effort(demos.search_scoop_demo, env, name, seed=args.seed)]
+                found = [
+                    demos.best_effort(
+                        demos.search_scoop_demo, env, name, seed=args.seed, iterations=args.cem_iterations,
+                        population=args.cem_population, elites=max(1, args.cem_population // 4),
+                    )
+                ]
         failed = [d for d in found if not d["meets_bound"]]
         for d in failed:
             print(f"FAILED {name}: {d['error']}", flush=True)
@@ -88,6 +97,7 @@ def main() -> None:
                 "selection_seeds": list(demos.SCOOP_SELECT_SEEDS),
                 "rescore_seeds": list(demos.SCOOP_RESCORE_SEEDS),
                 "verify_seeds": list(demos.SCOOP_VERIFY_SEEDS),
+                "cem": {"iterations": args.cem_iterations, "population": args.cem_population, "seed": args.seed},
             }
             if args.task == "scoop"
             else {"verification_seeds": list(seeds)}
