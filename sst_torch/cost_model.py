@@ -27,8 +27,8 @@ The model is a BoTorch :class:`~botorch.models.SingleTaskGP` over GP inputs
   The choice is checked on held-out data with :func:`compare_kernels` (numbers in the
   project README). On pouring data the winner follows the data: collected with the
   product kernel, one RBF kernel scores better leave-one-object-out; collected with the
-  RBF kernel, the product has the better Spearman, and the product gives the better
-  held-out correlation over random controls (0.26 against 0.13). The default stays
+  RBF kernel, the product has the better Spearman, and collecting with the product
+  gave the better held-out correlation over random controls. The default stays
   ``"product"``. Pass ``covar_module`` to use any other kernel.
 """
 
