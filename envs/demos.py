@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from collections.abc import Iterator
 from functools import lru_cache
 from importlib import resources
 from typing import Any
@@ -148,13 +149,20 @@ SCOOP_RESCORE_TOP = 8
 SCOOP_VERIFY_SEEDS = tuple(range(1000, 1020))
 
 
+def _costs(env, name: str, psi, seeds) -> Iterator[float]:
+    """The cost of executing metric ``psi`` on ``name`` once after each reset seed, lazily."""
+    psi = np.asarray(psi, float)
+    for seed in seeds:
+        env.reset(seed=seed, options={"object": name})
+        yield float(env.execute_psi(psi)["cost"])
+
+
 def _mean_cost(env, name: str, psi: np.ndarray, seeds, stop_above: float = np.inf) -> float:
     """Mean cost of ``psi`` over the reset ``seeds``; ``inf`` as soon as the partial sum
     shows that it cannot be below ``stop_above`` (costs are non-negative)."""
     total = 0.0
-    for seed in seeds:
-        env.reset(seed=seed, options={"object": name})
-        total += env.execute_psi(psi)["cost"]
+    for cost in _costs(env, name, psi, seeds):
+        total += cost
         if total >= stop_above * len(seeds):
             return np.inf
     return total / len(seeds)
@@ -186,11 +194,7 @@ def _rescored(env, name: str, psis, scored, n_select: int, rescore_seeds) -> tup
 
 def costs_on_seeds(env, name: str, psi, seeds) -> list[float]:
     """The cost of executing metric ``psi`` on ``name`` once after each reset seed."""
-    costs = []
-    for seed in seeds:
-        env.reset(seed=seed, options={"object": name})
-        costs.append(float(env.execute_psi(np.asarray(psi, float))["cost"]))
-    return costs
+    return list(_costs(env, name, psi, seeds))
 
 
 def verify_scoop(env, name: str, psi, seeds=SCOOP_VERIFY_SEEDS, bound: float = BOUNDS["scoop"]) -> dict[str, Any]:

@@ -172,16 +172,18 @@ class Dataset:
     anomaly: list[bool] = field(default_factory=list)
     config: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        # rows of datasets saved before the flag existed count as not anomalous
+        self.anomaly = list(self.anomaly) + [False] * (len(self.objects) - len(self.anomaly))
+
     def __len__(self) -> int:
         return len(self.objects)
 
     @property
     def model_cost(self) -> Tensor:
         """:attr:`cost` with NaN at anomalous rows: what the cost model is fitted on
-        (it drops NaN with a warning). Rows of datasets saved before the flag existed
-        count as not anomalous."""
-        flags = torch.zeros(len(self), dtype=torch.bool)
-        flags[: len(self.anomaly)] = torch.tensor(self.anomaly, dtype=torch.bool)
+        (it drops NaN with a warning)."""
+        flags = torch.tensor(self.anomaly, dtype=torch.bool)
         return torch.where(flags, torch.full_like(self.cost, math.nan), self.cost)
 
     def append(
@@ -207,8 +209,6 @@ class Dataset:
         self.source += [source] * len(results)
         self.rounds += [round_index] * len(results)
         self.errors += [r.error for r in results]
-        # rows saved before the flag existed: not anomalous
-        self.anomaly += [False] * (len(self.objects) - len(results) - len(self.anomaly))
         self.anomaly += [bool(r.info.get("anomaly", False)) for r in results]
 
     def count(self, name: str, *, source: str | None = None) -> int:
