@@ -17,6 +17,7 @@ held-out seeds, on at least half of which it must succeed (see
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +45,8 @@ class Args:
     """Scoop only: iterations of the cross-entropy search."""
     cem_population: int = 32
     """Scoop only: candidates per cross-entropy iteration (the best quarter are the elites)."""
+    update: bool = False
+    """Keep the other objects' entries of the output file and replace only those of --objects."""
 
 
 def parse_args() -> Args:
@@ -87,6 +90,10 @@ def main() -> None:
         print(name, [(d["label"], round(d["cost"], 3), [round(x, 4) for x in d["psi"]]) for d in found if d["meets_bound"]],
               f"{time.time() - t0:.0f}s", flush=True)
     env.close()
+    if args.update and out.exists():
+        old = json.loads(out.read_text())
+        result = {**{k: v for k, v in old["demos"].items() if k not in names}, **result}
+        failures = {**{k: v for k, v in old.get("failed", {}).items() if k not in names}, **failures}
     payload = {
         "task": args.task,
         "frame": "object frame, metres; psi = (x1, y1, z1, x2, y2, z2)",

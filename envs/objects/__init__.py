@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from envs.objects.base import SSTObject
+from envs.objects.catalogue import CUPS, RETIRED_SPATULAS, SPATULAS, get_object
 from envs.objects.cups import CupObject, CupParams, generate_cups, make_cup
-from envs.objects.catalogue import CUPS, SPATULAS, get_object
-from envs.objects.spatulas import SpatulaObject, SpatulaParams, generate_spatulas, make_spatula
 from envs.objects.mesh_import import load_mesh_object
+from envs.objects.spatulas import SpatulaObject, SpatulaParams, generate_spatulas, make_spatula
 
 __all__ = [
     "CUPS",
+    "RETIRED_SPATULAS",
     "SPATULAS",
     "CupObject",
     "CupParams",

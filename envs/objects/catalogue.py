@@ -1,7 +1,8 @@
 """The default catalogue: 12 cups and 12 spatulas with stable names.
 
 Use :func:`get_object` to build a catalogue object by name. The names and their
-parameters never change between versions; new objects get new names.
+parameters never change between versions; new objects get new names, and an object
+that leaves the catalogue (:data:`RETIRED_SPATULAS`) can still be built by name.
 """
 
 from __future__ import annotations
@@ -31,18 +32,34 @@ _CUP_TABLE: dict[str, tuple[float, ...]] = {
 }
 
 # name: (handle_angle, head_thickness, head_length, head_width, tip_angle, handle_length)
+# Every catalogue spatula has a verified scoop demonstration (envs/data/scoop_demos.json).
+# The last five were drawn from the family's natural variation
+# (random_spatula_params, seed 2026) and admitted because the scripted expert scoops
+# with them: draws 3, 5, 9, 11 and 12 of ``python scripts/draw_spatulas.py --seed 2026
+# --count 5`` (results/spatula_draws.json, which also records the 8 rejected draws).
 _SPATULA_TABLE: dict[str, tuple[float, ...]] = {
     "spatula_turner": (15.0, 0.0030, 0.100, 0.080, 20.0, 0.18),
     "spatula_fish": (25.0, 0.0020, 0.130, 0.070, 12.0, 0.20),
-    "spatula_wide": (10.0, 0.0040, 0.090, 0.110, 25.0, 0.16),
-    "spatula_narrow": (20.0, 0.0030, 0.120, 0.050, 18.0, 0.22),
     "spatula_steep": (40.0, 0.0030, 0.090, 0.075, 22.0, 0.15),
     "spatula_flat": (5.0, 0.0035, 0.100, 0.085, 30.0, 0.20),
-    "spatula_thick": (18.0, 0.0060, 0.080, 0.080, 40.0, 0.17),
     "spatula_long": (22.0, 0.0025, 0.140, 0.090, 15.0, 0.25),
-    "spatula_short": (12.0, 0.0030, 0.065, 0.070, 25.0, 0.12),
     "spatula_square": (30.0, 0.0040, 0.100, 0.100, 30.0, 0.18),
     "spatula_pancake": (8.0, 0.0020, 0.110, 0.100, 10.0, 0.21),
+    "spatula_stubby": (14.05, 0.0031, 0.1021, 0.0759, 33.21, 0.1019),
+    "spatula_offset": (39.98, 0.0028, 0.1238, 0.0864, 22.08, 0.242),
+    "spatula_sharp": (32.03, 0.0039, 0.1062, 0.075, 10.06, 0.2191),
+    "spatula_slim": (19.33, 0.0022, 0.1184, 0.0689, 29.85, 0.1625),
+    "spatula_grill": (43.34, 0.0051, 0.1311, 0.0873, 15.61, 0.2421),
+}
+
+# Spatulas of version 0.1 with which the scripted expert finds no scoop (see
+# NO_SCOOP_REASONS in tests/envs/test_scoop.py). They left the catalogue in 0.2 but
+# keep their names and parameters: get_object builds them, e.g. as test shapes.
+_RETIRED_SPATULA_TABLE: dict[str, tuple[float, ...]] = {
+    "spatula_wide": (10.0, 0.0040, 0.090, 0.110, 25.0, 0.16),
+    "spatula_narrow": (20.0, 0.0030, 0.120, 0.050, 18.0, 0.22),
+    "spatula_thick": (18.0, 0.0060, 0.080, 0.080, 40.0, 0.17),
+    "spatula_short": (12.0, 0.0030, 0.065, 0.070, 25.0, 0.12),
     "spatula_mini": (35.0, 0.0025, 0.060, 0.055, 20.0, 0.10),
 }
 
@@ -50,6 +67,8 @@ _SPATULA_TABLE: dict[str, tuple[float, ...]] = {
 CUPS: tuple[str, ...] = tuple(_CUP_TABLE)
 #: Names of the catalogue spatulas, in catalogue order.
 SPATULAS: tuple[str, ...] = tuple(_SPATULA_TABLE)
+#: Names of the retired spatulas (no scoop demonstration): buildable, not in the catalogue.
+RETIRED_SPATULAS: tuple[str, ...] = tuple(_RETIRED_SPATULA_TABLE)
 
 
 def cup_params(name: str) -> CupParams:
@@ -58,17 +77,18 @@ def cup_params(name: str) -> CupParams:
 
 
 def spatula_params(name: str) -> SpatulaParams:
-    """The parameters of a catalogue spatula."""
-    return SpatulaParams(*_SPATULA_TABLE[_check(name, SPATULAS)])
+    """The parameters of a catalogue (or retired) spatula."""
+    table = {**_SPATULA_TABLE, **_RETIRED_SPATULA_TABLE}
+    return SpatulaParams(*table[_check(name, SPATULAS + RETIRED_SPATULAS)])
 
 
 def get_object(name: str) -> SSTObject:
-    """Build (once, then cached) the catalogue object called ``name``.
+    """Build (once, then cached) the catalogue (or retired) object called ``name``.
 
     Raises:
         UnknownObjectError: If ``name`` is not a catalogue name; the message lists them.
     """
-    return _build(_check(name, CUPS + SPATULAS))
+    return _build(_check(name, CUPS + SPATULAS + RETIRED_SPATULAS))
 
 
 @lru_cache(maxsize=None)

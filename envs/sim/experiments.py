@@ -33,7 +33,8 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
 
     Args:
         task: ``"pour"`` or ``"scoop"``.
-        names: Objects (default: the whole catalogue). Those with a stored ``label``
+        names: Objects (default: the whole catalogue; retired or other names that
+            :func:`envs.get_object` builds are allowed). Those with a stored ``label``
             demonstration are the sources (rows); all of them are targets (columns).
         seed: Reset seed of every execution.
         label: Which demonstration of each source object.
@@ -46,9 +47,9 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         over runs of the cost the patty would have had had it stayed where it started)
         and its half, ``"target"``.
     """
-    env = make_env(task)
+    env = make_env(task, **({"objects": list(names)} if names else {}))
     try:
-        targets = list(names) if names else list(env.object_names)
+        targets = list(env.object_names)
         demos = {}
         for n in targets:
             matches = [d for d in env.demonstration_records(n) if d["label"] == label]

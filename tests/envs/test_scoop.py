@@ -7,12 +7,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from envs.demos import verify_scoop
-from envs.objects import SPATULAS
+from envs.objects import RETIRED_SPATULAS, SPATULAS, get_object
 from envs.scoop import SCOOP_PHYSICS, ScoopEnv
 from envs.sim.poses import psi_frame
 
 #: Why neither the scripted grid nor the cross-entropy search over psi (see
-#: envs.demos.search_scoop_demo) finds a scoop of these spatulas with the fixed physics.
+#: envs.demos.search_scoop_demo) finds a scoop of these spatulas with the fixed physics,
+#: which is why they left the catalogue (envs.objects.RETIRED_SPATULAS).
 NO_SCOOP_REASONS = {
     "spatula_thick": (
         "its head is 6 mm thick with a 40-degree bevel (the heads that pass are at most 4 mm "
@@ -55,10 +56,7 @@ def env():
 @pytest.mark.parametrize("name", SPATULAS)
 def test_every_catalogue_demo_costs_at_most_5_cm(env, name):
     records = env.demonstration_records(name)
-    if not records:
-        assert env.demonstrations(name).shape == (0, 6)
-        pytest.xfail(f"no scoop of {name} within 5 cm: {NO_SCOOP_REASONS[name]}")
-    assert [r["label"] for r in records] == ["left"]
+    assert [r["label"] for r in records] == ["left"], f"{name} has no scoop demonstration"
     record = records[0]
     # Judged on held-out reset seeds (the patty's offset and yaw), never used to choose
     # it: at least half of them succeed, and the stored verification is reproduced.
@@ -70,6 +68,18 @@ def test_every_catalogue_demo_costs_at_most_5_cm(env, name):
     env.reset(seed=success, options={"object": name})
     info = env.execute_psi(record["psi"])
     assert info["on_head"] and not info["anomaly"]
+
+
+def test_retired_spatulas_are_buildable_but_not_in_the_catalogue():
+    assert set(RETIRED_SPATULAS) == set(NO_SCOOP_REASONS)
+    assert not set(RETIRED_SPATULAS) & set(SPATULAS)
+    retired = ScoopEnv(objects=list(RETIRED_SPATULAS), num_points=32)
+    try:
+        for name in RETIRED_SPATULAS:
+            assert get_object(name).name == name
+            assert retired.demonstrations(name).shape == (0, 6)
+    finally:
+        retired.close()
 
 
 def test_demonstrations_of_unknown_objects_raise(env):
@@ -88,7 +98,7 @@ def test_missing_the_patty_costs_as_much_as_leaving_it(env):
 
 
 def test_controller_stages_reach_intermediate_and_target(env):
-    env.reset(seed=0, options={"object": "spatula_wide"})
+    env.reset(seed=0, options={"object": "spatula_square"})
     psi = np.array([0.01, 0.0, 0.002, 0.012, 0.0, 0.03])
     pos, quat = env.controller_waypoints(psi)
     n = SCOOP_PHYSICS.stage_steps
@@ -114,8 +124,12 @@ def test_scoop_expert_chooses_on_some_seeds_and_verifies_on_others(env):
     assert found == {**found, **verify_scoop(env, "spatula_pancake", found["psi"], (2, 3))}
 
 
-def test_scoop_expert_reports_a_spatula_it_cannot_scoop(env):
+def test_scoop_expert_reports_a_spatula_it_cannot_scoop():
     from envs.demos import find_scoop_demo
 
-    with pytest.raises(ValueError, match="spatula_thick.*fewer than half"):
-        find_scoop_demo(env, "spatula_thick", seeds=(0,), rescore_seeds=(1,), verify_seeds=(2, 3))
+    thick = ScoopEnv(objects=["spatula_thick"], num_points=32)
+    try:
+        with pytest.raises(ValueError, match="spatula_thick.*fewer than half"):
+            find_scoop_demo(thick, "spatula_thick", seeds=(0,), rescore_seeds=(1,), verify_seeds=(2, 3))
+    finally:
+        thick.close()

@@ -1,0 +1,49 @@
+"""scripts/draw_spatulas.py: resuming keeps the draw order and simulates nothing twice."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from envs.objects.spatulas import random_spatula_params
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "scripts" / "draw_spatulas.py"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+
+def test_resume_continues_the_recorded_draws_without_simulating(tmp_path):
+    rng = np.random.default_rng(7)
+    params = [asdict(random_spatula_params(rng)) for _ in range(2)]
+    recorded = {
+        "seed": 7,
+        "count": 1,
+        "draws": [
+            {"index": 0, "params": params[0], "admitted": False, "reason": "recorded"},
+            {"index": 1, "params": params[1], "admitted": True, "psi": [0.0] * 6, "cost": 0.01, "success_rate": 0.6},
+        ],
+    }
+    path = tmp_path / "draws.json"
+    path.write_text(json.dumps(recorded))
+    done = _run("--seed", "7", "--count", "1", "--json", str(path), "--resume")
+    assert done.returncode == 0, done.stderr
+    # the count was already reached: the recorded draws stand, nothing was simulated
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == {"draws": 2, "admitted": [1]}
+    assert json.loads(path.read_text()) == recorded
+
+
+def test_bad_input_is_refused(tmp_path):
+    path = tmp_path / "draws.json"
+    path.write_text(json.dumps({"seed": 1, "count": 1, "draws": []}))
+    wrong_seed = _run("--seed", "2", "--json", str(path), "--resume")
+    assert wrong_seed.returncode != 0 and "--seed 2" in wrong_seed.stderr
+    zero = _run("--count", "0", "--json", str(path))
+    assert zero.returncode != 0 and "--count must be at least 1" in zero.stderr
