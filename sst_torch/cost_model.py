@@ -46,7 +46,7 @@ import torch
 from botorch.exceptions.errors import ModelFittingError
 from botorch.fit import fit_gpytorch_mll
 from botorch.models import SingleTaskGP
-from botorch.models.transforms.input import Normalize
+from botorch.models.transforms.input import ChainedInputTransform, InputTransform, Normalize
 from botorch.models.transforms.outcome import Standardize
 from botorch.models.utils.gpytorch_modules import get_covar_module_with_dim_scaled_prior
 from gpytorch.kernels import Kernel, ScaleKernel
@@ -67,6 +67,7 @@ __all__ = [
     "PSI_DIM",
     "CostModel",
     "CostModelConfig",
+    "PsiDirectionFeatures",
     "build_kernel",
     "compare_kernels",
     "latent_bounds",
@@ -80,6 +81,10 @@ DTYPE = torch.float64
 
 KernelName = Literal["product", "rbf"]
 _KERNELS = ("product", "rbf")
+PsiFeatures = Literal["points", "direction"]
+_PSI_FEATURES = ("points", "direction")
+#: Length (m) below which ``p2 - p1`` counts as no direction in the ``"direction"`` features.
+_DIRECTION_EPS = 1e-6
 
 
 @dataclass(frozen=True)
@@ -95,6 +100,12 @@ class CostModelConfig:
             from data.
         max_fit_attempts: Attempts :func:`botorch.fit.fit_gpytorch_mll` makes before a
             fit counts as failed.
+        psi_features: What the kernel sees of ``psi``. ``"points"`` (default, as in the
+            paper): the two points ``(p1, p2)``. ``"direction"``: ``p1`` and the unit
+            direction ``(p2 - p1) / |p2 - p1|``, which is all the environments' controllers
+            use of ``psi`` (:func:`envs.sim.poses.psi_frame`); the length of ``p2 - p1``,
+            which does not change an execution, is then not a dimension the GP must learn
+            to ignore. Applied by :class:`PsiDirectionFeatures` before normalisation.
         warm_start: Start each fit's hyperparameter search from the previous fit's
             hyperparameters (kernel, likelihood and mean; the outcome standardisation is
             always recomputed). In a collection loop each fit adds a few points, so the
@@ -107,6 +118,7 @@ class CostModelConfig:
     """
 
     kernel: KernelName = "product"
+    psi_features: PsiFeatures = "points"
     theta_margin: float = 0.1
     max_fit_attempts: int = 5
     warm_start: bool = False
@@ -114,6 +126,10 @@ class CostModelConfig:
     def __post_init__(self) -> None:
         if self.kernel not in _KERNELS:
             raise ConfigError(f"kernel={self.kernel!r} is unknown; use one of {_KERNELS}.")
+        if self.psi_features not in _PSI_FEATURES:
+            raise ConfigError(
+                f"psi_features={self.psi_features!r} is unknown; use one of {_PSI_FEATURES}."
+            )
         if not (math.isfinite(self.theta_margin) and self.theta_margin >= 0):
             raise ConfigError(
                 f"theta_margin={self.theta_margin} must be a finite number >= 0, e.g. 0.1."
@@ -199,6 +215,37 @@ def _inputs(theta: Tensor, psi: Tensor) -> Tensor:
     theta = theta.expand(*batch, theta.shape[-1])
     psi = psi.expand(*batch, PSI_DIM)
     return torch.cat([theta, psi], dim=-1)
+
+
+class PsiDirectionFeatures(InputTransform):
+    r"""Replace ``p2`` of the GP inputs `... x (k + 6)` by the unit direction of ``p2 - p1``.
+
+    The output keeps the layout ``(theta, p1, d)``, `... x (k + 6)`, with ``d`` on the
+    unit sphere (``p2 - p1`` shorter than 1 micrometre gives a shorter ``d``, never a
+    NaN). Differentiable, so acquisition optimisation still works in raw ``psi``.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.transform_on_train = True
+        self.transform_on_eval = True
+        self.transform_on_fantasize = True
+
+    def transform(self, X: Tensor) -> Tensor:
+        p1, p2 = X[..., -PSI_DIM:-3], X[..., -3:]
+        v = p2 - p1
+        d = v / (v.square().sum(-1, keepdim=True) + _DIRECTION_EPS**2).sqrt()
+        return torch.cat([X[..., :-PSI_DIM], p1, d], dim=-1)
+
+
+def feature_bounds(bounds: Tensor, psi_features: PsiFeatures) -> Tensor:
+    """Bounds `2 x (k + 6)` of the kernel's inputs: ``bounds`` (theta, then psi) as they
+    are for ``"points"``, and with ``[-1, 1]`` for the direction for ``"direction"``."""
+    if psi_features == "points":
+        return bounds
+    out = bounds.clone()
+    out[0, -3:], out[1, -3:] = -1.0, 1.0
+    return out
 
 
 class CostModel:
@@ -302,7 +349,8 @@ class CostModel:
     def fit(self, theta: Tensor, psi: Tensor, cost: Tensor) -> CostModel:
         r"""Fit the GP to all of the given executions (replacing earlier data).
 
-        NaN or inf costs (failed simulations) are dropped with a
+        NaN or inf costs (failed simulations, or anomalous ones masked by
+        :attr:`~sst_torch.acquisition.Dataset.model_cost`) are dropped with a
         :class:`~sst_torch.errors.DroppedDataWarning` and kept in :attr:`dropped_X`.
         Duplicate points are fine. If the hyperparameter fit fails, the previous model
         is kept (or, on a first fit, the initial hyperparameters), all data is kept,
@@ -326,7 +374,8 @@ class CostModel:
             bad = (~finite).nonzero().flatten().tolist()
             warnings.warn(
                 f"Dropped {len(bad)} of {cost.shape[0]} points with NaN or inf cost "
-                f"(indices {bad[:10]}{'...' if len(bad) > 10 else ''}): failed simulations.",
+                f"(indices {bad[:10]}{'...' if len(bad) > 10 else ''}): failed simulations, "
+                "or ones flagged anomalous (Dataset.model_cost).",
                 DroppedDataWarning,
                 stacklevel=2,
             )
@@ -393,12 +442,16 @@ class CostModel:
         likelihood = (
             copy.deepcopy(self._likelihood_template) if self._likelihood_template is not None else None
         )
+        features = self.config.psi_features
+        transform = Normalize(d=X.shape[1], bounds=feature_bounds(self.bounds, features))
+        if features == "direction":
+            transform = ChainedInputTransform(features=PsiDirectionFeatures(), normalize=transform)
         return SingleTaskGP(
             X,
             y.unsqueeze(-1),
             likelihood=likelihood,
             covar_module=covar,
-            input_transform=Normalize(d=X.shape[1], bounds=self.bounds),
+            input_transform=transform,
             outcome_transform=Standardize(m=1),
         ).to(DTYPE)
 
@@ -526,6 +579,7 @@ def compare_kernels(
     n_folds: int = 5,
     group: Tensor | None = None,
     seed: int = 0,
+    psi_features: PsiFeatures = "points",
 ) -> dict[str, dict[str, float]]:
     r"""Compare kernels by cross-validation on held-out data.
 
@@ -539,6 +593,7 @@ def compare_kernels(
             is given: leave-one-object-out).
         group: Optional `n` integer tensor, e.g. the object index of each point.
         seed: Seed of the random fold assignment.
+        psi_features: :attr:`CostModelConfig.psi_features` of every model compared.
 
     Returns:
         For each kernel: ``rmse``, ``nlpd`` (mean negative log predictive density, with
@@ -559,7 +614,7 @@ def compare_kernels(
         mus, sds, noises, ys = [], [], [], []
         for f in folds.unique():
             test = folds == f
-            m = CostModel(psi_bounds=psi_bounds, theta_bounds=tb, config=CostModelConfig(kernel=name))
+            m = CostModel(psi_bounds=psi_bounds, theta_bounds=tb, config=CostModelConfig(kernel=name, psi_features=psi_features))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ModelFitWarning)
                 m.fit(X[~test, :k], X[~test, k:], cost[~test])

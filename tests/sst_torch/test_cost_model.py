@@ -12,6 +12,7 @@ from gpytorch.kernels import RBFKernel
 from sst_torch.cost_model import (
     CostModel,
     CostModelConfig,
+    PsiDirectionFeatures,
     compare_kernels,
     latent_bounds,
     spearman,
@@ -178,6 +179,8 @@ def test_bad_settings_raise() -> None:
         CostModelConfig(kernel="linear")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="theta_margin"):
         CostModelConfig(theta_margin=-1.0)
+    with pytest.raises(ConfigError, match="psi_features='angles'"):
+        CostModelConfig(psi_features="angles")  # type: ignore[arg-type]
     theta, psi, cost = data(5)
     psi[0, 0] = float("nan")
     with pytest.raises(InputDataError, match="only costs"):
@@ -195,3 +198,27 @@ def test_compare_kernels_and_spearman() -> None:
     assert spearman(x, x**3) == pytest.approx(1.0)
     assert spearman(x, -x) == pytest.approx(-1.0)
     assert spearman(torch.tensor([1.0, 1.0, 2.0]), torch.tensor([0.0, 0.0, 5.0])) == pytest.approx(1.0)
+
+
+def test_direction_features_see_only_p1_and_the_unit_direction(tmp_path: Path) -> None:
+    tf = PsiDirectionFeatures()
+    X = torch.tensor([[0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 4.0], [0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=D)
+    out = tf(X)
+    torch.testing.assert_close(out[0], torch.tensor([0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.6, 0.8], dtype=D))
+    assert torch.isfinite(out[1]).all()  # p1 == p2: no NaN
+    # The learned cost depends on the direction: stretching p2 - p1 changes nothing.
+    theta, psi, _ = data(80, seed=4)
+    d = psi[:, 3:] - psi[:, :3]
+    cost = torch.sigmoid(8 * d[:, 0] / d.norm(dim=-1)) + psi[:, 1]
+    model = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(psi_features="direction"))
+    model.fit(theta[:60], psi[:60], cost[:60])
+    stretched = torch.cat([psi[60:, :3], psi[60:, :3] + 0.5 * d[60:]], dim=-1)
+    mean, std = model.predict(theta[60:], psi[60:])
+    torch.testing.assert_close(model.predict(theta[60:], stretched)[0], mean)
+    assert (mean - cost[60:]).pow(2).mean().sqrt() < 0.5 * cost[60:].std()
+    psi_grad = psi[60:].clone().requires_grad_(True)
+    model.predict(theta[60:], psi_grad)[0].sum().backward()
+    assert torch.isfinite(psi_grad.grad).all() and psi_grad.grad.abs().sum() > 0
+    path = tmp_path / "direction.pt"
+    model.save(path)
+    torch.testing.assert_close(CostModel.load(path).predict(theta[60:], psi[60:])[0], mean)
