@@ -8,7 +8,11 @@ budget on each held-out object, from its demonstrations, and reports the best co
 found among its new executions (``ucb_best``, ``random_best``; target: UCB's mean best <= random's), and a
 leave-one-object-out comparison of the kernels on the collected data (``kernels``).
 
-Three diagnostics say where a low ``spearman`` comes from: ``spearman_retest`` ranks the
+Diagnostics say where a low ``spearman`` comes from. ``spearman_tie_ceiling`` is the
+best ``spearman`` a model without exact ties could reach on these controls: most of
+them cost exactly the same (``tied_fraction`` at ``tied_cost``; pouring nothing costs
+1), and such a model orders those arbitrarily. ``spearman_untied`` scores the model on
+the other controls only. ``spearman_retest`` ranks the
 held-out objects' random controls against the same controls re-run with other reset
 seeds (the noise ceiling), ``spearman_policy_objects``
 scores 100 random controls on each policy object (shapes the model was trained on), and
@@ -82,6 +86,8 @@ class Args:
     """UCB exploration weight."""
     kernel: str = "product"
     """Cost-model kernel: "product" or "rbf"."""
+    psi_features: str = "points"
+    """What the cost model's kernel sees of psi: "points" (p1, p2) or "direction" (p1 and the unit p2 - p1)."""
     seed: int = 0
     """Seed of every random choice."""
     workers: int | None = None
@@ -127,7 +133,7 @@ def main() -> None:
     fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
     config = CollectionConfig(
         env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
-        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(kernel=args.kernel, warm_start=args.warm_start),
+        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(kernel=args.kernel, psi_features=args.psi_features, warm_start=args.warm_start),
     )
     runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
     with Runner(runner_config) as runner:
@@ -163,6 +169,21 @@ def main() -> None:
                     pred.append(mu)
                     sim.append(random_cost[o][ok])
                 pooled[group] = spearman(torch.cat(pred), torch.cat(sim))
+                if group == "held_out":
+                    held_pred, held_sim = torch.cat(pred), torch.cat(sim)
+        # the ceiling that ties set: most random controls cost exactly the same (nothing
+        # poured), and a model that never predicts exact ties, however good, orders them
+        # arbitrarily; the best it can score ranks every control in the simulated order
+        order = torch.empty_like(held_sim)
+        order[held_sim.argsort(stable=True)] = torch.arange(held_sim.numel(), dtype=held_sim.dtype)
+        tie_value = held_sim.max()
+        untied = held_sim < tie_value
+        tie_diagnostics = {
+            "spearman_tie_ceiling": spearman(order, held_sim),
+            "tied_fraction": float((~untied).double().mean()),
+            "tied_cost": float(tie_value),
+            "spearman_untied": spearman(held_pred[untied], held_sim[untied]) if untied.sum() >= 2 else float("nan"),
+        }
         # the noise ceiling: the held-out objects' random controls again, other reset seeds
         retest = {}
         for h, o in enumerate(held_out):
@@ -200,12 +221,14 @@ def main() -> None:
     finite = torch.isfinite(data.model_cost)
     group = torch.tensor([objects.index(o) if o in objects else 0 for o in data.objects])
     kernels = compare_kernels(
-        data.theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed
+        data.theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed,
+        psi_features=args.psi_features,
     )
     report = {
         "task": args.task, "env_id": env_id, "objects": objects, "held_out": held_out,
         "spearman": pooled["held_out"],
         "spearman_policy_objects": pooled["policy"],
+        **tie_diagnostics,
         "spearman_per_object": per_object,
         "spearman_own_half": ceiling,
         "spearman_retest": retest,
@@ -215,7 +238,7 @@ def main() -> None:
         "random_best_mean": sum(random_best.values()) / len(random_best),
         "kernels_leave_one_object_out": kernels,
         "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,
-        "iterations": args.iterations, "initial": args.initial, "seed": args.seed, "executed": executed,
+        "iterations": args.iterations, "initial": args.initial, "kernel": args.kernel, "psi_features": args.psi_features, "seed": args.seed, "executed": executed,
         "wall_s": round(time.monotonic() - start, 1),
     }
     report["targets_met"] = {

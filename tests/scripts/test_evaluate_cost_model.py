@@ -29,6 +29,9 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert report["n_train"] == 4 * (2 + 5) and report["initial"] == 2
     for key in ("spearman", "spearman_policy_objects"):
         assert -1.0 <= report[key] <= 1.0
+    # no model that never predicts exact ties ranks better than the simulated order
+    assert report["spearman"] <= report["spearman_tie_ceiling"] + 1e-12 <= 1.0 + 1e-12
+    assert 0.0 < report["tied_fraction"] <= 1.0
     assert set(report["spearman_per_object"]) == set(report["objects"] + report["held_out"])
     assert set(report["spearman_own_half"]) == set(report["spearman_retest"]) == set(report["held_out"])
     # the toy cost is deterministic, so a re-run with other seeds ranks identically
