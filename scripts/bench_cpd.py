@@ -6,7 +6,9 @@ centimetres, where its defaults (beta=2, alpha=2, tolerance=1e-3 on sigma2) conv
 in metres it stops after 2 iterations. ``*_nn`` is the mean distance from the target's
 points to the warped source; ``*_nn_reference`` the same from an independent sample
 of the target cup four times denser (``reference_floor_nn`` is the target's own sample
-against it), and ``*_self_max_w`` the largest displacement when the source is
+against it), ``ours_pycpd_model`` our registration with pycpd's kernel width and
+regulariser converted to our normalised units (the same model, so the same fit is
+expected), and ``*_self_max_w`` the largest displacement when the source is
 registered onto itself (ideally 0). Ours normalises internally and runs in float32
 with a rank-150 kernel; its time includes building that kernel. Then the canonical
 cup (``select_canonical`` over the 12 cups) is registered onto the other 11 in one
@@ -20,7 +22,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -89,6 +91,18 @@ def main() -> None:
         LowRankG.build(source, beta=config.beta, k=args.rank, seed=args.seed, dtype=torch.float32)
     build_s = time.perf_counter() - build_start
 
+    # Ours with pycpd's model: its kernel width (2 cm) and regulariser (alpha=2, in
+    # centimetres) expressed in our normalised units (lengths / R, lambda * R^2, with R
+    # the source's RMS radius in cm). This separates the implementation from the choice
+    # of model: our defaults (Myronenko & Song's) are a smoother kernel.
+    radius_cm = 100.0 * float((source - source.mean(0)).square().sum(-1).mean().sqrt())
+    matched = replace(config, beta=2.0 / radius_cm, lambda_=2.0 * radius_cm**2)
+    matched_times, matched_res = [], None
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        matched_res = register(source, target, config=matched)
+        matched_times.append(time.perf_counter() - start)
+
     pycpd_times, pycpd_warped, pycpd_iters = [], None, 0
     for _ in range(args.repeats):
         reg = pycpd.DeformableRegistration(
@@ -139,6 +153,16 @@ def main() -> None:
         "batched_iters": batch_res.n_iter.tolist(),
         "batched_nn": [float(nn_distances(o.double(), w.double()).mean()) for o, w in zip(others, batch_res.warped)],
         "ours_lowrank_build_s": build_s,
+        "ours_pycpd_model": {
+            "beta": matched.beta,
+            "lambda": matched.lambda_,
+            "s": statistics.median(matched_times),
+            "speedup": pycpd_s / statistics.median(matched_times),
+            "iters": int(matched_res.n_iter),
+            "nn": float(nn_distances(target, matched_res.warped.double()).mean()),
+            "nn_reference": float(nn_distances(reference, matched_res.warped.double()).mean()),
+            "note": "ours with pycpd's beta=2 cm, alpha=2 converted to normalised units",
+        },
         "ours_config": {"beta": config.beta, "lambda": config.lambda_, "tol": config.tol, "rank": args.rank, "dtype": "float32"},
         "pycpd_units": "centimetres (pycpd defaults beta=2, alpha=2, tolerance=1e-3 converge there; in metres it stops after 2 iterations)",
         "ours_units": "metres (normalised internally)",
