@@ -103,6 +103,17 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
         if method in result.table:
             mean, ci, n = result.table[method]
             lines.append(f"| {method}-W | {mean:+.3f} ± {ci:.3f} (n={n}) |")
+    anomalous = Counter(e.method for e in result.executions if e.anomaly)
+    if anomalous:
+        counted = result.table_including_anomalous
+        lines += [
+            "",
+            f"Left out: {sum(anomalous.values())} executions the env flagged anomalous ("
+            + ", ".join(f"{m} {k}" for m, k in sorted(anomalous.items()))
+            + "). Counted at their simulated cost: "
+            + ", ".join(f"{m}-W {counted[m][0]:+.3f} ± {counted[m][1]:.3f}" for m in counted)
+            + ".",
+        ]
     return "\n".join(lines)
 
 
@@ -213,7 +224,8 @@ def main() -> None:
     summary["clipped_to_action_box"] = {
         str(r.split.repetition): r.clipped for r in result.repetitions
     }
-    # executions the env flagged as anomalous (simulator failures; their costs count)
+    # executions the env flagged as anomalous (simulator failures: kept in the CSV, left
+    # out of the table, counted in summary["including_anomalous"])
     summary["anomalous_executions"] = dict(sorted(Counter(e.method for e in result.executions if e.anomaly).items()))
     table = markdown_table(args.task, result)
     atomic_write_bytes((table + "\n").encode(), out / "table.md")

@@ -128,8 +128,10 @@ class Execution:
         seed: The simulation seed.
         cost: The simulated cost.
         anomaly: Whether the env flagged the simulation as anomalous
-            (``info["anomaly"]``). The cost is kept as simulated (it counts in the
-            summaries); reports list how many executions of each method were anomalous.
+            (``info["anomaly"]``: a physically impossible outcome, such as the patty
+            pushed through the table top and launched metres away). The cost is kept as
+            simulated, but :func:`relative_to_baseline` leaves such executions out
+            unless asked, as the cost model leaves them out of its data.
     """
 
     repetition: int
@@ -145,6 +147,7 @@ def relative_to_baseline(
     *,
     baseline: str = "WARP",
     confidence: float = 0.95,
+    include_anomalous: bool = False,
 ) -> dict[str, tuple[float, float, int]]:
     """Each method's cost minus the baseline's mean, paired per repetition and object.
 
@@ -154,9 +157,12 @@ def relative_to_baseline(
 
     Args:
         executions: All executions, the baseline's included. Executions with a
-            non-finite cost are skipped.
+            non-finite cost are skipped, and so are those flagged anomalous unless
+            ``include_anomalous``.
         baseline: The baseline method's name.
         confidence: The interval's coverage.
+        include_anomalous: Count executions the env flagged anomalous with their
+            simulated cost.
 
     Returns:
         ``{method: (mean, half_width, n)}`` for every method other than the baseline.
@@ -164,6 +170,7 @@ def relative_to_baseline(
     Raises:
         InputDataError: If some (repetition, object) of a method has no baseline run.
     """
+    executions = [e for e in executions if include_anomalous or not e.anomaly]
     base: dict[tuple[int, str], list[float]] = {}
     for e in executions:
         if e.method == baseline and math.isfinite(e.cost):

@@ -337,13 +337,23 @@ class ProtocolResult:
     """All executions and the summary table of a protocol run."""
 
     executions: list[Execution]
+    #: ``{method: (mean, ci, n)}`` against WARP, without the anomalous executions.
     table: dict[str, tuple[float, float, int]]
     repetitions: list[RepetitionOutput]
 
+    @property
+    def table_including_anomalous(self) -> dict[str, tuple[float, float, int]]:
+        """:attr:`table` with the executions flagged anomalous counted at their cost."""
+        return relative_to_baseline(self.executions, baseline="WARP", include_anomalous=True)
+
     def to_json(self) -> dict[str, Any]:
-        """``{"SST-W": [mean, ci], ..., "n": ...}`` as in the issue's format."""
+        """``{"SST-W": [mean, ci], ..., "n": ...}`` as in the issue's format, and the
+        same with anomalous executions counted under ``"including_anomalous"``."""
         out: dict[str, Any] = {f"{m}-W": [mean, ci] for m, (mean, ci, _) in self.table.items()}
         out["n"] = {f"{m}-W": n for m, (_, _, n) in self.table.items()}
+        out["including_anomalous"] = {
+            f"{m}-W": [mean, ci, n] for m, (mean, ci, n) in self.table_including_anomalous.items()
+        }
         return out
 
 
@@ -355,7 +365,8 @@ def run_protocol(
     data: TaskData | None = None,
     log: Callable[[str], None] = print,
 ) -> ProtocolResult:
-    """Run every repetition and summarise each method against WARP."""
+    """Run every repetition and summarise each method against WARP (executions the env
+    flagged anomalous are left out of the summary; see :func:`relative_to_baseline`)."""
     data = data if data is not None else read_task_data(config)
     splits = protocol_splits(
         data.spec.catalogue,

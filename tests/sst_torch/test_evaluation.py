@@ -69,6 +69,19 @@ def test_relative_to_baseline_pairs_per_object_and_repetition():
     assert "SST-W | -0.100" in summarise(out)
 
 
+def test_anomalous_executions_are_left_out_unless_asked():
+    ex = [Execution(0, "A", "WARP", s, 0.4) for s in range(3)]
+    ex += [Execution(0, "A", "SST", 10 + s, 0.3) for s in range(3)]
+    ex.append(Execution(0, "A", "SST", 99, 12.0, anomaly=True))  # patty launched through the table
+    ex.append(Execution(0, "A", "WARP", 98, 9.0, anomaly=True))
+    out = relative_to_baseline(ex)
+    assert out["SST"][0] == pytest.approx(-0.1) and out["SST"][2] == 3
+    counted = relative_to_baseline(ex, include_anomalous=True)
+    warp_mean = (3 * 0.4 + 9.0) / 4
+    assert counted["SST"][2] == 4
+    assert counted["SST"][0] == pytest.approx((3 * 0.3 + 12.0) / 4 - warp_mean)
+
+
 def test_missing_baseline_is_an_error():
     ex = [Execution(0, "A", "WARP", 0, 0.5), Execution(0, "B", "SST", 1, 0.1)]
     with pytest.raises(InputDataError, match="'B'"):

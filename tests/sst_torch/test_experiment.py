@@ -63,7 +63,7 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     assert all(math.isfinite(e.cost) and 0 <= e.cost <= 1 for e in result.executions)
     assert set(result.table) == set(METHODS) - {"WARP"}
     out = result.to_json()
-    assert set(out) == {"SST-W", "FSST-W", "R-W", "SSTpartial-W", "n"}
+    assert set(out) == {"SST-W", "FSST-W", "R-W", "SSTpartial-W", "n", "including_anomalous"}
     assert out["n"]["SST-W"] == 4
     # Every method runs on the same objects with the same seeds: the pairing.
     pairs = {}
