@@ -315,10 +315,11 @@ def search_scoop_demo(
     draw comes from ``np.random.default_rng(seed)``.
 
     With the fixed physics it finds nothing for ``spatula_thick``, ``spatula_short`` and
-    ``spatula_mini`` (best about 0.33 m, also with 16 iterations of 64): the thick head's
-    6 mm, 40-degree bevel (the heads that pass are at most 4 mm and 30 degrees) kicks the
-    patty forwards on first contact instead of sliding under it, and the 65 and 60 mm heads, shorter than the 80 mm patty, carry it
-    overhanging the tip, so it slides off when the sweep stops at the start of stage 2.
+    ``spatula_mini`` (best about 0.33 m, also with 16 iterations of 64; they were retired
+    from the catalogue for it): the thick head's 6 mm, 40-degree bevel kicks the patty
+    forwards on first contact instead of sliding under it, and the 65 and 60 mm heads,
+    shorter than the 80 mm patty, carry it overhanging the tip, so it slides off when
+    the sweep stops at the start of stage 2.
 
     Returns:
         As :func:`find_scoop_demo`, with ``"method": "cem"``.

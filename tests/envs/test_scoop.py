@@ -16,9 +16,9 @@ from envs.sim.poses import psi_frame
 #: which is why they left the catalogue (envs.objects.RETIRED_SPATULAS).
 NO_SCOOP_REASONS = {
     "spatula_thick": (
-        "its head is 6 mm thick with a 40-degree bevel (the heads that pass are at most 4 mm "
-        "and 30 degrees): on first contact the bevel kicks the patty forwards, which is then "
-        "pushed along the table, never onto the head"
+        "its head is 6 mm thick with a 40-degree bevel (of the heads that pass, the thickest "
+        "is 5.1 mm with a 16-degree bevel): on first contact the bevel kicks the patty "
+        "forwards, which is then pushed along the table, never onto the head"
     ),
     "spatula_short": (
         "its 65 mm head is shorter than the 80 mm patty: the patty is scooped but rides "
