@@ -185,7 +185,9 @@ def relative_to_baseline(
         if key not in base:
             raise InputDataError(
                 f"{e.method} ran on {e.object!r} in repetition {e.repetition}, but the "
-                f"baseline {baseline!r} did not; run the baseline there too"
+                f"baseline {baseline!r} has no valid execution there (none ran, or all had "
+                "a non-finite cost or were flagged anomalous); run the baseline there "
+                "(again, with other seeds), or pass include_anomalous=True"
             )
         diffs.setdefault(e.method, []).append(e.cost - float(np.mean(base[key])))
     return {m: (*mean_ci(d, confidence=confidence), len(d)) for m, d in diffs.items()}

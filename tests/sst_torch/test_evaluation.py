@@ -74,6 +74,9 @@ def test_anomalous_executions_are_left_out_unless_asked():
     ex += [Execution(0, "A", "SST", 10 + s, 0.3) for s in range(3)]
     ex.append(Execution(0, "A", "SST", 99, 12.0, anomaly=True))  # patty launched through the table
     ex.append(Execution(0, "A", "WARP", 98, 9.0, anomaly=True))
+    only_anomalous = [Execution(0, "B", "WARP", 0, 9.0, anomaly=True), Execution(0, "B", "SST", 1, 0.3)]
+    with pytest.raises(InputDataError, match="flagged anomalous"):
+        relative_to_baseline(ex + only_anomalous)
     out = relative_to_baseline(ex)
     assert out["SST"][0] == pytest.approx(-0.1) and out["SST"][2] == 3
     counted = relative_to_baseline(ex, include_anomalous=True)
