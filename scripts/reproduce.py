@@ -25,7 +25,6 @@ import csv
 import io
 import subprocess
 import time
-from collections import Counter
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -103,13 +102,13 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
         if method in result.table:
             mean, ci, n = result.table[method]
             lines.append(f"| {method}-W | {mean:+.3f} ± {ci:.3f} (n={n}) |")
-    anomalous = Counter(e.method for e in result.executions if e.anomaly)
+    anomalous = result.anomalous_executions
     if anomalous:
         counted = result.table_including_anomalous
         lines += [
             "",
             f"Left out: {sum(anomalous.values())} executions the env flagged anomalous ("
-            + ", ".join(f"{m} {k}" for m, k in sorted(anomalous.items()))
+            + ", ".join(f"{m} {k}" for m, k in anomalous.items())
             + "). Counted at their simulated cost: "
             + ", ".join(f"{m}-W {counted[m][0]:+.3f} ± {counted[m][1]:.3f}" for m in counted)
             + ".",
@@ -226,7 +225,7 @@ def main() -> None:
     }
     # executions the env flagged as anomalous (simulator failures: kept in the CSV, left
     # out of the table, counted in summary["including_anomalous"])
-    summary["anomalous_executions"] = dict(sorted(Counter(e.method for e in result.executions if e.anomaly).items()))
+    summary["anomalous_executions"] = result.anomalous_executions
     table = markdown_table(args.task, result)
     atomic_write_bytes((table + "\n").encode(), out / "table.md")
     atomic_json_dump(summary, out / "results.json")

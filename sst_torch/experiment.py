@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import importlib
 import math
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -340,6 +341,12 @@ class ProtocolResult:
     #: ``{method: (mean, ci, n)}`` against WARP, without the anomalous executions.
     table: dict[str, tuple[float, float, int]]
     repetitions: list[RepetitionOutput]
+
+    @property
+    def anomalous_executions(self) -> dict[str, int]:
+        """How many executions of each method the env flagged anomalous (sorted by method)."""
+        counts = Counter(e.method for e in self.executions if e.anomaly)
+        return dict(sorted(counts.items()))
 
     @property
     def table_including_anomalous(self) -> dict[str, tuple[float, float, int]]:
