@@ -88,6 +88,8 @@ class Args:
     """Cost-model kernel: "product" or "rbf"."""
     psi_features: str = "points"
     """What the cost model's kernel sees of psi: "points" (p1, p2) or "direction" (p1 and the unit p2 - p1)."""
+    prior_mean: str = "learned"
+    """The GP's constant prior mean: "learned" (fitted) or "worst" (fixed at the highest training cost)."""
     seed: int = 0
     """Seed of every random choice."""
     workers: int | None = None
@@ -97,7 +99,7 @@ class Args:
     cache_dir: str = "runs/eval_cache"
     """The runner's result cache (reruns skip finished simulations)."""
     warm_start: bool = False
-    """Warm-start the GP refits from the previous fit (7.4x faster; a resumed run then does not repeat the uninterrupted one exactly)."""
+    """Warm-start the GP refits from the previous fit (7.4x faster; a rerun replays the same chain of fits, so it repeats the first run)."""
     quick: bool = False
     """A tiny run: 5 iterations, 20 random controls, budget 5."""
     no_progress: bool = False
@@ -133,7 +135,9 @@ def main() -> None:
     fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
     config = CollectionConfig(
         env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
-        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(kernel=args.kernel, psi_features=args.psi_features, warm_start=args.warm_start),
+        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(
+            kernel=args.kernel, psi_features=args.psi_features, prior_mean=args.prior_mean, warm_start=args.warm_start
+        ),
     )
     runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
     with Runner(runner_config) as runner:
@@ -238,7 +242,8 @@ def main() -> None:
         "random_best_mean": sum(random_best.values()) / len(random_best),
         "kernels_leave_one_object_out": kernels,
         "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,
-        "iterations": args.iterations, "initial": args.initial, "kernel": args.kernel, "psi_features": args.psi_features, "seed": args.seed, "executed": executed,
+        "iterations": args.iterations, "initial": args.initial, "kernel": args.kernel, "psi_features": args.psi_features,
+        "prior_mean": args.prior_mean, "seed": args.seed, "executed": executed,
         "wall_s": round(time.monotonic() - start, 1),
     }
     report["targets_met"] = {

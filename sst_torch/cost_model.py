@@ -83,6 +83,8 @@ KernelName = Literal["product", "rbf"]
 _KERNELS = ("product", "rbf")
 PsiFeatures = Literal["points", "direction"]
 _PSI_FEATURES = ("points", "direction")
+PriorMean = Literal["learned", "worst"]
+_PRIOR_MEANS = ("learned", "worst")
 #: Length (m) below which ``p2 - p1`` counts as no direction in the ``"direction"`` features.
 _DIRECTION_EPS = 1e-6
 
@@ -106,6 +108,14 @@ class CostModelConfig:
             use of ``psi`` (:func:`envs.sim.poses.psi_frame`); the length of ``p2 - p1``,
             which does not change an execution, is then not a dimension the GP must learn
             to ignore. Applied by :class:`PsiDirectionFeatures` before normalisation.
+        prior_mean: The GP's constant prior mean, which is what it predicts far from
+            every execution. ``"learned"`` (default, BoTorch's): fitted with the other
+            hyperparameters, so it ends near the average training cost; when the data
+            are demonstrations and UCB executions, that is the cost of a good control,
+            and controls far from all data are predicted to be about as good. ``"worst"``:
+            fixed at the highest training cost (not fitted), the pessimistic prior of
+            manipulation, where most of the control box fails: a control is predicted
+            to work only near executions that worked.
         warm_start: Start each fit's hyperparameter search from the previous fit's
             hyperparameters (kernel, likelihood and mean; the outcome standardisation is
             always recomputed). In a collection loop each fit adds a few points, so the
@@ -119,6 +129,7 @@ class CostModelConfig:
 
     kernel: KernelName = "product"
     psi_features: PsiFeatures = "points"
+    prior_mean: PriorMean = "learned"
     theta_margin: float = 0.1
     max_fit_attempts: int = 5
     warm_start: bool = False
@@ -126,6 +137,8 @@ class CostModelConfig:
     def __post_init__(self) -> None:
         if self.kernel not in _KERNELS:
             raise ConfigError(f"kernel={self.kernel!r} is unknown; use one of {_KERNELS}.")
+        if self.prior_mean not in _PRIOR_MEANS:
+            raise ConfigError(f"prior_mean={self.prior_mean!r} is unknown; use one of {_PRIOR_MEANS}.")
         if self.psi_features not in _PSI_FEATURES:
             raise ConfigError(
                 f"psi_features={self.psi_features!r} is unknown; use one of {_PSI_FEATURES}."
@@ -393,6 +406,7 @@ class CostModel:
         model = self._build(X, cost)
         if self.config.warm_start and self.model is not None:
             _copy_hyperparameters(self.model, model)
+            self._pin_mean(model)
         mll = ExactMarginalLogLikelihood(model.likelihood, model)
         try:
             with warnings.catch_warnings():
@@ -446,7 +460,7 @@ class CostModel:
         transform = Normalize(d=X.shape[1], bounds=feature_bounds(self.bounds, features))
         if features == "direction":
             transform = ChainedInputTransform(features=PsiDirectionFeatures(), normalize=transform)
-        return SingleTaskGP(
+        model = SingleTaskGP(
             X,
             y.unsqueeze(-1),
             likelihood=likelihood,
@@ -454,6 +468,14 @@ class CostModel:
             input_transform=transform,
             outcome_transform=Standardize(m=1),
         ).to(DTYPE)
+        self._pin_mean(model)
+        return model
+
+    def _pin_mean(self, model: SingleTaskGP) -> None:
+        """With ``prior_mean="worst"``, fix the constant mean at the highest (standardised) cost."""
+        if self.config.prior_mean == "worst":
+            model.mean_module.constant = model.train_targets.max()
+            model.mean_module.raw_constant.requires_grad_(False)
 
     # ------------------------------------------------------------------ prediction
     def predict(self, theta: Tensor, psi: Tensor) -> tuple[Tensor, Tensor]:

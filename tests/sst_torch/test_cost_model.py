@@ -63,6 +63,22 @@ def test_fits_and_predicts_held_out_cost(kernel: str) -> None:
     assert far > near
 
 
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_worst_prior_mean_predicts_the_highest_cost_far_from_data(warm_start: bool) -> None:
+    theta, psi, cost = data(200)
+    keep = cost < 0.6  # only good executions, as demonstrations and UCB give (about 40)
+    config = CostModelConfig(prior_mean="worst", warm_start=warm_start)
+    model = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=D), config=config)
+    model.fit(theta[keep][:10], psi[keep][:10], cost[keep][:10])
+    model.update(theta[keep][10:], psi[keep][10:], cost[keep][10:])  # the warm-started refit re-pins the mean
+    far_psi = torch.full((6,), 2.0, dtype=D)  # ten box widths from every execution
+    far = model.predict(torch.tensor([1.0, 1.0], dtype=D), far_psi)[0]
+    torch.testing.assert_close(far, cost[keep].max(), atol=1e-3, rtol=0.0)
+    assert not model.model.mean_module.raw_constant.requires_grad
+    learned = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=model.theta_bounds).fit(theta[keep], psi[keep], cost[keep])
+    assert learned.predict(torch.tensor([1.0, 1.0], dtype=D), far_psi)[0] < far - 0.05
+
+
 def test_warm_started_refit_matches_a_cold_fit() -> None:
     theta, psi, cost = data(120, seed=3)
     warm = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(warm_start=True))
@@ -179,6 +195,8 @@ def test_bad_settings_raise() -> None:
         CostModelConfig(kernel="linear")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="theta_margin"):
         CostModelConfig(theta_margin=-1.0)
+    with pytest.raises(ConfigError, match="prior_mean='zero'"):
+        CostModelConfig(prior_mean="zero")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="psi_features='angles'"):
         CostModelConfig(psi_features="angles")  # type: ignore[arg-type]
     theta, psi, cost = data(5)
