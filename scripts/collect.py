@@ -27,6 +27,7 @@ from sst_torch.acquisition import (
     AcquisitionConfig,
     CollectionConfig,
     collect,
+    model_checkpoint_path,
     read_task,
 )
 from sst_torch.cost_model import latent_bounds
@@ -61,7 +62,7 @@ class Args:
     seed: int = 0
     """Seed of every random choice."""
     output: str | None = None
-    """Dataset file; default runs/collect_<task>.pt. The cost model goes to <stem>_cost_model.pt."""
+    """Dataset file; default runs/collect_<task>.pt. The cost model goes to <stem>_cost_model.pt after every batch."""
     backend: str = "local"
     """Runner backend: "local" (process pool) or "ray"."""
     ray_address: str | None = None
@@ -139,9 +140,9 @@ def main() -> None:
             resume=args.resume,
         )
         executed = runner.n_executed
-    model.save(output.with_name(output.stem + "_cost_model.pt"))
     summary = {
         "output": str(output),
+        "cost_model": str(model_checkpoint_path(output)),
         "rows": len(data),
         "executed": executed,
         "failed": int((~torch.isfinite(data.cost)).sum()),

@@ -80,7 +80,7 @@ class Args:
     data_candidates: int = 0
     """SST/FSST also score the controls in the cost model's data and this many perturbations of the best (SSTPolicyConfig.data_candidates; 0: uniform samples only, as in the paper)."""
     warm_start: bool = False
-    """Warm-start the GP refits (7.4x faster refits; the committed results/ used it; a resumed run then does not repeat the controls exactly)."""
+    """Warm-start the GP refits (7.4x faster refits; the committed results/ used it; a resumed run continues from the models saved beside each dataset, so it repeats the controls exactly)."""
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
     no_progress: bool = False

@@ -40,6 +40,7 @@ __all__ = [
     "CollectionConfig",
     "Dataset",
     "collect",
+    "model_checkpoint_path",
     "TaskSpec",
     "job_seed",
     "propose_controls",
@@ -306,8 +307,11 @@ def collect(
     controls per object, when set). Each later round proposes, for every
     object that has UCB executions left, ``q`` controls by UCB with its theta fixed,
     runs them all as one runner batch, saves the dataset and refits the cost model on
-    all data. The model of a round depends only on the data of earlier rounds, so a
-    resumed run proposes the same controls (and hits the runner's cache).
+    all data. With ``output``, each fitted model is saved too, next to the dataset
+    (:func:`model_checkpoint_path`), so a resumed run continues from the same model,
+    including a warm-started one (``CostModelConfig.warm_start``), whose fit depends on
+    the previous fits: a resumed run proposes the same controls as an uninterrupted
+    one (and hits the runner's cache).
 
     Args:
         objects: Names of the policy objects.
@@ -380,7 +384,17 @@ def collect(
         if out_path is not None:
             data.save(out_path)
 
-    model = CostModel(psi_bounds=psi_bounds, theta_bounds=theta_bounds, config=config.cost_model)
+    model_path = None if out_path is None else model_checkpoint_path(out_path)
+    restored = None
+    if resume and model_path is not None and model_path.exists() and len(data):
+        restored = _restore_model(model_path, data, psi_bounds, theta_bounds, config.cost_model)
+    model = restored or CostModel(psi_bounds=psi_bounds, theta_bounds=theta_bounds, config=config.cost_model)
+
+    def refit() -> None:
+        model.fit(data.theta, data.psi, data.model_cost)
+        if model_path is not None:
+            model.save(model_path)
+
     if len(data) == 0:
         demos = []
         for i, name in enumerate(objects):
@@ -389,7 +403,8 @@ def collect(
         run_round(demos, "demo", 0)
     if config.initial and "sobol" not in data.source:
         run_round(_space_filling(objects, psi_bounds, object_psi_bounds, config), "sobol", 0)
-    model.fit(data.theta, data.psi, data.model_cost)
+    if restored is None or restored.all_count < len(data):
+        refit()  # (a restored model fitted on all of the data is the model that was saved)
     if on_batch is not None:
         on_batch(data, model)
     round_index = max(data.rounds) + 1
@@ -409,11 +424,50 @@ def collect(
         if not batch:
             break
         run_round(batch, "ucb", round_index)
-        model.fit(data.theta, data.psi, data.model_cost)
+        refit()
         if on_batch is not None:
             on_batch(data, model)
         round_index += 1
     return data, model
+
+
+def model_checkpoint_path(output: str | PathLike[str]) -> Path:
+    """Where :func:`collect` saves the cost model of a dataset saved at ``output``.
+
+    ``runs/pour_data.pt`` gives ``runs/pour_data_cost_model.pt``; load it with
+    :meth:`CostModel.load <sst_torch.cost_model.CostModel.load>`.
+    """
+    output = Path(output)
+    return output.with_name(f"{output.stem}_cost_model{output.suffix or '.pt'}")
+
+
+def _restore_model(
+    path: Path, data: Dataset, psi_bounds: Tensor, theta_bounds: Tensor, config: CostModelConfig
+) -> CostModel | None:
+    """The saved model if it was fitted, with these settings, on a prefix of ``data``."""
+    try:
+        model = CostModel.load(path)
+    except (InputDataError, RuntimeError, KeyError, TypeError) as exc:
+        warnings.warn(f"Ignoring the cost model at {path} ({exc!r}); refitting from the data.", stacklevel=3)
+        return None
+    n = model.all_count
+    X = torch.cat([data.theta, data.psi], dim=-1)
+    saved_X, saved_cost = model.all_data
+    if (
+        model.config != config
+        or n > len(data)
+        or X.shape[1] != model.bounds.shape[1]
+        or not torch.equal(model.psi_bounds, psi_bounds.to(model.psi_bounds))
+        or not torch.equal(model.theta_bounds, theta_bounds.to(model.theta_bounds))
+        or not torch.equal(saved_X, X[:n])
+        or not torch.allclose(saved_cost, data.model_cost[:n], rtol=0.0, atol=0.0, equal_nan=True)
+    ):
+        warnings.warn(
+            f"The cost model at {path} was not fitted on this dataset with these settings; refitting from the data.",
+            stacklevel=3,
+        )
+        return None
+    return model
 
 
 def _space_filling(

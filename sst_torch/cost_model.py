@@ -123,8 +123,10 @@ class CostModelConfig:
             ``scripts/bench_cost_model.py``). The first fit, and a fit whose shapes do
             not match the previous one, start from BoTorch's defaults. Off by default:
             a warm-started fit depends on the history of fits, not only on the data, so
-            a resumed collection (which refits from scratch) would not repeat the
-            uninterrupted run's models and controls exactly.
+            a model fitted once on a collected dataset differs slightly from the
+            collection's last model. :func:`~sst_torch.acquisition.collect` saves each
+            fitted model beside its dataset, so a resumed collection continues from it
+            and repeats the uninterrupted run's models and controls exactly.
     """
 
     kernel: KernelName = "product"
@@ -332,6 +334,16 @@ class CostModel:
     def is_fitted(self) -> bool:
         """Whether a model is available for prediction."""
         return self.model is not None
+
+    @property
+    def all_count(self) -> int:
+        """Number of executions given to the last fit, including dropped (non-finite) ones."""
+        return self._all_X.shape[0]
+
+    @property
+    def all_data(self) -> tuple[Tensor, Tensor]:
+        """``(X, cost)`` of every execution given to the last fit: `n x (k + 6)` and `n` (NaN kept)."""
+        return self._all_X, self._all_y
 
     @property
     def num_data(self) -> int:

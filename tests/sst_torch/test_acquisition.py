@@ -13,7 +13,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-import sst_toy_env  # noqa: E402
+import sst_toy_env  # noqa: E402, F401  (registers the toy env)
 from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv, toy_cost  # noqa: E402
 
 from sst_torch.acquisition import (  # noqa: E402
@@ -123,6 +123,58 @@ def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
         for n in names:
             rows = [c for o, c in zip(more.objects, more.cost.tolist()) if o == n]
             assert min(rows) < 0.2
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def test_warm_started_collection_resumes_exactly(tmp_path: Path) -> None:
+    """A warm-started fit depends on the previous fits; the saved model carries them over."""
+    import dataclasses
+    import shutil
+
+    from sst_torch.acquisition import model_checkpoint_path
+    from sst_torch.cost_model import CostModelConfig
+
+    names = ["cup_a", "cup_c"]
+    env = ToyPourEnv()
+    kw = dict(
+        objects=names, thetas=torch.stack([THETA[n] for n in names]),
+        demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names},
+        psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(torch.stack(list(THETA.values()))),
+        config=CollectionConfig(env_id=ENV_ID, iterations=4, seed=5, acquisition=FAST, env_module="sst_toy_env",
+                                cost_model=CostModelConfig(warm_start=True)),
+    )
+    with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(tmp_path / "cache"))) as runner:
+        whole, whole_model = collect(runner=runner, output=tmp_path / "whole.pt", **kw)
+        assert model_checkpoint_path(tmp_path / "whole.pt") == tmp_path / "whole_cost_model.pt"
+        torch.testing.assert_close(CostModel.load(tmp_path / "whole_cost_model.pt").predict(THETA["cup_c"], whole.psi)[0],
+                                   whole_model.predict(THETA["cup_c"], whole.psi)[0])
+        for lag in (0, 1):  # 1: killed after a round's data was saved but before its model was
+            out = tmp_path / f"cut{lag}.pt"
+            ckpt = model_checkpoint_path(out)
+            rounds = []
+
+            def stop(data: Dataset, model: CostModel, out=out, ckpt=ckpt, rounds=rounds) -> None:
+                rounds.append(len(data))
+                shutil.copy(ckpt, tmp_path / f"round{len(rounds)}.pt")
+                if len(rounds) == 3:
+                    if lag:
+                        shutil.copy(tmp_path / "round2.pt", ckpt)
+                    raise _Interrupt
+
+            with pytest.raises(_Interrupt):
+                collect(runner=runner, output=out, on_batch=stop, **kw)
+            assert len(Dataset.load(out)) == rounds[-1] < len(whole)
+            resumed, model = collect(runner=runner, output=out, resume=True, **kw)
+            assert torch.equal(resumed.psi, whole.psi)
+            torch.testing.assert_close(model.predict(THETA["cup_a"], whole.psi)[0], whole_model.predict(THETA["cup_a"], whole.psi)[0])
+        # a model saved with other settings is not reused: a warning, and a fit from the data
+        other = dataclasses.replace(kw["config"], cost_model=CostModelConfig(kernel="rbf"))
+        with pytest.warns(UserWarning, match="not fitted on this dataset with these settings"):
+            _, refitted = collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **{**kw, "config": other})
+        assert refitted.config.kernel == "rbf" and refitted.num_data == whole_model.num_data
 
 
 def test_collect_space_filling_controls_count_in_the_budget(tmp_path: Path) -> None:
