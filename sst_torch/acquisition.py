@@ -14,6 +14,7 @@ atomically after every batch, and ``resume=True`` continues it.
 from __future__ import annotations
 
 import math
+import pickle
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -32,7 +33,7 @@ from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save
 from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig
-from sst_torch.errors import ConfigError, InputDataError
+from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
 from sst_torch.runner import Job, JobResult, Runner
 
 __all__ = [
@@ -388,10 +389,29 @@ def collect(
     restored = None
     if resume and model_path is not None and model_path.exists() and len(data):
         restored = _restore_model(model_path, data, psi_bounds, theta_bounds, config.cost_model)
-    model = restored or CostModel(psi_bounds=psi_bounds, theta_bounds=theta_bounds, config=config.cost_model)
+    model = restored if restored is not None else CostModel(
+        psi_bounds=psi_bounds, theta_bounds=theta_bounds, config=config.cost_model
+    )
+
+    warned = [0]  # executions left out of the model that a warning has named so far
 
     def refit() -> None:
-        model.fit(data.theta, data.psi, data.model_cost)
+        # CostModel.fit warns about every left-out point on every refit; here each is
+        # named once, in the round it arrives.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DroppedDataWarning)
+            model.fit(data.theta, data.psi, data.model_cost)
+        left_out = (~torch.isfinite(data.model_cost)).nonzero().flatten().tolist()
+        if len(left_out) > warned[0]:
+            new = left_out[warned[0]:]
+            warnings.warn(
+                f"Left {len(new)} execution(s) out of the cost model (dataset rows {new}): a NaN or "
+                f"inf cost (failed simulation) or flagged anomalous; they stay in the dataset "
+                f"({len(left_out)} of {len(data)} left out so far).",
+                DroppedDataWarning,
+                stacklevel=3,
+            )
+            warned[0] = len(left_out)
         if model_path is not None:
             model.save(model_path)
 
@@ -447,7 +467,7 @@ def _restore_model(
     """The saved model if it was fitted, with these settings, on a prefix of ``data``."""
     try:
         model = CostModel.load(path)
-    except (InputDataError, RuntimeError, KeyError, TypeError) as exc:
+    except (InputDataError, RuntimeError, KeyError, TypeError, EOFError, pickle.UnpicklingError) as exc:
         warnings.warn(f"Ignoring the cost model at {path} ({exc!r}); refitting from the data.", stacklevel=3)
         return None
     n = model.all_count

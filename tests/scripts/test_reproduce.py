@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -15,7 +18,7 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     out = tmp_path / "repro"
     summary_path = tmp_path / "scoop.json"
     subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick",
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick", "--warm-start",
          "--no-progress", "--workers", "2", "--out", str(out), "--json", str(summary_path)],
         check=True, cwd=ROOT, timeout=600,
     )
@@ -36,10 +39,11 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     assert "SST-W" in (out / "table.md").read_text()
     grid = json.loads((out / "warp_grid.json").read_text())
     assert len(grid) == 12
-    # A second run resumes: every simulation comes from the cache.
+    # A second run resumes: every simulation comes from the cache. The collections are
+    # warm-started, so this holds only because each resumes from its saved cost model.
     cached = len(list((out / "cache").glob("*.json")))
     subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick",
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick", "--warm-start",
          "--no-progress", "--workers", "2", "--out", str(out)],
         check=True, cwd=ROOT, timeout=600,
     )
@@ -50,7 +54,7 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     # SST's and FSST's test executions change, WARP's and R's come from the cache.
     dataset = (out / "rep0_dataset.pt").read_bytes()
     subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick",
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick", "--warm-start",
          "--no-progress", "--workers", "2", "--out", str(out), "--data-candidates", "64"],
         check=True, cwd=ROOT, timeout=600,
     )
@@ -66,9 +70,13 @@ def test_reproduce_quick_writes_every_output(tmp_path):
 
 def test_demo_runs_end_to_end_on_a_small_budget(tmp_path):
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "demo.py"), "--iterations", "1",
+        [sys.executable, str(ROOT / "scripts" / "demo.py"), "--iterations", "1", "--executions", "2",
          "--policy-objects", "2", "--frames", "3", "--out", str(tmp_path)],
         check=True, cwd=ROOT, timeout=600, capture_output=True, text=True,
     )
-    assert "SST  psi" in proc.stdout and "WARP psi" in proc.stdout
+    for name in ("SST ", "WARP"):
+        line = next(row for row in proc.stdout.splitlines() if row.strip().startswith(f"{name} psi"))
+        mean = float(re.search(r"mean cost = ([\d.]+)", line).group(1))
+        costs = [float(c) for c in re.search(r"\(([\d., ]+)\)", line).group(1).split(",")]
+        assert len(costs) == 2 and mean == pytest.approx(sum(costs) / 2, abs=1e-3) and 0 <= mean <= 1
     assert (tmp_path / "sst_pour.png").stat().st_size > 0

@@ -175,6 +175,11 @@ def test_warm_started_collection_resumes_exactly(tmp_path: Path) -> None:
         with pytest.warns(UserWarning, match="not fitted on this dataset with these settings"):
             _, refitted = collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **{**kw, "config": other})
         assert refitted.config.kernel == "rbf" and refitted.num_data == whole_model.num_data
+        # an unreadable one neither: a warning, a fit from the data, and the data kept
+        model_checkpoint_path(tmp_path / "whole.pt").write_bytes(b"not a model")
+        with pytest.warns(UserWarning, match="Ignoring the cost model"):
+            kept, _ = collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **kw)
+        assert torch.equal(kept.psi, whole.psi)
 
 
 def test_collect_space_filling_controls_count_in_the_budget(tmp_path: Path) -> None:
@@ -204,6 +209,29 @@ def test_collect_space_filling_controls_count_in_the_budget(tmp_path: Path) -> N
     torch.testing.assert_close(again.psi, data.psi)  # seeded
     with pytest.raises(ConfigError, match="initial=5"):
         CollectionConfig(env_id=ENV_ID, iterations=4, initial=5)
+
+
+def test_collect_names_each_failed_execution_once(tmp_path: Path) -> None:
+    import re
+    import warnings
+
+    names = ["cup_a", "cup_c"]
+    env = ToyPourEnv()
+    # simulations with x1 > 0 raise: a NaN cost, kept in the dataset, left out of the model
+    cfg = CollectionConfig(env_id=ENV_ID, iterations=4, seed=1, acquisition=FAST, env_module="sst_toy_env",
+                           env_kwargs={"raise_above_x": 0.0})
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        data, model = collect(
+            objects=names, thetas=torch.stack([THETA[n] for n in names]),
+            demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names}, psi_bounds=PSI_BOUNDS,
+            theta_bounds=latent_bounds(torch.stack(list(THETA.values()))), runner=runner, config=cfg,
+        )
+    failed = (~torch.isfinite(data.cost)).nonzero().flatten().tolist()
+    assert failed and len(data) == 4 + 2 * 4 and model.num_data == len(data) - len(failed)
+    messages = [str(w.message) for w in caught if issubclass(w.category, DroppedDataWarning)]
+    named = [int(i) for m in messages for i in re.search(r"rows \[([\d, ]+)\]", m).group(1).split(",")]
+    assert named == failed  # each failed execution named once, in the round it arrived
 
 
 def test_anomalous_executions_are_recorded_but_left_out_of_the_model(tmp_path: Path) -> None:
