@@ -1,11 +1,13 @@
 """The end-to-end transfer demo (``make demo``): pour from a cup the system never saw.
 
 1. fit the shape space (PCA over CPD warps) on the catalogue cups but one;
-2. collect a small self-supervised data set with GP-UCB on a few of them;
-3. transfer a pour to the held-out cup with SST and with WARP, and print both costs;
+2. collect a self-supervised data set with GP-UCB on 4 of them (50 executions each, as
+   in the paper, with warm-started refits);
+3. transfer a pour to the held-out cup with SST and with WARP, execute each on 5 reset
+   seeds, and print the costs;
 4. write a PNG strip of rendered frames of the SST pour.
 
-It takes a few minutes on 2 cores. Everything is seeded.
+It takes about 2.5 minutes on 2 cores. Everything is seeded.
 
     python scripts/demo.py --novel cup_tulip --out runs/demo
 """
@@ -26,7 +28,7 @@ from sst_torch.acquisition import (
     collect,
     read_task,
 )
-from sst_torch.cost_model import latent_bounds
+from sst_torch.cost_model import CostModelConfig, latent_bounds
 from sst_torch.policies import SSTPolicy
 from sst_torch.policies.warp import WarpPolicy
 from sst_torch.runner import Job, Runner, RunnerConfig
@@ -41,8 +43,10 @@ class Args:
     """The held-out cup the pour is transferred to."""
     policy_objects: int = 4
     """How many of the other cups get self-supervised executions."""
-    iterations: int = 10
-    """GP-UCB executions per policy cup, after its two demonstrations."""
+    iterations: int = 50
+    """GP-UCB executions per policy cup, after its two demonstrations (50 as in the paper)."""
+    executions: int = 5
+    """Executions of each method on the novel cup, one per reset seed; the mean is reported."""
     frames: int = 6
     """Frames in the PNG strip."""
     seed: int = 0
@@ -101,6 +105,7 @@ def main() -> None:
                 iterations=args.iterations,
                 seed=args.seed,
                 acquisition=AcquisitionConfig(num_restarts=4, raw_samples=128),
+                cost_model=CostModelConfig(warm_start=True),
             ),
             on_batch=lambda d, m: print(f"{_elapsed(start)}   {len(d)} executions, mean cost {float(d.cost.nanmean()):.2f}"),
         )
@@ -110,11 +115,14 @@ def main() -> None:
         psi_sst = sst.act(cloud)
         warp = WarpPolicy(shape_space=space, demonstrations=task.demonstrations[canonical])
         psi_warp = torch.minimum(torch.maximum(warp.act(cloud), bounds[0]), bounds[1])
-        jobs = [Job(ENV_ID, args.novel, tuple(p.tolist()), seed=args.seed) for p in (psi_sst, psi_warp)]
-        res_sst, res_warp = runner.run(jobs)
-    print(f"{_elapsed(start)} transfer to the novel cup {args.novel}:")
-    print(f"    SST  psi = {np.round(psi_sst.numpy(), 3).tolist()}  cost = {res_sst.cost:.3f}")
-    print(f"    WARP psi = {np.round(psi_warp.numpy(), 3).tolist()}  cost = {res_warp.cost:.3f}")
+        seeds = [args.seed + i for i in range(args.executions)]
+        jobs = [Job(ENV_ID, args.novel, tuple(p.tolist()), seed=s) for p in (psi_sst, psi_warp) for s in seeds]
+        results = runner.run(jobs)
+    print(f"{_elapsed(start)} transfer to the novel cup {args.novel}, {args.executions} reset seeds each:")
+    for i, (name, psi) in enumerate((("SST ", psi_sst), ("WARP", psi_warp))):
+        costs = [r.cost for r in results[i * len(seeds) : (i + 1) * len(seeds)]]
+        print(f"    {name} psi = {np.round(psi.numpy(), 3).tolist()}  mean cost = {np.nanmean(costs):.3f}"
+              f"  ({', '.join(f'{c:.3f}' for c in costs)})")
     print("    (cost = fraction of the 40 particles that miss the receptacle)")
 
     import gymnasium as gym
