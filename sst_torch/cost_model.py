@@ -110,12 +110,12 @@ class CostModelConfig:
             to ignore. Applied by :class:`PsiDirectionFeatures` before normalisation.
         prior_mean: The GP's constant prior mean, which is what it predicts far from
             every execution. ``"learned"`` (default, BoTorch's): fitted with the other
-            hyperparameters, so it ends near the average training cost; when the data
-            are demonstrations and UCB executions, that is the cost of a good control,
-            and controls far from all data are predicted to be about as good. ``"worst"``:
-            fixed at the highest training cost (not fitted), the pessimistic prior of
-            manipulation, where most of the control box fails: a control is predicted
-            to work only near executions that worked.
+            hyperparameters (on one pouring collection it ended 1.2 standard deviations
+            above the average training cost, below the cost of a failed pour).
+            ``"worst"``: fixed at the highest training cost, not fitted: the pessimistic
+            prior of manipulation, where most of the control box fails, so a control is
+            predicted to work only near executions that worked. On pouring it ranked
+            held-out random controls worse (README, *Cost model*).
         warm_start: Start each fit's hyperparameter search from the previous fit's
             hyperparameters (kernel, likelihood and mean; the outcome standardisation is
             always recomputed). In a collection loop each fit adds a few points, so the
