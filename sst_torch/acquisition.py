@@ -393,17 +393,18 @@ def collect(
         psi_bounds=psi_bounds, theta_bounds=theta_bounds, config=config.cost_model
     )
 
-    warned = [0]  # executions left out of the model that a warning has named so far
+    warned = 0  # executions left out of the model that a warning has named so far
 
     def refit() -> None:
         # CostModel.fit warns about every left-out point on every refit; here each is
         # named once, in the round it arrives.
+        nonlocal warned
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DroppedDataWarning)
             model.fit(data.theta, data.psi, data.model_cost)
         left_out = (~torch.isfinite(data.model_cost)).nonzero().flatten().tolist()
-        if len(left_out) > warned[0]:
-            new = left_out[warned[0]:]
+        if len(left_out) > warned:
+            new = left_out[warned:]
             warnings.warn(
                 f"Left {len(new)} execution(s) out of the cost model (dataset rows {new}): a NaN or "
                 f"inf cost (failed simulation) or flagged anomalous; they stay in the dataset "
@@ -411,7 +412,7 @@ def collect(
                 DroppedDataWarning,
                 stacklevel=3,
             )
-            warned[0] = len(left_out)
+            warned = len(left_out)
         if model_path is not None:
             model.save(model_path)
 
