@@ -382,6 +382,17 @@ class Runner:
         queue = list(reversed(jobs))
         busy: list[_Worker] = []
         idle = list(self._workers[:n])
+        try:
+            self._drain(queue, busy, idle, finish)
+        except BaseException:
+            # Interrupted (Ctrl-C, a failing cache write): a busy worker still owes the
+            # result of its job, which the next batch would read as its own. Drop them.
+            for w in busy:
+                w.stop(kill=True)
+                self._workers.remove(w)
+            raise
+
+    def _drain(self, queue: list[Job], busy: list[_Worker], idle: list[_Worker], finish: Any) -> None:
         timeout = self.config.job_timeout_s
         while queue or busy:
             while queue and idle:

@@ -107,6 +107,28 @@ def test_cache_skips_finished_jobs_but_retries_errors(tmp_path: Path) -> None:
     assert not list(cache.glob(".*.tmp"))
 
 
+def test_interrupted_batch_leaves_no_stale_result_for_the_next(tmp_path: Path) -> None:
+    # A batch that raises midway (here: the cache write of its first result fails)
+    # leaves a worker still owing a result; the next batch must not read it as its own.
+    jobs = make_jobs(2, sleep_s=0.5)
+    fresh = make_jobs(6)[5]
+    with Runner(RunnerConfig(n_workers=2, progress=False, cache_dir=str(tmp_path / "cache"))) as runner:
+        store = runner._store
+
+        def failing_store(job: Job, result: object) -> None:
+            runner._store = store
+            raise OSError("disk full")
+
+        runner._store = failing_store
+        with pytest.raises(OSError, match="disk full"):
+            runner.run(jobs)
+        (res,) = runner.run([fresh])
+    assert res.ok and res.cost == pytest.approx(toy_cost(fresh.object, fresh.psi), abs=1e-5)
+    for path in (tmp_path / "cache").glob("*.json"):  # nothing cached under another job's key
+        entry = json.loads(path.read_text())
+        assert entry["cost"] == pytest.approx(toy_cost(entry["job"]["object"], entry["job"]["psi"]), abs=1e-5)
+
+
 _KILL_SCRIPT = """
 import sys
 sys.path.insert(0, {here!r})
