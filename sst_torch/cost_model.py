@@ -347,7 +347,7 @@ class CostModel:
 
     @property
     def num_data(self) -> int:
-        """Number of training points (finite costs)."""
+        """Number of training points (finite costs) of the current model."""
         return self.train_Y.shape[0]
 
     # ------------------------------------------------------------------ fitting
@@ -378,7 +378,8 @@ class CostModel:
         :attr:`~sst_torch.acquisition.Dataset.model_cost`) are dropped with a
         :class:`~sst_torch.errors.DroppedDataWarning` and kept in :attr:`dropped_X`.
         Duplicate points are fine. If the hyperparameter fit fails, the previous model
-        is kept (or, on a first fit, the initial hyperparameters), all data is kept,
+        is kept with its training data (or, on a first fit, the initial hyperparameters
+        on the new data), all data is kept in :attr:`all_data` for the next fit,
         :attr:`fit_failures` grows and a :class:`~sst_torch.errors.ModelFitWarning` is
         issued.
 
@@ -414,7 +415,6 @@ class CostModel:
         X, cost = X[finite], cost[finite]
         if self.theta_bounds is None:
             self.theta_bounds = latent_bounds(X[:, :-PSI_DIM], margin=self.config.theta_margin)
-        self.train_X, self.train_Y = X, cost
         model = self._build(X, cost)
         if self.config.warm_start and self.model is not None:
             _copy_hyperparameters(self.model, model)
@@ -437,8 +437,11 @@ class CostModel:
             if self.model is None:
                 model.load_state_dict(self._build(X, cost).state_dict())
                 self.model = model.eval()
+                self.train_X, self.train_Y = X, cost
+            # (otherwise train_X and train_Y stay the kept model's; all_data has everything)
             return self
         self.model = model.eval()
+        self.train_X, self.train_Y = X, cost
         self.last_fit_ok = True
         return self
 
@@ -532,6 +535,7 @@ class CostModel:
             "all_X": self._all_X,
             "all_y": self._all_y,
             "fit_failures": self.fit_failures,
+            "last_fit_ok": self.last_fit_ok,
             "model_state": self.model.state_dict(),
         }
 
@@ -568,7 +572,7 @@ class CostModel:
         model = out._build(out.train_X, out.train_Y)
         model.load_state_dict(state["model_state"])
         out.model = model.eval()
-        out.last_fit_ok = True
+        out.last_fit_ok = bool(state.get("last_fit_ok", True))
         return out
 
     def save(self, path: str | PathLike[str]) -> None:

@@ -143,7 +143,7 @@ def test_zero_points_raise_and_duplicates_are_fine() -> None:
     assert (mean - cost).abs().max() < 0.1
 
 
-def test_fit_failure_keeps_previous_model_and_all_data() -> None:
+def test_fit_failure_keeps_previous_model_and_all_data(tmp_path: Path) -> None:
     theta, psi, cost = data(25)
     kernel = FlakyKernel(ard_num_dims=8)
     model = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(theta), covar_module=kernel)
@@ -154,8 +154,12 @@ def test_fit_failure_keeps_previous_model_and_all_data() -> None:
     with pytest.warns(ModelFitWarning, match="keeping the previous model"):
         model.update(theta[20:], psi[20:], cost[20:])
     assert model.model is old and model.fit_failures == 1 and not model.last_fit_ok
-    assert model.num_data == 25  # all data kept for the next fit
+    assert model.all_count == 25 and model.num_data == 20  # all data kept; the model's own data
     torch.testing.assert_close(model.predict(theta, psi)[0].detach(), before)
+    model.save(tmp_path / "kept.pt")  # what was saved is the model that was kept
+    loaded = CostModel.load(tmp_path / "kept.pt", covar_module=FlakyKernel(ard_num_dims=8))
+    torch.testing.assert_close(loaded.predict(theta, psi)[0].detach(), before)
+    assert loaded.all_count == 25 and not loaded.last_fit_ok
     kernel.broken = False
     model.update(theta[:0], psi[:0], cost[:0])
     assert model.last_fit_ok and model.model.train_inputs[0].shape[0] == 25
