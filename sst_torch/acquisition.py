@@ -32,7 +32,7 @@ from botorch.utils.sampling import draw_sobol_samples
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save
-from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig
+from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds
 from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
 from sst_torch.runner import Job, JobResult, Runner
 
@@ -119,7 +119,7 @@ def propose_controls(
         )
     bounds = model.bounds.clone()
     if psi_bounds is not None:
-        bounds[:, k:] = _check_bounds(psi_bounds, PSI_DIM, "psi_bounds")
+        bounds[:, k:] = _as_bounds(psi_bounds, dim=PSI_DIM, name="psi_bounds")
     bounds[0, :k] = torch.minimum(bounds[0, :k], theta)
     bounds[1, :k] = torch.maximum(bounds[1, :k], theta)
     with torch.random.fork_rng(), warnings.catch_warnings():
@@ -279,13 +279,38 @@ class CollectionConfig:
         return out
 
 
-def _check_bounds(bounds: Tensor, dim: int, name: str) -> Tensor:
-    bounds = torch.as_tensor(bounds, dtype=DTYPE)
-    if bounds.shape != (2, dim):
-        raise InputDataError(f"{name} must have shape `2 x {dim}`; got {tuple(bounds.shape)}.")
-    if not (bounds[0] < bounds[1]).all():
-        raise InputDataError(f"{name} are out of order (need lower < upper): {bounds.tolist()}.")
-    return bounds
+def _flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        if isinstance(value, Mapping) and key != "env_kwargs":
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _check_resumable(data: Dataset, path: Path, config: CollectionConfig, objects: Sequence[str], thetas: Tensor) -> None:
+    """Raise if the dataset at ``path`` was collected with other settings, objects or latents."""
+    stored = data.config.get("collection", {})
+    # settings a dataset saved before they existed was collected with: their defaults
+    old = {**_flatten(CollectionConfig(env_id=config.env_id).to_dict()), **_flatten(stored)}
+    new = _flatten(config.to_dict())
+    differ = [
+        f"{key}: {old.get(key)!r} in the dataset, {value!r} given"
+        for key, value in new.items()
+        if old.get(key) != value and not (key == "iterations" and isinstance(old.get(key), int) and value >= old[key])
+    ]
+    if data.config.get("objects") != list(objects):
+        differ.insert(0, f"objects: {data.config.get('objects')} in the dataset, {list(objects)} given")
+    else:
+        rows = torch.tensor([objects.index(o) for o in data.objects], dtype=torch.long)
+        if len(data) and (data.theta.shape[1] != thetas.shape[1] or not torch.allclose(data.theta, thetas[rows], rtol=1e-6, atol=1e-9)):
+            differ.append("theta: the objects' latents differ from the dataset's (another shape space)")
+    if differ:
+        raise ConfigError(
+            f"resume: {path} was collected with other settings ({'; '.join(differ)}); resume with the "
+            "same settings (iterations may grow) or write to a new output path."
+        )
 
 
 def collect(
@@ -336,22 +361,30 @@ def collect(
         raise InputDataError(
             f"thetas must be `n_objects x k` with n_objects={len(objects)} >= 1; got {tuple(thetas.shape)}."
         )
-    psi_bounds = _check_bounds(psi_bounds, PSI_DIM, "psi_bounds")
-    theta_bounds = _check_bounds(theta_bounds, thetas.shape[1], "theta_bounds")
-    missing = [o for o in objects if o not in demonstrations]
-    if missing:
-        raise InputDataError(f"No demonstrations for objects {missing}; every object needs at least one.")
+    if not torch.isfinite(thetas).all():
+        bad = sorted({objects[i] for i in (~torch.isfinite(thetas)).nonzero()[:, 0].tolist()})
+        raise InputDataError(f"thetas of {bad} contain NaN or inf; check their shape encoding.")
+    if len(set(objects)) != len(objects):
+        raise InputDataError(f"objects must be distinct; got {list(objects)}.")
+    psi_bounds = _as_bounds(psi_bounds, dim=PSI_DIM, name="psi_bounds")
+    theta_bounds = _as_bounds(theta_bounds, dim=thetas.shape[1], name="theta_bounds")
+    for name in objects:
+        if name not in demonstrations:
+            raise InputDataError(f"No demonstrations for object {name!r}; every object needs at least one.")
+        demo = torch.as_tensor(demonstrations[name], dtype=DTYPE)
+        if demo.numel() == 0 or demo.shape[-1] != PSI_DIM or demo.dim() > 2 or not torch.isfinite(demo).all():
+            raise InputDataError(
+                f"The demonstrations of {name!r} must be a non-empty, finite `d x {PSI_DIM}` tensor; "
+                f"got shape {tuple(demo.shape)}."
+            )
+    for name, bounds in (object_psi_bounds or {}).items():
+        _as_bounds(bounds, dim=PSI_DIM, name=f"object_psi_bounds[{name!r}]")
     out_path = None if output is None else Path(output)
     record = {"collection": config.to_dict(), "objects": list(objects)}
 
     if resume and out_path is not None and out_path.exists():
         data = Dataset.load(out_path)
-        if data.config.get("collection", {}).get("env_id") != config.env_id or data.config.get("objects") != list(objects):
-            raise ConfigError(
-                f"--resume: {out_path} was collected with a different task or objects "
-                f"({data.config.get('collection', {}).get('env_id')}, {data.config.get('objects')}); "
-                "use a new output path or the same settings."
-            )
+        _check_resumable(data, out_path, config, objects, thetas)
     else:
         data = Dataset(config=record)
     data.config = record

@@ -60,6 +60,24 @@ def test_settings_are_validated() -> None:
             psi_bounds=PSI_BOUNDS.flip(0), theta_bounds=torch.tensor([[0.0, 0.0], [1.0, 1.0]]),
             runner=Runner(RunnerConfig(progress=False)), config=CollectionConfig(env_id=ENV_ID),
         )
+    # every input is checked before the first simulation (the runner here has no workers)
+    good = dict(
+        objects=["cup_a"], thetas=THETA["cup_a"][None], demonstrations={"cup_a": torch.zeros(1, 6)},
+        psi_bounds=PSI_BOUNDS, theta_bounds=torch.tensor([[-5.0, -5.0], [5.0, 5.0]]),
+        runner=Runner(RunnerConfig(progress=False)), config=CollectionConfig(env_id=ENV_ID),
+    )
+    bad_cases = [
+        ({"demonstrations": {"cup_a": torch.zeros(0, 6)}}, "demonstrations of 'cup_a' must be a non-empty"),
+        ({"demonstrations": {"cup_a": torch.full((1, 6), float("nan"))}}, "non-empty, finite"),
+        ({"demonstrations": {}}, "No demonstrations for object 'cup_a'"),
+        ({"thetas": torch.full((1, 2), float("nan"))}, r"thetas of \['cup_a'\] contain NaN"),
+        ({"objects": ["cup_a", "cup_a"], "thetas": THETA["cup_a"].expand(2, 2)}, "distinct"),
+        ({"psi_bounds": PSI_BOUNDS * float("inf")}, "psi_bounds contains NaN or inf"),
+        ({"object_psi_bounds": {"cup_a": PSI_BOUNDS.flip(0)}}, r"object_psi_bounds\['cup_a'\] are out of order"),
+    ]
+    for change, message in bad_cases:
+        with pytest.raises(InputDataError, match=message):
+            collect(**{**good, **change})
 
 
 def test_ucb_proposals_fix_theta_stay_in_bounds_and_exploit() -> None:
@@ -170,11 +188,18 @@ def test_warm_started_collection_resumes_exactly(tmp_path: Path) -> None:
             resumed, model = collect(runner=runner, output=out, resume=True, **kw)
             assert torch.equal(resumed.psi, whole.psi)
             torch.testing.assert_close(model.predict(THETA["cup_a"], whole.psi)[0], whole_model.predict(THETA["cup_a"], whole.psi)[0])
-        # a model saved with other settings is not reused: a warning, and a fit from the data
+        # a dataset is not continued with other settings (a mixed record), nor with other latents
         other = dataclasses.replace(kw["config"], cost_model=CostModelConfig(kernel="rbf"))
+        with pytest.raises(ConfigError, match=r"cost_model.kernel: 'product' in the dataset, 'rbf' given"):
+            collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **{**kw, "config": other})
+        with pytest.raises(ConfigError, match="theta: the objects' latents differ"):
+            collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **{**kw, "thetas": kw["thetas"] + 0.01})
+        # a saved model fitted with other settings is not reused: a warning, and a fit from the data
+        rbf = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=kw["theta_bounds"], config=CostModelConfig(kernel="rbf"))
+        rbf.fit(whole.theta, whole.psi, whole.cost).save(model_checkpoint_path(tmp_path / "whole.pt"))
         with pytest.warns(UserWarning, match="not fitted on this dataset with these settings"):
-            _, refitted = collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **{**kw, "config": other})
-        assert refitted.config.kernel == "rbf" and refitted.num_data == whole_model.num_data
+            _, refitted = collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **kw)
+        assert refitted.config.kernel == "product" and refitted.num_data == whole_model.num_data
         # an unreadable one neither: a warning, a fit from the data, and the data kept
         model_checkpoint_path(tmp_path / "whole.pt").write_bytes(b"not a model")
         with pytest.warns(UserWarning, match="Ignoring the cost model"):
