@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy import stats
@@ -148,12 +149,20 @@ def relative_to_baseline(
     baseline: str = "WARP",
     confidence: float = 0.95,
     include_anomalous: bool = False,
+    unit: Literal["execution", "object"] = "execution",
 ) -> dict[str, tuple[float, float, int]]:
     """Each method's cost minus the baseline's mean, paired per repetition and object.
 
     For every execution of a method, the baseline's mean cost on the same object in the
     same repetition is subtracted; the differences are then summarised by
     :func:`mean_ci`. Negative values mean the method beats the baseline.
+
+    With ``unit="execution"`` (the paper's table) every execution counts as one sample.
+    The executions of a method on one test object share that object (and, for a
+    deterministic policy, the control), so they are not independent, and the interval is
+    too narrow for the question "does the method beat the baseline on a new object?".
+    ``unit="object"`` first averages the differences of each (repetition, object), and
+    summarises those means: one sample per test object, a wider and more honest interval.
 
     Args:
         executions: All executions, the baseline's included. Executions with a
@@ -163,13 +172,17 @@ def relative_to_baseline(
         confidence: The interval's coverage.
         include_anomalous: Count executions the env flagged anomalous with their
             simulated cost.
+        unit: ``"execution"`` or ``"object"``: what one sample of the interval is.
 
     Returns:
-        ``{method: (mean, half_width, n)}`` for every method other than the baseline.
+        ``{method: (mean, half_width, n)}`` for every method other than the baseline;
+        ``n`` counts executions or (repetition, object) pairs, as ``unit`` says.
 
     Raises:
         InputDataError: If some (repetition, object) of a method has no baseline run.
     """
+    if unit not in ("execution", "object"):
+        raise ConfigError(f"unit={unit!r} is unknown; use 'execution' or 'object'")
     executions = [e for e in executions if include_anomalous or not e.anomaly]
     base: dict[tuple[int, str], list[float]] = {}
     for e in executions:
@@ -177,7 +190,7 @@ def relative_to_baseline(
             base.setdefault((e.repetition, e.object), []).append(e.cost)
     if not base:
         raise InputDataError(f"no finite executions of the baseline {baseline!r}")
-    diffs: dict[str, list[float]] = {}
+    diffs: dict[str, dict[tuple[int, str], list[float]]] = {}
     for e in executions:
         if e.method == baseline or not math.isfinite(e.cost):
             continue
@@ -189,8 +202,16 @@ def relative_to_baseline(
                 "a non-finite cost or were flagged anomalous); run the baseline there "
                 "(again, with other seeds), or pass include_anomalous=True"
             )
-        diffs.setdefault(e.method, []).append(e.cost - float(np.mean(base[key])))
-    return {m: (*mean_ci(d, confidence=confidence), len(d)) for m, d in diffs.items()}
+        diffs.setdefault(e.method, {}).setdefault(key, []).append(e.cost - float(np.mean(base[key])))
+    out = {}
+    for method, groups in diffs.items():
+        samples = (
+            [d for g in groups.values() for d in g]
+            if unit == "execution"
+            else [float(np.mean(g)) for g in groups.values()]
+        )
+        out[method] = (*mean_ci(samples, confidence=confidence), len(samples))
+    return out
 
 
 def summarise(results: Mapping[str, tuple[float, float, int]], *, baseline: str = "WARP") -> str:

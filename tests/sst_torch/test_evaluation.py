@@ -91,3 +91,22 @@ def test_missing_baseline_is_an_error():
         relative_to_baseline(ex)
     with pytest.raises(InputDataError, match="baseline"):
         relative_to_baseline([Execution(0, "A", "SST", 0, 0.5)])
+
+
+def test_per_object_interval_counts_one_sample_per_test_object():
+    # SST beats WARP by 0.3 on A and loses by 0.1 on B, identically on all 10 executions:
+    # per execution the interval is narrow (n=20), per object it spans both (n=2).
+    ex = []
+    for obj, delta in [("A", -0.3), ("B", 0.1)]:
+        for s in range(10):
+            ex.append(Execution(0, obj, "WARP", s, 0.5 + (0.02 if s % 2 else -0.02)))
+            ex.append(Execution(0, obj, "SST", 100 + s, 0.5 + delta + 0.01 * (s % 3)))
+    per_execution = relative_to_baseline(ex)["SST"]
+    per_object = relative_to_baseline(ex, unit="object")["SST"]
+    assert per_execution[2] == 20 and per_object[2] == 2
+    assert per_object[0] == pytest.approx(per_execution[0])  # equal group sizes: the same mean
+    means = [-0.3 + 0.01 * 9 / 10, 0.1 + 0.01 * 9 / 10]
+    assert per_object[:2] == pytest.approx(mean_ci(means))
+    assert per_object[1] > 5 * per_execution[1]
+    with pytest.raises(ConfigError, match="unit='repetition'"):
+        relative_to_baseline(ex, unit="repetition")
