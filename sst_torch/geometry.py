@@ -25,8 +25,10 @@ def as_cloud(cloud: Tensor, *, name: str = "cloud", min_points: int = 1) -> Tens
         min_points: The smallest valid ``n``.
 
     Returns:
-        The cloud as a floating-point tensor (float64 when the input was an integer or
-        a numpy array of float64).
+        The cloud as a floating-point tensor. A floating-point input keeps its dtype (a
+        numpy float64 array stays float64; a list of Python floats gets
+        ``torch.get_default_dtype()``); an integer input is cast to
+        ``torch.get_default_dtype()`` (float32 unless changed).
 
     Raises:
         InputDataError: If the cloud has the wrong shape, too few points, or NaN/inf.

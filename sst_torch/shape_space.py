@@ -8,6 +8,8 @@ a partial cloud, :meth:`ShapeSpace.decode` to turn a latent back into a cloud, a
 
 from __future__ import annotations
 
+import numbers
+import operator
 import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -147,7 +149,8 @@ class ShapeSpace:
             config: The fit settings.
             canonical: ``None`` selects the canonical cloud with
                 :func:`~sst_torch.geometry.select_canonical` (quadratic in ``N``); an
-                index picks one of ``clouds``; a `M x 3` tensor gives it directly.
+                integer index (numpy integers included) picks one of ``clouds``; a
+                `M x 3` tensor gives it directly.
             encoder: An unfitted encoder to use; ``None`` builds the one named in
                 ``config.encoder`` with ``config.n_components``.
 
@@ -158,12 +161,19 @@ class ShapeSpace:
         if canonical is None:
             index = select_canonical(cloud_list)
             s_c = cloud_list[index]
-        elif isinstance(canonical, int):
-            if not -len(cloud_list) <= canonical < len(cloud_list):
+        elif isinstance(canonical, bool):
+            raise InputDataError(
+                f"canonical={canonical!r} is a bool; pass an integer index of the "
+                f"{len(cloud_list)} clouds, a `M x 3` tensor, or None."
+            )
+        elif isinstance(canonical, numbers.Integral):
+            position = operator.index(canonical)
+            if not -len(cloud_list) <= position < len(cloud_list):
                 raise InputDataError(
-                    f"canonical={canonical} is not an index of the {len(cloud_list)} clouds."
+                    f"canonical={position} is not an index of the {len(cloud_list)} clouds; use an "
+                    f"index in [{-len(cloud_list)}, {len(cloud_list) - 1}] or None."
                 )
-            index = canonical % len(cloud_list)
+            index = position % len(cloud_list)
             s_c = cloud_list[index]
         else:
             index = -1
@@ -254,7 +264,13 @@ class ShapeSpace:
 
     @property
     def latent_bounds(self) -> Tensor:
-        """A `2 x k` tensor: the per-dimension min and max of the training latents."""
+        """A `2 x k` tensor: the per-dimension min and max of the training latents.
+
+        This is the raw range of :attr:`training_latents`, with no margin. It is not the
+        GP's ``theta`` bounds: for those use
+        :func:`sst_torch.cost_model.latent_bounds` ``(space.training_latents)``, which
+        widens each dim by 10% of its range (by 1 where the range is zero).
+        """
         return torch.stack([self._latents.min(0).values, self._latents.max(0).values])
 
     # ----------------------------------------------------------- warps & clouds
@@ -289,7 +305,9 @@ class ShapeSpace:
                 with CPD. ``True``: it may cover only part of the object (a depth
                 view), and ``theta`` is fitted by gradient descent on
                 ``D(cloud -> s_C + decode(theta))`` with restarts and a prior.
-            target_mask: Optional `B x n` boolean mask of real points.
+            target_mask: Optional `B x n` (or `n`) boolean mask of real points; each
+                cloud needs at least 2. Masked points may hold anything (e.g. NaN
+                padding), in both the full and the partial path.
             fit: Settings of the partial fit (ignored when ``partial`` is False).
 
         Returns:
@@ -347,7 +365,7 @@ class ShapeSpace:
             coeffs = self.low_rank.extend.to(torch.float64) @ (q.T @ resid)
         else:
             g = gaussian_kernel(y_n, y_n, self.cpd.beta)
-            coeffs = torch.linalg.solve(g + 1e-6 * torch.eye(len(y_n), dtype=g.dtype), resid)
+            coeffs = torch.linalg.solve(g + 1e-6 * torch.eye(len(y_n), dtype=g.dtype, device=g.device), resid)
         return z_aug @ affine + gaussian_kernel(z_n, y_n, self.cpd.beta) @ coeffs
 
     def reconstruction_error(self, cloud: Tensor) -> Tensor:
@@ -376,42 +394,49 @@ class ShapeSpace:
         n = max(latents.shape[0] - 1, 1)
         cov = centred.T @ centred / n
         jitter = 1e-6 * cov.diagonal().mean().clamp_min(1e-12)
-        cov = cov + jitter * torch.eye(k, dtype=torch.float64)
+        cov = cov + jitter * torch.eye(k, dtype=torch.float64, device=latents.device)
         self._prior_chol = torch.linalg.cholesky(cov)
         white = torch.linalg.solve_triangular(self._prior_chol, centred.T, upper=False).T
         self._prior_radius = white.norm(dim=-1).max()
 
     def _fit_partial(self, cloud: Tensor, *, target_mask: Tensor | None, config: LatentFitConfig) -> Tensor:
-        cloud = as_cloud(cloud, name="cloud", min_points=1).to(torch.float64)
+        cloud, target_mask = _masked_cloud(cloud, target_mask)
+        cloud = cloud.to(torch.float64)
+        device = cloud.device
         single = cloud.dim() == 2
         if single:
             cloud = cloud.unsqueeze(0)
-            target_mask = None if target_mask is None else torch.as_tensor(target_mask).unsqueeze(0)
+            target_mask = None if target_mask is None else target_mask.unsqueeze(0)
         if cloud.dim() != 3:
             raise InputDataError(f"cloud must be `n x 3` or `B x n x 3`; got {tuple(cloud.shape)}.")
         bsz, n, _ = cloud.shape
         if target_mask is None:
-            weight = torch.ones(bsz, n, dtype=torch.float64)
+            weight = torch.ones(bsz, n, dtype=torch.float64, device=device)
         else:
             weight = target_mask.to(torch.float64)
         weight = weight / weight.sum(-1, keepdim=True).clamp_min(1.0)
         k, r = self.n_components, config.n_restarts
         gen = torch.Generator(device="cpu").manual_seed(config.seed)
         # The same starts for every cloud of the batch: the first is the training
-        # mean, the others are draws from the training Gaussian.
-        z0 = torch.randn(r, k, generator=gen, dtype=torch.float64)
+        # mean, the others are draws from the training Gaussian. They are drawn on the
+        # CPU so that every device gets the same starts.
+        z0 = torch.randn(r, k, generator=gen, dtype=torch.float64).to(device)
         z0[0] = 0.0
         z = z0.expand(bsz, r, k).clone().requires_grad_(True)
-        y = self.canonical.to(torch.float64)
+        # The fit runs on the cloud's device (like :func:`register`).
+        prior_mean = self._prior_mean.to(device)
+        prior_chol = self._prior_chol.to(device)
+        prior_radius = self._prior_radius.to(device)
+        y = self.canonical.to(device=device, dtype=torch.float64)
         length = (y - y.mean(0)).pow(2).sum(-1).mean().sqrt().clamp_min(1e-12)
         opt = torch.optim.Adam([z], lr=config.lr)
 
         def objective(z_: Tensor) -> Tensor:
-            theta = self._prior_mean + z_ @ self._prior_chol.T
+            theta = prior_mean + z_ @ prior_chol.T
             shape = self.decode(theta)  # `B x R x M x 3`
             d = nn_distances(cloud.unsqueeze(1), shape)  # `B x R x n`
             fit_term = (d * weight.unsqueeze(1)).sum(-1) / length
-            excess = torch.relu(z_.norm(dim=-1) - self._prior_radius)
+            excess = torch.relu(z_.norm(dim=-1) - prior_radius)
             return fit_term + config.prior_weight * excess.pow(2)
 
         for _ in range(config.n_steps):
@@ -422,8 +447,8 @@ class ShapeSpace:
         with torch.no_grad():
             final = objective(z)
             best = final.argmin(dim=-1)
-            z_best = z.detach()[torch.arange(bsz), best]
-            theta = self._prior_mean + z_best @ self._prior_chol.T
+            z_best = z.detach()[torch.arange(bsz, device=device), best]
+            theta = prior_mean + z_best @ prior_chol.T
         return theta[0] if single else theta
 
     # ------------------------------------------------------------- persistence
@@ -475,6 +500,44 @@ class ShapeSpace:
     def load(cls, path: str | os.PathLike[str]) -> ShapeSpace:
         """Read a space written by :meth:`save` (``torch.load(weights_only=True)``)."""
         return cls.from_state_dict(torch.load(os.fspath(path), weights_only=True))
+
+
+def _masked_cloud(cloud: Tensor, target_mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    """Validate a cloud and its mask as :func:`register` does, for the partial fit.
+
+    The mask must be boolean with the cloud's `batch_shape x n` shape; masked points are
+    zeroed before the finiteness check (so NaN padding is allowed), and every cloud needs
+    at least 2 unmasked points.
+
+    Returns:
+        The cloud and the mask (``None`` if none was given), on the cloud's device.
+    """
+    if target_mask is not None:
+        if not isinstance(cloud, Tensor):
+            cloud = torch.as_tensor(cloud)
+        target_mask = torch.as_tensor(target_mask, device=cloud.device)
+        if target_mask.dtype != torch.bool:
+            raise InputDataError(
+                f"target_mask must be a boolean tensor (True at real points); got {target_mask.dtype}. "
+                "Convert it with target_mask.bool()."
+            )
+        if target_mask.shape != cloud.shape[:-1]:
+            raise InputDataError(
+                f"target_mask must have shape {tuple(cloud.shape[:-1])} to match cloud "
+                f"{tuple(cloud.shape)}; got {tuple(target_mask.shape)}."
+            )
+        if cloud.is_floating_point():
+            cloud = torch.where(target_mask.unsqueeze(-1), cloud, torch.zeros_like(cloud))
+    cloud = as_cloud(cloud, name="cloud", min_points=2)
+    if target_mask is not None:
+        counts = target_mask.reshape(-1, target_mask.shape[-1]).sum(-1)
+        if (counts < 2).any():
+            bad = int(torch.nonzero(counts < 2)[0, 0])
+            raise InputDataError(
+                f"cloud {bad} has {int(counts[bad])} unmasked point(s), but the latent fit needs at "
+                "least 2; set more of its target_mask to True or leave it out of the batch."
+            )
+    return cloud, target_mask
 
 
 def register_all(

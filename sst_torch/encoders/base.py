@@ -60,19 +60,13 @@ class ShapeEncoder(abc.ABC):
             ``self``, fitted.
 
         Raises:
-            InputDataError: If ``warps`` is not a finite 2-D tensor, or has fewer
-                rows than ``n_components``.
+            InputDataError: If ``warps`` is not a finite 2-D tensor, or has too few
+                rows or columns for ``n_components`` (see :meth:`_check_n_components`).
         """
         warps = self._as_warps(warps, name="warps", expect_dim=None)
         if warps.dim() != 2:
             raise InputDataError(f"warps must have shape `n x 3M`; got {tuple(warps.shape)}.")
-        n = warps.shape[0]
-        if self.n_components > min(n, warps.shape[1]):
-            raise InputDataError(
-                f"n_components={self.n_components} is larger than the number of training "
-                f"samples ({n}) or features ({warps.shape[1]}); use n_components <= "
-                f"{min(n, warps.shape[1])} or add training shapes."
-            )
+        self._check_n_components(warps.shape[0], warps.shape[1])
         mean = warps.mean(dim=0)
         centred = warps - mean
         scale = centred.pow(2).mean().sqrt()
@@ -165,6 +159,20 @@ class ShapeEncoder(abc.ABC):
         """Restore the variant's own entries."""
 
     # ------------------------------------------------------------------ helpers
+    def _check_n_components(self, n_samples: int, n_features: int) -> None:
+        """Raise if ``n_samples`` warps of ``n_features`` cannot support ``n_components``.
+
+        The default needs ``n_components <= min(n_samples, n_features)``; a variant
+        whose components come from the centred data (PCA) overrides it.
+        """
+        limit = min(n_samples, n_features)
+        if self.n_components > limit:
+            raise InputDataError(
+                f"n_components={self.n_components} is larger than the number of training "
+                f"samples ({n_samples}) or features ({n_features}); use n_components <= "
+                f"{limit} or add training shapes."
+            )
+
     def _check_fitted(self) -> None:
         if not self.is_fitted:
             raise NotFittedError(

@@ -132,9 +132,20 @@ class TestPCAEncoder(ShapeEncoderTestMixin):
         return PCAEncoder(n_components)
 
     def test_full_rank_is_exact(self):
-        warps = low_dim_warps(8, m=10)
-        enc = PCAEncoder(8).fit(warps)
+        warps = low_dim_warps(9, m=10)
+        enc = PCAEncoder(8).fit(warps)  # 9 centred warps have rank 8
         assert torch.allclose(enc.decode(enc.encode(warps)), warps, atol=1e-12)
+
+    def test_as_many_components_as_samples_raises(self):
+        # The N-th component of N centred warps is noise (singular value ~1e-16);
+        # its latents would span ~1e-14 and blow up any normalisation downstream.
+        warps = low_dim_warps(6, m=10)
+        with pytest.raises(InputDataError, match=r"n_components=6 .* 6 training samples.*n_components <= 5"):
+            PCAEncoder(6).fit(warps)
+        with pytest.raises(InputDataError, match="add training shapes"):
+            PCAEncoder(1).fit(warps[:1])
+        assert not PCAEncoder(6).is_fitted
+        assert PCAEncoder(5).fit(warps).singular_values.min() > 1e-6
 
     @settings(max_examples=15, deadline=None)
     @given(seed=st.integers(0, 10_000), n=st.integers(4, 12))
@@ -142,11 +153,11 @@ class TestPCAEncoder(ShapeEncoderTestMixin):
         gen = torch.Generator().manual_seed(seed)
         warps = torch.randn(n, 30, generator=gen, dtype=torch.float64)
         errors = []
-        for k in range(1, n + 1):
+        for k in range(1, n):
             enc = PCAEncoder(k).fit(warps)
             errors.append(float((enc.decode(enc.encode(warps)) - warps).pow(2).sum()))
         assert all(b <= a + 1e-9 for a, b in zip(errors, errors[1:]))
-        assert errors[-1] < 1e-12 * errors[0]  # k = n is full rank: exact
+        assert errors[-1] < 1e-12 * errors[0]  # k = n - 1 is full rank: exact
 
 
 class TestAutoencoderEncoder(ShapeEncoderTestMixin):
@@ -154,6 +165,12 @@ class TestAutoencoderEncoder(ShapeEncoderTestMixin):
 
     def make(self, n_components: int) -> ShapeEncoder:
         return AutoencoderEncoder(n_components, config=AutoencoderConfig(epochs=400, hidden=32))
+
+    def test_as_many_components_as_samples_is_allowed(self):
+        # Unlike PCA, the autoencoder has no rank limit from centring.
+        warps = low_dim_warps(4)
+        enc = AutoencoderEncoder(4, config=AutoencoderConfig(epochs=5, hidden=8)).fit(warps)
+        assert enc.encode(warps).shape == (4, 4)
 
     def test_seed_changes_initialisation(self):
         warps = low_dim_warps(20)

@@ -99,3 +99,13 @@ def test_bad_clouds_get_clear_errors(cloud, match):
 def test_empty_list_of_clouds():
     with pytest.raises(InputDataError, match="at least one cloud"):
         select_canonical([])
+
+
+def test_as_cloud_dtypes_match_its_docstring():
+    import numpy as np
+
+    assert as_cloud(np.zeros((2, 3))).dtype == torch.float64
+    assert as_cloud(torch.zeros(2, 3, dtype=torch.float64)).dtype == torch.float64
+    assert as_cloud(torch.zeros(2, 3, dtype=torch.int64)).dtype == torch.get_default_dtype()
+    assert as_cloud(np.zeros((2, 3), dtype=np.int32)).dtype == torch.get_default_dtype()
+    assert as_cloud([[0.0, 1.0, 2.0]]).dtype == torch.get_default_dtype()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -109,6 +110,48 @@ def test_partial_fit_is_seeded_and_batched(space):
     assert both.shape == (2, 3) and torch.allclose(both[0], both[1])
 
 
+def test_partial_fit_masks_like_register(space):
+    # NaN padding under a mask works with partial=True as with partial=False, and gives
+    # the same latent as the unpadded cloud.
+    half = CLOUDS[2][CLOUDS[2][:, 0] > 0][:80]
+    cfg = LatentFitConfig(n_restarts=2, n_steps=20, seed=3)
+    padded = torch.cat([half, torch.full((7, 3), float("nan"), dtype=half.dtype)])
+    mask = torch.arange(len(padded)) < len(half)
+    plain = space.encode(half, partial=True, fit=cfg)
+    assert torch.allclose(space.encode(padded, partial=True, target_mask=mask, fit=cfg), plain)
+    batch = space.encode(torch.stack([padded, padded]), partial=True, target_mask=torch.stack([mask, mask]), fit=cfg)
+    assert torch.allclose(batch, plain.expand(2, -1))
+    with pytest.raises(InputDataError, match="boolean"):
+        space.encode(padded, partial=True, target_mask=mask.double(), fit=cfg)
+    with pytest.raises(InputDataError, match=r"shape \(87,\)"):
+        space.encode(padded, partial=True, target_mask=mask[:10], fit=cfg)
+    empty = torch.stack([mask, torch.zeros_like(mask)])
+    with pytest.raises(InputDataError, match="cloud 1 has 0 unmasked"):
+        space.encode(torch.stack([padded, padded]), partial=True, target_mask=empty, fit=cfg)
+    with pytest.raises(InputDataError, match="1 unmasked"):
+        space.encode(half, partial=True, target_mask=torch.arange(len(half)) == 0, fit=cfg)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu():
+    cpd = CPDConfig(low_rank=None)
+    warps = torch.stack([ellipsoid(p, 200, seed=0) for p in PARAMS[:6]]) - CLOUDS[0].unsqueeze(0)
+    cpu = ShapeSpace.from_warps(CLOUDS[0], warps, encoder=PCAEncoder(3), cpd=cpd)
+    gpu = ShapeSpace.from_warps(CLOUDS[0].cuda(), warps.cuda(), encoder=PCAEncoder(3), cpd=cpd)
+    assert gpu.training_latents.is_cuda
+    assert torch.allclose(gpu.training_latents.cpu(), cpu.training_latents, atol=1e-8)
+    half = CLOUDS[3][CLOUDS[3][:, 0] > 0]
+    mask = torch.ones(len(half), dtype=torch.bool)
+    cfg = LatentFitConfig(n_restarts=2, n_steps=20)
+    theta = gpu.encode(half.cuda(), partial=True, target_mask=mask.cuda(), fit=cfg)
+    assert theta.is_cuda
+    assert torch.allclose(theta.cpu(), cpu.encode(half, partial=True, target_mask=mask, fit=cfg), atol=1e-6)
+    # A CPU space fits a CUDA cloud on the cloud's device, like register.
+    assert cpu.encode(half.cuda(), partial=True, fit=cfg).is_cuda
+    field = gpu.displacement_at(CLOUDS[0][:5].cuda(), theta)
+    assert torch.allclose(field.cpu(), cpu.displacement_at(CLOUDS[0][:5], theta.cpu()), atol=1e-6)
+
+
 def test_displacement_at_matches_decoded_warps(space):
     theta = space.training_latents[:2]
     field = space.displacement_at(space.canonical, theta)
@@ -146,6 +189,25 @@ def test_canonical_can_be_given_and_encoder_swapped():
     assert space.canonical_index == 2 and isinstance(space.encoder, PCAEncoder)
     given_cloud = ShapeSpace.fit(CLOUDS[:5], canonical=CLOUDS[7], encoder=PCAEncoder(2))
     assert given_cloud.canonical_index == -1 and torch.equal(given_cloud.canonical, CLOUDS[7])
+
+
+def test_canonical_index_may_be_a_numpy_integer():
+    cfg = ShapeSpaceConfig(n_components=2, cpd=CPDConfig(max_iter=20, low_rank=60, dtype=torch.float32))
+    space = ShapeSpace.fit(CLOUDS[:4], config=cfg, canonical=np.int64(-3))
+    assert space.canonical_index == 1 and type(space.canonical_index) is int
+    assert torch.equal(space.canonical, CLOUDS[1])
+    with pytest.raises(InputDataError, match=r"canonical=4 is not an index of the 4 clouds.*\[-4, 3\]"):
+        ShapeSpace.fit(CLOUDS[:4], config=cfg, canonical=np.int32(4))
+    with pytest.raises(InputDataError, match="bool"):
+        ShapeSpace.fit(CLOUDS[:4], config=cfg, canonical=True)
+
+
+def test_pca_with_as_many_components_as_shapes_raises():
+    warps = torch.stack([ellipsoid(p, 200, seed=0) for p in PARAMS[:4]]) - CLOUDS[0].unsqueeze(0)
+    with pytest.raises(InputDataError, match="n_components=4 .* 4 training samples.*n_components <= 3"):
+        ShapeSpace.from_warps(CLOUDS[0], warps, encoder=PCAEncoder(4), cpd=CPDConfig(low_rank=None))
+    space = ShapeSpace.from_warps(CLOUDS[0], warps, encoder=PCAEncoder(3), cpd=CPDConfig(low_rank=None))
+    assert space.training_latents.shape == (4, 3)
 
 
 def test_bad_input_raises(space):
