@@ -19,6 +19,13 @@ T = TypeVar("T")
 #: The Gymnasium id of each task name the scripts accept.
 TASKS: dict[str, str] = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
 
+
+def task_env_id(task: str) -> str:
+    """The Gymnasium id of ``--task``, or an exit naming the tasks there are."""
+    if task not in TASKS:
+        raise SystemExit(f"--task {task!r} is unknown; use one of {list(TASKS)}.")
+    return TASKS[task]
+
 _TYPES = {"str": str, "int": int, "float": float}
 
 

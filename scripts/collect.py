@@ -5,10 +5,11 @@ policy object starts from its expert demonstrations, then gets ``--iterations`` 
 executions (BoTorch ``UpperConfidenceBound``, ``maximize=False``, theta fixed; qUCB with
 ``--batch q``), run through the simulation runner. The dataset is saved atomically
 after every batch; ``--resume`` continues it (and the runner's cache skips finished
-simulations). The fitted cost model is saved beside it.
+simulations). The fitted cost model is saved beside it, and so is the shape space
+(fitted on the whole catalogue unless ``--shape-space`` gives one) whose latents it holds.
 
-    python scripts/collect.py --task pour --objects cup_0,cup_1,cup_2,cup_3 \\
-        --shape-space runs/pour_space.pt --output runs/pour_data.pt
+    python scripts/collect.py --task pour --objects cup_tumbler,cup_shot,cup_pint,cup_flute \\
+        --output runs/pour_data.pt
     python scripts/collect.py --task pour --quick
 """
 
@@ -16,12 +17,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import TASKS, parse_dataclass_args
+from _cli import parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -83,9 +85,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
-    if args.task not in TASKS and args.env_id is None:
-        raise SystemExit(f"--task {args.task!r} is unknown; use one of {list(TASKS)}.")
-    env_id = args.env_id or TASKS[args.task]
+    env_id = args.env_id or task_env_id(args.task)
     if args.quick:
         args.iterations = min(args.iterations, 3)
         args.n_components = min(args.n_components, 2)
@@ -119,6 +119,10 @@ def main() -> None:
         env_module=args.env_module,
     )
     output = Path(args.output or f"runs/collect_{args.task}.pt")
+    space_path = Path(args.shape_space) if args.shape_space else output.with_name(f"{output.stem}_shape_space.pt")
+    if not args.shape_space:  # the space the dataset's latents live in, for evaluating or transferring later
+        output.parent.mkdir(parents=True, exist_ok=True)
+        space.save(space_path)
     runner_config = RunnerConfig(
         backend=args.backend,
         n_workers=args.workers,
@@ -143,10 +147,14 @@ def main() -> None:
     summary = {
         "output": str(output),
         "cost_model": str(model_checkpoint_path(output)),
+        "shape_space": str(space_path),
         "rows": len(data),
         "executed": executed,
         "failed": int((~torch.isfinite(data.cost)).sum()),
-        "best_cost": {o: min(c for n, c in zip(data.objects, data.cost.tolist()) if n == o) for o in objects},
+        "best_cost": {  # over finite costs; None where every execution failed
+            o: min((c for n, c in zip(data.objects, data.cost.tolist()) if n == o and math.isfinite(c)), default=None)
+            for o in objects
+        },
         "wall_s": round(time.monotonic() - start, 1),
     }
     print(json.dumps(summary))

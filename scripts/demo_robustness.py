@@ -14,10 +14,11 @@ executes every demonstration unchanged on ``--num-seeds`` other seeds (from
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
-from _cli import TASKS, parse_dataclass_args
+from _cli import parse_dataclass_args, task_env_id
 
 import envs.registration  # noqa: F401  (registers the ids)
 from envs.demos import BOUNDS, costs_on_seeds
@@ -30,8 +31,9 @@ class Args:
     """The skill: "pour" or "scoop"."""
     num_seeds: int = 20
     """Reset seeds each demonstration is executed on."""
-    first_seed: int = 1000
-    """The first of those seeds (pour demonstrations were verified on 0 and 1, scoop ones on 1000-1019)."""
+    first_seed: int | None = None
+    """The first of those seeds (default: pour 1000, scoop 2000; pour demonstrations were verified on
+    0 and 1, scoop ones chosen on 0-29 and verified on 1000-1019)."""
     bound: float | None = None
     """A run within this cost counts as a success (default: the task's demonstration bound, pour 0.1, scoop 0.05)."""
     json: str = ""
@@ -42,8 +44,7 @@ class Args:
 
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
-    if args.task not in TASKS:
-        raise SystemExit(f"--task {args.task!r} is unknown; use one of {list(TASKS)}")
+    env_id = task_env_id(args.task)
     if args.num_seeds < 1:
         raise SystemExit(f"--num-seeds must be >= 1; got {args.num_seeds}")
     if args.quick:
@@ -52,7 +53,9 @@ def main() -> None:
         args.bound = BOUNDS[args.task]
     import gymnasium as gym
 
-    env = gym.make(TASKS[args.task]).unwrapped
+    env = gym.make(env_id).unwrapped
+    if args.first_seed is None:
+        args.first_seed = {"pour": 1000, "scoop": 2000}[args.task]
     seeds = [args.first_seed + i for i in range(args.num_seeds)]
     names = [n for n in env.object_names if len(env.demonstration_records(n))]
     if args.quick:
@@ -60,6 +63,10 @@ def main() -> None:
     rows = {}
     for name in names:
         for record in env.demonstration_records(name):
+            reused = sorted(set(seeds) & set(record.get("verify_seeds", [])))
+            if reused:
+                print(f"warning: {name}/{record['label']} was verified on seeds {reused} measured here; "
+                      "pick --first-seed outside them to measure it on new resets", file=sys.stderr)
             costs = costs_on_seeds(env, name, record["psi"], seeds)
             c = np.asarray(costs)
             rows[f"{name}/{record['label']}"] = {

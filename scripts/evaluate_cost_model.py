@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import TASKS, parse_dataclass_args
+from _cli import parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -73,7 +73,8 @@ class Args:
     n_components: int = 5
     """Latent dimension when the shape space is fitted here."""
     dataset: str | None = None
-    """A dataset from collect.py on the policy objects; default: collect here."""
+    """A dataset from collect.py on the policy objects (its rows are re-encoded in this script's shape
+    space; --objects defaults to its objects); default: collect here."""
     iterations: int = 50
     """Executions per policy object when collecting here (--initial of them space-filling, then UCB)."""
     initial: int = 0
@@ -112,7 +113,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
-    env_id = args.env_id or TASKS[args.task]
+    env_id = args.env_id or task_env_id(args.task)
     if args.quick:
         args.iterations, args.n_random, args.budget = min(args.iterations, 5), min(args.n_random, 20), min(args.budget, 5)
 
@@ -123,8 +124,17 @@ def main() -> None:
     start = time.monotonic()
     task = read_task(env_id, env_module=args.env_module, seed=args.seed)
     order = [task.catalogue[i] for i in torch.randperm(len(task.catalogue), generator=gen).tolist()]
-    objects = args.objects.split(",") if args.objects else order[:4]
+    data = Dataset.load(args.dataset) if args.dataset else None
+    recorded = None if data is None else list(dict.fromkeys(data.objects))
+    objects = args.objects.split(",") if args.objects else recorded or order[:4]
     held_out = args.held_out.split(",") if args.held_out else [o for o in order if o not in objects][:2]
+    unknown = [o for o in objects + held_out if o not in task.catalogue]
+    if unknown:
+        raise SystemExit(f"--objects/--held-out: {unknown} are not in the catalogue {list(task.catalogue)}.")
+    if set(objects) & set(held_out):
+        raise SystemExit(f"--held-out {held_out} must not share objects with the policy objects {objects}.")
+    if recorded is not None and set(recorded) != set(objects):
+        raise SystemExit(f"--dataset holds {recorded}, not the policy objects {objects}; omit --objects to use the dataset's.")
     if args.shape_space:
         space = ShapeSpace.load(args.shape_space)
     else:
@@ -142,10 +152,11 @@ def main() -> None:
     runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
     with Runner(runner_config) as runner:
         # 1. the cost model from the policy objects
-        if args.dataset:
-            data = Dataset.load(args.dataset)
+        if data is not None:
+            # the dataset's latents come from collect.py's shape space; re-encode each row's
+            # object in this one, so that training and held-out latents share one space
             model = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=config.cost_model)
-            model.fit(data.theta, data.psi, data.model_cost)
+            model.fit(torch.stack([theta[o] for o in data.objects]), data.psi, data.model_cost)
         else:
             data, model = collect(
                 objects=objects, thetas=torch.stack([theta[o] for o in objects]),
@@ -223,9 +234,10 @@ def main() -> None:
             demo_best[o] = min((x for x in demo_costs if x == x), default=float("nan"))
         executed = runner.n_executed
     finite = torch.isfinite(data.model_cost)
-    group = torch.tensor([objects.index(o) if o in objects else 0 for o in data.objects])
+    group = torch.tensor([objects.index(o) for o in data.objects])
+    train_theta = torch.stack([theta[o] for o in data.objects])  # this script's latents (see above)
     kernels = compare_kernels(
-        data.theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed,
+        train_theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed,
         psi_features=args.psi_features,
     )
     report = {

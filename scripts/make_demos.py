@@ -23,8 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from _cli import TASKS, parse_dataclass_args
+from _cli import parse_dataclass_args, task_env_id
 
+import envs
 import envs.registration  # noqa: F401  (registers the ids)
 from envs import demos
 
@@ -61,9 +62,23 @@ def main() -> None:
 
     import gymnasium as gym
 
-    env = gym.make(TASKS[args.task]).unwrapped
-    names = [n for n in args.objects.split(",") if n] or list(env.object_names)
-    out = Path(args.out) if args.out else Path(demos.__file__).parent / "data" / f"{args.task}_demos.json"
+    env_id = task_env_id(args.task)
+    names = [n for n in args.objects.split(",") if n]
+    for name in names:  # every name is checked before minutes of searching start
+        try:
+            envs.get_object(name)
+        except KeyError as exc:
+            raise SystemExit(f"--objects: {exc.args[0]}") from None
+    package_file = Path(demos.__file__).parent / "data" / f"{args.task}_demos.json"
+    out = Path(args.out) if args.out else package_file
+    if names and not args.update and out.resolve() == package_file.resolve():
+        raise SystemExit(
+            f"--objects without --update would rewrite {package_file} with only {names}, losing every "
+            "other object's demonstrations; add --update to replace just these, or write to --out PATH."
+        )
+    # objects outside the catalogue (e.g. retired spatulas) are still built by name
+    env = gym.make(env_id, **({"objects": names} if names else {})).unwrapped
+    names = names or list(env.object_names)
     result: dict[str, list] = {}
     failures: dict[str, list[str]] = {}
     t0 = time.time()
@@ -74,12 +89,14 @@ def main() -> None:
             found = [demos.best_effort(demos.find_scoop_demo, env, name)]
             if not found[0]["meets_bound"]:
                 print(f"{name}: grid failed ({found[0]['error']}); cross-entropy search", flush=True)
+                cem = {"iterations": args.cem_iterations, "population": args.cem_population, "seed": args.seed}
                 found = [
                     demos.best_effort(
                         demos.search_scoop_demo, env, name, seed=args.seed, iterations=args.cem_iterations,
                         population=args.cem_population, elites=max(1, args.cem_population // 4),
                     )
                 ]
+                found[0]["cem"] = cem  # each entry says how it was searched (--update mixes runs)
         failed = [d for d in found if not d["meets_bound"]]
         for d in failed:
             print(f"FAILED {name}: {d['error']}", flush=True)
@@ -90,6 +107,7 @@ def main() -> None:
         print(name, [(d["label"], round(d["cost"], 3), [round(x, 4) for x in d["psi"]]) for d in found if d["meets_bound"]],
               f"{time.time() - t0:.0f}s", flush=True)
     env.close()
+    old: dict = {}
     if args.update and out.exists():
         old = json.loads(out.read_text())
         result = {**{k: v for k, v in old["demos"].items() if k not in names}, **result}
@@ -112,6 +130,8 @@ def main() -> None:
         "demos": result,
         "failed": failures,
     }
+    # keys this script does not write (e.g. the notes on retired spatulas) are kept
+    payload = {**{k: v for k, v in old.items() if k not in payload}, **payload}
     demos.write_json_atomic(out, payload)
     print(f"wrote {out}")
 

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from _cli import TASKS, parse_dataclass_args
+from _cli import parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
@@ -175,8 +175,7 @@ def _commit() -> str:
 
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
-    if args.task not in TASKS:
-        raise SystemExit(f"--task {args.task!r} is unknown; use one of {list(TASKS)}")
+    env_id = task_env_id(args.task)
     if args.quick:
         args.repetitions, args.iterations, args.executions = 1, 3, 2
     out = Path(args.out or f"runs/reproduce_{args.task}{'_quick' if args.quick else ''}")
@@ -190,7 +189,7 @@ def main() -> None:
         acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64)
         policy = replace(policy, n_samples=1024, latent_fit=LatentFitConfig(n_restarts=2, n_steps=60))
     config = ProtocolConfig(
-        env_id=TASKS[args.task],
+        env_id=env_id,
         n_repetitions=args.repetitions,
         iterations=args.iterations,
         executions=args.executions,

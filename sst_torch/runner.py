@@ -289,7 +289,7 @@ class Runner:
 
     Example:
         >>> with Runner(RunnerConfig(cache_dir="runs/cache")) as runner:
-        ...     results = runner.run([Job("sst/Pour-v0", "cup_0", psi, seed=0)])
+        ...     results = runner.run([Job("sst/Pour-v0", "cup_tumbler", psi, seed=0)])
 
     Args:
         config: Settings; None means :class:`RunnerConfig` defaults.

@@ -38,6 +38,16 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
     assert torch.isfinite(data.cost).all() and data.theta.shape == (10, 2)
     model = CostModel.load(tmp_path / "data_cost_model.pt")
     assert model.num_data == 10
+    # the shape space the latents live in is saved too: it re-encodes the objects to them
+    sys.path.insert(0, str(TOY))
+    from sst_torch.acquisition import read_task
+    from sst_torch.shape_space import ShapeSpace
+
+    space = ShapeSpace.load(first["shape_space"])
+    assert first["shape_space"] == str(tmp_path / "data_shape_space.pt")
+    task = read_task("sst_test/ToyPour-v0", env_module="sst_toy_env", seed=0)  # collect.py's default seed
+    for name, theta in zip(data.objects, data.theta):
+        torch.testing.assert_close(space.encode(task.clouds[name].to(space.canonical.dtype)).double(), theta)
     again = run(*common, "--batch", "2", "--resume")
     assert again["executed"] == 0 and again["rows"] == 10  # nothing left, nothing re-run
 

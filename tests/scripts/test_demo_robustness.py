@@ -7,19 +7,26 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_demo_robustness_quick_on_scoop(tmp_path: Path) -> None:
+@pytest.mark.parametrize("first_seed", [None, 1000])
+def test_demo_robustness_quick_on_scoop(tmp_path: Path, first_seed: int | None) -> None:
     out_path = tmp_path / "robust.json"
+    extra = [] if first_seed is None else ["--first-seed", str(first_seed)]
     proc = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "demo_robustness.py"), "--task", "scoop", "--quick",
-         "--json", str(out_path)],
+         "--json", str(out_path), *extra],
         check=False, capture_output=True, text=True, timeout=300, cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out_path.read_text())
-    assert result["seeds"] == [1000, 1001] and len(result["demos"]) == 2
+    # by default, seeds the scoop demonstrations were not chosen or verified on; on their
+    # verification seeds (1000-1019) a warning says so
+    assert result["seeds"] == ([2000, 2001] if first_seed is None else [1000, 1001]) and len(result["demos"]) == 2
+    assert ("was verified on seeds [1000, 1001]" in proc.stderr) == (first_seed == 1000)
     for key, row in result["demos"].items():
         assert key in proc.stdout and len(row["costs"]) == 2
         assert min(row["costs"]) <= row["mean_cost"] <= row["worst_cost"] == max(row["costs"])

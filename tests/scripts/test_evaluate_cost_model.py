@@ -38,3 +38,21 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert all(v > 0.999 for v in report["spearman_retest"].values())
     assert set(report["kernels_leave_one_object_out"]) == {"product", "rbf"}
     assert report["targets_met"]["ucb_best<=random_best"] == (report["ucb_best_mean"] <= report["random_best_mean"])
+
+
+def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOY), str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    base = [sys.executable, str(ROOT / "scripts" / "evaluate_cost_model.py"), "--env-id", "sst_test/ToyPour-v0",
+            "--env-module", "sst_toy_env", "--quick", "--no-progress", "--cache-dir", str(tmp_path / "cache")]
+    sys.path.insert(0, str(TOY))
+    from sst_toy_env import OBJECTS
+
+    a, b, c = list(OBJECTS)[:3]
+    cases = [
+        (["--objects", f"{a},{b}", "--held-out", f"{b},{c}"], "must not share objects"),
+        (["--objects", f"{a},nope"], "['nope'] are not in the catalogue"),
+    ]
+    for argv, message in cases:
+        proc = subprocess.run(base + argv, capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+    assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").iterdir())  # nothing simulated

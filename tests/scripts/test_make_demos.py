@@ -26,3 +26,17 @@ def test_make_demos_reproduces_a_stored_pour_demo(tmp_path: Path) -> None:
         assert new["psi"] == pytest.approx(old["psi"], abs=1e-9)
         assert new["cost"] == pytest.approx(old["cost"], abs=1e-9)
         assert new["cost"] <= 0.1
+
+
+def test_make_demos_checks_names_and_protects_the_stored_file() -> None:
+    script = [sys.executable, str(ROOT / "scripts" / "make_demos.py")]
+    stored = (ROOT / "envs" / "data" / "scoop_demos.json").read_bytes()
+    cases = [
+        (["--task", "scoop", "--objects", "spatula_wide"], "--objects without --update would rewrite"),
+        (["--task", "scoop", "--objects", "spatula_wid", "--update"], "unknown object 'spatula_wid'"),
+        (["--task", "scop"], "--task 'scop' is unknown"),
+    ]
+    for argv, message in cases:  # each stops before the first simulation
+        proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+    assert (ROOT / "envs" / "data" / "scoop_demos.json").read_bytes() == stored
