@@ -87,6 +87,15 @@ PriorMean = Literal["learned", "worst"]
 _PRIOR_MEANS = ("learned", "worst")
 #: Length (m) below which ``p2 - p1`` counts as no direction in the ``"direction"`` features.
 _DIRECTION_EPS = 1e-6
+#: A latent dim whose range is at most ``_ZERO_WIDTH_ATOL + _ZERO_WIDTH_RTOL * max|theta|``
+#: counts as constant in :func:`latent_bounds` (a range of rounding noise, not of shapes).
+_ZERO_WIDTH_ATOL = 1e-10
+_ZERO_WIDTH_RTOL = 1e-10
+#: Base of the seed of the global torch RNG during a hyperparameter fit (plus the number of
+#: points); BoTorch draws retry starting points from the priors with it.
+_FIT_SEED = 0
+#: What a failed hyperparameter fit raises.
+_FIT_ERRORS = (ModelFittingError, NotPSDError, torch.linalg.LinAlgError, ValueError)
 
 
 @dataclass(frozen=True)
@@ -176,7 +185,8 @@ def latent_bounds(latents: Tensor, *, margin: float = 0.1) -> Tensor:
     Args:
         latents: A `n x k` tensor of latents, e.g. the shape space's training latents.
         margin: Added on each side, as a fraction of each dim's range. A dim whose range
-            is zero gets a half-width of 1.
+            is zero, or only rounding noise (at most ``1e-10 * (1 + max|latent|)``), gets
+            a half-width of 1.
 
     Returns:
         A `2 x k` float64 tensor: row 0 the lower bounds, row 1 the upper bounds.
@@ -190,7 +200,9 @@ def latent_bounds(latents: Tensor, *, margin: float = 0.1) -> Tensor:
         raise InputDataError("latents contain NaN or inf; encode the shapes again.")
     lo, hi = latents.min(0).values, latents.max(0).values
     width = hi - lo
-    pad = torch.where(width > 0, margin * width, torch.ones_like(width))
+    scale = torch.maximum(lo.abs(), hi.abs())
+    constant = width <= _ZERO_WIDTH_ATOL + _ZERO_WIDTH_RTOL * scale
+    pad = torch.where(constant, torch.ones_like(width), margin * width)
     return torch.stack([lo - pad, hi + pad])
 
 
@@ -421,10 +433,11 @@ class CostModel:
             self._pin_mean(model)
         mll = ExactMarginalLogLikelihood(model.likelihood, model)
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), torch.random.fork_rng():
                 warnings.simplefilter("ignore", category=UserWarning)
+                torch.manual_seed(_FIT_SEED + X.shape[0])  # retries sample the priors
                 fit_gpytorch_mll(mll, max_attempts=self.config.max_fit_attempts)
-        except (ModelFittingError, NotPSDError, torch.linalg.LinAlgError, ValueError) as exc:
+        except _FIT_ERRORS as exc:
             self.fit_failures += 1
             self.last_fit_ok = False
             kept = "the previous model" if self.model is not None else "the initial hyperparameters"
@@ -504,6 +517,9 @@ class CostModel:
 
         Returns:
             ``(mean, std)``, each a `batch_shape` tensor in cost units.
+
+        Raises:
+            InputDataError: If theta has the wrong size, or theta or psi is not finite.
         """
         if self.model is None:
             raise NotFittedError("The cost model is not fitted; call fit(theta, psi, cost) first.")
@@ -511,6 +527,15 @@ class CostModel:
         if X.shape[-1] != self.bounds.shape[1]:
             raise InputDataError(
                 f"theta has {X.shape[-1] - PSI_DIM} dims; this model expects {self.dim_theta}."
+            )
+        if not torch.isfinite(X).all():
+            rows = X.detach().reshape(-1, X.shape[-1])
+            row = rows[~torch.isfinite(rows).all(-1)][0]
+            theta_ok = bool(torch.isfinite(row[:-PSI_DIM]).all())
+            name, value = ("psi", row[-PSI_DIM:]) if theta_ok else ("theta", row[:-PSI_DIM])
+            raise InputDataError(
+                f"{name} contains NaN or inf ({value.tolist()}), which gives a NaN prediction; "
+                "check the shape encoding (theta) or the controls (psi)."
             )
         batch = X.shape[:-1]
         post = self.model.posterior(X.reshape(-1, X.shape[-1]))

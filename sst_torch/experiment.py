@@ -178,10 +178,6 @@ def _seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] >> 1)
 
 
-def _clip(psi: Tensor, bounds: Tensor) -> Tensor:
-    return torch.minimum(torch.maximum(psi, bounds[0]), bounds[1])
-
-
 @dataclass
 class RepetitionOutput:
     """The outcome of one repetition: executions and the trained models."""
@@ -308,7 +304,7 @@ def run_repetition(
                     )
         for method, values in psis.items():
             for e, psi in enumerate(values):
-                inside = _clip(psi, bounds)
+                inside = torch.clamp(psi, bounds[0], bounds[1])
                 if not torch.equal(inside, psi):
                     clipped[method] = clipped.get(method, 0) + 1
                 seed = _seed(config.seed, rep, t, e, 3)  # the same seeds for every method
@@ -423,7 +419,7 @@ def warp_grid(
         Job(
             config.env_id,
             n,
-            tuple(_clip(warp.act(spec.clouds[n]), spec.object_psi_bounds[n]).tolist()),
+            tuple(torch.clamp(warp.act(spec.clouds[n]), *spec.object_psi_bounds[n]).tolist()),
             seed=_seed(config.seed, i, 5),
             env_kwargs=dict(config.env_kwargs),
             env_module=config.env_module,

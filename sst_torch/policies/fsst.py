@@ -9,17 +9,22 @@ It stands for an "upper bound" on what the learned shape space can achieve.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from os import PathLike
+from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from sst_torch.atomic import atomic_torch_save
 from sst_torch.cost_model import CostModel
 from sst_torch.errors import InputDataError
-from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
+from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig, _config_from_dict
 
 __all__ = ["FeatureEncoder", "FSSTPolicy"]
 
 DTYPE = torch.float64
+_FORMAT = "sst_torch.FSSTPolicy/1"
 
 
 class FeatureEncoder:
@@ -57,13 +62,26 @@ class FeatureEncoder:
         r"""The standardised `k` feature vector of one object."""
         return (self._row(features) - self.mean) / self.std
 
+    def state_dict(self) -> dict[str, object]:
+        """The names and the fitted ``mean`` and ``std`` (`k` each), for :meth:`from_state_dict`."""
+        return {"names": list(self.names), "mean": self.mean, "std": self.std}
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, object]) -> FeatureEncoder:
+        """The encoder saved by :meth:`state_dict` (the same standardisation, no refit)."""
+        out = cls.__new__(cls)
+        out.names = tuple(state["names"])
+        out.mean = torch.as_tensor(state["mean"], dtype=DTYPE)
+        out.std = torch.as_tensor(state["std"], dtype=DTYPE)
+        return out
+
 
 class FSSTPolicy(SSTPolicy):
     r"""SST on standardised hand-picked features.
 
-    It acts on an object's features (:meth:`act_features`), which are ground truth,
-    not on its cloud: :meth:`act` raises, since the features cannot be measured from an
-    arbitrary cloud.
+    It acts on an object's features (:meth:`act_features`, :meth:`propose_features`,
+    :meth:`latent`), which are ground truth, not on its cloud: :meth:`act` and
+    :meth:`propose` raise, since the features cannot be measured from an arbitrary cloud.
 
     Args:
         features: The fitted :class:`FeatureEncoder`.
@@ -97,14 +115,59 @@ class FSSTPolicy(SSTPolicy):
         )
         self.features = features
 
+    def latent(self, features: Mapping[str, float], *, partial: bool = False) -> Tensor:  # type: ignore[override]
+        r"""The standardised `k` features of an object (``partial`` is unused: they are ground truth)."""
+        if not isinstance(features, Mapping):
+            raise InputDataError(
+                "FSST's latent is an object's standardised hand-picked features, not a "
+                "cloud's: call latent(info['features'])"
+            )
+        return self.features.encode(features)
+
     def act_features(self, features: Mapping[str, float]) -> Tensor:
         r"""The best control for an object with these features: a `6` float64 tensor."""
         return self.act_latent(self.features.encode(features))
+
+    def propose_features(self, features: Mapping[str, float], k: int) -> Tensor:
+        r"""``k`` spread-apart low-cost candidates for an object with these features: `k x 6`."""
+        return self.propose_latent(self.features.encode(features), k)
 
     def act(self, cloud: Tensor, *, partial: bool = False) -> Tensor:
         raise InputDataError(
             "FSST acts on an object's hand-picked features, not on a cloud: call "
             "act_features(info['features'])"
+        )
+
+    def propose(self, cloud: Tensor, k: int, *, partial: bool = False) -> Tensor:
+        raise InputDataError(
+            "FSST proposes from an object's hand-picked features, not from a cloud: call "
+            "propose_features(info['features'], k)"
+        )
+
+    def save(self, path: str | PathLike[str]) -> None:
+        """Save feature encoder, cost model, bounds and settings to one file (atomically)."""
+        atomic_torch_save(
+            {
+                "format": _FORMAT,
+                "features": self.features.state_dict(),
+                "cost_model": self.cost_model.state(),
+                "psi_bounds": self.psi_bounds,
+                "config": asdict(self.config),
+            },
+            Path(path),
+        )
+
+    @classmethod
+    def load(cls, path: str | PathLike[str]) -> FSSTPolicy:
+        """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``)."""
+        state = torch.load(Path(path), weights_only=True)
+        if not isinstance(state, dict) or state.get("format") != _FORMAT:
+            raise InputDataError(f"{path} is not a saved FSSTPolicy (format {_FORMAT!r}).")
+        return cls(
+            features=FeatureEncoder.from_state_dict(state["features"]),
+            cost_model=CostModel.from_state(state["cost_model"]),
+            psi_bounds=state["psi_bounds"],
+            config=_config_from_dict(state["config"]),
         )
 
 

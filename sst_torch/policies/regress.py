@@ -18,8 +18,8 @@ from botorch.models.transforms import Normalize, Standardize
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from torch import Tensor
 
-from sst_torch.cost_model import PSI_DIM, latent_bounds
-from sst_torch.errors import InputDataError
+from sst_torch.cost_model import _FIT_ERRORS, _FIT_SEED, PSI_DIM, latent_bounds
+from sst_torch.errors import InputDataError, ModelFitWarning
 from sst_torch.policies.base import Policy
 from sst_torch.shape_space import LatentFitConfig, ShapeSpace
 
@@ -88,14 +88,21 @@ class RegressPolicy(Policy):
             outcome_transform=Standardize(m=PSI_DIM),
         )
         mll = ExactMarginalLogLikelihood(self.model.likelihood, self.model)
-        with warnings.catch_warnings():
-            # With a handful of points the optimiser may stop early; the GP then keeps
-            # its prior hyperparameters, which is the honest small-data regression.
-            warnings.simplefilter("ignore")
-            try:
+        try:
+            with warnings.catch_warnings(), torch.random.fork_rng():
+                warnings.simplefilter("ignore", category=UserWarning)
+                torch.manual_seed(_FIT_SEED + theta.shape[0])  # retries sample the priors
                 fit_gpytorch_mll(mll)
-            except Exception:  # noqa: BLE001 - botorch raises several types on failure
-                pass
+        except _FIT_ERRORS as exc:
+            # With a handful of points the fit may fail; the GP then keeps its prior
+            # hyperparameters, which is the honest small-data regression.
+            warnings.warn(
+                f"Fitting the Regress GP on {theta.shape[0]} demonstrations failed ({exc!r}); "
+                "keeping its initial hyperparameters (a smoother regression); more policy "
+                "objects make the fit better posed.",
+                ModelFitWarning,
+                stacklevel=2,
+            )
         self.model.eval()
 
     def act_latent(self, theta: Tensor) -> Tensor:

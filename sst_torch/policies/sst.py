@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save
-from sst_torch.cost_model import PSI_DIM, CostModel
+from sst_torch.cost_model import PSI_DIM, CostModel, _as_bounds
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.policies.base import Policy
 from sst_torch.shape_space import LatentFitConfig, ShapeSpace
@@ -120,12 +120,8 @@ class SSTPolicy(Policy):
             )
         self.shape_space = shape_space
         self.cost_model = cost_model
-        bounds = cost_model.psi_bounds if psi_bounds is None else torch.as_tensor(psi_bounds, dtype=DTYPE)
-        if bounds.shape != (2, PSI_DIM) or not (bounds[0] < bounds[1]).all():
-            raise InputDataError(
-                f"psi_bounds must be `2 x 6` with lower < upper; got {bounds.tolist()}."
-            )
-        self.psi_bounds = bounds.clone()
+        bounds = cost_model.psi_bounds if psi_bounds is None else psi_bounds
+        self.psi_bounds = _as_bounds(bounds, dim=PSI_DIM, name="psi_bounds")
         self.config = config if config is not None else SSTPolicyConfig()
 
     # ------------------------------------------------------------------ scoring
@@ -190,9 +186,26 @@ class SSTPolicy(Policy):
             return out, self.score(theta, out)
 
     # ------------------------------------------------------------------ acting
+    def _theta(self, theta: Tensor) -> Tensor:
+        """``theta`` as a finite `k` float64 tensor, or an InputDataError."""
+        theta = torch.as_tensor(theta, dtype=DTYPE)
+        k = self.cost_model.dim_theta
+        if theta.numel() != k or theta.dim() > 2 or (theta.dim() == 2 and theta.shape[0] != 1):
+            raise InputDataError(
+                f"theta must be one `k` latent with k={k}; got shape {tuple(theta.shape)}. "
+                "Encode one object with the policy's shape space."
+            )
+        theta = theta.reshape(-1)
+        if not torch.isfinite(theta).all():
+            raise InputDataError(
+                f"theta contains NaN or inf ({theta.tolist()}); it would give an arbitrary "
+                "control. Check the shape encoding of the object."
+            )
+        return theta
+
     def act_latent(self, theta: Tensor) -> Tensor:
         r"""The best control for a `k` latent: a `6` float64 tensor."""
-        theta = torch.as_tensor(theta, dtype=DTYPE).reshape(-1)
+        theta = self._theta(theta)
         psi, scores = self._scored(theta)
         if self.config.refine_steps == 0:
             return psi[0].clone()
@@ -227,7 +240,7 @@ class SSTPolicy(Policy):
             raise ConfigError(f"k={k!r} must be an integer >= 1.")
         if k > self.config.n_samples:
             raise ConfigError(f"k={k} exceeds n_samples={self.config.n_samples}; raise n_samples.")
-        theta = torch.as_tensor(theta, dtype=DTYPE).reshape(-1)
+        theta = self._theta(theta)
         psi, scores = self._scored(theta)
         seeds = self._spread(psi, self.config.min_separation / 2, max(k, self.config.refine_top))
         psi, scores = psi[seeds], scores[seeds]
@@ -276,11 +289,16 @@ class SSTPolicy(Policy):
         state = torch.load(Path(path), weights_only=True)
         if not isinstance(state, dict) or state.get("format") != _FORMAT:
             raise InputDataError(f"{path} is not a saved SSTPolicy (format {_FORMAT!r}).")
-        config = dict(state["config"])
-        config["latent_fit"] = LatentFitConfig(**config["latent_fit"])
         return cls(
             shape_space=ShapeSpace.from_state_dict(state["shape_space"]),
             cost_model=CostModel.from_state(state["cost_model"]),
             psi_bounds=state["psi_bounds"],
-            config=SSTPolicyConfig(**config),
+            config=_config_from_dict(state["config"]),
         )
+
+
+def _config_from_dict(config: dict[str, object]) -> SSTPolicyConfig:
+    """The :class:`SSTPolicyConfig` of ``asdict(config)``, as saved by :meth:`SSTPolicy.save`."""
+    config = dict(config)
+    config["latent_fit"] = LatentFitConfig(**config["latent_fit"])
+    return SSTPolicyConfig(**config)

@@ -244,3 +244,65 @@ def test_direction_features_see_only_p1_and_the_unit_direction(tmp_path: Path) -
     path = tmp_path / "direction.pt"
     model.save(path)
     torch.testing.assert_close(CostModel.load(path).predict(theta[60:], psi[60:])[0], mean)
+
+
+def test_latent_bounds_treat_a_rounding_noise_range_as_zero() -> None:
+    latents = torch.tensor([[0.2, 1.0, 5.0], [0.6, 1.0 + 1e-14, 5.0 + 1e-6], [0.4, 1.0 - 1e-15, 5.0]], dtype=D)
+    bounds = latent_bounds(latents)
+    # a normal range keeps its 10 % margin, however small; noise gets the half-width 1
+    torch.testing.assert_close(bounds[:, 0], torch.tensor([0.16, 0.64], dtype=D))
+    torch.testing.assert_close(bounds[:, 1], torch.tensor([0.0, 2.0], dtype=D))
+    torch.testing.assert_close(bounds[:, 2], torch.tensor([5.0 - 1e-7, 5.0 + 1.1e-6], dtype=D), rtol=0, atol=1e-12)
+    assert (bounds[1] - bounds[0]).min() > 1e-6
+
+
+def test_predict_rejects_non_finite_inputs() -> None:
+    theta, psi, cost = data(20)
+    model = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
+    bad = theta[0].clone()
+    bad[1] = float("nan")
+    with pytest.raises(InputDataError, match=r"theta contains NaN or inf \(\[.*nan\]\)"):
+        model.predict(bad, psi[:3])
+    wild = psi[:3].clone()
+    wild[2, 0] = float("inf")
+    with pytest.raises(InputDataError, match="psi contains NaN or inf"):
+        model.predict(theta[:3], wild)
+    # finite inputs stay differentiable
+    p = psi[:3].clone().requires_grad_(True)
+    model.predict(theta[0], p)[0].sum().backward()
+    assert p.grad is not None and torch.isfinite(p.grad).all()
+
+
+def fit_that_retries(monkeypatch: pytest.MonkeyPatch, module: str) -> None:
+    """Make the first attempt of each fit fail, so BoTorch retries from hyperparameters
+    sampled from the priors (and, to be quick, keeps them without optimising)."""
+    import botorch.fit
+    from linear_operator.utils.errors import NotPSDError
+
+    def fit(mll, **kwargs):  # type: ignore[no-untyped-def]
+        calls = []
+
+        def optimizer(mll, closure=None, **kw):  # type: ignore[no-untyped-def]
+            calls.append(1)
+            if len(calls) == 1:
+                raise NotPSDError("first attempt fails")
+
+        return botorch.fit.fit_gpytorch_mll(mll, optimizer=optimizer, **kwargs)
+
+    monkeypatch.setattr(f"{module}.fit_gpytorch_mll", fit)
+
+
+def test_fit_retries_are_seeded_and_leave_the_global_rng_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    fit_that_retries(monkeypatch, "sst_torch.cost_model")
+    theta, psi, cost = data(20)
+    states = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        expected = torch.rand(3)
+        torch.manual_seed(seed)
+        model = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
+        assert model.last_fit_ok
+        assert torch.equal(torch.rand(3), expected)  # the global RNG was not consumed
+        states.append(model.model.state_dict())
+    for name, value in states[0].items():
+        assert torch.equal(value, states[1][name]), name

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
 from sst_torch.cost_model import CostModel
-from sst_torch.errors import InputDataError
+from sst_torch.errors import InputDataError, ModelFitWarning
 from sst_torch.policies.fsst import FeatureEncoder, FSSTPolicy
 from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
-from sst_torch.policies.sst import SSTPolicyConfig
+from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
 from sst_torch.policies.warp import WarpPolicy
 from sst_torch.registration import CPDConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
@@ -98,12 +100,12 @@ def test_pick_demonstrations_is_seeded():
         pick_demonstrations([torch.zeros(0, 6)], seed=0)
 
 
-def test_fsst_acts_on_standardised_features():
+@pytest.fixture(scope="module")
+def fsst() -> tuple[list[dict[str, float]], FeatureEncoder, CostModel]:
+    """Cup features, their encoder, and a cost model whose best x1 equals the height."""
     feats = [{"height": h, "width": 0.05} for h in (0.06, 0.08, 0.10, 0.12)]
     enc = FeatureEncoder(["height", "width"], feats)
     z = torch.stack([enc.encode(f) for f in feats])
-    assert z[:, 0].mean().abs() < 1e-12 and z[:, 0].std(unbiased=False) == pytest.approx(1.0)
-    assert torch.all(z[:, 1] == 0)  # constant feature keeps unit scale
     # Cost: the best x1 equals the height; a GP learns it from a grid of executions.
     g = torch.Generator().manual_seed(0)
     rows_t, rows_p, rows_c = [], [], []
@@ -114,6 +116,14 @@ def test_fsst_acts_on_standardised_features():
         rows_c.append((psi[:, 0] - f["height"]).abs() * 5)
     bounds = torch.tensor([[0.0] * 6, [0.2] * 6], dtype=DTYPE)
     model = CostModel(psi_bounds=bounds).fit(torch.cat(rows_t), torch.cat(rows_p), torch.cat(rows_c))
+    return feats, enc, model
+
+
+def test_fsst_acts_on_standardised_features(fsst):
+    feats, enc, model = fsst
+    z = torch.stack([enc.encode(f) for f in feats])
+    assert z[:, 0].mean().abs() < 1e-12 and z[:, 0].std(unbiased=False) == pytest.approx(1.0)
+    assert torch.all(z[:, 1] == 0)  # constant feature keeps unit scale
     policy = FSSTPolicy(features=enc, cost_model=model, config=SSTPolicyConfig(n_samples=2048))
     psi = policy.act_features({"height": 0.09, "width": 0.05})
     assert psi[0].item() == pytest.approx(0.09, abs=0.025)
@@ -121,3 +131,69 @@ def test_fsst_acts_on_standardised_features():
         policy.act(torch.zeros(10, 3))
     with pytest.raises(InputDataError, match="missing"):
         enc.encode({"height": 0.1})
+
+
+def test_fsst_latent_propose_save_and_load(fsst, tmp_path: Path):
+    feats, enc, model = fsst
+    policy = FSSTPolicy(features=enc, cost_model=model, config=SSTPolicyConfig(n_samples=512, seed=3))
+    obj = {"height": 0.09, "width": 0.05}
+    torch.testing.assert_close(policy.latent(obj), enc.encode(obj))
+    with pytest.raises(InputDataError, match="latent\\(info"):
+        policy.latent(torch.zeros(10, 3))
+    cands = policy.propose_features(obj, 2)
+    assert cands.shape == (2, 6)
+    assert (cands >= 0).all() and (cands <= 0.2).all()
+    with pytest.raises(InputDataError, match="propose_features"):
+        policy.propose(torch.zeros(10, 3), 2)
+    path = tmp_path / "fsst.pt"
+    policy.save(path)
+    torch.load(path, weights_only=True)
+    loaded = FSSTPolicy.load(path)
+    assert loaded.config == policy.config and loaded.features.names == enc.names
+    torch.testing.assert_close(loaded.latent(obj), policy.latent(obj))
+    torch.testing.assert_close(loaded.act_features(obj), policy.act_features(obj))
+    with pytest.raises(InputDataError, match="not a saved SSTPolicy"):
+        SSTPolicy.load(path)
+
+
+def test_regress_fit_failure_warns_and_keeps_the_initial_hyperparameters(space, monkeypatch):
+    from botorch.exceptions.errors import ModelFittingError
+
+    def fail(mll, **kwargs):
+        raise ModelFittingError("All attempts to fit the model have failed.")
+
+    monkeypatch.setattr("sst_torch.policies.regress.fit_gpytorch_mll", fail)
+    theta = space.training_latents[:4]
+    with pytest.warns(ModelFitWarning, match="Regress GP on 4 demonstrations failed"):
+        policy = RegressPolicy(shape_space=space, theta=theta, psi=torch.zeros(4, 6, dtype=DTYPE))
+    assert torch.isfinite(policy.act_latent(theta[0])).all()
+
+
+def test_regress_fit_retries_are_seeded_and_leave_the_global_rng_alone(space, monkeypatch):
+    import botorch.fit
+    from linear_operator.utils.errors import NotPSDError
+
+    def fit(mll, **kwargs):  # the first attempt fails, so BoTorch samples the priors
+        calls = []
+
+        def optimizer(mll, closure=None, **kw):
+            calls.append(1)
+            if len(calls) == 1:
+                raise NotPSDError("first attempt fails")
+
+        return botorch.fit.fit_gpytorch_mll(mll, optimizer=optimizer, **kwargs)
+
+    monkeypatch.setattr("sst_torch.policies.regress.fit_gpytorch_mll", fit)
+    theta = space.training_latents[:4]
+    psi = torch.zeros(4, 6, dtype=DTYPE)
+    psi[:, 0] = theta[:, 0]
+    states = []
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        expected = torch.rand(3)
+        torch.manual_seed(seed)
+        policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
+        assert torch.equal(torch.rand(3), expected)  # the global RNG was not consumed
+        states.append(policy.model.state_dict())
+    for name, value in states[0].items():
+        assert torch.equal(value, states[1][name]), name

@@ -109,8 +109,14 @@ def test_bad_settings_raise(trained: tuple[ShapeSpace, CostModel]) -> None:
         SSTPolicyConfig(kappa=-0.1)
     with pytest.raises(ConfigError, match="n_samples"):
         SSTPolicyConfig(n_samples=0)
-    with pytest.raises(InputDataError, match="lower < upper"):
+    with pytest.raises(InputDataError, match="out of order"):
         SSTPolicy(shape_space=space, cost_model=model, psi_bounds=PSI_BOUNDS.flip(0))
+    infinite = PSI_BOUNDS.clone()
+    infinite[1, 2] = float("inf")
+    with pytest.raises(InputDataError, match="psi_bounds contains NaN or inf"):
+        SSTPolicy(shape_space=space, cost_model=model, psi_bounds=infinite)
+    with pytest.raises(InputDataError, match="2 x 6"):
+        SSTPolicy(shape_space=space, cost_model=model, psi_bounds=PSI_BOUNDS[:, :5])
     with pytest.raises(InputDataError, match="fitted"):
         SSTPolicy(shape_space=space, cost_model=CostModel(psi_bounds=PSI_BOUNDS))
 
@@ -134,3 +140,18 @@ def test_data_candidates_find_narrow_low_cost_regions(trained: tuple[ShapeSpace,
     assert toy_cost(HELD_OUT, b.numpy()) < 0.5
     with pytest.raises(ConfigError, match="data_candidates"):
         SSTPolicyConfig(data_candidates=-1)
+
+
+def test_act_latent_rejects_a_bad_latent(trained: tuple[ShapeSpace, CostModel]) -> None:
+    space, model = trained
+    policy = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=64))
+    nan = torch.tensor([0.1, float("nan")], dtype=D)
+    with pytest.raises(InputDataError, match=r"theta contains NaN or inf \(\[0.1, nan\]\)"):
+        policy.act_latent(nan)
+    with pytest.raises(InputDataError, match="theta contains NaN or inf"):
+        policy.propose_latent(nan, 2)
+    with pytest.raises(InputDataError, match=r"one `k` latent with k=2; got shape \(3,\)"):
+        policy.act_latent(torch.zeros(3, dtype=D))
+    with pytest.raises(InputDataError, match=r"got shape \(2, 2\)"):
+        policy.act_latent(torch.zeros(2, 2, dtype=D))
+    assert policy.act_latent(torch.zeros(1, 2, dtype=D)).shape == (6,)
