@@ -7,10 +7,17 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.sst-installed
+# The torch requirement the venv was built with; rewritten only when TORCH_SPEC changes,
+# so that a new TORCH_SPEC reinstalls and an unchanged one does nothing.
+SPEC_FILE := $(VENV)/.torch-spec
 
-.PHONY: install test demo clean
+.PHONY: install test demo clean FORCE
 
-$(STAMP): pyproject.toml Makefile
+$(SPEC_FILE): FORCE
+	@mkdir -p $(VENV)
+	@echo '$(TORCH_SPEC)' | cmp -s - $@ || echo '$(TORCH_SPEC)' > $@
+
+$(STAMP): pyproject.toml Makefile $(SPEC_FILE)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
