@@ -239,7 +239,12 @@ class RunnerConfig:
     Attributes:
         backend: ``"local"`` (spawned process pool) or ``"ray"``.
         n_workers: Local worker processes; None means ``min(os.cpu_count(), jobs)``.
-        cache_dir: Folder of the on-disk result cache; None disables caching.
+        cache_dir: Folder of the on-disk result cache; None disables caching. A result
+            is stored under :attr:`Job.key`, a hash of the env id, env module, env
+            kwargs, object, psi and seed: not of the env's code or physics. After a
+            change to how an env simulates, bump its id's version (Gymnasium's
+            convention, e.g. ``-v0`` to ``-v1``) or use a new folder, or cached costs
+            of the old env are reused.
         progress: Show a tqdm progress bar.
         job_timeout_s: A local job running longer than this is killed and gets an
             error result; None means no limit.
