@@ -141,7 +141,7 @@ class ScoopEnv(SkillEnv):
     ``reward = -cost``; the cost is the distance, m, of the patty's centre from its goal
     on the raised head: the point above the head's centre (spatula frame
     ``(0, 0, head_thickness + patty_height / 2)``) at the final pose. Leaving the patty
-    on the table costs about 0.47 m.
+    on the table costs about 0.46 m.
 
     ## Starting State
 

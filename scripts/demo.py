@@ -133,7 +133,8 @@ def main() -> None:
     env.reset(seed=args.seed, options={"object": args.novel})
     u = env.unwrapped
     # The same path as the runner's step: metric psi -> float32 action -> metric psi.
-    executed = u.action_to_psi(u.psi_to_action(psi_sst.numpy()))
+    action = np.asarray(u.psi_to_action(psi_sst.numpy().astype(np.float64)), dtype=np.float32)
+    executed = u.action_to_psi(action.astype(np.float64))
     info = u.execute_psi(executed, frame_every=4)
     env.close()
     strip = out / "sst_pour.png"

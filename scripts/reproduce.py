@@ -161,12 +161,13 @@ def plot_grid(task: str, grid: dict[str, float], path: Path) -> None:
 def _commit() -> str:
     """The checked-out commit, with ``+dirty`` when tracked files have changed."""
     try:
+        repo = Path(__file__).resolve().parent  # this script's checkout, wherever it is run from
         head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True, cwd=repo
         ).stdout.strip()
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, check=True,
+            capture_output=True, text=True, check=True, cwd=repo,
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
