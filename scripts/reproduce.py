@@ -34,7 +34,7 @@ from _cli import parse_dataclass_args, task_env_id
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
 from sst_torch.cost_model import CostModelConfig
-from sst_torch.evaluation import Execution
+from sst_torch.evaluation import Execution, relative_to_baseline
 from sst_torch.experiment import (
     ProtocolConfig,
     ProtocolResult,
@@ -55,6 +55,8 @@ class Args:
     """Output folder (default runs/reproduce_<task>, or runs/reproduce_<task>_quick)."""
     json: str | None = None
     """Also write the summary JSON here."""
+    from_csv: str | None = None
+    """Re-summarise the executions.csv of a finished run instead of running: print the table and write --json."""
     repetitions: int = 5
     """Repetitions of the protocol."""
     iterations: int = 50
@@ -96,12 +98,30 @@ def write_csv(executions: list[Execution], path: Path) -> None:
     atomic_write_bytes(buf.getvalue().encode(), path)
 
 
+def read_csv(path: Path) -> list[Execution]:
+    """The executions of a run's ``executions.csv`` (as :func:`write_csv` wrote them)."""
+    with path.open(newline="") as f:
+        return [
+            Execution(int(r["repetition"]), r["object"], r["method"], int(r["seed"]), float(r["cost"]),
+                      bool(int(r.get("anomaly") or 0)))
+            for r in csv.DictReader(f)
+        ]
+
+
 def markdown_table(task: str, result: ProtocolResult) -> str:
-    lines = [f"| | {task.capitalize()} |", "|---|---|"]
+    per_object = result.table_per_object
+    lines = [f"| | {task.capitalize()} | per test object |", "|---|---|---|"]
     for method in ("SST", "FSST", "R", "SSTpartial"):
         if method in result.table:
             mean, ci, n = result.table[method]
-            lines.append(f"| {method}-W | {mean:+.3f} ± {ci:.3f} (n={n}) |")
+            pm, pci, pn = per_object[method]
+            lines.append(f"| {method}-W | {mean:+.3f} ± {ci:.3f} (n={n}) | {pm:+.3f} ± {pci:.3f} (n={pn}) |")
+    lines += [
+        "",
+        "The paper's interval counts every execution; the last column averages each method's "
+        "executions on each (repetition, test object) first, so that executions on one object "
+        "do not count as independent samples.",
+    ]
     anomalous = result.anomalous_executions
     if anomalous:
         counted = result.table_including_anomalous
@@ -177,6 +197,14 @@ def _commit() -> str:
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
     env_id = task_env_id(args.task)
+    if args.from_csv:
+        executions = read_csv(Path(args.from_csv))
+        result = ProtocolResult(executions, relative_to_baseline(executions, baseline="WARP"), [])
+        print(markdown_table(args.task, result))
+        if args.json:
+            atomic_json_dump({**result.to_json(), "task": args.task, "from_csv": args.from_csv,
+                              "commit": _commit()}, args.json)
+        return
     if args.quick:
         args.repetitions, args.iterations, args.executions = 1, 3, 2
     out = Path(args.out or f"runs/reproduce_{args.task}{'_quick' if args.quick else ''}")

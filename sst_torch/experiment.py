@@ -349,14 +349,23 @@ class ProtocolResult:
         """:attr:`table` with the executions flagged anomalous counted at their cost."""
         return relative_to_baseline(self.executions, baseline="WARP", include_anomalous=True)
 
+    @property
+    def table_per_object(self) -> dict[str, tuple[float, float, int]]:
+        """:attr:`table` with one sample per (repetition, test object): the mean of the
+        method's differences there (``relative_to_baseline(unit="object")``). Its interval
+        does not treat a method's executions on one object as independent."""
+        return relative_to_baseline(self.executions, baseline="WARP", unit="object")
+
     def to_json(self) -> dict[str, Any]:
-        """``{"SST-W": [mean, ci], ..., "n": ...}`` as in the issue's format, and the
-        same with anomalous executions counted under ``"including_anomalous"``."""
+        """``{"SST-W": [mean, ci], ..., "n": ...}`` as in the issue's format, the same
+        with anomalous executions counted under ``"including_anomalous"``, and with one
+        sample per (repetition, test object) under ``"per_object"``."""
         out: dict[str, Any] = {f"{m}-W": [mean, ci] for m, (mean, ci, _) in self.table.items()}
         out["n"] = {f"{m}-W": n for m, (_, _, n) in self.table.items()}
         out["including_anomalous"] = {
             f"{m}-W": [mean, ci, n] for m, (mean, ci, n) in self.table_including_anomalous.items()
         }
+        out["per_object"] = {f"{m}-W": [mean, ci, n] for m, (mean, ci, n) in self.table_per_object.items()}
         return out
 
 

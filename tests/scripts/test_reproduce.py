@@ -39,6 +39,17 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     assert "SST-W" in (out / "table.md").read_text()
     grid = json.loads((out / "warp_grid.json").read_text())
     assert len(grid) == 12
+    # The CSV re-summarised without simulating gives the same table, and the per-object one
+    resummed = tmp_path / "resummed.json"
+    subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--from-csv",
+         str(out / "executions.csv"), "--json", str(resummed)], check=True, cwd=ROOT, timeout=120,
+    )
+    again = json.loads(resummed.read_text())
+    for key in ("SST-W", "FSST-W", "R-W", "SSTpartial-W"):
+        assert again[key] == pytest.approx(summary[key], abs=1e-5)  # costs in the CSV: 6 digits
+        assert again["per_object"][key][:2] == pytest.approx(summary["per_object"][key][:2], abs=1e-5)
+        assert summary["per_object"][key][2] == 5  # 5 test objects in the one repetition
     # A second run resumes: every simulation comes from the cache. The collections are
     # warm-started, so this holds only because each resumes from its saved cost model.
     cached = len(list((out / "cache").glob("*.json")))

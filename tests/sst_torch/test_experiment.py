@@ -63,8 +63,10 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     assert all(math.isfinite(e.cost) and 0 <= e.cost <= 1 for e in result.executions)
     assert set(result.table) == set(METHODS) - {"WARP"}
     out = result.to_json()
-    assert set(out) == {"SST-W", "FSST-W", "R-W", "SSTpartial-W", "n", "including_anomalous"}
+    assert set(out) == {"SST-W", "FSST-W", "R-W", "SSTpartial-W", "n", "including_anomalous", "per_object"}
     assert out["n"]["SST-W"] == 4
+    assert out["per_object"]["SST-W"][2] == 2  # one sample per test object
+    assert out["per_object"]["SST-W"][0] == pytest.approx(out["SST-W"][0])  # equal counts: the same mean
     # Every method runs on the same objects with the same seeds: the pairing.
     pairs = {}
     for e in result.executions:
