@@ -28,7 +28,7 @@ from sst_torch.encoders import (
 )
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.geometry import _as_cloud_list, as_cloud, nn_distances, select_canonical
-from sst_torch.registration import CPDConfig, LowRankG, gaussian_kernel, pad_clouds, register
+from sst_torch.registration import CPDConfig, CPDResult, LowRankG, gaussian_kernel, pad_clouds, register
 
 __all__ = ["LatentFitConfig", "ShapeSpace", "ShapeSpaceConfig", "register_all"]
 
@@ -274,6 +274,19 @@ class ShapeSpace:
         return torch.stack([self._latents.min(0).values, self._latents.max(0).values])
 
     # ----------------------------------------------------------- warps & clouds
+    def register(self, cloud: Tensor, *, target_mask: Tensor | None = None) -> CPDResult:
+        r"""CPD registration of the canonical cloud onto full clouds, with this space's
+        settings and low-rank kernel: the warp and its displacement field at any point
+        (:meth:`~sst_torch.registration.CPDResult.displacement_at`).
+
+        Args:
+            cloud: A `n x 3` cloud or a `B x n x 3` batch (with ``target_mask``).
+            target_mask: Optional `B x n` boolean mask of real points.
+        """
+        return register(
+            self.canonical, cloud, config=self.cpd, target_mask=target_mask, low_rank=self.low_rank
+        )
+
     def warp(self, cloud: Tensor, *, target_mask: Tensor | None = None) -> Tensor:
         r"""CPD warp of the canonical cloud onto full clouds.
 
@@ -284,9 +297,7 @@ class ShapeSpace:
         Returns:
             Displacements `batch_shape x M x 3`, ordered like the canonical cloud.
         """
-        return register(
-            self.canonical, cloud, config=self.cpd, target_mask=target_mask, low_rank=self.low_rank
-        ).displacements
+        return self.register(cloud, target_mask=target_mask).displacements
 
     def encode(
         self,

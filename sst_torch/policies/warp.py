@@ -17,7 +17,6 @@ from sst_torch.cost_model import PSI_DIM
 from sst_torch.errors import InputDataError
 from sst_torch.geometry import as_cloud
 from sst_torch.policies.base import Policy
-from sst_torch.registration import register
 from sst_torch.shape_space import LatentFitConfig, ShapeSpace
 
 __all__ = ["WarpPolicy"]
@@ -94,12 +93,7 @@ class WarpPolicy(Policy):
             theta = space.encode(cloud, partial=True, fit=self.latent_fit)
             shift = space.displacement_at(points, theta)
         else:
-            result = register(
-                space.canonical,
-                cloud.to(space.canonical.dtype),
-                config=space.cpd,
-                low_rank=space.low_rank,
-            )
+            result = space.register(cloud.to(space.canonical.dtype))
             shift = result.displacement_at(points.to(space.canonical.dtype))
         warped = points + shift.to(DTYPE).reshape(points.shape)
         return warped.reshape(-1, PSI_DIM)

@@ -59,6 +59,10 @@ def test_full_encode_is_cpd_then_encoder(space):
     assert torch.allclose(theta, space.training_latents[i], atol=1e-6)
     batch = space.encode(torch.stack(CLOUDS[:3]))
     assert torch.allclose(batch, space.training_latents[:3], atol=1e-6)
+    # register gives the same warp, and its field moves the canonical points by it
+    result = space.register(CLOUDS[i])
+    torch.testing.assert_close(result.displacements, space.warp(CLOUDS[i]))
+    torch.testing.assert_close(result.displacement_at(space.canonical), result.displacements, atol=1e-5, rtol=0)
 
 
 def test_decode_gives_clouds_close_to_the_training_shapes(space):
