@@ -66,6 +66,60 @@ def as_cloud(cloud: Tensor, *, name: str = "cloud", min_points: int = 1) -> Tens
     return cloud
 
 
+def masked_cloud(
+    cloud: Tensor,
+    mask: Tensor | None,
+    *,
+    name: str = "cloud",
+    mask_name: str = "target_mask",
+    min_points: int = 2,
+    purpose: str = "CPD",
+) -> tuple[Tensor, Tensor | None]:
+    r"""Check ``mask`` against ``cloud`` and zero the masked-out points.
+
+    Masked-out points may hold anything (e.g. NaN padding from :func:`pad_clouds
+    <sst_torch.registration.pad_clouds>`); they are zeroed so that :func:`as_cloud`'s
+    finiteness check sees only the real ones.
+
+    Args:
+        cloud: A `batch_shape x n x 3` cloud (tensor or array).
+        mask: ``None``, or a boolean `batch_shape x n` tensor, True at real points.
+        name: The cloud's name in error messages.
+        mask_name: The mask's name in error messages.
+        min_points: The fewest real points each cloud of the batch must keep.
+        purpose: What needs them, for the error message.
+
+    Returns:
+        ``(cloud, mask)``: the cloud as a tensor, and the mask on its device.
+    """
+    if not isinstance(cloud, Tensor):
+        cloud = torch.as_tensor(cloud)
+    if mask is None:
+        return cloud, None
+    mask = torch.as_tensor(mask, device=cloud.device)
+    if mask.dtype != torch.bool:
+        raise InputDataError(
+            f"{mask_name} must be a boolean tensor (True at real points); got {mask.dtype}. "
+            "Convert it with .bool()."
+        )
+    if mask.shape != cloud.shape[:-1]:
+        raise InputDataError(
+            f"{mask_name} must have shape {tuple(cloud.shape[:-1])} to match {name} "
+            f"{tuple(cloud.shape)}; got {tuple(mask.shape)}."
+        )
+    if cloud.is_floating_point():
+        cloud = torch.where(mask.unsqueeze(-1), cloud, torch.zeros_like(cloud))
+    if mask.dim() >= 1:
+        counts = mask.reshape(-1, mask.shape[-1]).sum(-1)
+        if (counts < min_points).any():
+            bad = int(torch.nonzero(counts < min_points)[0, 0])
+            raise InputDataError(
+                f"{name} {bad} has {int(counts[bad])} unmasked point(s), but {purpose} needs at least "
+                f"{min_points}; set more of its {mask_name} to True or leave it out of the batch."
+            )
+    return cloud, mask
+
+
 def nn_distances(a: Tensor, b: Tensor, *, chunk_size: int = 4096) -> Tensor:
     r"""Distance from every point of ``a`` to its nearest neighbour in ``b``.
 

@@ -27,7 +27,7 @@ from sst_torch.encoders import (
     encoder_from_state,
 )
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.geometry import _as_cloud_list, as_cloud, nn_distances, select_canonical
+from sst_torch.geometry import _as_cloud_list, as_cloud, masked_cloud, nn_distances, select_canonical
 from sst_torch.registration import CPDConfig, CPDResult, LowRankG, gaussian_kernel, pad_clouds, register
 
 __all__ = ["LatentFitConfig", "ShapeSpace", "ShapeSpaceConfig", "register_all"]
@@ -523,32 +523,8 @@ def _masked_cloud(cloud: Tensor, target_mask: Tensor | None) -> tuple[Tensor, Te
     Returns:
         The cloud and the mask (``None`` if none was given), on the cloud's device.
     """
-    if target_mask is not None:
-        if not isinstance(cloud, Tensor):
-            cloud = torch.as_tensor(cloud)
-        target_mask = torch.as_tensor(target_mask, device=cloud.device)
-        if target_mask.dtype != torch.bool:
-            raise InputDataError(
-                f"target_mask must be a boolean tensor (True at real points); got {target_mask.dtype}. "
-                "Convert it with target_mask.bool()."
-            )
-        if target_mask.shape != cloud.shape[:-1]:
-            raise InputDataError(
-                f"target_mask must have shape {tuple(cloud.shape[:-1])} to match cloud "
-                f"{tuple(cloud.shape)}; got {tuple(target_mask.shape)}."
-            )
-        if cloud.is_floating_point():
-            cloud = torch.where(target_mask.unsqueeze(-1), cloud, torch.zeros_like(cloud))
-    cloud = as_cloud(cloud, name="cloud", min_points=2)
-    if target_mask is not None:
-        counts = target_mask.reshape(-1, target_mask.shape[-1]).sum(-1)
-        if (counts < 2).any():
-            bad = int(torch.nonzero(counts < 2)[0, 0])
-            raise InputDataError(
-                f"cloud {bad} has {int(counts[bad])} unmasked point(s), but the latent fit needs at "
-                "least 2; set more of its target_mask to True or leave it out of the batch."
-            )
-    return cloud, target_mask
+    cloud, target_mask = masked_cloud(cloud, target_mask, name="cloud", purpose="the latent fit")
+    return as_cloud(cloud, name="cloud", min_points=2), target_mask
 
 
 def register_all(

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.geometry import as_cloud
+from sst_torch.geometry import as_cloud, masked_cloud
 
 __all__ = ["CPDConfig", "CPDResult", "LowRankG", "gaussian_kernel", "pad_clouds", "register"]
 
@@ -372,20 +372,8 @@ def register(
             f"source must have shape `M x 3`; got {tuple(source.shape)}. Register one "
             "source at a time (batch over targets instead)."
         )
-    if not isinstance(target, Tensor):
-        target = torch.as_tensor(target)
+    target, target_mask = masked_cloud(target, target_mask, name="target")
     single = target.dim() == 2
-    if target_mask is not None:
-        target_mask = torch.as_tensor(target_mask, device=target.device)
-        if target_mask.dtype != torch.bool:
-            raise InputDataError(f"target_mask must be a boolean tensor; got {target_mask.dtype}.")
-        if target_mask.shape != target.shape[:-1]:
-            raise InputDataError(
-                f"target_mask must have shape {tuple(target.shape[:-1])} to match target "
-                f"{tuple(target.shape)}; got {tuple(target_mask.shape)}."
-            )
-        if target.is_floating_point():
-            target = torch.where(target_mask.unsqueeze(-1), target, torch.zeros_like(target))
     target = as_cloud(target, name="target", min_points=2)
     if target.dim() not in (2, 3):
         raise InputDataError(
@@ -394,13 +382,6 @@ def register(
     if single:
         target = target.unsqueeze(0)
         target_mask = None if target_mask is None else target_mask.unsqueeze(0)
-    if target_mask is not None:
-        counts = target_mask.sum(-1)
-        if (counts < 2).any():
-            bad = int(torch.nonzero(counts < 2)[0, 0])
-            raise InputDataError(
-                f"target {bad} has {int(counts[bad])} unmasked point(s); CPD needs at least 2."
-            )
     dtype = config.dtype or torch.promote_types(source.dtype, target.dtype)
     device = target.device
     source = source.to(device)
