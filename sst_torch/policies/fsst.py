@@ -9,17 +9,14 @@ It stands for an "upper bound" on what the learned shape space can achieve.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict
 from os import PathLike
-from pathlib import Path
 
 import torch
 from torch import Tensor
 
-from sst_torch.atomic import atomic_torch_save
 from sst_torch.cost_model import CostModel
 from sst_torch.errors import InputDataError
-from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig, _config_from_dict
+from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig, _read_policy, _write_policy
 
 __all__ = ["FeatureEncoder", "FSSTPolicy"]
 
@@ -146,29 +143,13 @@ class FSSTPolicy(SSTPolicy):
 
     def save(self, path: str | PathLike[str]) -> None:
         """Save feature encoder, cost model, bounds and settings to one file (atomically)."""
-        atomic_torch_save(
-            {
-                "format": _FORMAT,
-                "features": self.features.state_dict(),
-                "cost_model": self.cost_model.state(),
-                "psi_bounds": self.psi_bounds,
-                "config": asdict(self.config),
-            },
-            Path(path),
-        )
+        _write_policy(self, path, _FORMAT, features=self.features.state_dict())
 
     @classmethod
     def load(cls, path: str | PathLike[str]) -> FSSTPolicy:
         """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``)."""
-        state = torch.load(Path(path), weights_only=True)
-        if not isinstance(state, dict) or state.get("format") != _FORMAT:
-            raise InputDataError(f"{path} is not a saved FSSTPolicy (format {_FORMAT!r}).")
-        return cls(
-            features=FeatureEncoder.from_state_dict(state["features"]),
-            cost_model=CostModel.from_state(state["cost_model"]),
-            psi_bounds=state["psi_bounds"],
-            config=_config_from_dict(state["config"]),
-        )
+        state, parts = _read_policy(path, _FORMAT, "FSSTPolicy")
+        return cls(features=FeatureEncoder.from_state_dict(state["features"]), **parts)
 
 
 class _FeatureSpace:

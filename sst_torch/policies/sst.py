@@ -271,30 +271,40 @@ class SSTPolicy(Policy):
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | PathLike[str]) -> None:
         """Save shape space, cost model, bounds and settings to one file (atomically)."""
-        config = asdict(self.config)
-        atomic_torch_save(
-            {
-                "format": _FORMAT,
-                "shape_space": self.shape_space.state_dict(),
-                "cost_model": self.cost_model.state(),
-                "psi_bounds": self.psi_bounds,
-                "config": config,
-            },
-            Path(path),
-        )
+        _write_policy(self, path, _FORMAT, shape_space=self.shape_space.state_dict())
 
     @classmethod
     def load(cls, path: str | PathLike[str]) -> SSTPolicy:
         """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``)."""
-        state = torch.load(Path(path), weights_only=True)
-        if not isinstance(state, dict) or state.get("format") != _FORMAT:
-            raise InputDataError(f"{path} is not a saved SSTPolicy (format {_FORMAT!r}).")
-        return cls(
-            shape_space=ShapeSpace.from_state_dict(state["shape_space"]),
-            cost_model=CostModel.from_state(state["cost_model"]),
-            psi_bounds=state["psi_bounds"],
-            config=_config_from_dict(state["config"]),
-        )
+        state, parts = _read_policy(path, _FORMAT, "SSTPolicy")
+        return cls(shape_space=ShapeSpace.from_state_dict(state["shape_space"]), **parts)
+
+
+def _write_policy(policy: SSTPolicy, path: str | PathLike[str], fmt: str, **space: object) -> None:
+    """Save ``policy``'s cost model, bounds and settings, and its shape representation ``space``."""
+    atomic_torch_save(
+        {
+            "format": fmt,
+            **space,
+            "cost_model": policy.cost_model.state(),
+            "psi_bounds": policy.psi_bounds,
+            "config": asdict(policy.config),
+        },
+        Path(path),
+    )
+
+
+def _read_policy(path: str | PathLike[str], fmt: str, kind: str) -> tuple[dict, dict[str, object]]:
+    """The saved state at ``path``, and the constructor arguments every policy shares."""
+    state = torch.load(Path(path), weights_only=True)
+    if not isinstance(state, dict) or state.get("format") != fmt:
+        raise InputDataError(f"{path} is not a saved {kind} (format {fmt!r}).")
+    parts = {
+        "cost_model": CostModel.from_state(state["cost_model"]),
+        "psi_bounds": state["psi_bounds"],
+        "config": _config_from_dict(state["config"]),
+    }
+    return state, parts
 
 
 def _config_from_dict(config: dict[str, object]) -> SSTPolicyConfig:
