@@ -49,9 +49,13 @@ DIRECTION_LENGTH = 0.03
 def pour_candidate(obj, side: str, tilt_deg: float, shift: float) -> np.ndarray:
     """The scripted pouring ``psi`` (`6`, cup frame) for one tilt and pivot shift.
 
-    The pivot ``p1`` is on the rim, on the pouring side (``-x`` for ``"left"``, ``+x``
-    for ``"right"``), moved ``shift`` towards the axis; ``p2 - p1`` is the direction
-    that ends pointing down, so the cup ends tilted by ``tilt_deg`` towards that side.
+    The pivot ``p1`` is at the rim's height at ``x = s * (lip - shift)``, with ``s = -1``
+    for ``"left"`` and ``+1`` for ``"right"``: on the rim of the pouring side moved
+    ``shift`` towards the axis, and past the axis, on the other side, when ``shift`` is
+    larger than the lip's radius (14 of the 24 stored pours have ``p1`` there; the
+    verified cost, not the pivot's side, is what makes a demonstration). ``p2 - p1`` is
+    the direction that ends pointing down, so the cup ends tilted by ``tilt_deg``
+    towards the pouring side.
     """
     if side not in ("left", "right"):
         raise ValueError(f"side must be 'left' or 'right'; got {side!r}")
@@ -103,24 +107,13 @@ def find_pour_demo(env, name: str, side: str, *, seeds=(0, 1), bound: float = BO
 
 def write_json_atomic(path, payload: Any) -> None:
     """Write ``payload`` as JSON to ``path`` atomically (temp file, fsync, ``os.replace``)."""
-    import os
-    import tempfile
+    from envs.files import atomic_write
 
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1, sort_keys=True)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    def write(f) -> None:
+        json.dump(payload, f, indent=1, sort_keys=True)
+        f.write("\n")
+
+    atomic_write(path, write)
 
 
 #: Pivot positions along the head (spatula-frame x), m, tried by the scooping expert.

@@ -67,8 +67,14 @@ def psi_frame(psi: np.ndarray) -> tuple[np.ndarray, Rotation]:
     """The frame of an oriented point, in the object frame.
 
     Its origin is ``p1``; its z axis is ``p2 - p1``; its x axis is the object's x axis
-    made perpendicular to z (the object's y axis when x is parallel to z). When
-    ``p1 == p2`` the frame has the object's axes.
+    made perpendicular to z, or the object's y axis made perpendicular to z when z is
+    within about 8 degrees of the object's x axis (``|z_x| >= 0.99``). When ``p1 == p2``
+    the frame has the object's axes.
+
+    The switch is a discontinuity of the commanded orientation about ``p2 - p1``: across
+    ``|z_x| = 0.99`` the frame turns by up to about 130 degrees, so the cost can jump
+    there. It is kept, as fixed with the environments' physics, so that recorded
+    demonstrations and results keep their meaning.
 
     Returns:
         The origin `3` and the rotation from the psi frame to the object frame.

@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
-from envs.errors import InvalidActionError, ResetNeededError, UnknownObjectError
+from envs.errors import EnvError, InvalidActionError, ResetNeededError, UnknownObjectError
 from envs.sim.camera import DepthCamera
 from envs.sim.psi import DEFAULT_MARGIN, action_to_psi, psi_bounds, psi_to_action
 from envs.sim.render import View, rgb_frame
@@ -70,6 +70,8 @@ class SkillEnv(gym.Env, EzPickle):
             raise ValueError(
                 f"render_mode={render_mode!r} is not one of {self.metadata['render_modes']} or None"
             )
+        if isinstance(psi_margin, bool) or not isinstance(psi_margin, (int, float, np.integer, np.floating)):
+            raise ValueError(f"psi_margin must be a length in m (a number); got {psi_margin!r}")
         if not np.isfinite(psi_margin) or psi_margin < 0:
             raise ValueError(f"psi_margin must be a finite, non-negative length in m; got {psi_margin!r}")
         self.observation_mode = observation_mode
@@ -91,12 +93,27 @@ class SkillEnv(gym.Env, EzPickle):
 
         if objects is None:
             objects = CUPS if self.family == "cup" else SPATULAS
+        if isinstance(objects, str):
+            raise ValueError(f"objects must be a list of names or objects; got the string {objects!r} (use [{objects!r}])")
         out = {}
         for item in objects:
             obj = get_object(item) if isinstance(item, str) else item
+            if not (hasattr(obj, "family") and hasattr(obj, "name") and hasattr(obj, "bounds")):
+                raise ValueError(
+                    f"objects must hold catalogue names or objects (envs.get_object, envs.objects.load_mesh); "
+                    f"got {item!r}"
+                )
             if obj.family not in (self.family, "mesh"):
                 raise ValueError(
                     f"object {obj.name!r} is a {obj.family}; {type(self).__name__} needs a {self.family}"
+                )
+            if obj.name in out:
+                raise ValueError(f"two objects are named {obj.name!r}; give each object a distinct name")
+            extent = float(np.abs(obj.bounds).max())
+            if extent > 1.0:
+                raise ValueError(
+                    f"object {obj.name!r} reaches {extent:.2f} m from its frame's origin, outside the "
+                    "observation space's [-1, 1] m; centre the mesh on its origin or scale it to metres"
                 )
             out[obj.name] = obj
         if not out:
@@ -137,8 +154,12 @@ class SkillEnv(gym.Env, EzPickle):
         """Expert demonstrations of an object (the current one by default), with labels.
 
         Returns:
-            A list of ``{"label": str, "psi": np.ndarray (6,), "cost": float}``; ``psi`` is
-            metric, in the object frame; ``cost`` is the worst verified simulated cost.
+            A list of ``{"label": str, "psi": np.ndarray (6,), "cost": float, ...}``;
+            ``psi`` is metric, in the object frame. ``cost`` is the verified simulated
+            cost: for pouring the worst over its verification seeds; for scooping the
+            lower median over 20 held-out reset seeds (a scoop is sensitive to the
+            patty's reset), with ``worst_cost``, ``mean_cost`` and ``success_rate``
+            beside it.
             The list is empty for an object without a verified demonstration (a user
             mesh, or a catalogue object the expert could not solve; see
             ``envs/data/<task>_demos.json``, key ``"failed"``).
@@ -148,9 +169,10 @@ class SkillEnv(gym.Env, EzPickle):
         """
         from envs.demos import load_demos
 
-        name = self._name_or_current(name)
-        self.get_object(name)
-        records = load_demos(self.task).get(name, [])
+        obj = self.get_object(self._name_or_current(name))  # a name or an index
+        if obj.family == "mesh":
+            return []  # a user mesh has none, even if it shares a catalogue object's name
+        records = load_demos(self.task).get(obj.name, [])
         return [dict(d, psi=np.asarray(d["psi"], dtype=np.float64)) for d in records]
 
     def demonstrations(self, name: str | None = None) -> np.ndarray:
@@ -196,6 +218,7 @@ class SkillEnv(gym.Env, EzPickle):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
+        self._ready, self._last_obs = False, None  # until this reset has built its scene
         options = dict(options or {})
         unknown = set(options) - {"object"}
         if unknown:
@@ -206,6 +229,8 @@ class SkillEnv(gym.Env, EzPickle):
             obj = self.get_object(options["object"])
         self._object = obj
         if self._world is None:
+            if self.render_mode == "human":
+                _check_display()
             self._world = World(gui=self.render_mode == "human")
         else:
             self._world.reset()
@@ -234,8 +259,8 @@ class SkillEnv(gym.Env, EzPickle):
         a = np.asarray(action)
         if a.shape != (6,):
             raise InvalidActionError(f"the action must have shape (6,); got shape {a.shape}")
-        if not np.issubdtype(a.dtype, np.number):
-            raise InvalidActionError(f"the action must be numeric; got dtype {a.dtype}")
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise InvalidActionError(f"the action must be real numbers; got dtype {a.dtype}")
         a = a.astype(np.float64)
         if not np.all(np.isfinite(a)):
             raise InvalidActionError(f"the action has NaN or inf entries: {a.tolist()}")
@@ -283,7 +308,7 @@ class SkillEnv(gym.Env, EzPickle):
     def render(self):
         if self.render_mode == "rgb_array":
             if self._world is None:
-                self._world = World()
+                raise ResetNeededError("nothing to render: call reset() first (after close(), reset() again)")
             return rgb_frame(self._world, self.view)
         return None
 
@@ -308,3 +333,15 @@ class SkillEnv(gym.Env, EzPickle):
 
     def _execute(self, world: World, obj, psi: np.ndarray, recorder, frame_every: int) -> dict[str, Any]:
         raise NotImplementedError
+
+
+def _check_display() -> None:
+    """Raise instead of letting PyBullet's GUI end the process where there is no display."""
+    import os
+    import sys
+
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise EnvError(
+            'render_mode="human" needs a display (DISPLAY is not set) and PyBullet\'s GUI would end '
+            'the process; use render_mode="rgb_array" for frames on a headless machine'
+        )

@@ -1,0 +1,95 @@
+"""Inputs a user gets wrong, and states a failed call must not leave behind (real envs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+import envs  # noqa: F401  (registers the ids)
+from envs.errors import EnvError, InvalidActionError, ResetNeededError
+from envs.objects.base import SSTObject
+from envs.pour import PourEnv
+from envs.scoop import ScoopEnv
+
+
+def test_a_failed_reset_leaves_nothing_to_step(monkeypatch):
+    env = ScoopEnv()
+    env.reset(seed=0, options={"object": 0})
+
+    def fail(obj):
+        raise ValueError("the camera sees no pixel of the object")
+
+    monkeypatch.setattr(env, "_observe", fail)  # the scene is built, then observing fails
+    with pytest.raises(ValueError, match="no pixel"):
+        env.reset(seed=1, options={"object": 1})
+    with pytest.raises(ResetNeededError):
+        env.step(np.zeros(6, dtype=np.float32))
+    env.close()
+
+
+def test_demonstrations_by_index_are_those_by_name():
+    env = ScoopEnv()
+    name = env.object_names[0]
+    assert env.demonstrations(name).shape[0] >= 1
+    np.testing.assert_array_equal(env.demonstrations(0), env.demonstrations(name))
+    env.close()
+
+
+def test_a_user_mesh_named_like_a_catalogue_object_gets_no_demonstrations():
+    box = trimesh.creation.box(extents=(0.08, 0.08, 0.1))
+    impostor = SSTObject("cup_tumbler", "mesh", box, (np.asarray(box.vertices),))
+    env = PourEnv(objects=[impostor])
+    assert env.demonstrations("cup_tumbler").shape == (0, 6)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"objects": "spatula_turner"}, "got the string 'spatula_turner'"),
+        ({"objects": [0]}, "got 0"),
+        ({"objects": ["spatula_turner", "spatula_turner"]}, "two objects are named 'spatula_turner'"),
+        ({"psi_margin": "wide"}, "psi_margin must be a length in m"),
+    ],
+)
+def test_bad_constructor_arguments_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ScoopEnv(**kwargs)
+
+
+def test_an_object_outside_the_observation_space_is_refused():
+    box = trimesh.creation.box(extents=(1.5, 0.1, 0.1))
+    box.apply_translation((0.6, 0.0, 0.0))  # reaches 1.35 m: its cloud would be clipped at 1 m
+    big = SSTObject("long_tool", "mesh", box, (np.asarray(box.vertices),))
+    with pytest.raises(ValueError, match=r"'long_tool' reaches 1\.35 m"):
+        ScoopEnv(objects=[big])
+
+
+def test_a_complex_action_is_refused():
+    env = ScoopEnv()
+    env.reset(seed=0, options={"object": 0})
+    with pytest.raises(InvalidActionError, match="real numbers"):
+        env.step(np.zeros(6, dtype=np.complex128))
+    env.close()
+
+
+def test_render_needs_a_reset_and_does_not_reopen_a_closed_env():
+    env = ScoopEnv(render_mode="rgb_array")
+    with pytest.raises(ResetNeededError):
+        env.render()
+    env.reset(seed=0, options={"object": 0})
+    assert env.render().ndim == 3
+    env.close()
+    with pytest.raises(ResetNeededError):
+        env.render()
+    assert env._world is None  # no PyBullet client was connected again
+
+
+def test_human_render_without_a_display_raises_instead_of_ending_the_process(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    env = ScoopEnv(render_mode="human")
+    with pytest.raises(EnvError, match='use render_mode="rgb_array"'):
+        env.reset(seed=0)
+    env.close()
