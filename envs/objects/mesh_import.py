@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
 from envs.errors import MeshError
+from envs.files import atomic_write, default_cache_dir
 from envs.objects.base import SSTObject
 
 #: Suffixes that :func:`load_mesh_object` reads.
@@ -24,11 +24,6 @@ MESH_SUFFIXES = (".obj", ".stl", ".ply")
 
 #: A plausible object's largest extent, in metres.
 PLAUSIBLE_EXTENT_M = (0.01, 2.0)
-
-
-def default_cache_dir() -> Path:
-    """``$SST_CACHE_DIR`` or ``~/.cache/sst``, where decompositions are kept."""
-    return Path(os.environ.get("SST_CACHE_DIR", Path.home() / ".cache" / "sst"))
 
 
 def load_mesh_object(
@@ -128,17 +123,10 @@ def _decompose_cached(
         with np.load(file) as data:
             return tuple(data[f"piece_{i}"] for i in range(int(data["count"])))
     pieces = decompose(mesh, threshold=threshold)
-    file.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=file.parent, suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, count=len(pieces), **{f"piece_{i}": p for i, p in enumerate(pieces)})
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, file)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(
+        file, lambda handle: np.savez(handle, count=len(pieces), **{f"piece_{i}": p for i, p in enumerate(pieces)}),
+        binary=True,
+    )
     return pieces
 
 

@@ -4,42 +4,38 @@ Use :func:`load_object` to add a rigid body whose collision shape is the compoun
 the object's convex pieces (so a cup's cavity stays open and can hold particles) and
 whose visual shape is the object's mesh. PyBullet reads mesh collision shapes from
 files, so each piece is written once, as an OBJ named by the hash of its vertices, to
-a per-user cache folder (written atomically, so processes can share it).
+the per-user cache folder (:func:`envs.files.default_cache_dir`, ``convex_pieces/``;
+written atomically, so processes can share it).
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
 import pybullet
 from scipy.spatial import ConvexHull
 
+from envs.files import atomic_write, default_cache_dir
 from envs.sim.world import World
 
 #: PyBullet's limit on the children of one compound collision shape.
 MAX_COMPOUND_CHILDREN = 16
 
-_CACHE_DIR = os.path.join(tempfile.gettempdir(), f"sst_convex_pieces_{os.getuid()}")
+def _cache_dir() -> str:
+    return os.path.join(default_cache_dir(), "convex_pieces")
 
 
 def _cached_obj(name: str, vertices: np.ndarray, faces: np.ndarray) -> str:
-    """Path of ``_CACHE_DIR/name``, an OBJ of ``vertices`` and ``faces``, written once (atomically)."""
-    path = os.path.join(_CACHE_DIR, name)
+    """Path of ``convex_pieces/name``, an OBJ of ``vertices`` and ``faces``, written once (atomically)."""
+    path = os.path.join(_cache_dir(), name)
     if os.path.exists(path):
         return path
-    os.makedirs(_CACHE_DIR, exist_ok=True)
     lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in vertices]
     lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
-    fd, tmp = tempfile.mkstemp(dir=_CACHE_DIR, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda fh: fh.write("\n".join(lines) + "\n"))
     return path
 
 
@@ -47,7 +43,7 @@ def piece_file(vertices: np.ndarray) -> str:
     """Path of an OBJ file holding the convex hull of ``vertices`` `(v, 3)`, written once."""
     v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64))
     digest = hashlib.sha1(v.tobytes()).hexdigest()[:20]
-    path = os.path.join(_CACHE_DIR, f"{digest}.obj")
+    path = os.path.join(_cache_dir(), f"{digest}.obj")
     if os.path.exists(path):
         return path
     return _cached_obj(f"{digest}.obj", v, ConvexHull(v).simplices)
