@@ -8,7 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -53,8 +52,14 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
 
 
 def test_collect_quick_on_pour(tmp_path: Path) -> None:
-    envs = pytest.importorskip("envs")
-    if "sst/Pour-v0" not in getattr(envs, "ENV_IDS", ()):
-        pytest.skip("sst/Pour-v0 is not registered yet")
+    from sst_torch.acquisition import Dataset
+
     summary = run("--task", "pour", "--quick", "--output", str(tmp_path / "pour.pt"))
-    assert summary["rows"] >= 2 * 3 and summary["wall_s"] < 180
+    data = Dataset.load(tmp_path / "pour.pt")
+    # 2 cups x (a left and a right demonstration + 3 UCB executions), all simulated
+    assert summary["rows"] == summary["executed"] == len(data) == 2 * (2 + 3)
+    assert data.source == ["demo"] * 4 + ["ucb"] * 6
+    assert torch.isfinite(data.cost).all() and ((data.cost >= 0) & (data.cost <= 1)).all()  # fractions spilled
+    # the demonstrations pour on other reset seeds too (worst 0.125 over 10 seeds in
+    # results/demo_robustness_pour.json; a random control spills about 0.8)
+    assert all(c <= 0.2 for c, s in zip(data.cost.tolist(), data.source) if s == "demo")

@@ -27,8 +27,13 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert not set(report["objects"]) & set(report["held_out"])
     # 4 objects x (2 demos + 5 executions, 2 of them space-filling)
     assert report["n_train"] == 4 * (2 + 5) and report["initial"] == 2
-    for key in ("spearman", "spearman_policy_objects"):
-        assert -1.0 <= report[key] <= 1.0
+    # The toy cost is smooth and deterministic: even this small model ranks held-out
+    # random controls better than chance (0.45 and 0.66 measured; the bounds leave room
+    # for numerical differences between machines), and UCB from the demonstrations finds
+    # far better controls than random sampling (0.12 against 0.85 measured).
+    assert report["spearman"] > 0.2 and report["spearman_policy_objects"] > 0.4
+    assert report["targets_met"]["spearman>=0.6"] == (report["spearman"] >= 0.6)
+    assert report["ucb_best_mean"] < 0.5 * report["random_best_mean"]
     # no model that never predicts exact ties ranks better than the simulated order
     assert report["spearman"] <= report["spearman_tie_ceiling"] + 1e-12 <= 1.0 + 1e-12
     assert 0.0 < report["tied_fraction"] <= 1.0

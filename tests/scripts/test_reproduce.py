@@ -30,6 +30,17 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     assert summary["task"] == "scoop" and summary["wall_s"] > 0
     rows = list(csv.DictReader((out / "executions.csv").open()))
     assert len(rows) == 5 * 5 * 2
+    # the summary, recomputed from the CSV by hand: each valid execution's cost minus
+    # WARP's mean over its valid executions on the same object (one repetition here)
+    valid = [r for r in rows if r["anomaly"] == "0" and r["cost"] != "nan"]
+    warp = {}
+    for r in valid:
+        if r["method"] == "WARP":
+            warp.setdefault(r["object"], []).append(float(r["cost"]))
+    for method in ("SST", "FSST", "R", "SSTpartial"):
+        diffs = [float(r["cost"]) - sum(warp[r["object"]]) / len(warp[r["object"]]) for r in valid if r["method"] == method]
+        assert summary[f"{method}-W"][0] == pytest.approx(sum(diffs) / len(diffs), abs=1e-5)
+        assert summary["n"][f"{method}-W"] == len(diffs)
     assert {r["method"] for r in rows} == {"WARP", "SST", "FSST", "R", "SSTpartial"}
     assert {r["anomaly"] for r in rows} <= {"0", "1"}
     flagged = {m: sum(r["anomaly"] == "1" for r in rows if r["method"] == m) for m in {r["method"] for r in rows}}

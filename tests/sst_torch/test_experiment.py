@@ -67,6 +67,13 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     assert out["n"]["SST-W"] == 4
     assert out["per_object"]["SST-W"][2] == 2  # one sample per test object
     assert out["per_object"]["SST-W"][0] == pytest.approx(out["SST-W"][0])  # equal counts: the same mean
+    # the table's figure, recomputed by hand: SST's cost minus WARP's mean on the same object
+    warp_mean = {}
+    for e in result.executions:
+        if e.method == "WARP":
+            warp_mean.setdefault(e.object, []).append(e.cost)
+    diffs = [e.cost - sum(warp_mean[e.object]) / len(warp_mean[e.object]) for e in result.executions if e.method == "SST"]
+    assert out["SST-W"][0] == pytest.approx(sum(diffs) / len(diffs), abs=1e-12)
     # Every method runs on the same objects with the same seeds: the pairing.
     pairs = {}
     for e in result.executions:
@@ -83,6 +90,10 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     grid = warp_grid(data, config=config, runner=runner)
     assert list(grid) == list(data.spec.catalogue)
     assert all(0 <= c <= 1 for c in grid.values())
+    # onto its own shape the warp is the identity: the source's demonstration costs what it
+    # costs unwarped (the toy demonstrations sit 4 mm per coordinate off the ideal: 0.019)
+    source = data.demonstrated[0]
+    assert grid[source] == pytest.approx(0.019, abs=0.01)
 
 
 def test_bad_protocol_settings():

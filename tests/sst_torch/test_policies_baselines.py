@@ -159,14 +159,23 @@ def test_fsst_latent_propose_save_and_load(fsst, tmp_path: Path):
 def test_regress_fit_failure_warns_and_keeps_the_initial_hyperparameters(space, monkeypatch):
     from botorch.exceptions.errors import ModelFittingError
 
-    def fail(mll, **kwargs):
+    initial = {}
+
+    def fail(mll, **kwargs):  # BoTorch's fit, failing before it changes anything
+        initial.update({k: v.clone() for k, v in mll.model.state_dict().items()})
         raise ModelFittingError("All attempts to fit the model have failed.")
 
     monkeypatch.setattr("sst_torch.policies.regress.fit_gpytorch_mll", fail)
     theta = space.training_latents[:4]
+    psi = torch.linspace(-0.05, 0.05, 24, dtype=DTYPE).reshape(4, 6)
     with pytest.warns(ModelFitWarning, match="Regress GP on 4 demonstrations failed"):
-        policy = RegressPolicy(shape_space=space, theta=theta, psi=torch.zeros(4, 6, dtype=DTYPE))
-    assert torch.isfinite(policy.act_latent(theta[0])).all()
+        policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
+    kept = policy.model.state_dict()
+    assert initial and set(kept) == set(initial)
+    for key, value in initial.items():  # the hyperparameters the fit started from, untouched
+        torch.testing.assert_close(kept[key], value, rtol=0, atol=0)
+    out = policy.act_latent(theta[0])
+    assert torch.isfinite(out).all() and out.shape == (6,)
 
 
 def test_regress_fit_retries_are_seeded_and_leave_the_global_rng_alone(space, monkeypatch):
