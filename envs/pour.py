@@ -18,7 +18,7 @@ from envs.sim.loading import Material, load_object
 from envs.sim.particles import add_spheres, cavity_points
 from envs.sim.poses import lerp_positions, psi_direction, shortest_arc, slerp, to_local
 from envs.sim.render import View
-from envs.sim.skill_env import SkillEnv
+from envs.sim.skill_env import PLAUSIBLE_SPEED, SkillEnv
 from envs.sim.world import World
 
 
@@ -246,16 +246,9 @@ class PourEnv(SkillEnv):
         pos2 = f - Rotation.from_quat(quat2).apply(p1)
         return np.concatenate([pos1, pos2]), np.concatenate([quat1, quat2])
 
-    def _execute(self, world: World, obj, psi: np.ndarray, recorder, frame_every: int) -> dict[str, Any]:
+    def _execute(self, world: World, obj, psi: np.ndarray, on_step) -> dict[str, Any]:
         ph = self.physics
         positions, quats = self.controller_waypoints(psi)
-        counter = {"n": 0}
-
-        def on_step():
-            counter["n"] += 1
-            if recorder is not None and counter["n"] % frame_every == 0:
-                recorder()
-
         traj = [self._carrier.follow(positions, quats, ph.control_substeps, on_step=on_step)]
         hold_p, hold_q = positions[-1:], quats[-1:]
         for _ in range(ph.final_steps):
@@ -273,8 +266,8 @@ class PourEnv(SkillEnv):
             reasons.append("non-finite particle positions")
         elif np.any(p[:, 2] < -ph.particle_radius):
             reasons.append("particles below the table top")
-        if np.any(self._speeds(world) > 5.0):
-            reasons.append("particles faster than 5 m/s")
+        if np.any(self._speeds(world) > PLAUSIBLE_SPEED):
+            reasons.append(f"particles faster than {PLAUSIBLE_SPEED:g} m/s")
         n_landed, n_cup = int(landed.sum()), int(in_cup.sum())
         return {
             "cost": float(1.0 - n_landed / n),

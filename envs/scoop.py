@@ -19,7 +19,7 @@ from envs.sim.carrier import Carrier
 from envs.sim.loading import Material, apply_material, load_object, mesh_file
 from envs.sim.poses import lerp_positions, psi_frame, slerp, to_world
 from envs.sim.render import View
-from envs.sim.skill_env import SkillEnv
+from envs.sim.skill_env import PLAUSIBLE_SPEED, SkillEnv
 from envs.sim.world import World
 
 
@@ -238,17 +238,10 @@ class ScoopEnv(SkillEnv):
         body_pos = psi_pos - body_rot.apply(p1)
         return body_pos, body_rot.as_quat()
 
-    def _execute(self, world: World, obj, psi: np.ndarray, recorder, frame_every: int) -> dict[str, Any]:
+    def _execute(self, world: World, obj, psi: np.ndarray, on_step) -> dict[str, Any]:
         ph = self.physics
         c = world.client
         positions, quats = self.controller_waypoints(psi)
-        counter = {"n": 0}
-
-        def on_step():
-            counter["n"] += 1
-            if recorder is not None and counter["n"] % frame_every == 0:
-                recorder()
-
         traj = self._carrier.follow(positions, quats, ph.control_substeps, on_step=on_step)
         world.step(ph.settle_steps)
         patty = world.body("patty")
@@ -263,8 +256,8 @@ class ScoopEnv(SkillEnv):
             reasons.append("non-finite state")
         elif p_pos[2] < 0.0:
             reasons.append("patty below the table top")
-        if np.linalg.norm(c.getBaseVelocity(patty)[0]) > 5.0:
-            reasons.append("patty faster than 5 m/s")
+        if np.linalg.norm(c.getBaseVelocity(patty)[0]) > PLAUSIBLE_SPEED:
+            reasons.append(f"patty faster than {PLAUSIBLE_SPEED:g} m/s")
         cost = float(np.linalg.norm(p_pos - goal)) if np.all(np.isfinite(p_pos)) else 1.0
         return {
             "cost": cost,

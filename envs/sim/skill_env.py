@@ -10,7 +10,7 @@ sets ``family`` and ``task`` and implements :meth:`SkillEnv._build_scene` and
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -21,6 +21,10 @@ from gymnasium.utils import EzPickle
 from envs.errors import EnvError, InvalidActionError, ResetNeededError, UnknownObjectError
 from envs.sim.camera import DepthCamera
 from envs.sim.psi import DEFAULT_MARGIN, action_to_psi, psi_bounds, psi_to_action
+
+#: Speed (m/s) above which a body's motion at the end of an episode is physically
+#: implausible for these tasks: the step's info flags it as an anomaly.
+PLAUSIBLE_SPEED = 5.0
 from envs.sim.render import View, rgb_frame
 from envs.sim.world import World
 
@@ -297,8 +301,15 @@ class SkillEnv(gym.Env, EzPickle):
             raise InvalidActionError(f"psi must be 6 finite numbers in metres; got {p.tolist()}")
         self._ready = False
         frames: list[np.ndarray] = []
-        recorder = (lambda: frames.append(rgb_frame(self._world, self.view))) if frame_every > 0 else None
-        info = self._execute(self._world, self._object, p, recorder, max(int(frame_every), 1))
+        steps = 0
+
+        def on_step() -> None:  # after every control step: a frame every frame_every of them
+            nonlocal steps
+            steps += 1
+            if frame_every > 0 and steps % frame_every == 0:
+                frames.append(rgb_frame(self._world, self.view))
+
+        info = self._execute(self._world, self._object, p, on_step)
         info.update(self._info(self._object))
         info["psi"] = p.copy()
         if frame_every > 0:
@@ -331,7 +342,9 @@ class SkillEnv(gym.Env, EzPickle):
     def _build_scene(self, world: World, obj) -> None:
         raise NotImplementedError
 
-    def _execute(self, world: World, obj, psi: np.ndarray, recorder, frame_every: int) -> dict[str, Any]:
+    def _execute(self, world: World, obj, psi: np.ndarray, on_step: Callable[[], None]) -> dict[str, Any]:
+        """Run the controller for ``psi``, calling ``on_step`` after every control step,
+        and return the step's ``info`` (with ``"cost"``)."""
         raise NotImplementedError
 
 
