@@ -8,10 +8,10 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
+import pybullet
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import envs.registration
 from envs.errors import InvalidActionError, UnknownObjectError
 from envs.registration import ENV_IDS
 from envs.sim.experiments import rss_growth_mb
@@ -50,11 +50,17 @@ def test_same_seed_gives_same_cost(env_id):
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
-def test_close_twice(env_id):
+def test_close_releases_the_client_and_is_idempotent(env_id):
     env = make(env_id)
     env.reset(seed=0)
+    world = env.unwrapped._world
+    client_id = world.client._client  # the PyBullet physicsClientId of this env's world
+    assert pybullet.getConnectionInfo(physicsClientId=client_id)["isConnected"] == 1
     env.close()
-    env.close()
+    assert env.unwrapped._world is None and world.client is None
+    assert pybullet.getConnectionInfo(physicsClientId=client_id)["isConnected"] == 0
+    env.close()  # a second close is a no-op and does not raise
+    assert env.unwrapped._world is None
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
@@ -129,7 +135,11 @@ def test_rgb_array_render(env_id):
     env = make(env_id, render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
-    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    view = env.unwrapped.view
+    assert frame.shape == (view.height, view.width, 3) and frame.dtype == np.uint8
+    # A rendered scene, not a blank frame: at least the background, the table and one
+    # more body (the carried object or the task's props) show as distinct colours.
+    assert frame.std() > 0 and len(np.unique(frame.reshape(-1, 3), axis=0)) >= 3
     env.close()
 
 

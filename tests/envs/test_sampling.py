@@ -50,13 +50,49 @@ def test_cup_volume_samples_avoid_the_cavity_and_fill_the_wall():
     assert bottom_share == pytest.approx(disc / obj.mesh.volume, abs=0.02)
 
 
-def test_cup_sampling_is_fast_enough_to_use_everywhere():
-    # 1500 points must take well under 0.5 s; the exact sampler needs a few ms, so a
-    # budget of 100 draws within the same limit guards against regressions without
-    # depending on timing (counted, not timed).
-    obj = get_object("cup_jar")
+class _CountingGenerator(np.random.Generator):
+    """A real PCG64 generator that records the size of every ``uniform`` draw."""
+
+    def __init__(self, seed: int) -> None:
+        super().__init__(np.random.PCG64(seed))
+        self.sizes: list[int] = []
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        self.sizes.append(int(np.prod(size)))
+        return super().uniform(low, high, size)
+
+
+@pytest.mark.parametrize("name", envs.CUPS)
+def test_cup_sampler_rejection_work_is_bounded(name):
+    # Speed is timed (in whole episodes) by scripts/bench_sim.py; here the work is counted. It
+    # draws candidates uniformly in the cylinder of radius r_max around the faceted cup
+    # and keeps those in the solid, so it needs about 1/p candidates per point, p the
+    # solid's share of that cylinder. Its last round overshoots by at most one round
+    # (measured <= 1.09/p over the catalogue); 1.3/p catches a sampler that draws in
+    # the square box around the cylinder (4/pi more: >= 1.32/p on some seed of every cup).
+    obj = get_object(name)
+    prof = obj.params["profile"]
+    cylinder = np.pi * prof["r_outer"].max() ** 2 * prof["z_outer"][-1]
+    p = obj.mesh.volume / cylinder
+    n = 1500
+    rounds = []
     for seed in range(20):
-        assert obj.sample_volume(1500, seed=seed).shape == (1500, 3)
+        rng = _CountingGenerator(seed)
+        pts = obj.sample_volume(n, seed=rng)
+        # The counting generator is the same stream as an integer seed.
+        np.testing.assert_array_equal(pts, obj.sample_volume(n, seed=seed))
+        assert len(rng.sizes) % 3 == 0  # z, r and phi per round, all the same size
+        candidates = rng.sizes[::3]
+        assert rng.sizes[1::3] == candidates == rng.sizes[2::3]
+        assert sum(candidates) <= 1.3 * n / p
+        rounds.append(len(candidates))
+    # Each round draws 4x the points still missing (at least 256), so the shortfall
+    # shrinks by about (1 - 4p) per round: for the thinnest cup (p = 0.115) ~5 rounds
+    # to get under 64 missing, then ~3 rounds of 256 (measured worst: 9). A sampler
+    # that drew only the shortfall needs 9-22 rounds (11 on cup_jar).
+    assert max(rounds) <= 12
+    if name == "cup_jar":  # p = 0.23: 1500 -> ~140 -> ~14 -> done
+        assert max(rounds) <= 5
 
 
 def test_generic_volume_sampler_on_a_box():
@@ -91,5 +127,12 @@ def test_surface_samples():
     assert dist.max() < 1e-6
 
 
-def test_catalogue_exported_from_package():
-    assert len(envs.CUPS) == 12 and len(envs.SPATULAS) == 12
+def test_package_reexports_the_catalogue_and_registry():
+    # Counts and names are checked in test_objects.py; here the package's own surface.
+    import envs.objects
+    import envs.registration
+
+    assert sorted(envs.__all__) == ["CUPS", "ENV_IDS", "SPATULAS", "get_object"]
+    assert envs.CUPS is envs.objects.CUPS and envs.SPATULAS is envs.objects.SPATULAS
+    assert envs.get_object is envs.objects.get_object
+    assert envs.ENV_IDS is envs.registration.ENV_IDS

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from sst_torch.registration import CPDConfig
+
 ROOT = Path(__file__).resolve().parents[2]
 
 KEYS = {
@@ -35,6 +37,14 @@ def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
     assert 1 <= result["ours_iters"] <= result["max_iter"] and 1 <= result["pycpd_iters"] <= result["max_iter"]
     # Both registrations actually fit the target: a few mm on cups ~10 cm tall.
     assert 0 < result["ours_nn"] < 0.01 and 0 < result["pycpd_nn"] < 0.01
-    assert result["ours_self_max_w"] >= 0 and result["pycpd_self_max_w"] >= 0
+    # Ours runs the library defaults, which must register a cloud onto itself as the
+    # identity: the 1 mm bound of tests/sst_torch/test_cpd.py
+    # (test_real_shape_registered_onto_itself_is_the_identity). pycpd's fixed point on a
+    # cup is the identity too; a missed cm -> m conversion would leave ~0.1 m.
+    default = CPDConfig()
+    assert result["ours_config"]["beta"] == default.beta and result["ours_config"]["lambda"] == default.lambda_
+    assert 0 <= result["ours_self_max_w"] < 1e-3 and 0 <= result["pycpd_self_max_w"] < 1e-3
+    # --quick: 300 points, 20 iterations, 1 repeat; the batch is 5 cups less the canonical one.
+    assert (result["n_points"], result["max_iter"], result["repeats"], result["batch_size"]) == (300, 20, 1, 4)
     assert result["reference_floor_nn"] > 0 and result["ours_nn_reference"] >= 0.5 * result["reference_floor_nn"]
     assert len(result["batched_nn"]) == result["batch_size"] and max(result["batched_nn"]) < 0.01

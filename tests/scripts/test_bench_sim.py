@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -18,6 +21,15 @@ def test_bench_sim_quick_writes_json(tmp_path):
         check=True, cwd=ROOT, timeout=300,
     )
     result = json.loads(out.read_text())
-    for key in ("episode_s", "parallel_speedup", "rss_growth_mb"):
-        assert result[key] > 0 or key == "rss_growth_mb"
-    assert result["quick"] is True
+    assert result["task"] == "scoop" and result["quick"] is True
+    # --quick sets 3 timed episodes and 5 create/reset/close cycles.
+    assert result["episodes"] == 3 and result["rss_cycles"] == 5
+    for key in ("episode_s", "episode_s_mean", "episodes_per_s_1_worker", "episodes_per_s_2_workers"):
+        assert math.isfinite(result[key]) and result[key] > 0
+    # The speed-up is defined as the 2-worker throughput over the 1-worker one.
+    assert result["parallel_speedup"] == pytest.approx(
+        result["episodes_per_s_2_workers"] / result["episodes_per_s_1_worker"], rel=1e-12
+    )
+    # Memory growth over 5 cycles: finite, and below the 10 MB that
+    # tests/envs/test_env_api.py allows for 20 cycles (each close frees its client).
+    assert math.isfinite(result["rss_growth_mb"]) and result["rss_growth_mb"] < 10.0

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from sst_torch.registration import CPDConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -30,6 +32,19 @@ def test_cpd_settings_quick(tmp_path: Path) -> None:
             assert 0 < row[f"{family}_landmark_err"] < 0.1
             assert 0 < row[f"{family}_nn"] < 0.02
             assert row[f"{family}_self_max_w"] >= 0
+        # The combined figures are the worst and the mean of the two families.
+        assert row["self_max_w"] == max(row["cup_self_max_w"], row["spatula_self_max_w"])
+        assert row["landmark_err"] == pytest.approx((row["cup_landmark_err"] + row["spatula_landmark_err"]) / 2)
+    by_pair = {(r["beta"], r["lambda"]): r for r in rows}
+    # Checked here, not taken from the script's verdict: the published defaults register
+    # every generated cup and spatula onto itself as the identity, within the 1 mm of
+    # tests/sst_torch/test_cpd.py; the narrow kernel (beta=0.3) folds the thin spatula
+    # heads by centimetres, so the check can fail and does discriminate.
+    published = by_pair[(2.0, 3.0)]
+    assert published["cup_self_max_w"] < 1e-3 and published["spatula_self_max_w"] < 1e-3
+    for lam in (2.0, 3.0):
+        assert by_pair[(0.3, lam)]["spatula_self_max_w"] > 1e-2
+    assert result["identity_met"] == any(r["self_max_w"] < 1e-3 for r in rows)
     # The published defaults pass the identity check and are chosen; CPDConfig uses them.
     default = CPDConfig()
     assert result["published_passes"]

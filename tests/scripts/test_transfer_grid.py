@@ -7,6 +7,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -22,6 +25,21 @@ def test_transfer_grid_writes_json(tmp_path):
     assert result["objects"] == ["spatula_pancake", "spatula_long"]
     assert result["targets"] == ["spatula_pancake", "spatula_long", "spatula_mini"]
     assert len(result["cost"]) == 2 and len(result["cost"][0]) == 3
-    for key in ("off_diagonal_mean", "diagonal_mean", "leave_on_table_cost", "target", "meets_target"):
-        assert key in result
+    # The statistics, recomputed from the matrix (stored rounded to 4 decimals).
+    cost = np.array(result["cost"])
+    same = np.array([[s == t for t in result["targets"]] for s in result["objects"]])
+    assert same.sum() == 2  # each source is also a target
+    off = cost[~same]
+    assert result["diagonal_mean"] == pytest.approx(cost[same].mean(), abs=1e-4)
+    assert result["off_diagonal_mean"] == pytest.approx(off.mean(), abs=1e-4)
+    assert result["off_diagonal_min"] == pytest.approx(off.min(), abs=1e-4)
+    assert result["off_diagonal_max"] == pytest.approx(off.max(), abs=1e-4)
+    assert result["off_diagonal_std"] == pytest.approx(off.std(), abs=1e-4)
+    # Scooping's target is half the cost of leaving the patty on the table.
+    assert 0 < result["leave_on_table_cost"]
+    assert result["target"] == 0.5 * result["leave_on_table_cost"]
+    assert result["meets_target"] == (result["off_diagonal_mean"] >= result["target"])
+    # Each demonstration works on its own object; shape must matter, so transferring it
+    # unchanged to another object costs more on average.
     assert result["diagonal_mean"] <= 0.05
+    assert result["diagonal_mean"] < result["off_diagonal_mean"]
