@@ -30,6 +30,7 @@ def test_bench_sim_quick_writes_json(tmp_path):
     assert result["parallel_speedup"] == pytest.approx(
         result["episodes_per_s_2_workers"] / result["episodes_per_s_1_worker"], rel=1e-12
     )
-    # Memory growth over 5 cycles: finite, and below the 10 MB that
-    # tests/envs/test_env_api.py allows for 20 cycles (each close frees its client).
-    assert math.isfinite(result["rss_growth_mb"]) and result["rss_growth_mb"] < 10.0
+    # Memory growth over 5 cycles: finite and bounded. A fresh process's first scoop
+    # cycles still allocate (about 20 MB measured, then about 0 per further 5 cycles), so
+    # this is no leak check; tests/envs/test_env_api.py checks 20 cycles after warm-up.
+    assert math.isfinite(result["rss_growth_mb"]) and result["rss_growth_mb"] < 100.0
