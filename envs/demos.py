@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from envs.errors import DemoSearchError, InvalidArgumentError
+
 TASKS = ("pour", "scoop")
 #: The largest cost a verified demonstration may have (pour: a fraction of the
 #: particles; scoop: metres from the goal).
@@ -24,7 +26,7 @@ BOUNDS = {"pour": 0.1, "scoop": 0.05}
 @lru_cache(maxsize=None)
 def _read(task: str) -> dict[str, list[dict[str, Any]]]:
     if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; use one of {TASKS}")
+        raise InvalidArgumentError(f"unknown task {task!r}; use one of {TASKS}")
     path = resources.files("envs") / "data" / f"{task}_demos.json"
     if not path.is_file():
         return {}
@@ -58,7 +60,7 @@ def pour_candidate(obj, side: str, tilt_deg: float, shift: float) -> np.ndarray:
     towards the pouring side.
     """
     if side not in ("left", "right"):
-        raise ValueError(f"side must be 'left' or 'right'; got {side!r}")
+        raise InvalidArgumentError(f"side must be 'left' or 'right'; got {side!r}")
     s = -1.0 if side == "left" else 1.0
     height = float(obj.bounds[1, 2])
     lip = 0.5 * float(obj.features.get("lip_diameter", obj.bounds[1, 0] - obj.bounds[0, 0]))
@@ -102,7 +104,7 @@ def find_pour_demo(env, name: str, side: str, *, seeds=(0, 1), bound: float = BO
             tried.append((tilt, shift, costs))
             if len(costs) == len(seeds) and max(costs) <= bound and costs[0] <= bound / 2:
                 return {"label": side, "psi": [float(x) for x in psi], "cost": float(max(costs))}
-    raise ValueError(f"no scripted {side} pour of {name!r} costs at most {bound}: {tried}")
+    raise DemoSearchError(f"no scripted {side} pour of {name!r} costs at most {bound}: {tried}")
 
 
 def write_json_atomic(path, payload: Any) -> None:
@@ -211,7 +213,7 @@ def _choose_and_verify(
     selection, i = _rescored(env, name, psis, scored, n_select, rescore_seeds)
     check = verify_scoop(env, name, psis[i], verify_seeds, bound)
     if check["cost"] > bound:
-        raise ValueError(
+        raise DemoSearchError(
             f"the best scoop of {name!r} found by {method} (mean {selection:.3f} m on the selection seeds) "
             f"succeeds on {check['success_rate']:.0%} of the held-out seeds, fewer than half"
         )

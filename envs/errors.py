@@ -33,3 +33,16 @@ class ParameterError(EnvError, ValueError):
 
 class ResetNeededError(EnvError, ValueError):
     """An environment was stepped before ``reset``, or again after its episode ended."""
+
+
+class InvalidArgumentError(EnvError, ValueError):
+    """An environment argument, reset option or helper argument has an invalid value."""
+
+
+class SceneError(EnvError, ValueError):
+    """A scene cannot be built or observed (a camera that sees nothing, a container too
+    small for its particles, a collision shape PyBullet rejects, a name taken twice)."""
+
+
+class DemoSearchError(EnvError, ValueError):
+    """A scripted expert found no demonstration within the bound."""

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 
+from envs.errors import SceneError
 from envs.sim.poses import to_local, to_world
 from envs.sim.world import World
 
@@ -90,7 +91,7 @@ class DepthCamera:
         seg = np.asarray(seg, dtype=np.int64).reshape(self.height, self.width)
         vs, us = np.nonzero(seg == body)
         if len(us) == 0:
-            raise ValueError(
+            raise SceneError(
                 "the depth camera sees no pixel of the object; widen fov_deg or increase distance"
             )
         x = 2.0 * (us + 0.5) / self.width - 1.0

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from envs.errors import InvalidArgumentError
+
 ENV_OF_TASK = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
 
 
@@ -24,7 +26,7 @@ def make_env(task: str, **kwargs):
     import envs.registration  # noqa: F401
 
     if task not in ENV_OF_TASK:
-        raise ValueError(f"unknown task {task!r}; use one of {sorted(ENV_OF_TASK)}")
+        raise InvalidArgumentError(f"unknown task {task!r}; use one of {sorted(ENV_OF_TASK)}")
     return gym.make(ENV_OF_TASK[task], **kwargs).unwrapped
 
 
@@ -57,7 +59,7 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
                 demos[n] = matches[0]["psi"]
         sources = [n for n in targets if n in demos]
         if not sources:
-            raise ValueError(f"none of {targets} has a {label!r} demonstration")
+            raise InvalidArgumentError(f"none of {targets} has a {label!r} demonstration")
         cost = np.zeros((len(sources), len(targets)))
         left = []
         for i, src in enumerate(sources):

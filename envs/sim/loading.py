@@ -18,6 +18,7 @@ import numpy as np
 import pybullet
 from scipy.spatial import ConvexHull
 
+from envs.errors import SceneError
 from envs.files import atomic_write, default_cache_dir
 from envs.sim.world import World
 
@@ -134,7 +135,7 @@ def load_object(
             collisionFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
         )
         if col < 0:
-            raise ValueError(f"PyBullet could not build the collision shape of {obj.name!r}")
+            raise SceneError(f"PyBullet could not build the collision shape of {obj.name!r}")
         cols.append(col)
     vis = c.createVisualShape(pybullet.GEOM_MESH, fileName=mesh_file(obj.mesh), rgbaColor=list(rgba))
     share = mass / len(cols)

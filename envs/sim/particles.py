@@ -14,6 +14,7 @@ import numpy as np
 import pybullet
 from trimesh.proximity import ProximityQuery
 
+from envs.errors import SceneError
 from envs.sim.loading import Material, apply_material
 from envs.sim.world import World
 
@@ -73,7 +74,7 @@ def cavity_points(obj, radius: float, count: int, *, gap: float = 0.0015) -> np.
             break
     pts = np.concatenate(found) if found else np.empty((0, 3))
     if len(pts) < count:
-        raise ValueError(
+        raise SceneError(
             f"the cavity of {obj.name!r} holds only {len(pts)} particles of radius {radius} m "
             f"(needs {count}); use a larger container"
         )

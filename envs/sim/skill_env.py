@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
-from envs.errors import EnvError, InvalidActionError, ResetNeededError, UnknownObjectError
+from envs.errors import EnvError, InvalidActionError, InvalidArgumentError, ResetNeededError, UnknownObjectError
 from envs.sim.camera import DepthCamera
 from envs.sim.psi import DEFAULT_MARGIN, action_to_psi, psi_bounds, psi_to_action
 
@@ -65,19 +65,19 @@ class SkillEnv(gym.Env, EzPickle):
             render_mode=render_mode,
         )
         if observation_mode not in OBSERVATION_MODES:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"observation_mode={observation_mode!r} is not one of {OBSERVATION_MODES}"
             )
         if isinstance(num_points, bool) or not isinstance(num_points, (int, np.integer)) or num_points < 1:
-            raise ValueError(f"num_points must be a positive integer; got {num_points!r}")
+            raise InvalidArgumentError(f"num_points must be a positive integer; got {num_points!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"render_mode={render_mode!r} is not one of {self.metadata['render_modes']} or None"
             )
         if isinstance(psi_margin, bool) or not isinstance(psi_margin, (int, float, np.integer, np.floating)):
-            raise ValueError(f"psi_margin must be a length in m (a number); got {psi_margin!r}")
+            raise InvalidArgumentError(f"psi_margin must be a length in m (a number); got {psi_margin!r}")
         if not np.isfinite(psi_margin) or psi_margin < 0:
-            raise ValueError(f"psi_margin must be a finite, non-negative length in m; got {psi_margin!r}")
+            raise InvalidArgumentError(f"psi_margin must be a finite, non-negative length in m; got {psi_margin!r}")
         self.observation_mode = observation_mode
         self.num_points = int(num_points)
         self.psi_margin = float(psi_margin)
@@ -98,30 +98,30 @@ class SkillEnv(gym.Env, EzPickle):
         if objects is None:
             objects = CUPS if self.family == "cup" else SPATULAS
         if isinstance(objects, str):
-            raise ValueError(f"objects must be a list of names or objects; got the string {objects!r} (use [{objects!r}])")
+            raise InvalidArgumentError(f"objects must be a list of names or objects; got the string {objects!r} (use [{objects!r}])")
         out = {}
         for item in objects:
             obj = get_object(item) if isinstance(item, str) else item
             if not (hasattr(obj, "family") and hasattr(obj, "name") and hasattr(obj, "bounds")):
-                raise ValueError(
+                raise InvalidArgumentError(
                     f"objects must hold catalogue names or objects (envs.get_object, envs.objects.load_mesh); "
                     f"got {item!r}"
                 )
             if obj.family not in (self.family, "mesh"):
-                raise ValueError(
+                raise InvalidArgumentError(
                     f"object {obj.name!r} is a {obj.family}; {type(self).__name__} needs a {self.family}"
                 )
             if obj.name in out:
-                raise ValueError(f"two objects are named {obj.name!r}; give each object a distinct name")
+                raise InvalidArgumentError(f"two objects are named {obj.name!r}; give each object a distinct name")
             extent = float(np.abs(obj.bounds).max())
             if extent > 1.0:
-                raise ValueError(
+                raise InvalidArgumentError(
                     f"object {obj.name!r} reaches {extent:.2f} m from its frame's origin, outside the "
                     "observation space's [-1, 1] m; centre the mesh on its origin or scale it to metres"
                 )
             out[obj.name] = obj
         if not out:
-            raise ValueError("objects must name at least one object")
+            raise InvalidArgumentError("objects must name at least one object")
         return out
 
     @property
@@ -226,7 +226,7 @@ class SkillEnv(gym.Env, EzPickle):
         options = dict(options or {})
         unknown = set(options) - {"object"}
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; the only option is 'object'")
+            raise InvalidArgumentError(f"unknown reset options {sorted(unknown)}; the only option is 'object'")
         if options.get("object") is None:
             obj = self.get_object(int(self.np_random.integers(len(self._objects))))
         else:

@@ -14,6 +14,8 @@ import numpy as np
 import pybullet
 from pybullet_utils import bullet_client
 
+from envs.errors import SceneError
+
 #: Gravity, m/s^2.
 GRAVITY = 9.81
 
@@ -87,7 +89,7 @@ class World:
     def add(self, name: str, body: int) -> int:
         """Register ``body`` under ``name`` and return it."""
         if name in self._bodies:
-            raise ValueError(f"a body called {name!r} is already in the world; pick another name")
+            raise SceneError(f"a body called {name!r} is already in the world; pick another name")
         self._bodies[name] = body
         return body
 

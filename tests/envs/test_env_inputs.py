@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 import envs  # noqa: F401  (registers the ids)
-from envs.errors import EnvError, InvalidActionError, ResetNeededError
+from envs.errors import EnvError, InvalidActionError, InvalidArgumentError, ResetNeededError
 from envs.objects.base import SSTObject
 from envs.pour import PourEnv
 from envs.scoop import ScoopEnv
@@ -54,15 +54,16 @@ def test_a_user_mesh_named_like_a_catalogue_object_gets_no_demonstrations():
     ],
 )
 def test_bad_constructor_arguments_are_named(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(InvalidArgumentError, match=message) as caught:  # an EnvError and a ValueError
         ScoopEnv(**kwargs)
+    assert isinstance(caught.value, EnvError) and isinstance(caught.value, ValueError)
 
 
 def test_an_object_outside_the_observation_space_is_refused():
     box = trimesh.creation.box(extents=(1.5, 0.1, 0.1))
     box.apply_translation((0.6, 0.0, 0.0))  # reaches 1.35 m: its cloud would be clipped at 1 m
     big = SSTObject("long_tool", "mesh", box, (np.asarray(box.vertices),))
-    with pytest.raises(ValueError, match=r"'long_tool' reaches 1\.35 m"):
+    with pytest.raises(InvalidArgumentError, match=r"'long_tool' reaches 1\.35 m"):
         ScoopEnv(objects=[big])
 
 
