@@ -61,6 +61,15 @@ class CPDConfig:
         dtype: The dtype of the computation; ``None`` uses the promoted dtype of the
             source and target (float32 inputs compute in float32).
         seed: Seed of the randomised eigen-solver used when ``low_rank`` is set.
+        refine_beta: ``None`` (the default): one kernel. A width (normalised units,
+            usually below ``beta``): once EM with ``beta`` has stopped, it continues
+            from that warp with a second kernel of this width, keeping the final
+            ``sigma2`` (coarse to fine). Starting at the small final ``sigma2``, the
+            narrow kernel makes only local corrections, so it fits closer without
+            folding thin parts (a narrow kernel from the start does fold them). The
+            warp is then ``Y + G_beta C + G_refine C_refine``, both kernels on the
+            source points, and the second stage gets up to ``max_iter`` iterations.
+        refine_lambda: The regulariser of the second stage; ``None`` uses ``lambda_``.
     """
 
     beta: float = 2.0
@@ -72,8 +81,18 @@ class CPDConfig:
     low_rank: int | None = None
     dtype: torch.dtype | None = None
     seed: int = 0
+    refine_beta: float | None = None
+    refine_lambda: float | None = None
 
     def __post_init__(self) -> None:
+        for name in ("refine_beta", "refine_lambda"):
+            value = getattr(self, name)
+            if value is not None and not (
+                isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+            ):
+                raise ConfigError(f"CPDConfig.{name} must be None or a positive number; got {value!r}.")
+        if self.refine_lambda is not None and self.refine_beta is None:
+            raise ConfigError("CPDConfig.refine_lambda is set but refine_beta is not; set refine_beta too.")
         for name in ("beta", "lambda_", "sigma2_min"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
@@ -257,6 +276,10 @@ class CPDResult:
         target_mean: A `batch_shape x 3` tensor, the targets' centroids.
         target_scale: A `batch_shape` tensor, the targets' RMS radii.
         beta: The kernel width (normalised units).
+        refine_coeffs: With ``CPDConfig.refine_beta``: a `batch_shape x M x 3` float64
+            tensor, the second stage's kernel coefficients
+            (``warped_n = source_n + G @ coeffs + G_refine @ refine_coeffs``); else None.
+        refine_beta: The second stage's kernel width, or None.
     """
 
     warped: Tensor
@@ -271,6 +294,8 @@ class CPDResult:
     target_mean: Tensor
     target_scale: Tensor
     beta: float
+    refine_coeffs: Tensor | None = None
+    refine_beta: float | None = None
 
     def displacement_at(self, points: Tensor) -> Tensor:
         r"""The displacement field of the warp, evaluated at arbitrary points.
@@ -304,6 +329,8 @@ class CPDResult:
         y_n = ((self.source.to(f64) - src_mean) / src_scale).expand(*batch_shape, -1, -1)
         z_n = (points - src_mean) / src_scale
         warped_n = z_n + gaussian_kernel(z_n, y_n, self.beta) @ self.coeffs.to(f64)
+        if self.refine_coeffs is not None:
+            warped_n = warped_n + gaussian_kernel(z_n, y_n, self.refine_beta) @ self.refine_coeffs.to(f64)
         warped = warped_n * self.target_scale.to(f64)[..., None, None] + self.target_mean.to(
             f64
         ).unsqueeze(-2)
@@ -397,7 +424,7 @@ def register(
 
     y, y_mean, y_scale = _normalise(source.to(dtype))
     x, x_mean, x_scale = _normalise(target.to(dtype), target_mask)
-    coeffs, warped_n, sigma2, n_iter, converged = _em(
+    coeffs, refine_coeffs, warped_n, sigma2, n_iter, converged = _em(
         y, x, target_mask, config=config, low_rank=low_rank
     )
     warped = warped_n * x_scale[:, None, None] + x_mean[:, None, :]
@@ -415,18 +442,23 @@ def register(
         target_mean=x_mean,
         target_scale=x_scale,
         beta=float(config.beta),
+        refine_coeffs=refine_coeffs,
+        refine_beta=None if config.refine_beta is None else float(config.refine_beta),
     )
     if single:
         result = CPDResult(
             **{
-                name: (value[0] if name in _BATCHED else value)
+                name: (value[0] if name in _BATCHED and value is not None else value)
                 for name, value in result.__dict__.items()
             }
         )
     return result
 
 
-_BATCHED = ("warped", "displacements", "coeffs", "sigma2", "n_iter", "converged", "target_mean", "target_scale")
+_BATCHED = (
+    "warped", "displacements", "coeffs", "sigma2", "n_iter", "converged", "target_mean", "target_scale",
+    "refine_coeffs",
+)
 
 
 def _block_shape(b: int, n: int, m: int, *, cuda: bool) -> tuple[int, int]:
@@ -493,8 +525,13 @@ def _em(
     *,
     config: CPDConfig,
     low_rank: LowRankG | None,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """EM on normalised data: `M x 3` source, `B x N x 3` targets."""
+) -> tuple[Tensor, Tensor | None, Tensor, Tensor, Tensor, Tensor]:
+    """EM on normalised data: `M x 3` source, `B x N x 3` targets.
+
+    Returns ``(coeffs, refine_coeffs, warped, sigma2, n_iter, converged)``; with
+    ``config.refine_beta`` a second stage continues from the first one's warp and
+    ``sigma2`` with the narrower kernel (``n_iter`` counts both stages).
+    """
     bsz, n, d = x.shape
     m = y.shape[0]
     dtype, device = x.dtype, x.device
@@ -512,33 +549,92 @@ def _em(
         log_w = math.log(config.w / (1.0 - config.w)) + math.log(m) - n_real.log()
     else:
         log_w = torch.full((bsz,), -math.inf, dtype=dtype, device=device)
+    # One posterior buffer for all iterations: re-allocating it costs page faults.
+    buf = torch.empty(*_block_shape(bsz, n, m, cuda=x.is_cuda), m, dtype=dtype, device=device)
+    stage = dict(x=x, x_sq=x_sq, mask=mask, log_w=log_w, buf=buf, config=config)
 
-    if low_rank is not None:
-        q = low_rank.q.to(device=device, dtype=dtype)
-        lam = low_rank.lam.to(device=device, dtype=dtype)
-        g = None
-    else:
-        g = gaussian_kernel(y, y, config.beta)
+    coeffs, t, sigma2, n_iter, converged = _em_stage(
+        y.expand(bsz, m, d), sigma2, kernel=_Kernel.of(y, config.beta, low_rank, config), lam_reg=config.lambda_,
+        **stage,
+    )
+    refine_coeffs = None
+    if config.refine_beta is not None:
+        fine = None
+        if config.low_rank is not None:
+            fine = LowRankG.build(y, beta=config.refine_beta, k=config.low_rank, seed=config.seed, dtype=dtype)
+        lam_fine = config.lambda_ if config.refine_lambda is None else config.refine_lambda
+        refine_coeffs, t, sigma2, more, converged = _em_stage(
+            t, sigma2, kernel=_Kernel.of(y, config.refine_beta, fine, config), lam_reg=lam_fine, **stage
+        )
+        n_iter = n_iter + more
+    return coeffs, refine_coeffs, t, sigma2, n_iter, converged
+
+
+@dataclass(frozen=True)
+class _Kernel:
+    """One stage's kernel: exact `M x M` (``g``) or low rank (``low_rank``)."""
+
+    g: Tensor | None
+    low_rank: LowRankG | None
+    q: Tensor | None
+    lam: Tensor | None
+
+    @classmethod
+    def of(cls, y: Tensor, beta: float, low_rank: LowRankG | None, config: CPDConfig) -> _Kernel:
+        if low_rank is None:
+            return cls(gaussian_kernel(y, y, beta), None, None, None)
+        return cls(None, low_rank, low_rank.q.to(y), low_rank.lam.to(y))
+
+    @property
+    def width(self) -> int:
+        return self.g.shape[0] if self.g is not None else self.q.shape[1]
+
+    def coefficients(self, c: Tensor) -> Tensor:
+        """Kernel coefficients ``C`` (float64) of the stage's solution ``c``."""
+        if self.low_rank is None:
+            return c.to(torch.float64)
+        # The warp is base + Q u; kernel coefficients C with G C = Q u are `extend` u.
+        return self.low_rank.extend.to(c.device) @ c.to(torch.float64)
+
+
+def _em_stage(
+    base: Tensor,
+    sigma2: Tensor,
+    *,
+    kernel: _Kernel,
+    lam_reg: float,
+    x: Tensor,
+    x_sq: Tensor,
+    mask: Tensor | None,
+    log_w: Tensor,
+    buf: Tensor,
+    config: CPDConfig,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """EM iterations of the warp ``base + G C`` (`B x M x 3` each) from ``sigma2``.
+
+    Returns ``(coeffs, warped, sigma2, n_iter, converged)``; ``coeffs`` are kernel
+    coefficients in float64.
+    """
+    bsz, m, d = base.shape
+    dtype, device = x.dtype, x.device
+    sigma2 = sigma2.clone()
+    g, q, lam = kernel.g, kernel.q, kernel.lam
+    if g is not None:
         eye = torch.eye(m, dtype=dtype, device=device)
-
-    width = m if low_rank is None else q.shape[1]
-    coeffs = torch.zeros(bsz, width, d, dtype=dtype, device=device)
-    t = y.expand(bsz, m, d).clone()
+    coeffs = torch.zeros(bsz, kernel.width, d, dtype=dtype, device=device)
+    t = base.clone()
     n_iter = torch.zeros(bsz, dtype=torch.long, device=device)
     converged = torch.zeros(bsz, dtype=torch.bool, device=device)
     active = torch.arange(bsz, device=device)
-    # One posterior buffer for all iterations: re-allocating it costs page faults.
-    buf = torch.empty(*_block_shape(bsz, n, m, cuda=x.is_cuda), m, dtype=dtype, device=device)
-    lam_reg = config.lambda_
     for _ in range(config.max_iter):
         if active.numel() == 0:
             break
-        xa, s2 = x[active], sigma2[active]
+        xa, s2, ya = x[active], sigma2[active], base[active]
         ma = None if mask is None else mask[active]
         log_c = log_w[active] + 1.5 * torch.log(2.0 * math.pi * s2)
         p1, px, xpx = _estep(xa, x_sq[active], ma, t[active], s2, log_c, buf)
-        # M-step: (diag(P1) G + lambda sigma2 I) C = PX - diag(P1) Y.
-        f = px - p1.unsqueeze(-1) * y
+        # M-step: (diag(P1) G + lambda sigma2 I) C = PX - diag(P1) base.
+        f = px - p1.unsqueeze(-1) * ya
         ls2 = (lam_reg * s2)[:, None, None]
         if g is not None:
             c = torch.linalg.solve(p1.unsqueeze(-1) * g + ls2 * eye, f)
@@ -549,7 +645,7 @@ def _em(
             small = torch.diag_embed(ls2[:, :, 0] / lam) + q.T @ (p1.unsqueeze(-1) * q)
             c = torch.linalg.solve(small, q.T @ f)  # `b x K x 3`, mapped to C at the end
             gc = q @ c
-        ta = y + gc
+        ta = ya + gc
         # sigma2 = (sum_n Pt1_n |x_n|^2 - 2 tr(PX^T T) + sum_m P1_m |T_m|^2) / (Np D)
         np_ = p1.sum(-1).clamp_min(torch.finfo(dtype).tiny)
         new_s2 = (xpx - 2.0 * (px * ta).sum((-1, -2)) + (p1 * ta.pow(2).sum(-1)).sum(-1)) / (np_ * d)
@@ -560,9 +656,4 @@ def _em(
         done = rel < config.tol
         converged[active] = done
         active = active[~done]
-    if low_rank is None:
-        coeffs = coeffs.to(torch.float64)
-    else:
-        # The warp is Y + Q u; kernel coefficients C with G C = Q u are `extend` u.
-        coeffs = low_rank.extend.to(device) @ coeffs.to(torch.float64)
-    return coeffs, t, sigma2, n_iter, converged
+    return kernel.coefficients(coeffs), t, sigma2, n_iter, converged

@@ -224,10 +224,13 @@ def test_bad_masks_raise():
         {"sigma2_min": 0.0},
         {"low_rank": 0},
         {"dtype": torch.int32},
+        {"refine_beta": 0.0},
+        {"refine_beta": 0.5, "refine_lambda": -1.0},
+        {"refine_lambda": 3.0},
     ],
 )
 def test_bad_config_raises(kwargs):
-    with pytest.raises(ConfigError, match=next(iter(kwargs)).rstrip("_")):
+    with pytest.raises(ConfigError, match=list(kwargs)[-1].rstrip("_")):
         CPDConfig(**kwargs)
 
 
@@ -293,3 +296,43 @@ def test_blocked_estep_matches_one_block(monkeypatch):
     monkeypatch.setattr(cpd_module, "_BLOCK_CPU", 7 * len(SRC) + 5)  # 7 rows of one target
     blocked = register(SRC, batch, config=CFG, target_mask=mask)
     assert torch.allclose(blocked.warped, whole.warped, atol=1e-9)
+
+
+REFINE = CPDConfig(refine_beta=0.5, refine_lambda=37.0)
+
+
+def test_refinement_fits_closer_and_keeps_the_field_consistent():
+    # A second, narrower kernel from the first stage's warp and sigma2 fits closer.
+    coarse = register(SRC, TGT, config=CPDConfig())
+    fine = register(SRC, TGT, config=REFINE)
+    assert fine.refine_coeffs is not None and coarse.refine_coeffs is None
+    assert mean_nn(TGT, fine.warped) < 0.9 * mean_nn(TGT, coarse.warped)
+    assert int(fine.n_iter) > int(coarse.n_iter)  # both stages are counted
+    # the field is the sum of both stages' kernels: exact at the source points
+    torch.testing.assert_close(fine.displacement_at(SRC), fine.displacements, atol=1e-9, rtol=0)
+    # data are normalised inside, so the refinement is unit free too
+    cm = register(SRC * 100, TGT * 100, config=REFINE)
+    assert torch.allclose(cm.warped / 100, fine.warped, atol=1e-9)
+
+
+def test_refinement_batch_with_masks_equals_single_registrations():
+    targets = [TGT, blob(140, seed=3, stretch=(0.9, 1.2, 1.0))]
+    batch, mask = pad_clouds(targets)
+    cfg = CPDConfig(refine_beta=0.5, refine_lambda=37.0, low_rank=60)
+    together = register(SRC, batch, target_mask=mask, config=cfg)
+    for i, t in enumerate(targets):
+        alone = register(SRC, t, config=cfg)
+        torch.testing.assert_close(together.warped[i], alone.warped, atol=1e-6, rtol=0)
+        assert int(together.n_iter[i]) == int(alone.n_iter)
+
+
+@pytest.mark.parametrize("name", ["spatula_turner", "spatula_narrow", "cup_tumbler"])
+def test_refined_registration_of_a_shape_onto_itself_is_the_identity(name):
+    # The narrow second kernel starts at the first stage's small sigma2, so it leaves the
+    # shape be; the same kernel from the start moves spatula_narrow onto itself by 1.2 cm.
+    import envs
+
+    cloud = torch.as_tensor(envs.get_object(name).sample_volume(800, seed=0), dtype=torch.float32)
+    res = register(cloud, cloud, config=CPDConfig(low_rank=150, dtype=torch.float32, refine_beta=0.46, refine_lambda=37.0))
+    assert torch.isfinite(res.displacements).all()
+    assert res.displacements.norm(dim=-1).max() < 1e-3
