@@ -9,7 +9,9 @@ of the target cup four times denser (``reference_floor_nn`` is the target's own 
 against it), ``ours_pycpd_model`` our registration with pycpd's kernel width and
 regulariser converted to our normalised units (the same model, so the same fit is
 expected), and ``*_self_max_w`` the largest displacement when the source is
-registered onto itself (ideally 0). Ours normalises internally and runs in float32
+registered onto itself (ideally 0), and ``ours_refined`` our defaults followed by a
+second stage with pycpd's model from the first stage's warp and ``sigma2``
+(``CPDConfig.refine_beta``; opt-in). Ours normalises internally and runs in float32
 with a rank-150 kernel; its time includes building that kernel. Then the canonical
 cup (``select_canonical`` over the 12 cups) is registered onto the other 11 in one
 batch, sharing one low-rank kernel.
@@ -103,6 +105,15 @@ def main() -> None:
         matched_res = register(source, target, config=matched)
         matched_times.append(time.perf_counter() - start)
 
+    # Ours refined: the defaults, then a second stage with pycpd's kernel from the first
+    # stage's warp and sigma2 (CPDConfig.refine_beta / refine_lambda; not the default).
+    refined = replace(config, refine_beta=matched.beta, refine_lambda=matched.lambda_)
+    refined_times, refined_res = [], None
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        refined_res = register(source, target, config=refined)
+        refined_times.append(time.perf_counter() - start)
+
     pycpd_times, pycpd_warped, pycpd_iters = [], None, 0
     for _ in range(args.repeats):
         reg = pycpd.DeformableRegistration(
@@ -162,6 +173,18 @@ def main() -> None:
             "nn": float(nn_distances(target, matched_res.warped.double()).mean()),
             "nn_reference": float(nn_distances(reference, matched_res.warped.double()).mean()),
             "note": "ours with pycpd's beta=2 cm, alpha=2 converted to normalised units",
+        },
+        "ours_refined": {
+            "refine_beta": refined.refine_beta,
+            "refine_lambda": refined.refine_lambda,
+            "s": statistics.median(refined_times),
+            "speedup": pycpd_s / statistics.median(refined_times),
+            "iters": int(refined_res.n_iter),
+            "nn": float(nn_distances(target, refined_res.warped.double()).mean()),
+            "nn_reference": float(nn_distances(reference, refined_res.warped.double()).mean()),
+            "self_max_w": float(register(source, source, config=refined).displacements.norm(dim=-1).max()),
+            "note": "ours (defaults), then a second stage with pycpd's model from the first stage's warp "
+            "and sigma2 (CPDConfig.refine_beta, refine_lambda); time includes both kernels; not the default",
         },
         "ours_config": {"beta": config.beta, "lambda": config.lambda_, "tol": config.tol, "rank": args.rank, "dtype": "float32"},
         "pycpd_units": "centimetres (pycpd defaults beta=2, alpha=2, tolerance=1e-3 converge there; in metres it stops after 2 iterations)",

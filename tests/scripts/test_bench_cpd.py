@@ -48,3 +48,8 @@ def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
     assert (result["n_points"], result["max_iter"], result["repeats"], result["batch_size"]) == (300, 20, 1, 4)
     assert result["reference_floor_nn"] > 0 and result["ours_nn_reference"] >= 0.5 * result["reference_floor_nn"]
     assert len(result["batched_nn"]) == result["batch_size"] and max(result["batched_nn"]) < 0.01
+    # The opt-in refinement: both stages counted, a cloud onto itself still the identity,
+    # and its speed-up defined like the headline one.
+    refined = result["ours_refined"]
+    assert refined["iters"] > result["ours_iters"] and 0 <= refined["self_max_w"] < 1e-3
+    assert abs(refined["speedup"] - result["pycpd_s"] / refined["s"]) < 1e-9 and 0 < refined["nn"] < 0.01
