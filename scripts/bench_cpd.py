@@ -82,12 +82,16 @@ def main() -> None:
     target = _cloud(envs.CUPS[1], args.n_points, args.seed + 1)
     config = CPDConfig(max_iter=args.max_iter, low_rank=args.rank or None, dtype=torch.float32, seed=args.seed)
 
-    ours_times, ours_res = [], None
+    def timed(cfg: CPDConfig):  # median seconds of ``args.repeats`` registrations, and the last result
+        times, res = [], None
+        for _ in range(args.repeats):
+            start = time.perf_counter()
+            res = register(source, target, config=cfg)
+            times.append(time.perf_counter() - start)
+        return statistics.median(times), res
+
     register(source, target, config=config)  # warm-up (allocator, kernels)
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        ours_res = register(source, target, config=config)
-        ours_times.append(time.perf_counter() - start)
+    ours_s, ours_res = timed(config)
     build_start = time.perf_counter()
     if args.rank:
         LowRankG.build(source, beta=config.beta, k=args.rank, seed=args.seed, dtype=torch.float32)
@@ -99,20 +103,12 @@ def main() -> None:
     # of model: our defaults (Myronenko & Song's) are a smoother kernel.
     radius_cm = 100.0 * float((source - source.mean(0)).square().sum(-1).mean().sqrt())
     matched = replace(config, beta=2.0 / radius_cm, lambda_=2.0 * radius_cm**2)
-    matched_times, matched_res = [], None
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        matched_res = register(source, target, config=matched)
-        matched_times.append(time.perf_counter() - start)
+    matched_s, matched_res = timed(matched)
 
     # Ours refined: the defaults, then a second stage with pycpd's kernel from the first
     # stage's warp and sigma2 (CPDConfig.refine_beta / refine_lambda; not the default).
     refined = replace(config, refine_beta=matched.beta, refine_lambda=matched.lambda_)
-    refined_times, refined_res = [], None
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        refined_res = register(source, target, config=refined)
-        refined_times.append(time.perf_counter() - start)
+    refined_s, refined_res = timed(refined)
 
     pycpd_times, pycpd_warped, pycpd_iters = [], None, 0
     for _ in range(args.repeats):
@@ -146,7 +142,16 @@ def main() -> None:
     batch_res = register(clouds[canon].float(), others, config=batch_cfg, low_rank=lr)
     batch_s = time.perf_counter() - start
 
-    ours_s, pycpd_s = statistics.median(ours_times), statistics.median(pycpd_times)
+    pycpd_s = statistics.median(pycpd_times)
+
+    def variant(seconds: float, res) -> dict:  # the figures of one of our variants
+        return {
+            "s": seconds,
+            "speedup": pycpd_s / seconds,
+            "iters": int(res.n_iter),
+            "nn": float(nn_distances(target, res.warped.double()).mean()),
+            "nn_reference": float(nn_distances(reference, res.warped.double()).mean()),
+        }
     result = {
         "ours_s": ours_s,
         "pycpd_s": pycpd_s,
@@ -167,21 +172,13 @@ def main() -> None:
         "ours_pycpd_model": {
             "beta": matched.beta,
             "lambda": matched.lambda_,
-            "s": statistics.median(matched_times),
-            "speedup": pycpd_s / statistics.median(matched_times),
-            "iters": int(matched_res.n_iter),
-            "nn": float(nn_distances(target, matched_res.warped.double()).mean()),
-            "nn_reference": float(nn_distances(reference, matched_res.warped.double()).mean()),
+            **variant(matched_s, matched_res),
             "note": "ours with pycpd's beta=2 cm, alpha=2 converted to normalised units",
         },
         "ours_refined": {
             "refine_beta": refined.refine_beta,
             "refine_lambda": refined.refine_lambda,
-            "s": statistics.median(refined_times),
-            "speedup": pycpd_s / statistics.median(refined_times),
-            "iters": int(refined_res.n_iter),
-            "nn": float(nn_distances(target, refined_res.warped.double()).mean()),
-            "nn_reference": float(nn_distances(reference, refined_res.warped.double()).mean()),
+            **variant(refined_s, refined_res),
             "self_max_w": float(register(source, source, config=refined).displacements.norm(dim=-1).max()),
             "note": "ours (defaults), then a second stage with pycpd's model from the first stage's warp "
             "and sigma2 (CPDConfig.refine_beta, refine_lambda); time includes both kernels; not the default",
