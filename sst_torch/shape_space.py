@@ -411,8 +411,9 @@ class ShapeSpace:
         self._prior_radius = white.norm(dim=-1).max()
 
     def _fit_partial(self, cloud: Tensor, *, target_mask: Tensor | None, config: LatentFitConfig) -> Tensor:
-        cloud, target_mask = _masked_cloud(cloud, target_mask)
-        cloud = cloud.to(torch.float64)
+        # the mask is checked as register checks it; masked points may hold NaN padding
+        cloud, target_mask = masked_cloud(cloud, target_mask, name="cloud", purpose="the latent fit")
+        cloud = as_cloud(cloud, name="cloud", min_points=2).to(torch.float64)
         device = cloud.device
         single = cloud.dim() == 2
         if single:
@@ -511,20 +512,6 @@ class ShapeSpace:
     def load(cls, path: str | os.PathLike[str]) -> ShapeSpace:
         """Read a space written by :meth:`save` (``torch.load(weights_only=True)``)."""
         return cls.from_state_dict(torch.load(os.fspath(path), weights_only=True))
-
-
-def _masked_cloud(cloud: Tensor, target_mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
-    """Validate a cloud and its mask as :func:`register` does, for the partial fit.
-
-    The mask must be boolean with the cloud's `batch_shape x n` shape; masked points are
-    zeroed before the finiteness check (so NaN padding is allowed), and every cloud needs
-    at least 2 unmasked points.
-
-    Returns:
-        The cloud and the mask (``None`` if none was given), on the cloud's device.
-    """
-    cloud, target_mask = masked_cloud(cloud, target_mask, name="cloud", purpose="the latent fit")
-    return as_cloud(cloud, name="cloud", min_points=2), target_mask
 
 
 def register_all(

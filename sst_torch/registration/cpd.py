@@ -554,7 +554,7 @@ def _em(
     stage = dict(x=x, x_sq=x_sq, mask=mask, log_w=log_w, buf=buf, config=config)
 
     coeffs, t, sigma2, n_iter, converged = _em_stage(
-        y.expand(bsz, m, d), sigma2, kernel=_Kernel.of(y, config.beta, low_rank, config), lam_reg=config.lambda_,
+        y.expand(bsz, m, d), sigma2, kernel=_Kernel.of(y, config.beta, low_rank), lam_reg=config.lambda_,
         **stage,
     )
     refine_coeffs = None
@@ -564,7 +564,7 @@ def _em(
             fine = LowRankG.build(y, beta=config.refine_beta, k=config.low_rank, seed=config.seed, dtype=dtype)
         lam_fine = config.lambda_ if config.refine_lambda is None else config.refine_lambda
         refine_coeffs, t, sigma2, more, converged = _em_stage(
-            t, sigma2, kernel=_Kernel.of(y, config.refine_beta, fine, config), lam_reg=lam_fine, **stage
+            t, sigma2, kernel=_Kernel.of(y, config.refine_beta, fine), lam_reg=lam_fine, **stage
         )
         n_iter = n_iter + more
     return coeffs, refine_coeffs, t, sigma2, n_iter, converged
@@ -580,7 +580,7 @@ class _Kernel:
     lam: Tensor | None
 
     @classmethod
-    def of(cls, y: Tensor, beta: float, low_rank: LowRankG | None, config: CPDConfig) -> _Kernel:
+    def of(cls, y: Tensor, beta: float, low_rank: LowRankG | None) -> _Kernel:
         if low_rank is None:
             return cls(gaussian_kernel(y, y, beta), None, None, None)
         return cls(None, low_rank, low_rank.q.to(y), low_rank.lam.to(y))
