@@ -34,7 +34,7 @@ from _cli import parse_dataclass_args, task_env_id
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
 from sst_torch.cost_model import CostModelConfig
-from sst_torch.evaluation import Execution, relative_to_baseline
+from sst_torch.evaluation import Execution
 from sst_torch.experiment import (
     ProtocolConfig,
     ProtocolResult,
@@ -199,7 +199,7 @@ def main() -> None:
     env_id = task_env_id(args.task)
     if args.from_csv:
         executions = read_csv(Path(args.from_csv))
-        result = ProtocolResult(executions, relative_to_baseline(executions, baseline="WARP"), [])
+        result = ProtocolResult.from_executions(executions)
         print(markdown_table(args.task, result))
         if args.json:
             atomic_json_dump({**result.to_json(), "task": args.task, "from_csv": args.from_csv,

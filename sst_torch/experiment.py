@@ -338,6 +338,13 @@ class ProtocolResult:
     table: dict[str, tuple[float, float, int]]
     repetitions: list[RepetitionOutput]
 
+    @classmethod
+    def from_executions(
+        cls, executions: list[Execution], repetitions: list[RepetitionOutput] | None = None
+    ) -> ProtocolResult:
+        """The result of these executions: the table against WARP, without the anomalous ones."""
+        return cls(executions, relative_to_baseline(executions, baseline="WARP"), repetitions or [])
+
     @property
     def anomalous_executions(self) -> dict[str, int]:
         """How many executions of each method the env flagged anomalous (sorted by method)."""
@@ -393,7 +400,7 @@ def run_protocol(
         for s in splits
     ]
     executions = [e for r in reps for e in r.executions]
-    return ProtocolResult(executions, relative_to_baseline(executions, baseline="WARP"), reps)
+    return ProtocolResult.from_executions(executions, reps)
 
 
 def warp_grid(
