@@ -121,7 +121,6 @@ def main() -> None:
     output = Path(args.output or f"runs/collect_{args.task}.pt")
     space_path = Path(args.shape_space) if args.shape_space else output.with_name(f"{output.stem}_shape_space.pt")
     if not args.shape_space:  # the space the dataset's latents live in, for evaluating or transferring later
-        output.parent.mkdir(parents=True, exist_ok=True)
         space.save(space_path)
     runner_config = RunnerConfig(
         backend=args.backend,

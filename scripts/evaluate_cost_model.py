@@ -155,8 +155,9 @@ def main() -> None:
         if data is not None:
             # the dataset's latents come from collect.py's shape space; re-encode each row's
             # object in this one, so that training and held-out latents share one space
+            data.theta = torch.stack([theta[o] for o in data.objects]).to(data.theta)
             model = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=config.cost_model)
-            model.fit(torch.stack([theta[o] for o in data.objects]), data.psi, data.model_cost)
+            model.fit(data.theta, data.psi, data.model_cost)
         else:
             data, model = collect(
                 objects=objects, thetas=torch.stack([theta[o] for o in objects]),
@@ -235,9 +236,8 @@ def main() -> None:
         executed = runner.n_executed
     finite = torch.isfinite(data.model_cost)
     group = torch.tensor([objects.index(o) for o in data.objects])
-    train_theta = torch.stack([theta[o] for o in data.objects])  # this script's latents (see above)
     kernels = compare_kernels(
-        train_theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed,
+        data.theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed,
         psi_features=args.psi_features,
     )
     report = {
