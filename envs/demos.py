@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from envs.errors import DemoSearchError, InvalidArgumentError
+from envs.files import atomic_write
 
 TASKS = ("pour", "scoop")
 #: The largest cost a verified demonstration may have (pour: a fraction of the
@@ -109,7 +110,6 @@ def find_pour_demo(env, name: str, side: str, *, seeds=(0, 1), bound: float = BO
 
 def write_json_atomic(path, payload: Any) -> None:
     """Write ``payload`` as JSON to ``path`` atomically (temp file, fsync, ``os.replace``)."""
-    from envs.files import atomic_write
 
     def write(f) -> None:
         json.dump(payload, f, indent=1, sort_keys=True)

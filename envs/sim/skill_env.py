@@ -104,7 +104,7 @@ class SkillEnv(gym.Env, EzPickle):
             obj = get_object(item) if isinstance(item, str) else item
             if not (hasattr(obj, "family") and hasattr(obj, "name") and hasattr(obj, "bounds")):
                 raise InvalidArgumentError(
-                    f"objects must hold catalogue names or objects (envs.get_object, envs.objects.load_mesh); "
+                    f"objects must hold catalogue names or objects (envs.get_object, envs.objects.load_mesh_object); "
                     f"got {item!r}"
                 )
             if obj.family not in (self.family, "mesh"):
