@@ -17,7 +17,11 @@ held-out objects' random controls against the same controls re-run with other re
 seeds (the noise ceiling), ``spearman_policy_objects``
 scores 100 random controls on each policy object (shapes the model was trained on), and
 ``spearman_own_half`` fits one held-out object's GP on half of its own random controls
-and scores the other half (no shape transfer). ``--initial N`` makes N of each policy
+and scores the other half (no shape transfer). ``spearman_random_trained`` fits the GP
+on the policy objects' random controls (drawn like the held-out ones) instead of the
+collected data, keyed by how many per object: ``--iterations`` of them (the
+collection's budget) and all ``--n-random``; ``spearman_random_and_collected`` fits it
+on all of them and the collected data. Neither needs a new simulation. ``--initial N`` makes N of each policy
 object's executions space-filling (Sobol) instead of UCB.
 
     python scripts/evaluate_cost_model.py --task pour --json runs/eval_pour.json
@@ -218,6 +222,29 @@ def main() -> None:
             own.fit(theta[o].expand(half, -1), psi_o[:half], cost_o[:half])
             with torch.no_grad():
                 ceiling[o] = spearman(own.predict(theta[o], psi_o[half:])[0], cost_o[half:])
+        # the data's share: the same GP fitted on the policy objects' random controls (drawn
+        # like the held-out ones, none chosen by UCB; the first n per object, at the
+        # collection's budget and at all of them), and on all of them added to the
+        # collected data, scored on the held-out random controls (no new simulation)
+        def fit_score(theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor) -> float:
+            fitted = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=config.cost_model)
+            fitted.fit(theta_rows, psi_rows, cost_rows)
+            with torch.no_grad():
+                pred = [fitted.predict(theta[o], random_psi[o][torch.isfinite(random_cost[o])])[0] for o in held_out]
+            return spearman(torch.cat(pred), held_sim)
+
+        def random_rows(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            return (
+                torch.cat([theta[o].expand(n, -1) for o in objects]),
+                torch.cat([random_psi[o][:n] for o in objects]),
+                torch.cat([random_cost[o][:n] for o in objects]),
+            )
+
+        random_trained = {str(n): fit_score(*random_rows(n)) for n in sorted({min(args.iterations, args.n_random), args.n_random})}
+        rows = random_rows(args.n_random)
+        random_and_collected = fit_score(
+            torch.cat([rows[0], data.theta]), torch.cat([rows[1], data.psi]), torch.cat([rows[2], data.model_cost])
+        )
         # 3. GP-UCB against random sampling, same budget, from the same demonstrations
         ucb_best, random_best, demo_best = {}, {}, {}
         for o in held_out:
@@ -248,6 +275,8 @@ def main() -> None:
         "spearman_per_object": per_object,
         "spearman_own_half": ceiling,
         "spearman_retest": retest,
+        "spearman_random_trained": random_trained,
+        "spearman_random_and_collected": random_and_collected,
         "random_cost_mean": {o: float(c[torch.isfinite(c)].mean()) for o, c in random_cost.items()},
         "ucb_best": ucb_best, "random_best": random_best, "demo_best": demo_best,
         "ucb_best_mean": sum(ucb_best.values()) / len(ucb_best),

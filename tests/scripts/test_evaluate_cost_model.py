@@ -42,6 +42,14 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     # the toy cost is deterministic, so a re-run with other seeds ranks identically
     assert all(v > 0.999 for v in report["spearman_retest"].values())
     assert set(report["kernels_leave_one_object_out"]) == {"product", "rbf"}
+    # On the smooth toy cost, more controls drawn like the test controls rank them
+    # better (measured: 5 per object 0.40, 20 per object 0.70, and 0.86 with the
+    # collected data added, against the collection's 0.45): this separates coverage from
+    # what the GP can learn.
+    trained = report["spearman_random_trained"]
+    assert set(trained) == {"5", "20"}
+    assert trained["20"] > 0.5 and trained["20"] > trained["5"]
+    assert report["spearman_random_and_collected"] > report["spearman"] + 0.2
     assert report["targets_met"]["ucb_best<=random_best"] == (report["ucb_best_mean"] <= report["random_best_mean"])
 
 
