@@ -55,6 +55,8 @@ class Args:
     """Executions per object after its demonstrations (3 with --quick): --initial space-filling ones, then UCB."""
     initial: int = 0
     """Space-filling (Sobol) controls per object, counted in --iterations (0: UCB only, as in the paper)."""
+    cross_demonstrations: bool = False
+    """Execute the other objects' demonstrations on each object first, counted in --iterations (off, as in the paper)."""
     beta: float = 2.0
     """UCB exploration weight (bound: mu - sqrt(beta) * sigma)."""
     batch: int = 1
@@ -113,6 +115,7 @@ def main() -> None:
         env_id=env_id,
         iterations=args.iterations,
         initial=min(args.initial, args.iterations),
+        cross_demonstrations=args.cross_demonstrations,
         seed=args.seed,
         acquisition=acq,
         cost_model=dataclasses.replace(CollectionConfig(env_id=env_id).cost_model, kernel=args.kernel),

@@ -61,6 +61,8 @@ class Args:
     """Repetitions of the protocol."""
     iterations: int = 50
     """GP-UCB executions per policy object."""
+    cross_demonstrations: bool = False
+    """Spend some of each policy object's executions on the other policy objects' demonstrations first (off, as in the paper)."""
     executions: int = 20
     """Executions of each method on each test object."""
     n_components: int = 5
@@ -221,6 +223,7 @@ def main() -> None:
         env_id=env_id,
         n_repetitions=args.repetitions,
         iterations=args.iterations,
+        cross_demonstrations=args.cross_demonstrations,
         executions=args.executions,
         n_components=args.n_components,
         acquisition=acquisition,

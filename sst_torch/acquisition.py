@@ -153,7 +153,9 @@ class Dataset:
         cost: A `n` float64 tensor; NaN where the simulation failed (kept on record,
             dropped by the cost model).
         seeds: The env seed of each row.
-        source: ``"demo"``, ``"sobol"`` (space-filling) or ``"ucb"`` for each row.
+        source: ``"demo"``, ``"cross_demo"`` (another object's demonstration, see
+            :attr:`CollectionConfig.cross_demonstrations`), ``"sobol"`` (space-filling)
+            or ``"ucb"`` for each row.
         rounds: The collection round of each row (0: demonstrations).
         errors: The runner's error for each row, or None.
         anomaly: Whether the env flagged each row's simulation as anomalous
@@ -243,6 +245,13 @@ class CollectionConfig:
             round 0 and counted in ``iterations``. 0 (the paper's protocol): UCB only.
             They show the model the failures a random control meets, which
             demonstrations and UCB, both near good controls, rarely do.
+        cross_demonstrations: Also execute, in round 0, every other policy object's
+            demonstrations on each object (clamped into the object's control bounds),
+            counted in ``iterations``. Off (the paper's protocol): an object's data then
+            start near its own demonstrations, so the GP rarely sees one control on two
+            shapes and can explain costs by the control alone. These executions show it
+            directly how a control's cost changes with the shape. ``collect`` raises
+            ``ConfigError`` if they and ``initial`` exceed ``iterations``.
         seed: Seed of every random choice (env seeds and the acquisition optimiser).
         acquisition: UCB settings (``beta``, ``batch`` q, optimiser effort).
         cost_model: Cost-model settings.
@@ -253,6 +262,7 @@ class CollectionConfig:
     env_id: str
     iterations: int = 50
     initial: int = 0
+    cross_demonstrations: bool = False
     seed: int = 0
     acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
     cost_model: CostModelConfig = field(default_factory=CostModelConfig)
@@ -267,6 +277,8 @@ class CollectionConfig:
                 f"initial={self.initial!r} must be an integer in [0, iterations={self.iterations}]: "
                 "the space-filling controls are counted in the iterations."
             )
+        if not isinstance(self.cross_demonstrations, bool):
+            raise ConfigError(f"cross_demonstrations={self.cross_demonstrations!r} must be True or False.")
         if not isinstance(self.acquisition, AcquisitionConfig):
             raise TypeError("acquisition must be an AcquisitionConfig.")
         if not isinstance(self.cost_model, CostModelConfig):
@@ -329,8 +341,8 @@ def collect(
 ) -> tuple[Dataset, CostModel]:
     r"""Self-supervised GP-UCB data collection over the policy objects.
 
-    Round 0 executes every object's demonstrations (and ``config.initial`` space-filling
-    controls per object, when set). Each later round proposes, for every
+    Round 0 executes every object's demonstrations (and, when set, the other objects'
+    demonstrations and ``config.initial`` space-filling controls per object). Each later round proposes, for every
     object that has UCB executions left, ``q`` controls by UCB with its theta fixed,
     runs them all as one runner batch, saves the dataset and refits the cost model on
     all data. With ``output``, each fitted model is saved too, next to the dataset
@@ -379,6 +391,15 @@ def collect(
             )
     for name, bounds in (object_psi_bounds or {}).items():
         _as_bounds(bounds, dim=PSI_DIM, name=f"object_psi_bounds[{name!r}]")
+    cross = _cross_demonstrations(objects, demonstrations, psi_bounds, object_psi_bounds) if config.cross_demonstrations else []
+    if cross:
+        per_object = max(sum(1 for i, _ in cross if i == j) for j in range(len(objects)))
+        if per_object + config.initial > config.iterations:
+            raise ConfigError(
+                f"cross_demonstrations gives an object {per_object} executions of the other objects' "
+                f"demonstrations, which with initial={config.initial} exceed iterations={config.iterations}; "
+                "raise iterations or turn cross_demonstrations off."
+            )
     out_path = None if output is None else Path(output)
     record = {"collection": config.to_dict(), "objects": list(objects)}
 
@@ -455,6 +476,8 @@ def collect(
             d = torch.as_tensor(demonstrations[name], dtype=DTYPE).reshape(-1, PSI_DIM)
             demos += [(i, p) for p in d]
         run_round(demos, "demo", 0)
+    if cross and "cross_demo" not in data.source:
+        run_round(cross, "cross_demo", 0)
     if config.initial and "sobol" not in data.source:
         run_round(_space_filling(objects, psi_bounds, object_psi_bounds, config), "sobol", 0)
     if restored is None or restored.all_count < len(data):
@@ -465,7 +488,7 @@ def collect(
     while True:
         batch = []
         for i, name in enumerate(objects):
-            left = config.iterations - data.count(name, source="ucb") - data.count(name, source="sobol")
+            left = config.iterations - sum(data.count(name, source=s) for s in ("ucb", "sobol", "cross_demo"))
             if left <= 0:
                 continue
             q = min(config.acquisition.batch, left)
@@ -522,6 +545,24 @@ def _restore_model(
         )
         return None
     return model
+
+
+def _cross_demonstrations(
+    objects: Sequence[str],
+    demonstrations: Mapping[str, Tensor],
+    psi_bounds: Tensor,
+    object_psi_bounds: Mapping[str, Tensor] | None,
+) -> list[tuple[int, Tensor]]:
+    """Every other object's demonstrations for each object, clamped into its bounds."""
+    batch = []
+    for i, name in enumerate(objects):
+        bounds = psi_bounds if object_psi_bounds is None else object_psi_bounds.get(name, psi_bounds)
+        lo, hi = torch.as_tensor(bounds, dtype=DTYPE)
+        for other in objects:
+            if other != name:
+                demos = torch.as_tensor(demonstrations[other], dtype=DTYPE).reshape(-1, PSI_DIM)
+                batch += [(i, torch.minimum(torch.maximum(p, lo), hi)) for p in demos]
+    return batch
 
 
 def _space_filling(

@@ -76,6 +76,9 @@ class ProtocolConfig:
         n_shape: Size of the shape data set (7).
         n_policy: Policy objects, drawn from the shape set (4).
         iterations: GP-UCB executions per policy object after its demonstrations (50).
+        cross_demonstrations: Spend some of them on the other policy objects'
+            demonstrations first (:attr:`CollectionConfig.cross_demonstrations
+            <sst_torch.acquisition.CollectionConfig>`); off, as in the paper.
         executions: Executions of each method on each test object (20).
         n_components: Latent dimension of the shape space.
         shape_space: How the shape space is fitted (its ``n_components`` is replaced by
@@ -98,6 +101,7 @@ class ProtocolConfig:
     n_shape: int = 7
     n_policy: int = 4
     iterations: int = 50
+    cross_demonstrations: bool = False
     executions: int = 20
     n_components: int = 5
     shape_space: ShapeSpaceConfig = field(default_factory=ShapeSpaceConfig)
@@ -235,6 +239,7 @@ def run_repetition(
         config=CollectionConfig(
             env_id=config.env_id,
             iterations=config.iterations,
+            cross_demonstrations=config.cross_demonstrations,
             seed=_seed(config.seed, rep),
             acquisition=config.acquisition,
             cost_model=config.cost_model,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -234,6 +235,44 @@ def test_collect_space_filling_controls_count_in_the_budget(tmp_path: Path) -> N
     torch.testing.assert_close(again.psi, data.psi)  # seeded
     with pytest.raises(ConfigError, match="initial=5"):
         CollectionConfig(env_id=ENV_ID, iterations=4, initial=5)
+
+
+def test_collect_cross_demonstrations_run_other_objects_demos_in_the_budget(tmp_path: Path) -> None:
+    names = ["cup_a", "cup_b", "cup_c"]
+    env = ToyPourEnv()
+    demos = {n: torch.tensor(env.demonstrations(n)) for n in names}
+    # cup_c's bounds leave out the top of the box, so demonstrations are clamped into them
+    top = 0.5 * (PSI_BOUNDS[0] + PSI_BOUNDS[1])
+    narrow = {"cup_c": torch.stack([PSI_BOUNDS[0], top])}
+    cfg = CollectionConfig(
+        env_id=ENV_ID, iterations=5, cross_demonstrations=True, seed=5, acquisition=FAST, env_module="sst_toy_env"
+    )
+    kw = dict(
+        objects=names, thetas=torch.stack([THETA[n] for n in names]), demonstrations=demos, psi_bounds=PSI_BOUNDS,
+        theta_bounds=latent_bounds(torch.stack(list(THETA.values()))), object_psi_bounds=narrow,
+    )
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner:
+        data, _ = collect(runner=runner, config=cfg, output=tmp_path / "a.pt", **kw)
+        resumed, _ = collect(runner=runner, config=cfg, output=tmp_path / "a.pt", resume=True, **kw)
+        n_before = runner.n_executed
+        with pytest.raises(ConfigError, match="exceed iterations=3"):
+            collect(runner=runner, config=replace(cfg, iterations=3), **kw)
+        assert runner.n_executed == n_before  # refused before any simulation
+    d = len(demos["cup_a"])  # 2 demonstrations per toy cup
+    assert data.source == ["demo"] * 3 * d + ["cross_demo"] * 3 * 2 * d + ["ucb"] * 3 * (5 - 2 * d)
+    for i, name in enumerate(names):
+        rows = [p for o, p, s in zip(data.objects, data.psi, data.source) if o == name and s == "cross_demo"]
+        lo, hi = narrow.get(name, PSI_BOUNDS)
+        others = torch.cat([demos[n] for n in names if n != name]).to(D)
+        torch.testing.assert_close(torch.stack(rows), torch.minimum(torch.maximum(others, lo), hi))
+        # each object's cost is its own simulation of the other objects' controls
+        costs = [c for o, c, s in zip(data.objects, data.cost.tolist(), data.source) if o == name and s == "cross_demo"]
+        assert costs == pytest.approx([toy_cost(name, p.numpy()) for p in torch.stack(rows)])
+    assert any((p > narrow["cup_c"][1]).any() for p in demos["cup_a"].to(D))  # the clamp was needed
+    # resuming a finished collection runs nothing new and keeps every row
+    assert resumed.source == data.source and torch.equal(resumed.psi, data.psi)
+    with pytest.raises(ConfigError, match="cross_demonstrations"):
+        CollectionConfig(env_id=ENV_ID, cross_demonstrations=1)
 
 
 def test_collect_names_each_failed_execution_once(tmp_path: Path) -> None:

@@ -15,7 +15,7 @@ if str(HERE) not in sys.path:
 
 from sst_toy_env import ENV_ID  # noqa: E402
 
-from sst_torch.acquisition import AcquisitionConfig  # noqa: E402
+from sst_torch.acquisition import AcquisitionConfig, Dataset  # noqa: E402
 from sst_torch.errors import ConfigError  # noqa: E402
 from sst_torch.experiment import (  # noqa: E402
     METHODS,
@@ -94,6 +94,23 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     # costs unwarped (the toy demonstrations sit 4 mm per coordinate off the ideal: 0.019)
     source = data.demonstrated[0]
     assert grid[source] == pytest.approx(0.019, abs=0.01)
+
+
+def test_protocol_cross_demonstrations_reach_the_collection(tmp_path):
+    config = _config(cross_demonstrations=True, methods=("WARP",))
+    runner = Runner(RunnerConfig(n_workers=1, progress=False))
+    result = run_protocol(config, runner=runner, out_dir=tmp_path, data=read_task_data(config), log=lambda s: None)
+    data = Dataset.load(tmp_path / "rep0_dataset.pt")
+    policy = list(result.repetitions[0].split.policy_set)
+    # 2 policy objects: each runs its own 2 demonstrations, then the other's 2, which use
+    # up its 2 iterations
+    assert data.source == ["demo"] * 4 + ["cross_demo"] * 4
+    for name in policy:
+        other = next(n for n in policy if n != name)
+        own = [p for o, p, s in zip(data.objects, data.psi, data.source) if o == other and s == "demo"]
+        cross = [p for o, p, s in zip(data.objects, data.psi, data.source) if o == name and s == "cross_demo"]
+        torch.testing.assert_close(torch.stack(cross), torch.stack(own))
+    assert {e.method for e in result.executions} == {"WARP"}
 
 
 def test_bad_protocol_settings():
