@@ -342,10 +342,10 @@ def collect(
     r"""Self-supervised GP-UCB data collection over the policy objects.
 
     Round 0 executes every object's demonstrations (and, when set, the other objects'
-    demonstrations and ``config.initial`` space-filling controls per object). Each later round proposes, for every
-    object that has UCB executions left, ``q`` controls by UCB with its theta fixed,
-    runs them all as one runner batch, saves the dataset and refits the cost model on
-    all data. With ``output``, each fitted model is saved too, next to the dataset
+    demonstrations and ``config.initial`` space-filling controls per object). Each
+    later round proposes, for every object that has UCB executions left, ``q`` controls
+    by UCB with its theta fixed, runs them all as one runner batch, saves the dataset
+    and refits the cost model on all data. With ``output``, each fitted model is saved too, next to the dataset
     (:func:`model_checkpoint_path`), so a resumed run continues from the same model,
     including a warm-started one (``CostModelConfig.warm_start``), whose fit depends on
     the previous fits: a resumed run proposes the same controls as an uninterrupted
@@ -391,7 +391,9 @@ def collect(
             )
     for name, bounds in (object_psi_bounds or {}).items():
         _as_bounds(bounds, dim=PSI_DIM, name=f"object_psi_bounds[{name!r}]")
-    cross = _cross_demonstrations(objects, demonstrations, psi_bounds, object_psi_bounds) if config.cross_demonstrations else []
+    cross = []
+    if config.cross_demonstrations:
+        cross = _cross_demonstrations(objects, demonstrations, psi_bounds, object_psi_bounds)
     if cross:
         per_object = max(sum(1 for i, _ in cross if i == j) for j in range(len(objects)))
         if per_object + config.initial > config.iterations:

@@ -121,6 +121,8 @@ class ProtocolConfig:
                 raise ConfigError(f"{name}={value!r} must be an integer >= 1")
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ConfigError(f"iterations={self.iterations!r} must be an integer >= 0")
+        if not isinstance(self.cross_demonstrations, bool):
+            raise ConfigError(f"cross_demonstrations={self.cross_demonstrations!r} must be True or False")
 
 
 @dataclass(frozen=True)

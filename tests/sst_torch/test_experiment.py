@@ -118,3 +118,5 @@ def test_bad_protocol_settings():
         _config(methods=("WARP", "MAGIC"))
     with pytest.raises(ConfigError, match="executions"):
         _config(executions=0)
+    with pytest.raises(ConfigError, match="cross_demonstrations='yes'"):
+        _config(cross_demonstrations="yes")
