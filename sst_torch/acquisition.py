@@ -345,11 +345,12 @@ def collect(
     demonstrations and ``config.initial`` space-filling controls per object). Each
     later round proposes, for every object that has UCB executions left, ``q`` controls
     by UCB with its theta fixed, runs them all as one runner batch, saves the dataset
-    and refits the cost model on all data. With ``output``, each fitted model is saved too, next to the dataset
-    (:func:`model_checkpoint_path`), so a resumed run continues from the same model,
-    including a warm-started one (``CostModelConfig.warm_start``), whose fit depends on
-    the previous fits: a resumed run proposes the same controls as an uninterrupted
-    one (and hits the runner's cache).
+    and refits the cost model on all data. With ``output``, each fitted model is saved
+    too, next to the dataset (:func:`model_checkpoint_path`), so a resumed run
+    continues from the same model, including a warm-started one
+    (``CostModelConfig.warm_start``), whose fit depends on the previous fits: a resumed
+    run proposes the same controls as an uninterrupted one (and hits the runner's
+    cache).
 
     Args:
         objects: Names of the policy objects.
