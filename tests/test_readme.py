@@ -112,3 +112,27 @@ def test_readme_example_attributes_exist(index: int) -> None:
             assert _has(owner, node.attr), f"README block {index}: `{node.value.id}.{node.attr}` does not exist on {owner!r}"
             checked.append(f"{node.value.id}.{node.attr}")
     assert checked, f"README block {index}: no attribute was checked"
+
+
+def test_readme_commands_use_existing_scripts_and_options() -> None:
+    """Every ``scripts/<name>.py --option`` in the READMEs names a script and options it has."""
+    import subprocess
+    import sys
+
+    root = README.parent
+    uses: dict[str, set[str]] = {}
+    for doc in (README, root / "results" / "README.md"):
+        # a command runs to the end of its code span or line (wrapped commands: the first line)
+        for name, rest in re.findall(r"scripts/(\w+)\.py([^`\n]*)", doc.read_text()):
+            uses.setdefault(name, set()).update(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", rest))
+    assert len(uses) >= 10, sorted(uses)
+    for name, options in sorted(uses.items()):
+        script = root / "scripts" / f"{name}.py"
+        assert script.is_file(), f"the README runs scripts/{name}.py, which does not exist"
+        if not options:
+            continue
+        proc = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=120, cwd=root)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        offered = set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", proc.stdout))
+        missing = sorted(options - offered)
+        assert not missing, f"the README passes {missing} to scripts/{name}.py, which offers {sorted(offered)}"
