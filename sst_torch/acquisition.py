@@ -251,7 +251,9 @@ class CollectionConfig:
             start near its own demonstrations, so the GP rarely sees one control on two
             shapes and can explain costs by the control alone. These executions show it
             directly how a control's cost changes with the shape. ``collect`` raises
-            ``ConfigError`` if they and ``initial`` exceed ``iterations``.
+            ``ConfigError`` if they and ``initial`` exceed ``iterations``. Measured on
+            both protocols, it made SST worse (``results/README.md``): most of these
+            executions fail, and the GP then explores more and exploits less.
         seed: Seed of every random choice (env seeds and the acquisition optimiser).
         acquisition: UCB settings (``beta``, ``batch`` q, optimiser effort).
         cost_model: Cost-model settings.
