@@ -253,7 +253,8 @@ class CollectionConfig:
             directly how a control's cost changes with the shape. ``collect`` raises
             ``ConfigError`` if they and ``initial`` exceed ``iterations``. Measured on
             both protocols, it made SST worse (``results/README.md``): most of these
-            executions fail, and the GP then explores more and exploits less.
+            executions fail, which made the GP find the scooping costs noisier and
+            sent UCB away from the good pours.
         seed: Seed of every random choice (env seeds and the acquisition optimiser).
         acquisition: UCB settings (``beta``, ``batch`` q, optimiser effort).
         cost_model: Cost-model settings.
