@@ -253,8 +253,9 @@ def test_collect_cross_demonstrations_run_other_objects_demos_in_the_budget(tmp_
     )
     with Runner(RunnerConfig(n_workers=1, progress=False)) as runner:
         data, _ = collect(runner=runner, config=cfg, output=tmp_path / "a.pt", **kw)
-        resumed, _ = collect(runner=runner, config=cfg, output=tmp_path / "a.pt", resume=True, **kw)
         n_before = runner.n_executed
+        resumed, _ = collect(runner=runner, config=cfg, output=tmp_path / "a.pt", resume=True, **kw)
+        assert runner.n_executed == n_before  # a finished collection, resumed, runs nothing
         with pytest.raises(ConfigError, match="exceed iterations=3"):
             collect(runner=runner, config=replace(cfg, iterations=3), **kw)
         assert runner.n_executed == n_before  # refused before any simulation
@@ -269,7 +270,7 @@ def test_collect_cross_demonstrations_run_other_objects_demos_in_the_budget(tmp_
         costs = [c for o, c, s in zip(data.objects, data.cost.tolist(), data.source) if o == name and s == "cross_demo"]
         assert costs == pytest.approx([toy_cost(name, p.numpy()) for p in torch.stack(rows)])
     assert any((p > narrow["cup_c"][1]).any() for p in demos["cup_a"].to(D))  # the clamp was needed
-    # resuming a finished collection runs nothing new and keeps every row
+    # and keeps every row
     assert resumed.source == data.source and torch.equal(resumed.psi, data.psi)
     with pytest.raises(ConfigError, match="cross_demonstrations"):
         CollectionConfig(env_id=ENV_ID, cross_demonstrations=1)
