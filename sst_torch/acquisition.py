@@ -479,8 +479,7 @@ def collect(
     if len(data) == 0:
         demos = []
         for i, name in enumerate(objects):
-            d = torch.as_tensor(demonstrations[name], dtype=DTYPE).reshape(-1, PSI_DIM)
-            demos += [(i, p) for p in d]
+            demos += [(i, p) for p in _demo_rows(demonstrations, name)]
         run_round(demos, "demo", 0)
     if cross and "cross_demo" not in data.source:
         run_round(cross, "cross_demo", 0)
@@ -562,13 +561,22 @@ def _cross_demonstrations(
     """Every other object's demonstrations for each object, clamped into its bounds."""
     batch = []
     for i, name in enumerate(objects):
-        bounds = psi_bounds if object_psi_bounds is None else object_psi_bounds.get(name, psi_bounds)
-        lo, hi = torch.as_tensor(bounds, dtype=DTYPE)
+        lo, hi = _object_bounds(name, psi_bounds, object_psi_bounds)
         for other in objects:
             if other != name:
-                demos = torch.as_tensor(demonstrations[other], dtype=DTYPE).reshape(-1, PSI_DIM)
-                batch += [(i, torch.minimum(torch.maximum(p, lo), hi)) for p in demos]
+                batch += [(i, p) for p in torch.clamp(_demo_rows(demonstrations, other), lo, hi)]
     return batch
+
+
+def _demo_rows(demonstrations: Mapping[str, Tensor], name: str) -> Tensor:
+    """``name``'s demonstrations as a `d x 6` float64 tensor."""
+    return torch.as_tensor(demonstrations[name], dtype=DTYPE).reshape(-1, PSI_DIM)
+
+
+def _object_bounds(name: str, psi_bounds: Tensor, object_psi_bounds: Mapping[str, Tensor] | None) -> Tensor:
+    """``name``'s `2 x 6` control bounds: its own if given, else the shared ones."""
+    bounds = psi_bounds if object_psi_bounds is None else object_psi_bounds.get(name, psi_bounds)
+    return torch.as_tensor(bounds, dtype=DTYPE)
 
 
 def _space_filling(
@@ -580,8 +588,7 @@ def _space_filling(
     """``config.initial`` scrambled-Sobol controls per object, inside its bounds."""
     batch = []
     for i, name in enumerate(objects):
-        bounds = psi_bounds if object_psi_bounds is None else object_psi_bounds.get(name, psi_bounds)
-        bounds = torch.as_tensor(bounds, dtype=DTYPE)
+        bounds = _object_bounds(name, psi_bounds, object_psi_bounds)
         seed = job_seed(config.seed, i, 2_000_000)
         draws = draw_sobol_samples(bounds, n=config.initial, q=1, seed=seed).squeeze(1)
         batch += [(i, p) for p in draws]
