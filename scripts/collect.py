@@ -35,6 +35,7 @@ from sst_torch.acquisition import (
 from sst_torch.cost_model import latent_bounds
 from sst_torch.runner import Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
+from sst_torch.trust_region import TrustRegionConfig
 
 
 @dataclass
@@ -57,6 +58,8 @@ class Args:
     """Space-filling (Sobol) controls per object, counted in --iterations (0: UCB only, as in the paper)."""
     cross_demonstrations: bool = False
     """Execute the other objects' demonstrations on each object first, counted in --iterations (off, as in the paper)."""
+    trust_region: bool = False
+    """UCB searches a TuRBO-style box around each object's best control so far (TrustRegionConfig defaults; off: the whole box, as in the paper)."""
     beta: float = 2.0
     """UCB exploration weight (bound: mu - sqrt(beta) * sigma)."""
     batch: int = 1
@@ -116,6 +119,7 @@ def main() -> None:
         iterations=args.iterations,
         initial=min(args.initial, args.iterations),
         cross_demonstrations=args.cross_demonstrations,
+        trust_region=TrustRegionConfig() if args.trust_region else None,
         seed=args.seed,
         acquisition=acq,
         cost_model=dataclasses.replace(CollectionConfig(env_id=env_id).cost_model, kernel=args.kernel),

@@ -45,6 +45,7 @@ from sst_torch.experiment import (
 from sst_torch.policies.sst import SSTPolicyConfig
 from sst_torch.runner import Runner, RunnerConfig
 from sst_torch.shape_space import LatentFitConfig
+from sst_torch.trust_region import TrustRegionConfig
 
 
 @dataclass
@@ -63,6 +64,8 @@ class Args:
     """GP-UCB executions per policy object."""
     cross_demonstrations: bool = False
     """Spend some of each policy object's executions on the other policy objects' demonstrations first (off, as in the paper)."""
+    trust_region: bool = False
+    """The collection's UCB searches a TuRBO-style box around each policy object's best control so far (off: the whole box, as in the paper)."""
     executions: int = 20
     """Executions of each method on each test object."""
     n_components: int = 5
@@ -224,6 +227,7 @@ def main() -> None:
         n_repetitions=args.repetitions,
         iterations=args.iterations,
         cross_demonstrations=args.cross_demonstrations,
+        trust_region=TrustRegionConfig() if args.trust_region else None,
         executions=args.executions,
         n_components=args.n_components,
         acquisition=acquisition,

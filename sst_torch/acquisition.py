@@ -35,6 +35,7 @@ from sst_torch.atomic import atomic_torch_save
 from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds
 from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
 from sst_torch.runner import Job, JobResult, Runner
+from sst_torch.trust_region import TrustRegionConfig, region_box, region_length
 
 __all__ = [
     "AcquisitionConfig",
@@ -255,6 +256,12 @@ class CollectionConfig:
             both protocols, it made SST worse (``results/README.md``): most of these
             executions fail, which made the GP find the scooping costs noisier and
             sent UCB away from the good pours.
+        trust_region: ``None`` (the paper's protocol): UCB searches each object's whole
+            control box. A :class:`~sst_torch.trust_region.TrustRegionConfig`: UCB
+            searches a TuRBO-style box around the best control executed on the object so
+            far (lowest cost left in the model), which grows after improving rounds and
+            shrinks after failing ones; its side length is replayed from the dataset,
+            so resuming proposes what an uninterrupted run would.
         seed: Seed of every random choice (env seeds and the acquisition optimiser).
         acquisition: UCB settings (``beta``, ``batch`` q, optimiser effort).
         cost_model: Cost-model settings.
@@ -266,6 +273,7 @@ class CollectionConfig:
     iterations: int = 50
     initial: int = 0
     cross_demonstrations: bool = False
+    trust_region: TrustRegionConfig | None = None
     seed: int = 0
     acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
     cost_model: CostModelConfig = field(default_factory=CostModelConfig)
@@ -282,6 +290,10 @@ class CollectionConfig:
             )
         if not isinstance(self.cross_demonstrations, bool):
             raise ConfigError(f"cross_demonstrations={self.cross_demonstrations!r} must be True or False.")
+        if self.trust_region is not None and not isinstance(self.trust_region, TrustRegionConfig):
+            raise ConfigError(
+                f"trust_region={self.trust_region!r} must be None (the whole box) or a TrustRegionConfig."
+            )
         if not isinstance(self.acquisition, AcquisitionConfig):
             raise TypeError("acquisition must be an AcquisitionConfig.")
         if not isinstance(self.cost_model, CostModelConfig):
@@ -310,10 +322,14 @@ def _check_resumable(data: Dataset, path: Path, config: CollectionConfig, object
     # settings a dataset saved before they existed was collected with: their defaults
     old = {**_flatten(CollectionConfig(env_id=config.env_id).to_dict()), **_flatten(stored)}
     new = _flatten(config.to_dict())
+    # both ways: a setting given as None here may be a group of values in the dataset
+    fields = {key.split(".")[0] for key in new}
+    keys = list(new) + [key for key in _flatten(stored) if key not in new and key.split(".")[0] in fields]
     differ = [
-        f"{key}: {old.get(key)!r} in the dataset, {value!r} given"
-        for key, value in new.items()
-        if old.get(key) != value and not (key == "iterations" and isinstance(old.get(key), int) and value >= old[key])
+        f"{key}: {old.get(key)!r} in the dataset, {new.get(key)!r} given"
+        for key in keys
+        if old.get(key) != new.get(key)
+        and not (key == "iterations" and isinstance(old.get(key), int) and new[key] >= old[key])
     ]
     if data.config.get("objects") != list(objects):
         differ.insert(0, f"objects: {data.config.get('objects')} in the dataset, {list(objects)} given")
@@ -502,6 +518,8 @@ def collect(
             )
             seed = job_seed(config.seed, i, 1_000_000 + round_index)
             ob = None if object_psi_bounds is None else object_psi_bounds.get(name)
+            if config.trust_region is not None:
+                ob = _trust_region(data, model, name, _object_bounds(name, psi_bounds, object_psi_bounds), config)
             batch += [(i, p) for p in propose_controls(model, thetas[i], config=acq, psi_bounds=ob, seed=seed)]
         if not batch:
             break
@@ -566,6 +584,29 @@ def _cross_demonstrations(
             if other != name:
                 batch += [(i, p) for p in torch.clamp(_demo_rows(demonstrations, other), lo, hi)]
     return batch
+
+
+def _trust_region(data: Dataset, model: CostModel, name: str, bounds: Tensor, config: CollectionConfig) -> Tensor:
+    """Object ``name``'s trust-region box (`2 x 6`) for its next UCB round."""
+    cost = data.model_cost
+    rows = [r for r, o in enumerate(data.objects) if o == name]
+    ucb = [r for r in rows if data.source[r] == "ucb"]
+    before = cost[[r for r in rows if data.source[r] != "ucb"]]
+    before = before[torch.isfinite(before)]
+    by_round: dict[int, list[int]] = {}
+    for r in ucb:
+        by_round.setdefault(data.rounds[r], []).append(r)
+    length = region_length(
+        float(before.min()) if before.numel() else math.inf,
+        [cost[by_round[k]] for k in sorted(by_round)],
+        config=config.trust_region,
+        q=config.acquisition.batch,
+    )
+    own = cost[rows]
+    if not torch.isfinite(own).any():  # nothing usable yet: the whole box
+        return bounds
+    center = data.psi[rows[int(torch.where(torch.isfinite(own), own, math.inf).argmin())]]
+    return region_box(center, length, bounds, weights=model.psi_lengthscales)
 
 
 def _demo_rows(demonstrations: Mapping[str, Tensor], name: str) -> Tensor:

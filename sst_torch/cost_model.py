@@ -362,6 +362,17 @@ class CostModel:
         """Number of training points (finite costs) of the current model."""
         return self.train_Y.shape[0]
 
+    @property
+    def psi_lengthscales(self) -> Tensor | None:
+        """The fitted kernel's 6 ARD lengthscales of the control dims, in units of the psi
+        box (inputs are normalised to it); None if unfitted, if the kernel is a custom one
+        or if the kernel sees direction features rather than the control's points."""
+        if self.model is None or self._covar_template is not None or self.config.psi_features != "points":
+            return None
+        covar = self.model.covar_module
+        kernel = covar.base_kernel.kernels[1] if self.config.kernel == "product" else covar
+        return kernel.lengthscale.detach().reshape(-1)[-PSI_DIM:].clone()
+
     # ------------------------------------------------------------------ fitting
     def _check_data(self, theta: Tensor, psi: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:
         X = _inputs(theta, psi)

@@ -45,6 +45,7 @@ from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
 from sst_torch.policies.warp import WarpPolicy
 from sst_torch.runner import Job, Runner
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
+from sst_torch.trust_region import TrustRegionConfig
 
 __all__ = [
     "METHODS",
@@ -79,6 +80,9 @@ class ProtocolConfig:
         cross_demonstrations: Spend some of them on the other policy objects'
             demonstrations first (:attr:`CollectionConfig.cross_demonstrations
             <sst_torch.acquisition.CollectionConfig>`); off, as in the paper.
+        trust_region: The collection's trust region
+            (:attr:`CollectionConfig.trust_region <sst_torch.acquisition.CollectionConfig>`);
+            None (the whole control box), as in the paper.
         executions: Executions of each method on each test object (20).
         n_components: Latent dimension of the shape space.
         shape_space: How the shape space is fitted (its ``n_components`` is replaced by
@@ -102,6 +106,7 @@ class ProtocolConfig:
     n_policy: int = 4
     iterations: int = 50
     cross_demonstrations: bool = False
+    trust_region: TrustRegionConfig | None = None
     executions: int = 20
     n_components: int = 5
     shape_space: ShapeSpaceConfig = field(default_factory=ShapeSpaceConfig)
@@ -123,6 +128,8 @@ class ProtocolConfig:
             raise ConfigError(f"iterations={self.iterations!r} must be an integer >= 0")
         if not isinstance(self.cross_demonstrations, bool):
             raise ConfigError(f"cross_demonstrations={self.cross_demonstrations!r} must be True or False")
+        if self.trust_region is not None and not isinstance(self.trust_region, TrustRegionConfig):
+            raise ConfigError(f"trust_region={self.trust_region!r} must be None or a TrustRegionConfig")
 
 
 @dataclass(frozen=True)
@@ -242,6 +249,7 @@ def run_repetition(
             env_id=config.env_id,
             iterations=config.iterations,
             cross_demonstrations=config.cross_demonstrations,
+            trust_region=config.trust_region,
             seed=_seed(config.seed, rep),
             acquisition=config.acquisition,
             cost_model=config.cost_model,
