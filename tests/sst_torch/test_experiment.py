@@ -28,6 +28,7 @@ from sst_torch.policies.sst import SSTPolicyConfig  # noqa: E402
 from sst_torch.registration import CPDConfig  # noqa: E402
 from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
 from sst_torch.shape_space import LatentFitConfig, ShapeSpaceConfig  # noqa: E402
+from sst_torch.trust_region import TrustRegionConfig  # noqa: E402
 
 
 def _config(**kw) -> ProtocolConfig:
@@ -113,6 +114,15 @@ def test_protocol_cross_demonstrations_reach_the_collection(tmp_path):
     assert {e.method for e in result.executions} == {"WARP"}
 
 
+def test_protocol_trust_region_reaches_the_collection(tmp_path):
+    config = _config(trust_region=TrustRegionConfig(length_init=0.5), methods=("WARP",))
+    runner = Runner(RunnerConfig(n_workers=1, progress=False))
+    run_protocol(config, runner=runner, out_dir=tmp_path, data=read_task_data(config), log=lambda s: None)
+    data = Dataset.load(tmp_path / "rep0_dataset.pt")
+    assert data.config["collection"]["trust_region"]["length_init"] == 0.5
+    assert data.source.count("ucb") == 4
+
+
 def test_bad_protocol_settings():
     with pytest.raises(ConfigError, match="unknown methods"):
         _config(methods=("WARP", "MAGIC"))
@@ -120,3 +130,5 @@ def test_bad_protocol_settings():
         _config(executions=0)
     with pytest.raises(ConfigError, match="cross_demonstrations='yes'"):
         _config(cross_demonstrations="yes")
+    with pytest.raises(ConfigError, match="trust_region=True"):
+        _config(trust_region=True)
