@@ -261,7 +261,10 @@ class CollectionConfig:
             searches a TuRBO-style box around the best control executed on the object so
             far (lowest cost left in the model), which grows after improving rounds and
             shrinks after failing ones; its side length is replayed from the dataset,
-            so resuming proposes what an uninterrupted run would.
+            so resuming proposes what an uninterrupted run would. Measured on both
+            protocols, it made SST worse (``results/README.md``): on scooping the box
+            fills the data with near misses around the demonstrations; on pouring the
+            collection poured as often, but SST chose worse on new cups.
         seed: Seed of every random choice (env seeds and the acquisition optimiser).
         acquisition: UCB settings (``beta``, ``batch`` q, optimiser effort).
         cost_model: Cost-model settings.

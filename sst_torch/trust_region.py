@@ -16,6 +16,9 @@ The defaults are TuRBO's published ones. Two things differ from TuRBO: a region 
 shrinks below ``length_min`` restarts at ``length_init`` around the same incumbent but
 keeps all data (TuRBO starts a fresh GP elsewhere), and the box is relative to the
 object's control bounds, in which ``propose_controls`` then optimises UCB.
+
+Measured on the paper's two protocols (``results/README.md``), it made SST worse on both,
+so :class:`~sst_torch.acquisition.CollectionConfig` leaves it off by default.
 """
 
 from __future__ import annotations
