@@ -7,6 +7,8 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.sst-installed
+# The suite also installs the ray extra, so that the runner's Ray backend is tested.
+RAY_STAMP := $(VENV)/.sst-ray-installed
 # The torch requirement the venv was built with; rewritten only when TORCH_SPEC changes,
 # so that a new TORCH_SPEC reinstalls and an unchanged one does nothing.
 SPEC_FILE := $(VENV)/.torch-spec
@@ -24,9 +26,13 @@ $(STAMP): pyproject.toml Makefile $(SPEC_FILE)
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
+$(RAY_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e ".[test,ray]"
+	touch $(RAY_STAMP)
+
 install: $(STAMP)
 
-test: $(STAMP)
+test: $(STAMP) $(RAY_STAMP)
 	$(PY) -m pytest -q
 
 demo: $(STAMP)
