@@ -309,31 +309,28 @@ class CollectionConfig:
         return out
 
 
-def _flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in values.items():
-        if isinstance(value, Mapping) and key != "env_kwargs":
-            out.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
+def _differences(stored: Mapping[str, Any], given: Mapping[str, Any], default: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Each setting of ``given`` that differs from ``stored`` (absent there: ``default``,
+    what a dataset saved before the setting existed was collected with). Nested groups
+    are compared setting by setting, a group against None (or ``env_kwargs``) as a whole;
+    ``iterations`` may grow."""
+    out = []
+    for key, value in given.items():
+        name = f"{prefix}{key}"
+        before = stored[key] if key in stored else default.get(key)
+        if isinstance(value, Mapping) and isinstance(before, Mapping) and key != "env_kwargs":
+            sub_default = default.get(key) if isinstance(default.get(key), Mapping) else {}
+            out += _differences(before, value, sub_default, f"{name}.")
+        elif before != value and not (name == "iterations" and isinstance(before, int) and value >= before):
+            out.append(f"{name}: {before!r} in the dataset, {value!r} given")
     return out
 
 
 def _check_resumable(data: Dataset, path: Path, config: CollectionConfig, objects: Sequence[str], thetas: Tensor) -> None:
     """Raise if the dataset at ``path`` was collected with other settings, objects or latents."""
     stored = data.config.get("collection", {})
-    # settings a dataset saved before they existed was collected with: their defaults
-    old = {**_flatten(CollectionConfig(env_id=config.env_id).to_dict()), **_flatten(stored)}
-    new = _flatten(config.to_dict())
-    # both ways: a setting given as None here may be a group of values in the dataset
-    fields = {key.split(".")[0] for key in new}
-    keys = list(new) + [key for key in _flatten(stored) if key not in new and key.split(".")[0] in fields]
-    differ = [
-        f"{key}: {old.get(key)!r} in the dataset, {new.get(key)!r} given"
-        for key in keys
-        if old.get(key) != new.get(key)
-        and not (key == "iterations" and isinstance(old.get(key), int) and new[key] >= old[key])
-    ]
+    default = CollectionConfig(env_id=config.env_id).to_dict()
+    differ = _differences(stored, config.to_dict(), default)
     if data.config.get("objects") != list(objects):
         differ.insert(0, f"objects: {data.config.get('objects')} in the dataset, {list(objects)} given")
     else:
@@ -609,7 +606,8 @@ def _trust_region(data: Dataset, model: CostModel, name: str, bounds: Tensor, co
     if not torch.isfinite(own).any():  # nothing usable yet: the whole box
         return bounds
     center = data.psi[rows[int(torch.where(torch.isfinite(own), own, math.inf).argmin())]]
-    return region_box(center, length, bounds, weights=model.psi_lengthscales)
+    lo, hi = model.psi_bounds
+    return region_box(center, length, bounds, lengthscales=model.psi_lengthscales, widths=hi - lo)
 
 
 def _demo_rows(demonstrations: Mapping[str, Tensor], name: str) -> Tensor:

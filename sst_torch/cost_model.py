@@ -370,8 +370,13 @@ class CostModel:
         if self.model is None or self._covar_template is not None or self.config.psi_features != "points":
             return None
         covar = self.model.covar_module
-        kernel = covar.base_kernel.kernels[1] if self.config.kernel == "product" else covar
-        return kernel.lengthscale.detach().reshape(-1)[-PSI_DIM:].clone()
+        if self.config.kernel == "rbf":
+            return covar.lengthscale.detach().reshape(-1)[-PSI_DIM:].clone()
+        k = self.dim_theta
+        control = next(  # the factor of the product kernel over the control dims
+            kern for kern in covar.base_kernel.kernels if kern.active_dims.tolist() == list(range(k, k + PSI_DIM))
+        )
+        return control.lengthscale.detach().reshape(-1).clone()
 
     # ------------------------------------------------------------------ fitting
     def _check_data(self, theta: Tensor, psi: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:

@@ -12,10 +12,12 @@ The state of an object's region (its side length) is not stored: :func:`region_l
 replays it from the object's costs, round by round, so a resumed collection proposes
 exactly what an uninterrupted one would. Use :func:`region_box` for the box itself.
 
-The defaults are TuRBO's published ones. Two things differ from TuRBO: a region that
-shrinks below ``length_min`` restarts at ``length_init`` around the same incumbent but
-keeps all data (TuRBO starts a fresh GP elsewhere), and the box is relative to the
-object's control bounds, in which ``propose_controls`` then optimises UCB.
+The defaults are TuRBO's published ones. As in TuRBO, the side length and the GP's
+lengthscales are fractions of the GP's normalised input box (here the cost model's psi
+bounds), the lengthscales are clamped to TuRBO's GP constraint ``[0.005, 2]`` before they
+weight the sides, and the box is then clipped to the object's own control bounds. One
+thing differs: a region that shrinks below ``length_min`` restarts at ``length_init``
+around the same incumbent but keeps all data (TuRBO starts a fresh GP elsewhere).
 
 Measured on the paper's two protocols (``results/README.md``), it made SST worse on both,
 so :class:`~sst_torch.acquisition.CollectionConfig` leaves it off by default.
@@ -32,7 +34,12 @@ from torch import Tensor
 
 from sst_torch.errors import ConfigError, InputDataError
 
-__all__ = ["TrustRegionConfig", "region_box", "region_length"]
+__all__ = ["LENGTHSCALE_BOUNDS", "TrustRegionConfig", "region_box", "region_length"]
+
+#: TuRBO's interval constraint on the GP's ARD lengthscales (in the unit box), applied
+#: before they weight the sides: a dimension the cost ignores (lengthscale 40) would
+#: otherwise squeeze every other side to a few percent even at ``length_init``.
+LENGTHSCALE_BOUNDS = (0.005, 2.0)
 
 
 @dataclass(frozen=True)
@@ -85,7 +92,8 @@ def region_length(start_best: float, rounds: Sequence[Tensor], *, config: TrustR
 
     Args:
         start_best: The lowest cost the object had before its first UCB round (its
-            demonstrations; ``inf`` if none was usable).
+            demonstrations, and any cross-demonstration or space-filling executions;
+            ``inf`` if none was usable). Not NaN.
         rounds: The costs of each of its UCB rounds, in order (NaN: left out of the
             model, counted as no improvement).
         config: The region's settings.
@@ -94,6 +102,8 @@ def region_length(start_best: float, rounds: Sequence[Tensor], *, config: TrustR
     Returns:
         The side length, a fraction of the object's control box.
     """
+    if math.isnan(start_best):
+        raise InputDataError("start_best is NaN; pass math.inf when the object has no usable cost yet.")
     length, best = float(config.length_init), float(start_best)
     successes = failures = 0
     fail_tol = config.failures_allowed(q)
@@ -101,7 +111,7 @@ def region_length(start_best: float, rounds: Sequence[Tensor], *, config: TrustR
         costs = torch.as_tensor(costs, dtype=torch.float64).reshape(-1)
         costs = costs[torch.isfinite(costs)]
         low = float(costs.min()) if costs.numel() else math.inf
-        if low < best - 1e-3 * abs(best) or (math.isinf(best) and math.isfinite(low)):
+        if low < best - 1e-3 * abs(best) or (best == math.inf and low < math.inf):
             successes, failures = successes + 1, 0
         else:
             successes, failures = 0, failures + 1
@@ -115,16 +125,26 @@ def region_length(start_best: float, rounds: Sequence[Tensor], *, config: TrustR
     return length
 
 
-def region_box(center: Tensor, length: float, bounds: Tensor, weights: Tensor | None = None) -> Tensor:
+def region_box(
+    center: Tensor,
+    length: float,
+    bounds: Tensor,
+    *,
+    lengthscales: Tensor | None = None,
+    widths: Tensor | None = None,
+) -> Tensor:
     r"""The trust region's `2 x d` box, clipped to ``bounds``.
 
     Args:
         center: A `d` tensor, the incumbent control.
-        length: The side length, a fraction of ``bounds``' widths.
+        length: The side length, a fraction of ``widths``.
         bounds: A `2 x d` tensor of the object's control bounds.
-        weights: Optional positive `d` weights (TuRBO: the GP's lengthscales), rescaled
-            to geometric mean 1, so that the box is longer along dimensions the cost
-            changes slowly in; None: a cube.
+        lengthscales: Optional positive `d` ARD lengthscales of the GP (in units of
+            ``widths``). Clamped to :data:`LENGTHSCALE_BOUNDS` and rescaled to geometric
+            mean 1, they weight the sides, so that the box is longer along dimensions
+            the cost changes slowly in; None: a cube.
+        widths: The `d` widths of the GP's normalised input box, which ``length`` and
+            ``lengthscales`` are fractions of; None: the widths of ``bounds``.
 
     Returns:
         A `2 x d` tensor with ``lower <= center <= upper`` (center clamped to bounds).
@@ -137,13 +157,22 @@ def region_box(center: Tensor, length: float, bounds: Tensor, weights: Tensor | 
         )
     if not (math.isfinite(length) and length > 0) or not torch.isfinite(center).all():
         raise InputDataError(f"length must be positive and center finite; got {length!r}, {center.tolist()}.")
-    if weights is None:
+    if widths is None:
+        widths = bounds[1] - bounds[0]
+    else:
+        widths = torch.as_tensor(widths, dtype=torch.float64).reshape(-1)
+        if widths.shape != center.shape or not (torch.isfinite(widths).all() and (widths > 0).all()):
+            raise InputDataError(f"widths must be a positive `{center.shape[0]}` tensor; got {widths.tolist()}.")
+    if lengthscales is None:
         weights = torch.ones_like(center)
     else:
-        weights = torch.as_tensor(weights, dtype=torch.float64).reshape(-1)
-        if weights.shape != center.shape or not (torch.isfinite(weights).all() and (weights > 0).all()):
-            raise InputDataError(f"weights must be a positive `{center.shape[0]}` tensor; got {weights.tolist()}.")
+        weights = torch.as_tensor(lengthscales, dtype=torch.float64).reshape(-1)
+        if weights.shape != center.shape or not (torch.isnan(weights).logical_not().all() and (weights > 0).all()):
+            raise InputDataError(
+                f"lengthscales must be a positive `{center.shape[0]}` tensor; got {weights.tolist()}."
+            )
+        weights = weights.clamp(*LENGTHSCALE_BOUNDS)
         weights = weights / weights.log().mean().exp()
     center = torch.minimum(torch.maximum(center, bounds[0]), bounds[1])
-    half = 0.5 * length * weights * (bounds[1] - bounds[0])
+    half = 0.5 * length * weights * widths
     return torch.stack([torch.maximum(center - half, bounds[0]), torch.minimum(center + half, bounds[1])])

@@ -18,7 +18,7 @@ if str(HERE) not in sys.path:
 import sst_toy_env  # noqa: E402, F401  (registers the toy env)
 from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv  # noqa: E402
 
-from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, collect  # noqa: E402
+from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, Dataset, _trust_region, collect  # noqa: E402
 from sst_torch.cost_model import CostModel, CostModelConfig, latent_bounds  # noqa: E402
 from sst_torch.errors import ConfigError, InputDataError  # noqa: E402
 from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
@@ -60,8 +60,18 @@ def test_region_length_follows_turbo_rules() -> None:
     # shrinking below length_min restarts at length_init: 0.8 / 2^7 < 0.5^7
     assert region_length(1.0, worse * 7, config=cfg, q=1) == 0.8
     assert region_length(1.0, worse * 6, config=cfg, q=1) == pytest.approx(0.8 / 64)
-    # no usable cost before: the first finite one improves
-    assert region_length(math.inf, [torch.tensor([5.0])] * 3, config=cfg, q=1) == pytest.approx(0.8 / 1)
+    # no usable cost before: the first finite one improves, and later ones must beat it
+    assert region_length(math.inf, [torch.tensor([5.0]), torch.tensor([4.0]), torch.tensor([3.0])],
+                         config=cfg, q=1) == 1.6
+    assert region_length(math.inf, [torch.tensor([5.0])] * 3, config=cfg, q=1) == 0.8
+    # a batch improves if its best finite cost does; exactly 1e-3 relative is not enough
+    assert region_length(1.0, [torch.tensor([math.nan, 0.9 - 0.1 * i]) for i in range(3)], config=cfg, q=2) == 1.6
+    assert region_length(1.0, [torch.tensor([0.999])] * 6, config=cfg, q=1) == 0.4
+    # the success count restarts after each doubling
+    wide = TrustRegionConfig(length_max=10.0)
+    assert region_length(1.0, [torch.tensor([0.9 - 0.1 * i]) for i in range(6)], config=wide, q=1) == 3.2
+    with pytest.raises(InputDataError, match="start_best is NaN"):
+        region_length(math.nan, [], config=cfg, q=1)
 
 
 def test_region_box_is_centred_scaled_and_clipped() -> None:
@@ -71,13 +81,21 @@ def test_region_box_is_centred_scaled_and_clipped() -> None:
     # near a bound the box is clipped, not shifted
     box = region_box(torch.tensor([0.95, 1.0, 0.0]), 0.2, bounds)
     assert box[1, 0] == 1.0 and box[0, 0] == pytest.approx(0.85)
-    # weights are rescaled to geometric mean 1: the volume is that of the cube
-    box = region_box(torch.tensor([0.5, 1.0, 0.0]), 0.2, bounds, weights=torch.tensor([4.0, 1.0, 0.25]))
-    widths = (box[1] - box[0]) / (bounds[1] - bounds[0])
-    torch.testing.assert_close(widths, torch.tensor([0.8, 0.2, 0.05], dtype=D))
-    for kwargs in (dict(weights=torch.tensor([1.0, 0.0, 1.0])), dict(weights=torch.ones(2))):
-        with pytest.raises(InputDataError, match="weights"):
-            region_box(torch.tensor([0.5, 1.0, 0.0]), 0.2, bounds, **kwargs)
+    # lengthscales weight the sides, rescaled to geometric mean 1 (the cube's volume)
+    centre = torch.tensor([0.5, 1.0, 0.0])
+    box = region_box(centre, 0.2, bounds, lengthscales=torch.tensor([2.0, 0.5, 1.0]))
+    fraction = (box[1] - box[0]) / (bounds[1] - bounds[0])
+    torch.testing.assert_close(fraction, torch.tensor([0.4, 0.1, 0.2], dtype=D))
+    # ... after clamping to TuRBO's [0.005, 2]: a lengthscale of 40 counts as 2
+    torch.testing.assert_close(region_box(centre, 0.2, bounds, lengthscales=torch.tensor([40.0, 0.5, 1.0])), box)
+    # length and lengthscales are fractions of the GP's box (widths), not of the object's bounds
+    box = region_box(centre, 0.1, bounds, widths=torch.tensor([2.0, 4.0, 4.0]))
+    torch.testing.assert_close(box, torch.tensor([[0.4, 0.8, -0.2], [0.6, 1.2, 0.2]], dtype=D))
+    for kwargs in (dict(lengthscales=torch.tensor([1.0, 0.0, 1.0])), dict(lengthscales=torch.ones(2))):
+        with pytest.raises(InputDataError, match="lengthscales"):
+            region_box(centre, 0.2, bounds, **kwargs)
+    with pytest.raises(InputDataError, match="widths"):
+        region_box(centre, 0.2, bounds, widths=torch.tensor([1.0, -1.0, 1.0]))
     with pytest.raises(InputDataError, match="length"):
         region_box(torch.tensor([0.5, 1.0, 0.0]), 0.0, bounds)
     with pytest.raises(InputDataError, match="ordered"):
@@ -111,7 +129,8 @@ def _replayed_box(data, upto: int, name: str, lengthscales, cfg: CollectionConfi
     per_round = [cost[[r for r in rows if data.rounds[r] == k]] for k in rounds]
     length = region_length(min(before), per_round, config=cfg.trust_region, q=cfg.acquisition.batch)
     center = data.psi[rows[int(cost[rows].argmin())]]
-    return region_box(center, length, PSI_BOUNDS, weights=lengthscales), length
+    widths = PSI_BOUNDS[1] - PSI_BOUNDS[0]
+    return region_box(center, length, PSI_BOUNDS, lengthscales=lengthscales, widths=widths), length
 
 
 def test_collect_proposes_inside_each_objects_trust_region_and_resumes(tmp_path: Path) -> None:
@@ -132,10 +151,13 @@ def test_collect_proposes_inside_each_objects_trust_region_and_resumes(tmp_path:
                           on_batch=lambda d, m: seen.append((len(d), m.psi_lengthscales)), **kw)
         n_run = runner.n_executed
         # the whole-box collection proposes elsewhere
-        plain, _ = collect(runner=runner, config=replace(cfg, trust_region=None), **kw)
+        plain, _ = collect(runner=runner, config=replace(cfg, trust_region=None), output=tmp_path / "plain.pt", **kw)
+        with pytest.raises(ConfigError, match=r"trust_region: None in the dataset, \{'length_init': 0.8"):
+            collect(runner=runner, config=cfg, output=tmp_path / "plain.pt", resume=True, **kw)
         # resuming with another trust-region setting, or none, is refused
-        for other in (None, TrustRegionConfig()):
-            with pytest.raises(ConfigError, match="trust_region"):
+        for other, message in ((None, r"trust_region: \{.*\} in the dataset, None given"),
+                               (TrustRegionConfig(), "trust_region.failure_tolerance: 2 in the dataset, None given")):
+            with pytest.raises(ConfigError, match=message):
                 collect(runner=runner, config=replace(cfg, trust_region=other), output=tmp_path / "tr.pt",
                         resume=True, **kw)
         # interrupted after 4 UCB rounds and resumed: the same proposals, nothing re-run
@@ -156,3 +178,48 @@ def test_collect_proposes_inside_each_objects_trust_region_and_resumes(tmp_path:
                 assert data.rounds[r] == data.rounds[upto]  # the next round's proposal
                 assert ((data.psi[r] >= box[0] - 1e-9) & (data.psi[r] <= box[1] + 1e-9)).all()
     assert len(lengths) > 1 and min(lengths) < 0.8  # the regions shrank during the collection
+
+
+def test_trust_region_replays_the_objects_own_rounds_in_order() -> None:
+    """The region of one object from a hand-built dataset: its own rows only, its UCB
+    rounds in order, NaN and anomalous rows as failures, non-UCB rows as the start."""
+    rows = [  # (object, source, round, cost, anomalous)
+        ("cup_a", "demo", 0, 0.5, False),
+        ("cup_b", "demo", 0, 0.3, False),
+        ("cup_a", "sobol", 0, 0.4, False),
+        ("cup_a", "ucb", 1, 0.2, False),    # success
+        ("cup_b", "ucb", 1, 0.001, False),  # another object's: ignored
+        ("cup_a", "ucb", 2, 0.1, False),    # success: doubled to 1.6
+        ("cup_b", "ucb", 2, 0.001, False),
+        ("cup_a", "ucb", 3, math.nan, False),  # failure
+        ("cup_a", "ucb", 4, 0.0, True),     # anomalous: failure, halved to 0.8
+        ("cup_a", "ucb", 5, 0.05, False),   # success
+        ("cup_a", "ucb", 6, 0.01, False),   # success: doubled to 1.6
+    ]
+    rng = np.random.default_rng(0)
+    n = len(rows)
+    data = Dataset(
+        objects=[r[0] for r in rows], theta=torch.stack([THETA[r[0]] for r in rows]),
+        psi=torch.tensor(rng.uniform(PSI_LOW, PSI_HIGH, (n, 6))), cost=torch.tensor([r[3] for r in rows], dtype=D),
+        seeds=list(range(n)), source=[r[1] for r in rows], rounds=[r[2] for r in rows], errors=[None] * n,
+        anomaly=[r[4] for r in rows],
+    )
+    model = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(torch.stack(list(THETA.values()))))
+    finite = torch.isfinite(data.model_cost)
+    model.fit(data.theta[finite], data.psi[finite], data.model_cost[finite])
+    tr = TrustRegionConfig(length_max=10.0, success_tolerance=2, failure_tolerance=2)
+    config = CollectionConfig(env_id=ENV_ID, trust_region=tr)
+    # the object's bounds are narrower than the model's box
+    own = torch.stack([PSI_BOUNDS[0] * 0.9, PSI_BOUNDS[1] * 0.9])
+    box = _trust_region(data, model, "cup_a", own, config)
+    expected = region_box(data.psi[10], 1.6, own, lengthscales=model.psi_lengthscales,
+                          widths=PSI_BOUNDS[1] - PSI_BOUNDS[0])
+    torch.testing.assert_close(box, expected)
+    # replayed in reverse, or from cup_a's demonstration rows only, it would differ
+    assert not torch.allclose(box, region_box(data.psi[10], 0.2, own, lengthscales=model.psi_lengthscales,
+                                              widths=PSI_BOUNDS[1] - PSI_BOUNDS[0]))
+    assert not torch.allclose(box, region_box(data.psi[2], 1.6, own, lengthscales=model.psi_lengthscales,
+                                              widths=PSI_BOUNDS[1] - PSI_BOUNDS[0]))
+    # an object with no usable cost yet searches its whole box
+    data.cost[[1, 4, 6]] = math.nan
+    assert torch.equal(_trust_region(data, model, "cup_b", own, config), own)
