@@ -262,9 +262,9 @@ class CollectionConfig:
             far (lowest cost left in the model), which grows after improving rounds and
             shrinks after failing ones; its side length is replayed from the dataset,
             so resuming proposes what an uninterrupted run would. Measured on both
-            protocols, it made SST worse (``results/README.md``): on scooping the box
-            fills the data with near misses around the demonstrations; on pouring the
-            collection poured as often, but SST chose worse on new cups.
+            protocols (``results/README.md``): on scooping it helped SST a little, but
+            its UCB found 11 scoops in 1000 executions and SST still never scooped; on
+            pouring the collection poured as often, but SST chose worse on new cups.
         seed: Seed of every random choice (env seeds and the acquisition optimiser).
         acquisition: UCB settings (``beta``, ``batch`` q, optimiser effort).
         cost_model: Cost-model settings.

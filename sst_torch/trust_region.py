@@ -19,8 +19,9 @@ weight the sides, and the box is then clipped to the object's own control bounds
 thing differs: a region that shrinks below ``length_min`` restarts at ``length_init``
 around the same incumbent but keeps all data (TuRBO starts a fresh GP elsewhere).
 
-Measured on the paper's two protocols (``results/README.md``), it made SST worse on both,
-so :class:`~sst_torch.acquisition.CollectionConfig` leaves it off by default.
+Measured on the paper's two protocols (``results/README.md``), it helped SST a little on
+scooping and made it worse on pouring, so :class:`~sst_torch.acquisition.CollectionConfig`
+leaves it off by default.
 """
 
 from __future__ import annotations
