@@ -48,9 +48,10 @@ class TrustRegionConfig:
     """Settings of the per-object trust region (TuRBO-1's defaults).
 
     Attributes:
-        length_init: Initial side length, as a fraction of the object's control box.
+        length_init: Initial side length, as a fraction of the GP's control box (the
+            cost model's psi bounds; the box is then clipped to the object's bounds).
         length_min: A region shorter than this restarts at ``length_init``.
-        length_max: Largest side length (the box is clipped to the bounds anyway).
+        length_max: Largest side length.
         success_tolerance: Consecutive improving rounds after which the side doubles.
         failure_tolerance: Consecutive rounds without improvement after which the side
             halves; ``None`` is TuRBO's ``ceil(max(4 / q, 6 / q))`` for ``q``
