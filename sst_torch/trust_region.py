@@ -102,7 +102,7 @@ def region_length(start_best: float, rounds: Sequence[Tensor], *, config: TrustR
         q: Proposals per round.
 
     Returns:
-        The side length, a fraction of the object's control box.
+        The side length, a fraction of the GP's control box (see :func:`region_box`).
     """
     if math.isnan(start_best):
         raise InputDataError("start_best is NaN; pass math.inf when the object has no usable cost yet.")
@@ -169,12 +169,12 @@ def region_box(
         weights = torch.ones_like(center)
     else:
         weights = torch.as_tensor(lengthscales, dtype=torch.float64).reshape(-1)
-        if weights.shape != center.shape or not (torch.isnan(weights).logical_not().all() and (weights > 0).all()):
+        if weights.shape != center.shape or not (weights > 0).all():  # (NaN > 0 is False)
             raise InputDataError(
                 f"lengthscales must be a positive `{center.shape[0]}` tensor; got {weights.tolist()}."
             )
         weights = weights.clamp(*LENGTHSCALE_BOUNDS)
         weights = weights / weights.log().mean().exp()
-    center = torch.minimum(torch.maximum(center, bounds[0]), bounds[1])
+    center = torch.clamp(center, bounds[0], bounds[1])
     half = 0.5 * length * weights * widths
     return torch.stack([torch.maximum(center - half, bounds[0]), torch.minimum(center + half, bounds[1])])
