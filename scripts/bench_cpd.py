@@ -1,20 +1,25 @@
 """Benchmark our batched torch CPD against pycpd 2.0.0 and print JSON.
 
 Both register the same pair of default cups (``envs.CUPS[0]`` onto ``envs.CUPS[1]``,
-1500 points each, in metres) with the same iteration budget. pycpd gets its data in
-centimetres, where its defaults (beta=2, alpha=2, tolerance=1e-3 on sigma2) converge;
-in metres it stops after 2 iterations. ``*_nn`` is the mean distance from the target's
-points to the warped source; ``*_nn_reference`` the same from an independent sample
-of the target cup four times denser (``reference_floor_nn`` is the target's own sample
-against it), ``ours_pycpd_model`` our registration with pycpd's kernel width and
-regulariser converted to our normalised units (the same model, so the same fit is
-expected), and ``*_self_max_w`` the largest displacement when the source is
-registered onto itself (ideally 0), and ``ours_refined`` our defaults followed by a
-second stage with pycpd's model from the first stage's warp and ``sigma2``
-(``CPDConfig.refine_beta``; opt-in). Ours normalises internally and runs in float32
-with a rank-150 kernel; its time includes building that kernel. Then the canonical
-cup (``select_canonical`` over the 12 cups) is registered onto the other 11 in one
-batch, sharing one low-rank kernel.
+1500 points each, in metres) with the same model, stopping rule and iteration budget.
+pycpd gets its data in centimetres, where its defaults (beta=2, alpha=2, tolerance=1e-3
+on the absolute change of sigma2) converge; in metres it stops after 2 iterations. Ours
+gets metres and the same defaults converted by ``pycpd_config`` (it normalises
+internally; on a pair of equal centroid and size the two agree to rounding, as
+``tests/sst_torch/test_pycpd_compat.py`` checks), and runs in float32 with a rank-150
+kernel; its time includes building that kernel.
+
+``*_nn`` is the mean distance from the target's points to the warped source;
+``*_nn_reference`` the same from an independent sample of the target cup four times
+denser (``reference_floor_nn`` is the target's own sample against it), and
+``*_self_max_w`` the largest displacement when the source is registered onto itself
+(ideally 0). ``ours_defaults`` is ours with the library's own defaults
+(``CPDConfig()``: Myronenko & Song's smoother model and a relative stopping rule),
+``ours_refined`` those defaults followed by a second stage with pycpd's kernel from the
+first stage's warp and ``sigma2`` (``CPDConfig.refine_beta``; opt-in). Then the
+canonical cup (``select_canonical`` over the 12 cups) is registered onto the other 11
+in one batch, sharing one low-rank kernel, with the library's defaults (the shape
+space's setting; a pycpd config holds for one target's scale only).
 
     python scripts/bench_cpd.py --json runs/bench_cpd.json
     python scripts/bench_cpd.py --quick
@@ -33,7 +38,7 @@ from _cli import parse_dataclass_args
 import envs
 from sst_torch.atomic import atomic_json_dump
 from sst_torch.geometry import nn_distances, select_canonical
-from sst_torch.registration import CPDConfig, LowRankG, register
+from sst_torch.registration import CPDConfig, LowRankG, pycpd_config, register
 
 
 @dataclass
@@ -80,7 +85,9 @@ def main() -> None:
 
     source = _cloud(envs.CUPS[0], args.n_points, args.seed)
     target = _cloud(envs.CUPS[1], args.n_points, args.seed + 1)
-    config = CPDConfig(max_iter=args.max_iter, low_rank=args.rank or None, dtype=torch.float32, seed=args.seed)
+    base = CPDConfig(low_rank=args.rank or None, dtype=torch.float32, seed=args.seed)
+    # pycpd's defaults in centimetres (the units pycpd runs in), converted for our metres
+    config = pycpd_config(source * 100.0, target * 100.0, max_iterations=args.max_iter, base=base)
 
     def timed(cfg: CPDConfig):  # median seconds of ``args.repeats`` registrations, and the last result
         times, res = [], None
@@ -97,17 +104,14 @@ def main() -> None:
         LowRankG.build(source, beta=config.beta, k=args.rank, seed=args.seed, dtype=torch.float32)
     build_s = time.perf_counter() - build_start
 
-    # Ours with pycpd's model: its kernel width (2 cm) and regulariser (alpha=2, in
-    # centimetres) expressed in our normalised units (lengths / R, lambda * R^2, with R
-    # the source's RMS radius in cm). This separates the implementation from the choice
-    # of model: our defaults (Myronenko & Song's) are a smoother kernel.
-    radius_cm = 100.0 * float((source - source.mean(0)).square().sum(-1).mean().sqrt())
-    matched = replace(config, beta=2.0 / radius_cm, lambda_=2.0 * radius_cm**2)
-    matched_s, matched_res = timed(matched)
+    # Ours with the library's defaults: Myronenko & Song's smoother kernel and regulariser,
+    # and a relative stopping rule.
+    defaults = replace(base, max_iter=args.max_iter)
+    defaults_s, defaults_res = timed(defaults)
 
     # Ours refined: the defaults, then a second stage with pycpd's kernel from the first
     # stage's warp and sigma2 (CPDConfig.refine_beta / refine_lambda; not the default).
-    refined = replace(config, refine_beta=matched.beta, refine_lambda=matched.lambda_)
+    refined = replace(defaults, refine_beta=config.beta, refine_lambda=config.lambda_)
     refined_s, refined_res = timed(refined)
 
     pycpd_times, pycpd_warped, pycpd_iters = [], None, 0
@@ -124,7 +128,10 @@ def main() -> None:
     # the target's own sample points more closely than two samples match each other is
     # over-fitting), and the warp of the source onto itself (ideally the identity).
     reference = _cloud(envs.CUPS[1], 4 * args.n_points, args.seed + 2)
-    ours_self = register(source, source, config=config).displacements.norm(dim=-1).max()
+
+    def self_max_w(cfg: CPDConfig) -> float:  # the largest displacement of the source onto itself
+        return float(register(source, source, config=cfg).displacements.norm(dim=-1).max())
+
     reg = pycpd.DeformableRegistration(
         X=source.numpy() * 100.0, Y=source.numpy() * 100.0, max_iterations=args.max_iter
     )
@@ -134,7 +141,7 @@ def main() -> None:
     clouds = [_cloud(name, args.n_points, args.seed + 10 + i) for i, name in enumerate(cups)]
     canon = select_canonical(clouds)
     others = torch.stack([c for i, c in enumerate(clouds) if i != canon]).float()
-    batch_cfg = CPDConfig(max_iter=args.max_iter, low_rank=args.rank or None, dtype=torch.float32, seed=args.seed)
+    batch_cfg = defaults
     start = time.perf_counter()
     lr = None
     if args.rank:
@@ -144,13 +151,18 @@ def main() -> None:
 
     pycpd_s = statistics.median(pycpd_times)
 
-    def variant(seconds: float, res) -> dict:  # the figures of one of our variants
+    def variant(seconds: float, res, cfg: CPDConfig) -> dict:  # the figures of one of our variants
         return {
+            "beta": cfg.beta,
+            "lambda": cfg.lambda_,
+            "tol": cfg.tol,
+            "tol_abs": cfg.tol_abs,
             "s": seconds,
             "speedup": pycpd_s / seconds,
             "iters": int(res.n_iter),
             "nn": float(nn_distances(target, res.warped.double()).mean()),
             "nn_reference": float(nn_distances(reference, res.warped.double()).mean()),
+            "self_max_w": self_max_w(cfg),
         }
     result = {
         "ours_s": ours_s,
@@ -163,27 +175,30 @@ def main() -> None:
         "ours_nn_reference": float(nn_distances(reference, ours_res.warped.double()).mean()),
         "pycpd_nn_reference": float(nn_distances(reference, pycpd_warped).mean()),
         "reference_floor_nn": float(nn_distances(reference, target).mean()),
-        "ours_self_max_w": float(ours_self),
+        # pycpd's model on the pair (source, source): the conversion depends on the target
+        "ours_self_max_w": self_max_w(pycpd_config(source * 100.0, source * 100.0, max_iterations=args.max_iter, base=base)),
         "pycpd_self_max_w": float(pycpd_self),
         "batched_per_shape_s": batch_s / len(others),
         "batched_iters": batch_res.n_iter.tolist(),
         "batched_nn": [float(nn_distances(o.double(), w.double()).mean()) for o, w in zip(others, batch_res.warped)],
         "ours_lowrank_build_s": build_s,
-        "ours_pycpd_model": {
-            "beta": matched.beta,
-            "lambda": matched.lambda_,
-            **variant(matched_s, matched_res),
-            "note": "ours with pycpd's beta=2 cm, alpha=2 converted to normalised units",
+        "ours_defaults": {
+            **variant(defaults_s, defaults_res, defaults),
+            "note": "ours with the library's defaults (CPDConfig(): Myronenko & Song's beta=2, lambda=3 in "
+            "normalised units, stop on a relative sigma2 change below 1e-2); the batch runs these",
         },
         "ours_refined": {
             "refine_beta": refined.refine_beta,
             "refine_lambda": refined.refine_lambda,
-            **variant(refined_s, refined_res),
-            "self_max_w": float(register(source, source, config=refined).displacements.norm(dim=-1).max()),
+            **variant(refined_s, refined_res, refined),
             "note": "ours (defaults), then a second stage with pycpd's model from the first stage's warp "
             "and sigma2 (CPDConfig.refine_beta, refine_lambda); time includes both kernels; not the default",
         },
-        "ours_config": {"beta": config.beta, "lambda": config.lambda_, "tol": config.tol, "rank": args.rank, "dtype": "float32"},
+        "ours_config": {
+            "beta": config.beta, "lambda": config.lambda_, "w": config.w, "tol": config.tol,
+            "tol_abs": config.tol_abs, "rank": args.rank, "dtype": "float32",
+            "note": "pycpd's defaults (beta=2 cm, alpha=2, tolerance=1e-3 cm^2) converted by pycpd_config",
+        },
         "pycpd_units": "centimetres (pycpd defaults beta=2, alpha=2, tolerance=1e-3 converge there; in metres it stops after 2 iterations)",
         "ours_units": "metres (normalised internally)",
         "n_points": args.n_points,

@@ -52,6 +52,10 @@ class CPDConfig:
         w: Weight of the uniform outlier component, in ``[0, 1)``.
         tol: Stop when the relative change of ``sigma2`` between two iterations falls
             below ``tol``. Must be non-negative.
+        tol_abs: Also stop when the absolute change of ``sigma2`` (normalised units)
+            falls below ``tol_abs``; 0 (the default) disables it. This is pycpd's rule,
+            whose ``tolerance`` is in squared data units; :func:`pycpd_config` converts
+            it. Must be non-negative.
         max_iter: Largest number of EM iterations. At least 1.
         sigma2_min: Floor of the GMM variance ``sigma2``; keeps identical or
             coincident clouds from dividing by zero. Must be positive.
@@ -76,6 +80,7 @@ class CPDConfig:
     lambda_: float = 3.0
     w: float = 0.0
     tol: float = 1e-2
+    tol_abs: float = 0.0
     max_iter: int = 100
     sigma2_min: float = 1e-6
     low_rank: int | None = None
@@ -102,8 +107,10 @@ class CPDConfig:
                 f"CPDConfig.w is the outlier weight and must lie in [0, 1); got {self.w!r}. "
                 "Use e.g. w=0.1 for noisy targets, w=0.0 for clean ones."
             )
-        if not (isinstance(self.tol, (int, float)) and self.tol >= 0):
-            raise ConfigError(f"CPDConfig.tol must be >= 0; got {self.tol!r}.")
+        for name in ("tol", "tol_abs"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0):
+                raise ConfigError(f"CPDConfig.{name} must be a number >= 0; got {value!r}.")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ConfigError(f"CPDConfig.max_iter must be an integer >= 1; got {self.max_iter!r}.")
         if self.low_rank is not None and not (
@@ -268,7 +275,7 @@ class CPDResult:
             normalised units: ``warped_n = source_n + G(source_n, source_n) @ C``.
         sigma2: A `batch_shape` tensor, the final GMM variance (normalised units).
         n_iter: A `batch_shape` integer tensor, the EM iterations run.
-        converged: A `batch_shape` boolean tensor, whether ``tol`` was reached before
+        converged: A `batch_shape` boolean tensor, whether ``tol`` (or ``tol_abs``) was reached before
             ``max_iter``.
         source: The `M x 3` source (original units).
         source_mean: A `3` tensor, the source's centroid.
@@ -650,10 +657,10 @@ def _em_stage(
         np_ = p1.sum(-1).clamp_min(torch.finfo(dtype).tiny)
         new_s2 = (xpx - 2.0 * (px * ta).sum((-1, -2)) + (p1 * ta.pow(2).sum(-1)).sum(-1)) / (np_ * d)
         new_s2 = new_s2.clamp_min(config.sigma2_min)
-        rel = (s2 - new_s2).abs() / s2
+        change = (s2 - new_s2).abs()
         coeffs[active], t[active], sigma2[active] = c, ta, new_s2
         n_iter[active] += 1
-        done = rel < config.tol
+        done = (change / s2 < config.tol) | (change < config.tol_abs)
         converged[active] = done
         active = active[~done]
     return kernel.coefficients(coeffs), t, sigma2, n_iter, converged

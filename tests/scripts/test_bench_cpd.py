@@ -37,13 +37,17 @@ def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
     assert 1 <= result["ours_iters"] <= result["max_iter"] and 1 <= result["pycpd_iters"] <= result["max_iter"]
     # Both registrations actually fit the target: a few mm on cups ~10 cm tall.
     assert 0 < result["ours_nn"] < 0.01 and 0 < result["pycpd_nn"] < 0.01
-    # Ours runs the library defaults, which must register a cloud onto itself as the
-    # identity: the 1 mm bound of tests/sst_torch/test_cpd.py
-    # (test_real_shape_registered_onto_itself_is_the_identity). pycpd's fixed point on a
-    # cup is the identity too; a missed cm -> m conversion would leave ~0.1 m.
+    # Ours runs pycpd's defaults converted by pycpd_config; a cloud registered onto itself
+    # stays in place for both (a missed cm -> m conversion would leave ~0.1 m), and with
+    # the library's defaults within the 1 mm bound of tests/sst_torch/test_cpd.py
+    # (test_real_shape_registered_onto_itself_is_the_identity).
     default = CPDConfig()
-    assert result["ours_config"]["beta"] == default.beta and result["ours_config"]["lambda"] == default.lambda_
+    assert result["ours_config"]["tol"] == 0.0 and result["ours_config"]["tol_abs"] > 0
     assert 0 <= result["ours_self_max_w"] < 1e-3 and 0 <= result["pycpd_self_max_w"] < 1e-3
+    defaults = result["ours_defaults"]
+    assert (defaults["beta"], defaults["lambda"], defaults["tol"]) == (default.beta, default.lambda_, default.tol)
+    assert 0 <= defaults["self_max_w"] < 1e-3 and 0 < defaults["nn"] < 0.01
+    assert abs(defaults["speedup"] - result["pycpd_s"] / defaults["s"]) < 1e-9
     # --quick: 300 points, 20 iterations, 1 repeat; the batch is 5 cups less the canonical one.
     assert (result["n_points"], result["max_iter"], result["repeats"], result["batch_size"]) == (300, 20, 1, 4)
     assert result["reference_floor_nn"] > 0 and result["ours_nn_reference"] >= 0.5 * result["reference_floor_nn"]
@@ -51,5 +55,5 @@ def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
     # The opt-in refinement: both stages counted, a cloud onto itself still the identity,
     # and its speed-up defined like the headline one.
     refined = result["ours_refined"]
-    assert refined["iters"] > result["ours_iters"] and 0 <= refined["self_max_w"] < 1e-3
+    assert refined["iters"] > defaults["iters"] and 0 <= refined["self_max_w"] < 1e-3
     assert abs(refined["speedup"] - result["pycpd_s"] / refined["s"]) < 1e-9 and 0 < refined["nn"] < 0.01

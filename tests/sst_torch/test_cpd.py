@@ -220,6 +220,8 @@ def test_bad_masks_raise():
         {"lambda_": 0.0},
         {"lambda_": float("nan")},
         {"tol": -1.0},
+        {"tol_abs": -1e-3},
+        {"tol_abs": True},
         {"max_iter": 0},
         {"sigma2_min": 0.0},
         {"low_rank": 0},
