@@ -1,13 +1,16 @@
 """Benchmark our batched torch CPD against pycpd 2.0.0 and print JSON.
 
 Both register the same pair of default cups (``envs.CUPS[0]`` onto ``envs.CUPS[1]``,
-1500 points each, in metres) with the same model, stopping rule and iteration budget.
-pycpd gets its data in centimetres, where its defaults (beta=2, alpha=2, tolerance=1e-3
-on the absolute change of sigma2) converge; in metres it stops after 2 iterations. Ours
-gets metres and the same defaults converted by ``pycpd_config`` (it normalises
-internally; on a pair of equal centroid and size the two agree to rounding, as
-``tests/sst_torch/test_pycpd_compat.py`` checks), and runs in float32 with a rank-150
-kernel; its time includes building that kernel.
+1500 points each, in metres) with the same kernel, regulariser, stopping rule and
+iteration budget. pycpd gets its data in centimetres, where its defaults (beta=2,
+alpha=2, tolerance=1e-3 on the absolute change of sigma2) converge; in metres it stops
+after 2 iterations. Ours gets metres and the same settings converted by
+``pycpd_config``, and runs in float32 with a rank-150 kernel; its time includes
+building that kernel, pycpd's its constructor. Ours also moves and scales the source
+onto the target's centroid and RMS radius before warping (it normalises internally),
+which pycpd's warp does itself; ``pycpd_aligned`` runs pycpd on the source so aligned,
+which is our problem exactly (``tests/sst_torch/test_pycpd_compat.py``), and reports
+how far its warp is from ours.
 
 ``*_nn`` is the mean distance from the target's points to the warped source;
 ``*_nn_reference`` the same from an independent sample of the target cup four times
@@ -116,13 +119,36 @@ def main() -> None:
 
     pycpd_times, pycpd_warped, pycpd_iters = [], None, 0
     for _ in range(args.repeats):
+        start = time.perf_counter()  # its constructor builds G and sigma2: timed, as ours is
         reg = pycpd.DeformableRegistration(
             X=target.numpy() * 100.0, Y=source.numpy() * 100.0, max_iterations=args.max_iter
         )
-        start = time.perf_counter()
         warped_cm, _ = reg.register()
         pycpd_times.append(time.perf_counter() - start)
         pycpd_warped, pycpd_iters = torch.as_tensor(warped_cm / 100.0), int(reg.iteration)
+
+    # Our problem exactly: pycpd given the source already moved and scaled onto the
+    # target's centroid and RMS radius (what ours does first), its kernel width scaled
+    # alike. The warps then differ only by our rank-150 float32 kernel.
+    def rms(cloud: torch.Tensor) -> float:
+        return float((cloud - cloud.mean(0)).square().sum(-1).mean().sqrt())
+
+    shrink = rms(target) / rms(source)
+    aligned = (source - source.mean(0)) * shrink + target.mean(0)
+    reg = pycpd.DeformableRegistration(
+        X=target.numpy() * 100.0, Y=aligned.numpy() * 100.0, beta=2.0 * shrink, max_iterations=args.max_iter
+    )
+    aligned_warped = torch.as_tensor(reg.register()[0] / 100.0)
+    aligned_gap = (aligned_warped - ours_res.warped.double()).norm(dim=-1)
+    pycpd_aligned = {
+        "iters": int(reg.iteration),
+        "nn": float(nn_distances(target, aligned_warped).mean()),
+        "ours_gap_max": float(aligned_gap.max()),
+        "ours_gap_mean": float(aligned_gap.mean()),
+        "note": "pycpd (defaults but beta) on the source moved and scaled onto the target's centroid and RMS "
+        "radius, beta=2 cm x R_target/R_source: our problem exactly; ours_gap_* is the distance from its "
+        "warp to ours, point by point (m)",
+    }
 
     # The fit judged against an independent, denser sample of the target cup (matching
     # the target's own sample points more closely than two samples match each other is
@@ -175,13 +201,16 @@ def main() -> None:
         "ours_nn_reference": float(nn_distances(reference, ours_res.warped.double()).mean()),
         "pycpd_nn_reference": float(nn_distances(reference, pycpd_warped).mean()),
         "reference_floor_nn": float(nn_distances(reference, target).mean()),
-        # pycpd's model on the pair (source, source): the conversion depends on the target
-        "ours_self_max_w": self_max_w(pycpd_config(source * 100.0, source * 100.0, max_iterations=args.max_iter, base=base)),
+        # pycpd's settings on the pair (source, source): the conversion depends on the target
+        "ours_self_max_w": self_max_w(
+            pycpd_config(source * 100.0, source * 100.0, max_iterations=args.max_iter, base=base)
+        ),
         "pycpd_self_max_w": float(pycpd_self),
         "batched_per_shape_s": batch_s / len(others),
         "batched_iters": batch_res.n_iter.tolist(),
         "batched_nn": [float(nn_distances(o.double(), w.double()).mean()) for o, w in zip(others, batch_res.warped)],
         "ours_lowrank_build_s": build_s,
+        "pycpd_aligned": pycpd_aligned,
         "ours_defaults": {
             **variant(defaults_s, defaults_res, defaults),
             "note": "ours with the library's defaults (CPDConfig(): Myronenko & Song's beta=2, lambda=3 in "

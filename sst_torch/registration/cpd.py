@@ -55,7 +55,9 @@ class CPDConfig:
         tol_abs: Also stop when the absolute change of ``sigma2`` (normalised units)
             falls below ``tol_abs``; 0 (the default) disables it. This is pycpd's rule,
             whose ``tolerance`` is in squared data units; :func:`pycpd_config` converts
-            it. Must be non-negative.
+            it (pycpd stops at a change ``<= tolerance``, so the two differ only at
+            equality, e.g. with ``tolerance=0`` once ``sigma2`` stops changing). Must be
+            non-negative.
         max_iter: Largest number of EM iterations. At least 1.
         sigma2_min: Floor of the GMM variance ``sigma2``; keeps identical or
             coincident clouds from dividing by zero. Must be positive.
@@ -149,6 +151,11 @@ def gaussian_kernel(a: Tensor, b: Tensor, beta: float) -> Tensor:
     return d2.clamp_(min=0.0).mul_(-0.5 / beta**2).exp_()
 
 
+def _scale_floor(dtype: torch.dtype) -> float:
+    """RMS radii at or below this are all-coincident points, which are not scaled."""
+    return torch.finfo(dtype).eps * 1e3
+
+
 def _normalise(cloud: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Centre and scale to unit RMS radius: returns ``(normalised, mean, scale)``."""
     if mask is None:
@@ -163,7 +170,7 @@ def _normalise(cloud: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tenso
         ms = centred.pow(2).sum(-1).sum(-1) / count.squeeze(-1)
     scale = ms.sqrt()
     # All-coincident points: keep them at the centre, without scaling.
-    scale = torch.where(scale > torch.finfo(cloud.dtype).eps * 1e3, scale, torch.ones_like(scale))
+    scale = torch.where(scale > _scale_floor(cloud.dtype), scale, torch.ones_like(scale))
     return centred / scale[..., None, None], mean, scale
 
 

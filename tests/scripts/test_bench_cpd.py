@@ -44,6 +44,11 @@ def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
     default = CPDConfig()
     assert result["ours_config"]["tol"] == 0.0 and result["ours_config"]["tol_abs"] > 0
     assert 0 <= result["ours_self_max_w"] < 1e-3 and 0 <= result["pycpd_self_max_w"] < 1e-3
+    # pycpd on the source pre-aligned as ours aligns it solves our problem exactly: at
+    # --quick's 300 points the rank-150 kernel is near-exact, so only float32 rounding
+    # separates the warps (about 1e-5 m; a wrong conversion moves them by millimetres)
+    aligned = result["pycpd_aligned"]
+    assert aligned["iters"] == result["ours_iters"] and 0 <= aligned["ours_gap_max"] < 1e-4
     defaults = result["ours_defaults"]
     assert (defaults["beta"], defaults["lambda"], defaults["tol"]) == (default.beta, default.lambda_, default.tol)
     assert 0 <= defaults["self_max_w"] < 1e-3 and 0 < defaults["nn"] < 0.01

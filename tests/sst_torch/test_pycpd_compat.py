@@ -57,7 +57,7 @@ def test_a_source_of_another_size_is_first_scaled_to_the_target():
     big = SRC * (5.0 / 3.0) + torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
     ours = register(big, TGT, config=pycpd_config(big, TGT, base=EXACT, beta=2.5, alpha=0.7, w=0.05))
     theirs, iters = run_pycpd(SRC, TGT, beta=2.5 * 3.0 / 5.0, alpha=0.7, w=0.05)
-    assert int(ours.n_iter) == iters
+    assert int(ours.n_iter) == iters and 3 < iters < 100  # stopped by the converted tolerance
     assert float((ours.warped - theirs).norm(dim=-1).max()) < 1e-6
 
 
@@ -90,11 +90,14 @@ def test_absolute_tolerance_stops_early():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"beta": 0.0}, "beta"),
-        ({"alpha": -1.0}, "alpha"),
-        ({"tolerance": float("nan")}, "tolerance"),
-        ({"w": 1.0}, "w"),
-        ({"max_iterations": 0}, "max_iterations"),
+        ({"beta": 0.0}, "pycpd_config's beta"),
+        ({"alpha": -1.0}, "pycpd_config's alpha"),
+        ({"tolerance": float("nan")}, "pycpd_config's tolerance"),
+        ({"tolerance": "1e-3"}, "pycpd_config's tolerance must be a real number"),
+        ({"w": 1.0}, "pycpd_config's w"),
+        ({"max_iterations": 0}, "pycpd_config's max_iterations"),
+        ({"max_iterations": 2.5}, "pycpd_config's max_iterations"),
+        ({"base": CPDConfig(refine_beta=0.5)}, "refine_beta"),
     ],
 )
 def test_bad_settings_raise(kwargs, match):
@@ -102,10 +105,24 @@ def test_bad_settings_raise(kwargs, match):
         pycpd_config(SRC, TGT, **kwargs)
 
 
+def test_numpy_scalars_are_accepted_as_numbers():
+    cfg = pycpd_config(SRC, TGT, beta=np.float32(2.0), alpha=np.float64(2.0), max_iterations=np.int64(50))
+    assert cfg == pycpd_config(SRC, TGT, beta=2.0, alpha=2.0, max_iterations=50)
+    assert type(cfg.beta) is float and type(cfg.max_iter) is int
+
+
+def test_outlier_weight_that_rounds_to_one_raises():
+    # at a radius of 1e6 data units the converted w / (1 - w) is 1e18 times larger
+    with pytest.raises(ConfigError, match="w=0.5 becomes"):
+        pycpd_config(SRC * 1e6 / 3.0, TGT * 1e6 / 3.0, w=0.5)
+
+
 def test_bad_clouds_raise():
     with pytest.raises(InputDataError, match="one config per target"):
         pycpd_config(SRC, torch.stack([TGT, TGT]))
     with pytest.raises(InputDataError, match="coincide"):
         pycpd_config(SRC, torch.ones(10, 3))
+    with pytest.raises(InputDataError, match="coincide"):  # below register's float32 floor
+        pycpd_config(SRC, TGT.float() * 1e-6, base=CPDConfig(dtype=torch.float32))
     with pytest.raises(InputDataError, match="NaN"):
         pycpd_config(SRC, torch.tensor(np.full((5, 3), np.nan)))
