@@ -72,7 +72,7 @@ def pycpd_config(
     Args:
         source: The `M x 3` cloud that is warped (pycpd's ``Y``).
         target: The `N x 3` cloud (pycpd's ``X``). One target: the conversion depends
-            on its scale, so register a batch with one config per target.
+            on its scale, so register each target of a batch with its own config.
         beta: pycpd's kernel width, in data units.
         alpha: pycpd's regularisation weight, in inverse squared data units.
         tolerance: pycpd's stopping tolerance on the absolute change of ``sigma2``,
@@ -108,10 +108,12 @@ def pycpd_config(
     if w >= 1.0:
         raise ConfigError(f"pycpd_config's w (pycpd's outlier weight) must lie in [0, 1); got {w!r}.")
     try:
+        if isinstance(max_iterations, bool):
+            raise TypeError
         max_iterations = operator.index(max_iterations)
     except TypeError:
         raise ConfigError(f"pycpd_config's max_iterations must be an integer; got {max_iterations!r}.") from None
-    if isinstance(max_iterations, bool) or max_iterations < 1:
+    if max_iterations < 1:
         raise ConfigError(f"pycpd_config's max_iterations must be an integer >= 1; got {max_iterations!r}.")
 
     source = as_cloud(source, name="source", min_points=2)
@@ -122,7 +124,7 @@ def pycpd_config(
         if cloud.dim() != 2:
             raise InputDataError(
                 f"pycpd_config needs one `n x 3` {name}; got shape {tuple(cloud.shape)}. The conversion "
-                "depends on each target's scale: build one config per target."
+                "depends on each target's scale: build one config per target and register them one by one."
             )
         # the RMS radius register divides by (computed in float64 for the conversion;
         # register leaves a cloud unscaled at or below its dtype's floor)

@@ -97,6 +97,7 @@ def test_absolute_tolerance_stops_early():
         ({"w": 1.0}, "pycpd_config's w"),
         ({"max_iterations": 0}, "pycpd_config's max_iterations"),
         ({"max_iterations": 2.5}, "pycpd_config's max_iterations"),
+        ({"max_iterations": True}, "pycpd_config's max_iterations"),
         ({"base": CPDConfig(refine_beta=0.5)}, "refine_beta"),
     ],
 )
