@@ -40,7 +40,7 @@ from _cli import parse_dataclass_args
 
 import envs
 from sst_torch.atomic import atomic_json_dump
-from sst_torch.geometry import nn_distances, select_canonical
+from sst_torch.geometry import nn_distances, rms_radius, select_canonical
 from sst_torch.registration import CPDConfig, LowRankG, pycpd_config, register
 
 
@@ -130,10 +130,7 @@ def main() -> None:
     # Our problem exactly: pycpd given the source already moved and scaled onto the
     # target's centroid and RMS radius (what ours does first), its kernel width scaled
     # alike. The warps then differ only by our rank-150 float32 kernel.
-    def rms(cloud: torch.Tensor) -> float:
-        return float((cloud - cloud.mean(0)).square().sum(-1).mean().sqrt())
-
-    shrink = rms(target) / rms(source)
+    shrink = float(rms_radius(target) / rms_radius(source))
     aligned = (source - source.mean(0)) * shrink + target.mean(0)
     reg = pycpd.DeformableRegistration(
         X=target.numpy() * 100.0, Y=aligned.numpy() * 100.0, beta=2.0 * shrink, max_iterations=args.max_iter

@@ -1,4 +1,4 @@
-"""Point-cloud geometry: validation, nearest-neighbour distances, the summed
+"""Point-cloud geometry: validation, RMS radius, nearest-neighbour distances, the summed
 distance ``D`` of the paper, and canonical-shape selection.
 
 Use this module whenever two point clouds are compared. Everything works on batched
@@ -118,6 +118,19 @@ def masked_cloud(
                 f"{min_points}; set more of its {mask_name} to True or leave it out of the batch."
             )
     return cloud, mask
+
+
+def rms_radius(cloud: Tensor) -> Tensor:
+    r"""The root-mean-square distance of a cloud's points from its centroid.
+
+    Args:
+        cloud: A `batch_shape x n x 3` tensor.
+
+    Returns:
+        A `batch_shape` tensor (0 for all-coincident points).
+    """
+    cloud = as_cloud(cloud)
+    return (cloud - cloud.mean(-2, keepdim=True)).square().sum(-1).mean(-1).sqrt()
 
 
 def nn_distances(a: Tensor, b: Tensor, *, chunk_size: int = 4096) -> Tensor:

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.geometry import as_cloud
+from sst_torch.geometry import as_cloud, rms_radius
 from sst_torch.registration.cpd import CPDConfig, _scale_floor
 
 __all__ = ["pycpd_config"]
@@ -128,8 +128,7 @@ def pycpd_config(
             )
         # the RMS radius register divides by (computed in float64 for the conversion;
         # register leaves a cloud unscaled at or below its dtype's floor)
-        cloud = cloud.double()
-        radius = float((cloud - cloud.mean(0)).square().sum(-1).mean().sqrt())
+        radius = float(rms_radius(cloud.double()))
         if not radius > _scale_floor(dtype):
             raise InputDataError(
                 f"the {name}'s points all coincide (RMS radius {radius:.3g}), so register does not scale it "

@@ -12,6 +12,7 @@ from sst_torch.geometry import (
     as_cloud,
     nn_distances,
     pairwise_summed_distance,
+    rms_radius,
     select_canonical,
     summed_distance,
 )
@@ -109,3 +110,14 @@ def test_as_cloud_dtypes_match_its_docstring():
     assert as_cloud(torch.zeros(2, 3, dtype=torch.int64)).dtype == torch.get_default_dtype()
     assert as_cloud(np.zeros((2, 3), dtype=np.int32)).dtype == torch.get_default_dtype()
     assert as_cloud([[0.0, 1.0, 2.0]]).dtype == torch.get_default_dtype()
+
+
+def test_rms_radius_of_known_clouds():
+    # six points at distance 2 from a centroid at (1, -1, 3): RMS radius 2, shift-free
+    axes = torch.cat([torch.eye(3), -torch.eye(3)]).double() * 2.0
+    shifted = axes + torch.tensor([1.0, -1.0, 3.0], dtype=torch.float64)
+    assert float(rms_radius(shifted)) == pytest.approx(2.0)
+    assert torch.allclose(rms_radius(torch.stack([axes, 3.0 * axes])), torch.tensor([2.0, 6.0], dtype=torch.float64))
+    assert float(rms_radius(torch.ones(4, 3))) == 0.0
+    with pytest.raises(InputDataError):
+        rms_radius(torch.ones(4, 2))
