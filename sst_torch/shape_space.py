@@ -27,7 +27,7 @@ from sst_torch.encoders import (
     encoder_from_state,
 )
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.geometry import _as_cloud_list, as_cloud, masked_cloud, nn_distances, select_canonical
+from sst_torch.geometry import _as_cloud_list, as_cloud, masked_cloud, nn_distances, rms_radius, select_canonical
 from sst_torch.registration import CPDConfig, CPDResult, LowRankG, gaussian_kernel, pad_clouds, register
 
 __all__ = ["LatentFitConfig", "ShapeSpace", "ShapeSpaceConfig", "register_all"]
@@ -365,7 +365,7 @@ class ShapeSpace:
         warps = self.decode(theta) - self.canonical.to(torch.float64)  # `batch x M x 3`
         y = self.canonical.to(torch.float64)
         mean = y.mean(0)
-        scale = (y - mean).pow(2).sum(-1).mean().sqrt().clamp_min(1e-12)
+        scale = rms_radius(y).clamp_min(1e-12)
         y_n, z_n = (y - mean) / scale, (points - mean) / scale
         y_aug = torch.cat([y_n, torch.ones_like(y_n[:, :1])], dim=-1)
         z_aug = torch.cat([z_n, torch.ones_like(z_n[:, :1])], dim=-1)
@@ -440,7 +440,7 @@ class ShapeSpace:
         prior_chol = self._prior_chol.to(device)
         prior_radius = self._prior_radius.to(device)
         y = self.canonical.to(device=device, dtype=torch.float64)
-        length = (y - y.mean(0)).pow(2).sum(-1).mean().sqrt().clamp_min(1e-12)
+        length = rms_radius(y).clamp_min(1e-12)
         opt = torch.optim.Adam([z], lr=config.lr)
 
         def objective(z_: Tensor) -> Tensor:
