@@ -138,9 +138,14 @@ def propose_controls(
     return torch.clamp(psi, bounds[0, k:], bounds[1, k:])
 
 
+def derive_seed(*parts: int) -> int:
+    """A reproducible, well-mixed 31-bit seed from integers (e.g. a run's seed and indices)."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] >> 1)
+
+
 def job_seed(seed: int, object_index: int, execution: int) -> int:
     """A reproducible, well-mixed 31-bit env seed for one execution."""
-    return int(np.random.SeedSequence([seed, object_index, execution]).generate_state(1)[0] >> 1)
+    return derive_seed(seed, object_index, execution)
 
 
 @dataclass

@@ -30,11 +30,10 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium
-import numpy as np
 import torch
 from torch import Tensor
 
-from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, TaskSpec, collect, read_task
+from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, TaskSpec, collect, derive_seed, read_task
 from sst_torch.cost_model import CostModel, CostModelConfig, latent_bounds
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.evaluation import Execution, Split, protocol_splits, relative_to_baseline
@@ -187,10 +186,6 @@ def read_task_data(config: ProtocolConfig) -> TaskData:
     return TaskData(spec, partial, _read_features(config, spec.catalogue))
 
 
-def _seed(*parts: int) -> int:
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] >> 1)
-
-
 @dataclass
 class RepetitionOutput:
     """The outcome of one repetition: executions and the trained models."""
@@ -250,7 +245,7 @@ def run_repetition(
             iterations=config.iterations,
             cross_demonstrations=config.cross_demonstrations,
             trust_region=config.trust_region,
-            seed=_seed(config.seed, rep),
+            seed=derive_seed(config.seed, rep),
             acquisition=config.acquisition,
             cost_model=config.cost_model,
             env_module=config.env_module,
@@ -276,7 +271,7 @@ def run_repetition(
         shape_space=space,
         theta=policy_theta,
         psi=pick_demonstrations(
-            [spec.demonstrations[n] for n in split.policy_set], seed=_seed(config.seed, rep, 7)
+            [spec.demonstrations[n] for n in split.policy_set], seed=derive_seed(config.seed, rep, 7)
         ),
     )
     warp = WarpPolicy(shape_space=space, demonstrations=spec.demonstrations[canonical])
@@ -304,7 +299,7 @@ def run_repetition(
                 continue
             psis[method] = []
             for e in range(config.executions):
-                pc = replace(config.policy, seed=_seed(config.seed, rep, t, e, 11))
+                pc = replace(config.policy, seed=derive_seed(config.seed, rep, t, e, 11))
                 if method == "FSST":
                     policy = FSSTPolicy(
                         features=features, cost_model=fsst_model, psi_bounds=bounds, config=pc
@@ -322,7 +317,7 @@ def run_repetition(
                 inside = torch.clamp(psi, bounds[0], bounds[1])
                 if not torch.equal(inside, psi):
                     clipped[method] = clipped.get(method, 0) + 1
-                seed = _seed(config.seed, rep, t, e, 3)  # the same seeds for every method
+                seed = derive_seed(config.seed, rep, t, e, 3)  # the same seeds for every method
                 jobs.append(
                     Job(
                         config.env_id,
@@ -451,7 +446,7 @@ def warp_grid(
             config.env_id,
             n,
             tuple(torch.clamp(warp.act(spec.clouds[n]), *spec.object_psi_bounds[n]).tolist()),
-            seed=_seed(config.seed, i, 5),
+            seed=derive_seed(config.seed, i, 5),
             env_kwargs=dict(config.env_kwargs),
             env_module=config.env_module,
         )

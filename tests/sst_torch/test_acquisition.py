@@ -22,6 +22,8 @@ from sst_torch.acquisition import (  # noqa: E402
     CollectionConfig,
     Dataset,
     collect,
+    derive_seed,
+    job_seed,
     propose_controls,
 )
 from sst_torch.cost_model import CostModel, latent_bounds  # noqa: E402
@@ -44,6 +46,17 @@ def fitted_model(n: int = 80, seed: int = 0) -> CostModel:
     cost = [toy_cost(names[o], p) for o, p in zip(obj, psi)]
     theta = torch.stack([THETA[names[o]] for o in obj])
     return CostModel(psi_bounds=PSI_BOUNDS).fit(theta, torch.tensor(psi), torch.tensor(cost))
+
+
+def test_derived_seeds_are_pinned_31_bit_and_distinct() -> None:
+    # the runner's cache keys and every committed result hold these seeds: a change to
+    # the derivation would silently re-run (and change) every recorded execution
+    assert job_seed(0, 0, 0) == derive_seed(0, 0, 0) == 1484405855
+    assert job_seed(3, 100, 7) == 1354803550
+    assert derive_seed(0, 1) == 1982462498 and derive_seed(0, 1, 7) == 126994665
+    seeds = {derive_seed(s, i, e) for s in range(3) for i in range(4) for e in range(20)}
+    assert len(seeds) == 240 and all(0 <= x < 2**31 for x in seeds)
+    assert derive_seed(np.int64(3), np.int32(100), 7) == job_seed(3, 100, 7)
 
 
 def test_settings_are_validated() -> None:
