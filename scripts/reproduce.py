@@ -97,18 +97,19 @@ class Args:
 def write_csv(executions: list[Execution], path: Path) -> None:
     buf = io.StringIO()
     writer = csv.writer(buf)
-    writer.writerow(["repetition", "object", "method", "seed", "cost", "anomaly"])
+    writer.writerow(["repetition", "object", "method", "seed", "cost", "anomaly", "predicted"])
     for e in executions:
-        writer.writerow([e.repetition, e.object, e.method, e.seed, f"{e.cost:.6g}", int(e.anomaly)])
+        writer.writerow([e.repetition, e.object, e.method, e.seed, f"{e.cost:.6g}", int(e.anomaly), f"{e.predicted:.6g}"])
     atomic_write_bytes(buf.getvalue().encode(), path)
 
 
 def read_csv(path: Path) -> list[Execution]:
-    """The executions of a run's ``executions.csv`` (as :func:`write_csv` wrote them)."""
+    """The executions of a run's ``executions.csv`` (as :func:`write_csv` wrote them; files
+    written before a column was added read it as not recorded: no anomaly, NaN prediction)."""
     with path.open(newline="") as f:
         return [
             Execution(int(r["repetition"]), r["object"], r["method"], int(r["seed"]), float(r["cost"]),
-                      bool(int(r.get("anomaly") or 0)))
+                      bool(int(r.get("anomaly") or 0)), float(r.get("predicted") or "nan"))
             for r in csv.DictReader(f)
         ]
 

@@ -16,9 +16,10 @@ from typing import Literal
 import numpy as np
 from scipy import stats
 
+from sst_torch.cost_model import spearman
 from sst_torch.errors import ConfigError, InputDataError
 
-__all__ = ["Execution", "Split", "mean_ci", "protocol_splits", "relative_to_baseline"]
+__all__ = ["Execution", "Split", "mean_ci", "prediction_check", "protocol_splits", "relative_to_baseline"]
 
 
 @dataclass(frozen=True)
@@ -133,6 +134,10 @@ class Execution:
             pushed through the table top and launched metres away). The cost is kept as
             simulated, but :func:`relative_to_baseline` leaves such executions out
             unless asked, as the cost model leaves them out of its data.
+        predicted: The SST cost model's posterior mean at this control on this object's
+            latent (NaN when not recorded), whatever method chose the control: set
+            against ``cost`` it shows where the model is right and wrong on new objects
+            (:func:`prediction_check`).
     """
 
     repetition: int
@@ -141,6 +146,7 @@ class Execution:
     seed: int
     cost: float
     anomaly: bool = False
+    predicted: float = math.nan
 
 
 def relative_to_baseline(
@@ -221,3 +227,44 @@ def summarise(results: Mapping[str, tuple[float, float, int]], *, baseline: str 
     for method, (mean, ci, n) in results.items():
         lines.append(f"| {method}-{short} | {mean:+.3f} ± {ci:.3f} | {n} |")
     return "\n".join(lines)
+
+
+def prediction_check(executions: Sequence[Execution]) -> dict[str, dict[str, float | int]]:
+    """How well the recorded predictions (:attr:`Execution.predicted`) match the costs.
+
+    Only executions with a finite cost and prediction that the env did not flag
+    anomalous count.
+
+    Returns:
+        ``{method: {"n", "predicted", "simulated", "mae"}}`` (means over the method's
+        executions; ``"mae"`` is the mean absolute error) and, under ``"all"``, the same
+        over every method with ``"spearman"``, the rank correlation of prediction and
+        cost (NaN for fewer than 2 executions or constant values). Methods without a
+        recorded prediction are left out; an empty dict if none has one.
+    """
+    valid = [
+        e for e in executions
+        if not e.anomaly and math.isfinite(e.cost) and math.isfinite(e.predicted)
+    ]
+    if not valid:
+        return {}
+
+    def summary(group: list[Execution]) -> dict[str, float | int]:
+        pred = np.array([e.predicted for e in group])
+        cost = np.array([e.cost for e in group])
+        return {
+            "n": len(group),
+            "predicted": float(pred.mean()),
+            "simulated": float(cost.mean()),
+            "mae": float(np.abs(pred - cost).mean()),
+        }
+
+    out: dict[str, dict[str, float | int]] = {}
+    for method in dict.fromkeys(e.method for e in valid):
+        out[method] = summary([e for e in valid if e.method == method])
+    out["all"] = summary(valid)
+    out["all"]["spearman"] = (
+        spearman(np.array([e.predicted for e in valid]), np.array([e.cost for e in valid]))
+        if len(valid) >= 2 else math.nan
+    )
+    return out

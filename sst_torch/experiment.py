@@ -36,7 +36,7 @@ from torch import Tensor
 from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, TaskSpec, collect, derive_seed, read_task
 from sst_torch.cost_model import CostModel, CostModelConfig, latent_bounds
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.evaluation import Execution, Split, protocol_splits, relative_to_baseline
+from sst_torch.evaluation import Execution, Split, prediction_check, protocol_splits, relative_to_baseline
 from sst_torch.geometry import select_canonical
 from sst_torch.policies.fsst import FeatureEncoder, FSSTPolicy
 from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
@@ -277,7 +277,7 @@ def run_repetition(
     warp = WarpPolicy(shape_space=space, demonstrations=spec.demonstrations[canonical])
 
     jobs: list[Job] = []
-    labels: list[tuple[str, str, int]] = []
+    labels: list[tuple[str, str, int, float]] = []
     clipped: dict[str, int] = {}
     for t, name in enumerate(split.test_set):
         bounds = spec.object_psi_bounds[name]
@@ -313,8 +313,12 @@ def run_repetition(
                         policy.act_latent(theta if method == "SST" else theta_partial)
                     )
         for method, values in psis.items():
+            executed = torch.stack([torch.clamp(psi, bounds[0], bounds[1]) for psi in values])
+            # the SST model's prediction at every executed control (of every method)
+            with torch.no_grad():
+                predicted = model.predict(theta, executed)[0].tolist()
             for e, psi in enumerate(values):
-                inside = torch.clamp(psi, bounds[0], bounds[1])
+                inside = executed[e]
                 if not torch.equal(inside, psi):
                     clipped[method] = clipped.get(method, 0) + 1
                 seed = derive_seed(config.seed, rep, t, e, 3)  # the same seeds for every method
@@ -328,11 +332,11 @@ def run_repetition(
                         env_module=config.env_module,
                     )
                 )
-                labels.append((name, method, seed))
+                labels.append((name, method, seed, predicted[e]))
     results = runner.run(jobs)
     executions = [
-        Execution(rep, name, method, seed, float(r.cost), bool(r.info.get("anomaly", False)))
-        for (name, method, seed), r in zip(labels, results)
+        Execution(rep, name, method, seed, float(r.cost), bool(r.info.get("anomaly", False)), pred)
+        for (name, method, seed, pred), r in zip(labels, results)
     ]
     failed = sum(not math.isfinite(e.cost) for e in executions)
     log(f"[rep {rep}] {len(executions)} test executions ({failed} failed), clipped {clipped}")
@@ -376,13 +380,16 @@ class ProtocolResult:
     def to_json(self) -> dict[str, Any]:
         """``{"SST-W": [mean, ci], ..., "n": ...}`` as in the issue's format, the same
         with anomalous executions counted under ``"including_anomalous"``, and with one
-        sample per (repetition, test object) under ``"per_object"``."""
+        sample per (repetition, test object) under ``"per_object"``, and under
+        ``"cost_model_on_test_objects"`` how the SST cost model's predictions at the
+        executed controls match their costs (:func:`prediction_check`)."""
         out: dict[str, Any] = {f"{m}-W": [mean, ci] for m, (mean, ci, _) in self.table.items()}
         out["n"] = {f"{m}-W": n for m, (_, _, n) in self.table.items()}
         out["including_anomalous"] = {
             f"{m}-W": [mean, ci, n] for m, (mean, ci, n) in self.table_including_anomalous.items()
         }
         out["per_object"] = {f"{m}-W": [mean, ci, n] for m, (mean, ci, n) in self.table_per_object.items()}
+        out["cost_model_on_test_objects"] = prediction_check(self.executions)
         return out
 
 

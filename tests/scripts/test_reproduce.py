@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import re
 import subprocess
 import sys
@@ -43,6 +44,13 @@ def test_reproduce_quick_writes_every_output(tmp_path):
         assert summary["n"][f"{method}-W"] == len(diffs)
     assert {r["method"] for r in rows} == {"WARP", "SST", "FSST", "R", "SSTpartial"}
     assert {r["anomaly"] for r in rows} <= {"0", "1"}
+    # the SST model's prediction at every executed control, and its summary in the JSON
+    assert all(math.isfinite(float(r["predicted"])) for r in rows)
+    check = summary["cost_model_on_test_objects"]
+    sst = [r for r in valid if r["method"] == "SST"]
+    assert check["SST"]["n"] == len(sst)
+    assert check["SST"]["predicted"] == pytest.approx(sum(float(r["predicted"]) for r in sst) / len(sst), abs=1e-5)
+    assert -1.0 <= check["all"]["spearman"] <= 1.0
     flagged = {m: sum(r["anomaly"] == "1" for r in rows if r["method"] == m) for m in {r["method"] for r in rows}}
     assert summary["anomalous_executions"] == {m: n for m, n in sorted(flagged.items()) if n}
     for name in ("table.md", "bars.png", "warp_grid.png", "warp_grid.json", "results.json"):
@@ -61,6 +69,7 @@ def test_reproduce_quick_writes_every_output(tmp_path):
         assert again[key] == pytest.approx(summary[key], abs=1e-5)  # costs in the CSV: 6 digits
         assert again["per_object"][key][:2] == pytest.approx(summary["per_object"][key][:2], abs=1e-5)
         assert summary["per_object"][key][2] == 5  # 5 test objects in the one repetition
+    assert again["cost_model_on_test_objects"]["all"]["n"] == check["all"]["n"]
     # A second run resumes: every simulation comes from the cache. The collections are
     # warm-started, so this holds only because each resumes from its saved cost model.
     cached = len(list((out / "cache").glob("*.json")))

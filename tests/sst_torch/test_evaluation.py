@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from scipy import stats
 
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.evaluation import Execution, mean_ci, protocol_splits, relative_to_baseline, summarise
+from sst_torch.evaluation import Execution, mean_ci, prediction_check, protocol_splits, relative_to_baseline, summarise
 
 NAMES = [f"obj{i}" for i in range(12)]
 
@@ -110,3 +112,28 @@ def test_per_object_interval_counts_one_sample_per_test_object():
     assert per_object[1] > 5 * per_execution[1]
     with pytest.raises(ConfigError, match="unit='repetition'"):
         relative_to_baseline(ex, unit="repetition")
+
+
+def test_prediction_check_compares_predicted_and_simulated_costs():
+    nan = float("nan")
+    ex = [
+        Execution(0, "A", "WARP", 1, 0.8, predicted=0.6),
+        Execution(0, "A", "WARP", 2, 0.4, predicted=0.5),
+        Execution(0, "A", "SST", 1, 0.1, predicted=0.2),
+        Execution(0, "A", "SST", 2, 0.3, predicted=0.3),
+        Execution(0, "A", "SST", 3, 9.0, anomaly=True, predicted=0.3),  # left out
+        Execution(0, "A", "R", 1, nan, predicted=0.3),  # failed simulation: left out
+        Execution(0, "A", "FSST", 1, 0.5),  # no prediction recorded: left out
+    ]
+    check = prediction_check(ex)
+    assert set(check) == {"WARP", "SST", "all"}
+    assert check["WARP"] == pytest.approx({"n": 2, "predicted": 0.55, "simulated": 0.6, "mae": 0.15})
+    assert check["SST"] == pytest.approx({"n": 2, "predicted": 0.25, "simulated": 0.2, "mae": 0.05})
+    assert check["all"]["n"] == 4 and check["all"]["mae"] == pytest.approx(0.1)
+    # predictions 0.6, 0.5, 0.2, 0.3 against costs 0.8, 0.4, 0.1, 0.3: ranks agree
+    assert check["all"]["spearman"] == pytest.approx(1.0)
+    flipped = [Execution(0, "A", "SST", i, c, predicted=1 - c) for i, c in enumerate([0.1, 0.5, 0.9])]
+    assert prediction_check(flipped)["all"]["spearman"] == pytest.approx(-1.0)
+    assert prediction_check([Execution(0, "A", "SST", 1, 0.1)]) == {}
+    one = prediction_check([Execution(0, "A", "SST", 1, 0.1, predicted=0.2)])
+    assert one["all"]["n"] == 1 and math.isnan(one["all"]["spearman"])

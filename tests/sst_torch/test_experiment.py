@@ -25,6 +25,7 @@ from sst_torch.experiment import (  # noqa: E402
     warp_grid,
 )
 from sst_torch.policies.sst import SSTPolicyConfig  # noqa: E402
+from sst_torch.policies.warp import WarpPolicy  # noqa: E402
 from sst_torch.registration import CPDConfig  # noqa: E402
 from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
 from sst_torch.shape_space import LatentFitConfig, ShapeSpaceConfig  # noqa: E402
@@ -64,7 +65,28 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     assert all(math.isfinite(e.cost) and 0 <= e.cost <= 1 for e in result.executions)
     assert set(result.table) == set(METHODS) - {"WARP"}
     out = result.to_json()
-    assert set(out) == {"SST-W", "FSST-W", "R-W", "SSTpartial-W", "n", "including_anomalous", "per_object"}
+    assert set(out) == {
+        "SST-W", "FSST-W", "R-W", "SSTpartial-W", "n", "including_anomalous", "per_object", "cost_model_on_test_objects"
+    }
+    # the SST model's prediction is recorded at every executed control, of every method
+    check = out["cost_model_on_test_objects"]
+    assert set(check) == set(METHODS) | {"all"} and check["all"]["n"] == len(result.executions)
+    assert all(math.isfinite(e.predicted) for e in result.executions)
+    sst = [e for e in result.executions if e.method == "SST"]
+    mean_pred = sum(e.predicted for e in sst) / len(sst)
+    assert check["SST"]["predicted"] == pytest.approx(mean_pred, abs=1e-12)
+    assert check["SST"]["simulated"] == pytest.approx(sum(e.cost for e in sst) / len(sst), abs=1e-12)
+    # it is the model's posterior mean at the control as executed (WARP's: the canonical
+    # object's demonstrations warped, in the object's box), on the object's latent
+    warp = WarpPolicy(shape_space=rep.shape_space, demonstrations=data.spec.demonstrations[rep.canonical])
+    name = rep.split.test_set[0]
+    lo, hi = data.spec.object_psi_bounds[name]
+    executed = torch.clamp(warp.candidates(data.spec.clouds[name])[0], lo, hi)
+    theta = rep.shape_space.encode(data.spec.clouds[name].to(rep.shape_space.canonical.dtype))
+    with torch.no_grad():
+        expected = float(rep.cost_model.predict(theta, executed)[0])
+    first_warp = next(e for e in result.executions if e.method == "WARP" and e.object == name)
+    assert first_warp.predicted == pytest.approx(expected, abs=1e-9)
     assert out["n"]["SST-W"] == 4
     assert out["per_object"]["SST-W"][2] == 2  # one sample per test object
     assert out["per_object"]["SST-W"][0] == pytest.approx(out["SST-W"][0])  # equal counts: the same mean
