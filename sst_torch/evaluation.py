@@ -135,7 +135,8 @@ class Execution:
             simulated, but :func:`relative_to_baseline` leaves such executions out
             unless asked, as the cost model leaves them out of its data.
         predicted: The SST cost model's posterior mean at this control on this object's
-            latent (NaN when not recorded), whatever method chose the control: set
+            latent from its full cloud (NaN when not recorded), whatever method chose
+            the control (SST on partial clouds included): set
             against ``cost`` it shows where the model is right and wrong on new objects
             (:func:`prediction_check`).
     """
