@@ -16,7 +16,6 @@ from typing import Literal
 import numpy as np
 from scipy import stats
 
-from sst_torch.cost_model import spearman
 from sst_torch.errors import ConfigError, InputDataError
 
 __all__ = ["Execution", "Split", "mean_ci", "prediction_check", "protocol_splits", "relative_to_baseline"]
@@ -237,11 +236,14 @@ def prediction_check(executions: Sequence[Execution]) -> dict[str, dict[str, flo
     anomalous count.
 
     Returns:
-        ``{method: {"n", "predicted", "simulated", "mae"}}`` (means over the method's
-        executions; ``"mae"`` is the mean absolute error) and, under ``"all"``, the same
-        over every method with ``"spearman"``, the rank correlation of prediction and
-        cost (NaN for fewer than 2 executions or constant values). Methods without a
-        recorded prediction are left out; an empty dict if none has one.
+        ``{method: {"n", "predicted", "simulated", "mae", "spearman"}}``: the means of
+        the method's predictions and costs, the mean absolute error, and the Spearman
+        rank correlation of prediction and cost over the method's executions (NaN for
+        fewer than 2 executions or constant values; a method that runs one control per
+        object, such as R, varies only between objects). Under ``"all"`` the same over
+        every method, where differences between methods and objects weigh in too.
+        Methods without a recorded prediction are left out; an empty dict if none has
+        one.
     """
     valid = [
         e for e in executions
@@ -253,19 +255,16 @@ def prediction_check(executions: Sequence[Execution]) -> dict[str, dict[str, flo
     def summary(group: list[Execution]) -> dict[str, float | int]:
         pred = np.array([e.predicted for e in group])
         cost = np.array([e.cost for e in group])
+        varies = len(group) >= 2 and np.ptp(pred) > 0 and np.ptp(cost) > 0
         return {
             "n": len(group),
             "predicted": float(pred.mean()),
             "simulated": float(cost.mean()),
             "mae": float(np.abs(pred - cost).mean()),
+            # average ranks for ties, as sst_torch.cost_model.spearman
+            "spearman": float(stats.spearmanr(pred, cost).statistic) if varies else math.nan,
         }
 
-    out: dict[str, dict[str, float | int]] = {}
-    for method in dict.fromkeys(e.method for e in valid):
-        out[method] = summary([e for e in valid if e.method == method])
+    out = {m: summary([e for e in valid if e.method == m]) for m in dict.fromkeys(e.method for e in valid)}
     out["all"] = summary(valid)
-    out["all"]["spearman"] = (
-        spearman(np.array([e.predicted for e in valid]), np.array([e.cost for e in valid]))
-        if len(valid) >= 2 else math.nan
-    )
     return out

@@ -314,9 +314,15 @@ def run_repetition(
                     )
         for method, values in psis.items():
             executed = torch.stack([torch.clamp(psi, bounds[0], bounds[1]) for psi in values])
-            # the SST model's prediction at every executed control (of every method)
-            with torch.no_grad():
-                predicted = model.predict(theta, executed)[0].tolist()
+            # the SST model's prediction at every executed control (of every method); a
+            # non-finite control gets NaN and still goes to the runner, which fails it
+            predicted = [math.nan] * len(values)
+            finite = torch.isfinite(executed).all(-1)
+            if finite.any():
+                with torch.no_grad():
+                    mean = model.predict(theta, executed[finite])[0].tolist()
+                for i, m in zip(finite.nonzero().flatten().tolist(), mean):
+                    predicted[i] = m
             for e, psi in enumerate(values):
                 inside = executed[e]
                 if not torch.equal(inside, psi):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import math
 import re
@@ -50,7 +51,7 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     sst = [r for r in valid if r["method"] == "SST"]
     assert check["SST"]["n"] == len(sst)
     assert check["SST"]["predicted"] == pytest.approx(sum(float(r["predicted"]) for r in sst) / len(sst), abs=1e-5)
-    assert -1.0 <= check["all"]["spearman"] <= 1.0
+    assert -1.0 <= check["all"]["spearman"] <= 1.0  # a number, not NaN: the predictions vary
     flagged = {m: sum(r["anomaly"] == "1" for r in rows if r["method"] == m) for m in {r["method"] for r in rows}}
     assert summary["anomalous_executions"] == {m: n for m, n in sorted(flagged.items()) if n}
     for name in ("table.md", "bars.png", "warp_grid.png", "warp_grid.json", "results.json"):
@@ -69,7 +70,8 @@ def test_reproduce_quick_writes_every_output(tmp_path):
         assert again[key] == pytest.approx(summary[key], abs=1e-5)  # costs in the CSV: 6 digits
         assert again["per_object"][key][:2] == pytest.approx(summary["per_object"][key][:2], abs=1e-5)
         assert summary["per_object"][key][2] == 5  # 5 test objects in the one repetition
-    assert again["cost_model_on_test_objects"]["all"]["n"] == check["all"]["n"]
+    for method, figures in check.items():  # the CSV keeps 6 significant digits
+        assert again["cost_model_on_test_objects"][method] == pytest.approx(figures, abs=1e-5, nan_ok=True)
     # A second run resumes: every simulation comes from the cache. The collections are
     # warm-started, so this holds only because each resumes from its saved cost model.
     cached = len(list((out / "cache").glob("*.json")))
@@ -111,3 +113,36 @@ def test_demo_runs_end_to_end_on_a_small_budget(tmp_path):
         costs = [float(c) for c in re.search(r"\(([\d., ]+)\)", line).group(1).split(",")]
         assert len(costs) == 2 and mean == pytest.approx(sum(costs) / 2, abs=1e-3) and 0 <= mean <= 1
     assert (tmp_path / "sst_pour.png").stat().st_size > 0
+
+
+def _reproduce_module(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "scripts"))  # for its `from _cli import ...`
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "scripts" / "reproduce.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclass looks itself up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_executions_csv_round_trip_and_older_files(tmp_path, monkeypatch):
+    from sst_torch.evaluation import Execution
+
+    reproduce = _reproduce_module(monkeypatch)
+    ex = [
+        Execution(0, "cup_a", "WARP", 11, 0.25, False, 0.375),
+        Execution(0, "cup_a", "SST", 11, float("nan"), True, float("nan")),
+        Execution(1, "cup_b", "R", 12, 1.0, False, 0.5),
+    ]
+    path = tmp_path / "executions.csv"
+    reproduce.write_csv(ex, path)
+    back = reproduce.read_csv(path)
+    assert [(e.repetition, e.object, e.method, e.seed, e.anomaly) for e in back] == [
+        (e.repetition, e.object, e.method, e.seed, e.anomaly) for e in ex
+    ]
+    assert back[0].cost == 0.25 and back[0].predicted == 0.375 and back[2].predicted == 0.5
+    assert math.isnan(back[1].cost) and math.isnan(back[1].predicted)
+    # files written before the anomaly and prediction columns existed still load
+    old = tmp_path / "old.csv"
+    old.write_text("repetition,object,method,seed,cost\n0,cup_a,WARP,11,0.25\n")
+    (row,) = reproduce.read_csv(old)
+    assert row.cost == 0.25 and row.anomaly is False and math.isnan(row.predicted)

@@ -127,13 +127,19 @@ def test_prediction_check_compares_predicted_and_simulated_costs():
     ]
     check = prediction_check(ex)
     assert set(check) == {"WARP", "SST", "all"}
-    assert check["WARP"] == pytest.approx({"n": 2, "predicted": 0.55, "simulated": 0.6, "mae": 0.15})
-    assert check["SST"] == pytest.approx({"n": 2, "predicted": 0.25, "simulated": 0.2, "mae": 0.05})
+    assert check["WARP"] == pytest.approx({"n": 2, "predicted": 0.55, "simulated": 0.6, "mae": 0.15, "spearman": 1.0})
+    assert check["SST"] == pytest.approx({"n": 2, "predicted": 0.25, "simulated": 0.2, "mae": 0.05, "spearman": 1.0})
     assert check["all"]["n"] == 4 and check["all"]["mae"] == pytest.approx(0.1)
     # predictions 0.6, 0.5, 0.2, 0.3 against costs 0.8, 0.4, 0.1, 0.3: ranks agree
     assert check["all"]["spearman"] == pytest.approx(1.0)
     flipped = [Execution(0, "A", "SST", i, c, predicted=1 - c) for i, c in enumerate([0.1, 0.5, 0.9])]
     assert prediction_check(flipped)["all"]["spearman"] == pytest.approx(-1.0)
+    # ties get average ranks (as the library's spearman): 0.8333 for these
+    tied = [Execution(0, "A", "SST", i, c, predicted=p) for i, (p, c) in enumerate([(1, 1), (2, 3), (2, 2), (3, 3)])]
+    assert prediction_check(tied)["SST"]["spearman"] == pytest.approx(5 / 6)
+    # one control per object (R): a constant prediction has no rank correlation
+    same = [Execution(0, "A", "R", i, c, predicted=0.4) for i, c in enumerate([0.1, 0.5, 0.9])]
+    assert math.isnan(prediction_check(same)["R"]["spearman"])
     assert prediction_check([Execution(0, "A", "SST", 1, 0.1)]) == {}
     one = prediction_check([Execution(0, "A", "SST", 1, 0.1, predicted=0.2)])
     assert one["all"]["n"] == 1 and math.isnan(one["all"]["spearman"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,7 @@ if str(HERE) not in sys.path:
 
 from sst_toy_env import ENV_ID  # noqa: E402
 
-from sst_torch.acquisition import AcquisitionConfig, Dataset  # noqa: E402
+from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed  # noqa: E402
 from sst_torch.errors import ConfigError  # noqa: E402
 from sst_torch.experiment import (  # noqa: E402
     METHODS,
@@ -24,7 +25,8 @@ from sst_torch.experiment import (  # noqa: E402
     run_protocol,
     warp_grid,
 )
-from sst_torch.policies.sst import SSTPolicyConfig  # noqa: E402
+from sst_torch.policies.regress import RegressPolicy, pick_demonstrations  # noqa: E402
+from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig  # noqa: E402
 from sst_torch.policies.warp import WarpPolicy  # noqa: E402
 from sst_torch.registration import CPDConfig  # noqa: E402
 from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
@@ -70,7 +72,8 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     }
     # the SST model's prediction is recorded at every executed control, of every method
     check = out["cost_model_on_test_objects"]
-    assert set(check) == set(METHODS) | {"all"} and check["all"]["n"] == len(result.executions)
+    assert set(check) == set(METHODS) | {"all"}
+    assert check["all"]["n"] == sum(not e.anomaly and math.isfinite(e.cost) for e in result.executions)
     assert all(math.isfinite(e.predicted) for e in result.executions)
     sst = [e for e in result.executions if e.method == "SST"]
     mean_pred = sum(e.predicted for e in sst) / len(sst)
@@ -87,6 +90,34 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
         expected = float(rep.cost_model.predict(theta, executed)[0])
     first_warp = next(e for e in result.executions if e.method == "WARP" and e.object == name)
     assert first_warp.predicted == pytest.approx(expected, abs=1e-9)
+    # R's control, clamped into the box as executed
+    regress = RegressPolicy(
+        shape_space=rep.shape_space,
+        theta=rep.shape_space.training_latents[[rep.split.shape_set.index(n) for n in rep.split.policy_set]],
+        psi=pick_demonstrations(
+            [data.spec.demonstrations[n] for n in rep.split.policy_set], seed=derive_seed(config.seed, 0, 7)
+        ),
+    )
+    r_psi = torch.clamp(regress.act_latent(theta), lo, hi)
+    with torch.no_grad():
+        expected_r = float(rep.cost_model.predict(theta, r_psi)[0])
+    assert all(
+        e.predicted == pytest.approx(expected_r, abs=1e-9) for e in result.executions if e.method == "R" and e.object == name
+    )
+    # SST on partial clouds chooses with the partial cloud's latent, but is predicted on
+    # the full cloud's, like every other method
+    theta_partial = rep.shape_space.encode(
+        data.partial_clouds[name].to(rep.shape_space.canonical.dtype), partial=True, fit=config.policy.latent_fit
+    )
+    policy = SSTPolicy(
+        shape_space=rep.shape_space, cost_model=rep.cost_model, psi_bounds=data.spec.object_psi_bounds[name],
+        config=replace(config.policy, seed=derive_seed(config.seed, 0, 0, 0, 11)),
+    )
+    partial_psi = torch.clamp(policy.act_latent(theta_partial), lo, hi)
+    with torch.no_grad():
+        expected_p = float(rep.cost_model.predict(theta, partial_psi)[0])
+    first_partial = next(e for e in result.executions if e.method == "SSTpartial" and e.object == name)
+    assert first_partial.predicted == pytest.approx(expected_p, abs=1e-9)
     assert out["n"]["SST-W"] == 4
     assert out["per_object"]["SST-W"][2] == 2  # one sample per test object
     assert out["per_object"]["SST-W"][0] == pytest.approx(out["SST-W"][0])  # equal counts: the same mean
