@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -13,16 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _script_module(monkeypatch):
-    monkeypatch.syspath_prepend(str(ROOT / "scripts"))  # for its `from _cli import ...`
-    spec = importlib.util.spec_from_file_location("bench_cost_model", ROOT / "scripts" / "bench_cost_model.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclass looks itself up there
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_bench_cost_model_quick_writes_json(tmp_path, monkeypatch):
+def test_bench_cost_model_quick_writes_json(tmp_path, script_module):
     out = tmp_path / "bench.json"
     subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "bench_cost_model.py"), "--quick", "--json", str(out)],
@@ -41,7 +31,7 @@ def test_bench_cost_model_quick_writes_json(tmp_path, monkeypatch):
     # after the first n. A model in the wrong units (standardised, or the variance) is
     # off by ~0.8; with only 38 points in 11 inputs the GP barely beats the constant
     # (cold 0.170, warm 0.200 against 0.196 at seed 0), hence the 10% allowance.
-    _, _, cost = _script_module(monkeypatch).synthetic(n + 200, 0)
+    _, _, cost = script_module("bench_cost_model").synthetic(n + 200, 0)
     constant_rmse = float((cost[n:] - cost[:n].mean()).pow(2).mean().sqrt())
     assert 0.1 < constant_rmse < 0.3
     for key in ("warm_rmse", "cold_rmse"):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import re
@@ -115,19 +114,10 @@ def test_demo_runs_end_to_end_on_a_small_budget(tmp_path):
     assert (tmp_path / "sst_pour.png").stat().st_size > 0
 
 
-def _reproduce_module(monkeypatch):
-    monkeypatch.syspath_prepend(str(ROOT / "scripts"))  # for its `from _cli import ...`
-    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "scripts" / "reproduce.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclass looks itself up there
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_executions_csv_round_trip_and_older_files(tmp_path, monkeypatch):
+def test_executions_csv_round_trip_and_older_files(tmp_path, script_module):
     from sst_torch.evaluation import Execution
 
-    reproduce = _reproduce_module(monkeypatch)
+    reproduce = script_module("reproduce")
     ex = [
         Execution(0, "cup_a", "WARP", 11, 0.25, False, 0.375),
         Execution(0, "cup_a", "SST", 11, float("nan"), True, float("nan")),
