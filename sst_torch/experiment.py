@@ -316,13 +316,12 @@ def run_repetition(
             executed = torch.stack([torch.clamp(psi, bounds[0], bounds[1]) for psi in values])
             # the SST model's prediction at every executed control (of every method); a
             # non-finite control gets NaN and still goes to the runner, which fails it
-            predicted = [math.nan] * len(values)
             finite = torch.isfinite(executed).all(-1)
+            predicted = torch.full((len(values),), math.nan, dtype=torch.float64)
             if finite.any():
                 with torch.no_grad():
-                    mean = model.predict(theta, executed[finite])[0].tolist()
-                for i, m in zip(finite.nonzero().flatten().tolist(), mean):
-                    predicted[i] = m
+                    predicted[finite] = model.predict(theta, executed[finite])[0]
+            predicted = predicted.tolist()
             for e, psi in enumerate(values):
                 inside = executed[e]
                 if not torch.equal(inside, psi):
