@@ -127,14 +127,16 @@ class Execution:
         object: The test object's name.
         method: The method's name, e.g. ``"SST"`` or ``"WARP"``.
         seed: The simulation seed.
-        cost: The simulated cost.
+        cost: The simulated cost; NaN for a failed execution (the simulation failed, or
+            the method gave a non-finite control, which is not run).
         anomaly: Whether the env flagged the simulation as anomalous
             (``info["anomaly"]``: a physically impossible outcome, such as the patty
             pushed through the table top and launched metres away). The cost is kept as
             simulated, but :func:`relative_to_baseline` leaves such executions out
             unless asked, as the cost model leaves them out of its data.
         predicted: The SST cost model's posterior mean at this control on this object's
-            latent from its full cloud (NaN when not recorded), whatever method chose
+            latent from its full cloud (NaN when not recorded or the control is not
+            finite), whatever method chose
             the control (SST on partial clouds included): set
             against ``cost`` it shows where the model is right and wrong on new objects
             (:func:`prediction_check`).

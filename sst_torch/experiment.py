@@ -276,9 +276,10 @@ def run_repetition(
     )
     warp = WarpPolicy(shape_space=space, demonstrations=spec.demonstrations[canonical])
 
-    jobs: list[Job] = []
+    jobs: list[Job | None] = []  # None: a non-finite control, not run
     labels: list[tuple[str, str, int, float]] = []
     clipped: dict[str, int] = {}
+    unrun: dict[str, int] = {}
     for t, name in enumerate(split.test_set):
         bounds = spec.object_psi_bounds[name]
         cloud = spec.clouds[name]
@@ -315,8 +316,12 @@ def run_repetition(
         for method, values in psis.items():
             executed = torch.stack([torch.clamp(psi, bounds[0], bounds[1]) for psi in values])
             # the SST model's prediction at every executed control (of every method); a
-            # non-finite control gets NaN and still goes to the runner, which fails it
+            # non-finite control is not run: it is a failed execution, with no prediction
             finite = torch.isfinite(executed).all(-1)
+            if not finite.all():
+                unrun[method] = unrun.get(method, 0) + int((~finite).sum())
+                log(f"[rep {rep}] {method} gave a non-finite control on {name}: "
+                    f"{values[int((~finite).nonzero()[0])].tolist()}; recorded as failed, not run")
             predicted = torch.full((len(values),), math.nan, dtype=torch.float64)
             if finite.any():
                 with torch.no_grad():
@@ -324,9 +329,13 @@ def run_repetition(
             predicted = predicted.tolist()
             for e, psi in enumerate(values):
                 inside = executed[e]
+                seed = derive_seed(config.seed, rep, t, e, 3)  # the same seeds for every method
+                labels.append((name, method, seed, predicted[e]))
+                if not finite[e]:
+                    jobs.append(None)
+                    continue
                 if not torch.equal(inside, psi):
                     clipped[method] = clipped.get(method, 0) + 1
-                seed = derive_seed(config.seed, rep, t, e, 3)  # the same seeds for every method
                 jobs.append(
                     Job(
                         config.env_id,
@@ -337,14 +346,17 @@ def run_repetition(
                         env_module=config.env_module,
                     )
                 )
-                labels.append((name, method, seed, predicted[e]))
-    results = runner.run(jobs)
-    executions = [
-        Execution(rep, name, method, seed, float(r.cost), bool(r.info.get("anomaly", False)), pred)
-        for (name, method, seed, pred), r in zip(labels, results)
-    ]
+    ran = iter(runner.run([j for j in jobs if j is not None]))
+    executions = []
+    for (name, method, seed, pred), job in zip(labels, jobs):
+        r = next(ran) if job is not None else None
+        cost, anomaly = (math.nan, False) if r is None else (float(r.cost), bool(r.info.get("anomaly", False)))
+        executions.append(Execution(rep, name, method, seed, cost, anomaly, pred))
     failed = sum(not math.isfinite(e.cost) for e in executions)
-    log(f"[rep {rep}] {len(executions)} test executions ({failed} failed), clipped {clipped}")
+    log(
+        f"[rep {rep}] {len(executions)} test executions ({failed} failed, "
+        f"{sum(unrun.values())} of them not run: {unrun}), clipped {clipped}"
+    )
     return RepetitionOutput(split, executions, space, model, canonical, clipped)
 
 

@@ -185,3 +185,25 @@ def test_bad_protocol_settings():
         _config(cross_demonstrations="yes")
     with pytest.raises(ConfigError, match="trust_region=True"):
         _config(trust_region=True)
+
+
+def test_protocol_records_a_non_finite_control_as_failed_and_unpredicted(tmp_path, monkeypatch):
+    # fault injection: a regression that returns NaN (e.g. from a degenerate training set)
+    monkeypatch.setattr(RegressPolicy, "act_latent", lambda self, theta: torch.full((6,), math.nan, dtype=torch.float64))
+    config = _config(methods=("WARP", "R"))
+    runner = Runner(RunnerConfig(n_workers=1, progress=False))
+    lines = []
+    result = run_protocol(config, runner=runner, out_dir=tmp_path, data=read_task_data(config), log=lines.append)
+    assert any("R gave a non-finite control" in line for line in lines)
+    assert any("8 test executions (4 failed, 4 of them not run: {'R': 4})" in line for line in lines)
+    r = [e for e in result.executions if e.method == "R"]
+    warp = [e for e in result.executions if e.method == "WARP"]
+    assert len(r) == 4 and len(warp) == 4
+    # the NaN control was not run: a failed execution, with no prediction
+    assert all(math.isnan(e.cost) and math.isnan(e.predicted) for e in r)
+    # the other method's executions are untouched, and the summary leaves the failures out
+    assert all(math.isfinite(e.cost) and math.isfinite(e.predicted) for e in warp)
+    check = result.to_json()["cost_model_on_test_objects"]
+    assert check["WARP"]["n"] == 4 and check["all"]["n"] == 4
+    assert "R" not in check  # no valid execution
+    assert result.table == {}  # R has no finite execution to compare with WARP
