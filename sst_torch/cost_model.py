@@ -238,7 +238,13 @@ def _inputs(theta: Tensor, psi: Tensor) -> Tensor:
         raise InputDataError(f"psi must have shape `batch_shape x 6`; got {tuple(psi.shape)}.")
     if theta.dim() == 0:
         raise InputDataError("theta must have shape `batch_shape x k`; got a scalar.")
-    batch = torch.broadcast_shapes(theta.shape[:-1], psi.shape[:-1])
+    try:
+        batch = torch.broadcast_shapes(theta.shape[:-1], psi.shape[:-1])
+    except RuntimeError as exc:
+        raise InputDataError(
+            f"theta {tuple(theta.shape)} and psi {tuple(psi.shape)} do not broadcast: give one "
+            "theta per control (`n x k` with `n x 6`) or one theta for all (`k` with `n x 6`)."
+        ) from exc
     theta = theta.expand(*batch, theta.shape[-1])
     psi = psi.expand(*batch, PSI_DIM)
     return torch.cat([theta, psi], dim=-1)
@@ -680,6 +686,12 @@ def compare_kernels(
     """
     X = _inputs(theta, psi)
     cost = torch.as_tensor(cost, dtype=DTYPE).reshape(-1)
+    if not torch.isfinite(cost).all():
+        bad = (~torch.isfinite(cost)).nonzero().flatten().tolist()
+        raise InputDataError(
+            f"compare_kernels needs finite costs; got NaN or inf at indices {bad[:10]}. Leave "
+            "those rows out (e.g. keep = torch.isfinite(Dataset.model_cost))."
+        )
     k = X.shape[1] - PSI_DIM
     n = X.shape[0]
     if group is None:
@@ -716,11 +728,24 @@ def compare_kernels(
 
 
 def spearman(a: Tensor, b: Tensor) -> float:
-    r"""Spearman rank correlation of two `n` tensors (average ranks for ties)."""
+    r"""Spearman rank correlation of two `n` tensors (average ranks for ties; NaN when
+    either is constant).
+
+    Raises:
+        InputDataError: If the sizes differ or are below 2, or a value is NaN or inf
+            (ranks of NaN are meaningless; drop those pairs first).
+    """
     a = torch.as_tensor(a, dtype=DTYPE).reshape(-1)
     b = torch.as_tensor(b, dtype=DTYPE).reshape(-1)
     if a.shape != b.shape or a.numel() < 2:
         raise InputDataError(f"spearman needs two tensors of the same size >= 2; got {a.shape}, {b.shape}.")
+    for name, x in (("a", a), ("b", b)):
+        if not torch.isfinite(x).all():
+            bad = (~torch.isfinite(x)).nonzero().flatten().tolist()
+            raise InputDataError(
+                f"spearman got NaN or inf in {name} at indices {bad[:10]}; drop those pairs first "
+                "(e.g. keep = torch.isfinite(a) & torch.isfinite(b))."
+            )
 
     def rank(x: Tensor) -> Tensor:
         order = x.argsort()

@@ -207,6 +207,13 @@ def test_bad_settings_raise() -> None:
     psi[0, 0] = float("nan")
     with pytest.raises(InputDataError, match="only costs"):
         CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
+    # theta and psi of different n: named, not torch's broadcast RuntimeError
+    theta, psi, cost = data(5)
+    with pytest.raises(InputDataError, match=r"theta \(5, 2\) and psi \(4, 6\) do not broadcast"):
+        CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi[:4], cost)
+    model = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
+    with pytest.raises(InputDataError, match="do not broadcast"):
+        model.predict(theta[:3], psi[:4])
 
 
 def test_compare_kernels_and_spearman() -> None:
@@ -220,6 +227,15 @@ def test_compare_kernels_and_spearman() -> None:
     assert spearman(x, x**3) == pytest.approx(1.0)
     assert spearman(x, -x) == pytest.approx(-1.0)
     assert spearman(torch.tensor([1.0, 1.0, 2.0]), torch.tensor([0.0, 0.0, 5.0])) == pytest.approx(1.0)
+    # NaN has no rank: an error, not a confident -1
+    with pytest.raises(InputDataError, match=r"NaN or inf in b at indices \[3\]"):
+        spearman(x, torch.tensor([4.0, 3.0, 2.0, float("nan")]))
+    with pytest.raises(InputDataError, match="NaN or inf in a"):
+        spearman(torch.full((4,), float("nan")), x)
+    bad = cost.clone()
+    bad[7] = float("nan")
+    with pytest.raises(InputDataError, match=r"finite costs; got NaN or inf at indices \[7\]"):
+        compare_kernels(theta, psi, bad, psi_bounds=PSI_BOUNDS, group=group)
 
 
 def test_direction_features_see_only_p1_and_the_unit_direction(tmp_path: Path) -> None:
