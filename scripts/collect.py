@@ -78,6 +78,8 @@ class Args:
     """Local worker processes; default: the CPU count."""
     resume: bool = False
     """Continue the dataset at --output (finished simulations come from the cache)."""
+    overwrite: bool = False
+    """Replace an existing dataset at --output (without it, or --resume, an existing one is an error)."""
     quick: bool = False
     """A tiny end-to-end run (2 objects, 3 iterations, small optimiser budget)."""
     no_progress: bool = False
@@ -95,6 +97,35 @@ def main() -> None:
         args.iterations = min(args.iterations, 3)
         args.n_components = min(args.n_components, 2)
 
+    # every setting is checked before the catalogue is read and the shape space fitted
+    acq = AcquisitionConfig(beta=args.beta, batch=args.batch)
+    if args.quick:
+        acq = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64, mc_samples=64)
+    config = CollectionConfig(
+        env_id=env_id,
+        iterations=args.iterations,
+        initial=min(args.initial, args.iterations),
+        cross_demonstrations=args.cross_demonstrations,
+        trust_region=TrustRegionConfig() if args.trust_region else None,
+        seed=args.seed,
+        acquisition=acq,
+        cost_model=dataclasses.replace(CollectionConfig(env_id=env_id).cost_model, kernel=args.kernel),
+        env_module=args.env_module,
+    )
+    output = Path(args.output or f"runs/collect_{args.task}.pt")
+    if output.exists() and not (args.resume or args.overwrite):
+        raise SystemExit(f"--output {output} exists; pass --resume to continue it, --overwrite to replace it, or another --output.")
+    if args.resume and args.overwrite:
+        raise SystemExit("--resume continues the dataset at --output and --overwrite replaces it; pass one.")
+    space_path = Path(args.shape_space) if args.shape_space else output.with_name(f"{output.stem}_shape_space.pt")
+    runner_config = RunnerConfig(
+        backend=args.backend,
+        n_workers=args.workers,
+        cache_dir=str(output.with_name(output.stem + "_cache")),
+        progress=not args.no_progress,
+        ray_address=args.ray_address,
+    )
+
     # seeding: one block, every random choice below derives from args.seed
     torch.manual_seed(args.seed)
 
@@ -111,31 +142,16 @@ def main() -> None:
         clouds = list(task.clouds.values())
         space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))
     thetas = torch.stack([space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects])
-    acq = AcquisitionConfig(beta=args.beta, batch=args.batch)
-    if args.quick:
-        acq = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64, mc_samples=64)
-    config = CollectionConfig(
-        env_id=env_id,
-        iterations=args.iterations,
-        initial=min(args.initial, args.iterations),
-        cross_demonstrations=args.cross_demonstrations,
-        trust_region=TrustRegionConfig() if args.trust_region else None,
-        seed=args.seed,
-        acquisition=acq,
-        cost_model=dataclasses.replace(CollectionConfig(env_id=env_id).cost_model, kernel=args.kernel),
-        env_module=args.env_module,
-    )
-    output = Path(args.output or f"runs/collect_{args.task}.pt")
-    space_path = Path(args.shape_space) if args.shape_space else output.with_name(f"{output.stem}_shape_space.pt")
-    if not args.shape_space:  # the space the dataset's latents live in, for evaluating or transferring later
-        space.save(space_path)
-    runner_config = RunnerConfig(
-        backend=args.backend,
-        n_workers=args.workers,
-        cache_dir=str(output.with_name(output.stem + "_cache")),
-        progress=not args.no_progress,
-        ray_address=args.ray_address,
-    )
+
+    saved = [bool(args.shape_space)]  # a given shape-space file is not rewritten
+
+    def save_space(*_: object) -> None:
+        # the space the dataset's latents live in, for evaluating or transferring later;
+        # saved once collect has accepted the output, so a refused resume changes nothing
+        if not saved[0]:
+            space.save(space_path)
+            saved[0] = True
+
     with Runner(runner_config) as runner:
         data, model = collect(
             objects=objects,
@@ -148,7 +164,10 @@ def main() -> None:
             config=config,
             output=output,
             resume=args.resume,
+            overwrite=args.overwrite,
+            on_batch=save_space,
         )
+        save_space()
         executed = runner.n_executed
     summary = {
         "output": str(output),

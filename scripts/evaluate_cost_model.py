@@ -120,6 +120,23 @@ def main() -> None:
     env_id = args.env_id or task_env_id(args.task)
     if args.quick:
         args.iterations, args.n_random, args.budget = min(args.iterations, 5), min(args.n_random, 20), min(args.budget, 5)
+    # the counts are checked before any work (the own-half ceiling fits half the random
+    # controls and ranks the other half; random sampling's best takes the first --budget)
+    if args.n_random < 4:
+        raise SystemExit(f"--n-random must be at least 4 (half to fit, half to rank); got {args.n_random}.")
+    if not 1 <= args.budget <= args.n_random:
+        raise SystemExit(f"--budget must be between 1 and --n-random ({args.n_random}); got {args.budget}.")
+    if args.n_components < 1:
+        raise SystemExit(f"--n-components must be at least 1; got {args.n_components}.")
+
+    fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
+    config = CollectionConfig(
+        env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
+        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(
+            kernel=args.kernel, psi_features=args.psi_features, prior_mean=args.prior_mean, warm_start=args.warm_start
+        ),
+    )
+    runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
 
     # seeding: one block; every random choice below derives from args.seed
     gen = torch.Generator().manual_seed(args.seed)
@@ -146,14 +163,6 @@ def main() -> None:
         space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))
     theta = {o: space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects + held_out}
     tb = latent_bounds(torch.cat([space.training_latents, torch.stack(list(theta.values()))]))
-    fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
-    config = CollectionConfig(
-        env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
-        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(
-            kernel=args.kernel, psi_features=args.psi_features, prior_mean=args.prior_mean, warm_start=args.warm_start
-        ),
-    )
-    runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
     with Runner(runner_config) as runner:
         # 1. the cost model from the policy objects
         if data is not None:

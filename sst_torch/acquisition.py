@@ -361,6 +361,7 @@ def collect(
     object_psi_bounds: Mapping[str, Tensor] | None = None,
     output: str | PathLike[str] | None = None,
     resume: bool = False,
+    overwrite: bool = False,
     on_batch: Callable[[Dataset, CostModel], None] | None = None,
 ) -> tuple[Dataset, CostModel]:
     r"""Self-supervised GP-UCB data collection over the policy objects.
@@ -388,6 +389,10 @@ def collect(
         config: Collection settings.
         output: Where the dataset is saved after every batch (None: not saved).
         resume: Continue the dataset at ``output`` if it exists.
+        overwrite: Start afresh and replace an existing dataset at ``output`` (and its
+            saved model) when it is first saved. Without ``resume`` or ``overwrite``,
+            an existing ``output`` is an error, so no collection is lost to a
+            forgotten flag.
         on_batch: Called after every batch with the dataset and the refitted model.
 
     Returns:
@@ -430,6 +435,13 @@ def collect(
     out_path = None if output is None else Path(output)
     record = {"collection": config.to_dict(), "objects": list(objects)}
 
+    if resume and overwrite:
+        raise ConfigError("resume=True continues the dataset at output and overwrite=True replaces it; pass one.")
+    if out_path is not None and out_path.exists() and not (resume or overwrite):
+        raise ConfigError(
+            f"{out_path} exists; pass resume=True "
+            "(--resume) to continue it, overwrite=True (--overwrite) to replace it, or another output."
+        )
     if resume and out_path is not None and out_path.exists():
         data = Dataset.load(out_path)
         _check_resumable(data, out_path, config, objects, thetas)
@@ -480,16 +492,24 @@ def collect(
         # CostModel.fit warns about every left-out point on every refit; here each is
         # named once, in the round it arrives.
         nonlocal warned
+        left_out = (~torch.isfinite(data.model_cost)).nonzero().flatten().tolist()
+        # the runner's error of the first failed execution: why simulations fail
+        why = next((f" The first failure: {data.errors[r].splitlines()[0][:500]}" for r in left_out if data.errors[r]), "")
+        if len(left_out) == len(data):
+            raise InputDataError(
+                f"All {len(data)} executions so far failed or were flagged anomalous, so there is "
+                f"nothing to fit the cost model on; they are kept in the dataset{' at ' + str(out_path) if out_path else ''}."
+                f"{why} Check the env id, the object names and the controls' box."
+            )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DroppedDataWarning)
             model.fit(data.theta, data.psi, data.model_cost)
-        left_out = (~torch.isfinite(data.model_cost)).nonzero().flatten().tolist()
         if len(left_out) > warned:
             new = left_out[warned:]
             warnings.warn(
                 f"Left {len(new)} execution(s) out of the cost model (dataset rows {new}): a NaN or "
                 f"inf cost (failed simulation) or flagged anomalous; they stay in the dataset "
-                f"({len(left_out)} of {len(data)} left out so far).",
+                f"({len(left_out)} of {len(data)} left out so far).{why}",
                 DroppedDataWarning,
                 stacklevel=3,
             )
@@ -697,7 +717,11 @@ def read_task(
         objects: The objects to describe; None means the whole catalogue.
         env_module: The module that registers ``env_id``.
         env_kwargs: ``gymnasium.make`` keyword arguments.
-        seed: Seed of the ``reset`` that samples each cloud.
+        seed: Seed of the resets that sample the clouds: the ``i``-th object of
+            ``objects`` is reset with ``seed + i``. A cloud therefore depends on the
+            object's position in ``objects``; read the whole catalogue (the default, as
+            the scripts and the protocol do) for clouds, and latents, that do not depend
+            on which other objects were asked for.
     """
     import importlib
 

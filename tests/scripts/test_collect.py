@@ -14,12 +14,15 @@ ROOT = Path(__file__).resolve().parents[2]
 TOY = ROOT / "tests" / "sst_torch"
 
 
-def run(*argv: str, timeout: float = 180) -> dict:
+def run(*argv: str, timeout: float = 180, check: bool = True):
+    """The script's JSON summary, or (``check=False``) the finished process."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOY), str(ROOT), os.environ.get("PYTHONPATH", "")])}
     out = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "collect.py"), *argv, "--no-progress"],
         capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT,
     )
+    if not check:
+        return out
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -49,6 +52,19 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
         torch.testing.assert_close(space.encode(task.clouds[name].to(space.canonical.dtype)).double(), theta)
     again = run(*common, "--batch", "2", "--resume")
     assert again["executed"] == 0 and again["rows"] == 10  # nothing left, nothing re-run
+    # an existing dataset is not replaced by a run that forgot --resume, and a refused
+    # resume (other settings) leaves the dataset and its shape space as they were
+    files = {p: p.read_bytes() for p in (output, tmp_path / "data_shape_space.pt")}
+    for argv, message in [
+        ((), "exists; pass --resume to continue it, --overwrite to replace it"),
+        (("--resume", "--overwrite"), "pass one"),
+        (("--resume", "--seed", "3"), "resume: "),
+    ]:
+        proc = run(*common, *argv, check=False)
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+    assert all(p.read_bytes() == b for p, b in files.items())
+    replaced = run(*common, "--overwrite", "--iterations", "1")
+    assert replaced["rows"] == len(Dataset.load(output)) == 2 * 2 + 2 * 1
 
 
 def test_collect_quick_on_pour(tmp_path: Path) -> None:

@@ -64,6 +64,9 @@ def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path) -> None:
     cases = [
         (["--objects", f"{a},{b}", "--held-out", f"{b},{c}"], "must not share objects"),
         (["--objects", f"{a},nope"], "['nope'] are not in the catalogue"),
+        (["--n-random", "1"], "--n-random must be at least 4 (half to fit, half to rank); got 1"),
+        (["--budget", "0"], "--budget must be between 1 and --n-random (20); got 0"),
+        (["--kernel", "foo"], "kernel='foo' is unknown"),
     ]
     for argv, message in cases:
         proc = subprocess.run(base + argv, capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)

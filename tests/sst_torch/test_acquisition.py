@@ -155,6 +155,17 @@ def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
         for n in names:
             rows = [c for o, c in zip(more.objects, more.cost.tolist()) if o == n]
             assert min(rows) < 0.2
+        # an existing dataset is neither continued nor replaced without being asked
+        before = out.read_bytes()
+        with pytest.raises(ConfigError, match=r"data.pt exists; pass resume=True \(--resume\) to continue it, overwrite=True"):
+            collect(runner=runner, config=cfg(1), **kw)
+        with pytest.raises(ConfigError, match="pass one"):
+            collect(runner=runner, config=cfg(1), resume=True, overwrite=True, **kw)
+        assert out.read_bytes() == before
+        # asked to, it starts afresh and replaces it
+        fresh, _ = collect(runner=runner, config=cfg(1), overwrite=True, **kw)
+        assert len(fresh) == len(Dataset.load(out)) == 4 + 2 * 1
+        assert torch.equal(fresh.psi[:4], data.psi[:4]) and fresh.source == ["demo"] * 4 + ["ucb"] * 2
 
 
 class _Interrupt(Exception):
@@ -310,6 +321,23 @@ def test_collect_names_each_failed_execution_once(tmp_path: Path) -> None:
     messages = [str(w.message) for w in caught if issubclass(w.category, DroppedDataWarning)]
     named = [int(i) for m in messages for i in re.search(r"rows \[([\d, ]+)\]", m).group(1).split(",")]
     assert named == failed  # each failed execution named once, in the round it arrived
+
+
+def test_collect_where_every_simulation_fails_names_the_runners_error(tmp_path: Path) -> None:
+    names = ["cup_a"]
+    env = ToyPourEnv()
+    cfg = CollectionConfig(env_id=ENV_ID, iterations=2, seed=1, acquisition=FAST, env_module="sst_toy_env",
+                           env_kwargs={"raise_above_x": -1.0})  # every control raises in the env
+    out = tmp_path / "d.pt"
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner:
+        with pytest.raises(InputDataError, match=r"All 2 executions so far failed.* at .*d.pt\. The first failure: \w+Error: "):
+            collect(
+                objects=names, thetas=THETA["cup_a"].unsqueeze(0),
+                demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names}, psi_bounds=PSI_BOUNDS,
+                theta_bounds=latent_bounds(torch.stack(list(THETA.values()))), runner=runner, config=cfg, output=out,
+            )
+    kept = Dataset.load(out)  # the failures are on record
+    assert len(kept) == 2 and not torch.isfinite(kept.cost).any() and all(kept.errors)
 
 
 def test_anomalous_executions_are_recorded_but_left_out_of_the_model(tmp_path: Path) -> None:
