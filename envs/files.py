@@ -4,7 +4,8 @@ Every file this package writes (demonstrations, mesh decompositions, the convex 
 PyBullet reads) goes through :func:`atomic_write`: a temporary file in the same folder,
 flushed and fsynced, then renamed over the target, so that a reader (another worker
 process, or a later run after a crash) sees the old file or the new one, never part of
-one, and no temporary file is left behind.
+one, and no temporary file is left behind. The file gets the mode a plain ``open`` would
+give it (``0o666 & ~umask``), not the ``0o600`` of :func:`tempfile.mkstemp`.
 """
 
 from __future__ import annotations
@@ -16,6 +17,23 @@ from pathlib import Path
 from typing import IO, Any
 
 __all__ = ["atomic_write", "default_cache_dir"]
+
+
+def _umask() -> int:
+    """The process's umask, read from ``/proc/self/status`` where there is one (no change, thread-safe).
+
+    Elsewhere it is set and restored, which another thread creating a file at that moment could see.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def default_cache_dir() -> Path:
@@ -40,6 +58,7 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[Any]], object
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

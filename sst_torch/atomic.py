@@ -17,8 +17,28 @@ import torch
 __all__ = ["atomic_json_dump", "atomic_torch_save", "atomic_write_bytes"]
 
 
+def _umask() -> int:
+    """The process's umask, read from ``/proc/self/status`` where there is one (no change, thread-safe).
+
+    Elsewhere it is set and restored, which another thread creating a file at that moment could see.
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(data: bytes, path: str | os.PathLike[str]) -> None:
     """Write ``data`` to ``path`` so that readers see the old file or the new one, never a part.
+
+    The file gets the mode a plain ``open(path, "wb")`` would give it, ``0o666 & ~umask``,
+    not the ``0o600`` of :func:`tempfile.mkstemp`.
 
     Args:
         data: The file's new content.
@@ -32,6 +52,7 @@ def atomic_write_bytes(data: bytes, path: str | os.PathLike[str]) -> None:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
