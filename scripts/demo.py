@@ -14,6 +14,7 @@ It takes about 2.5 minutes on 2 cores. Everything is seeded.
 
 from __future__ import annotations
 
+import io
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,7 @@ from sst_torch.acquisition import (
     collect,
     read_task,
 )
+from sst_torch.atomic import atomic_write_bytes
 from sst_torch.cost_model import CostModelConfig, latent_bounds
 from sst_torch.policies import SSTPolicy
 from sst_torch.policies.warp import WarpPolicy
@@ -60,19 +62,31 @@ def _elapsed(start: float) -> str:
 
 
 def save_strip(frames: list[np.ndarray], n: int, path: Path) -> None:
-    """A horizontal strip of ``n`` evenly spaced frames, written as PNG."""
+    """A horizontal strip of ``n >= 1`` evenly spaced frames, written atomically as PNG."""
     from PIL import Image
 
+    if n < 1 or not frames:
+        raise ValueError(f"a strip needs n >= 1 and at least one frame; got n={n} and {len(frames)} frames")
     picks = np.linspace(0, len(frames) - 1, n).round().astype(int)
     strip = np.concatenate([frames[i] for i in picks], axis=1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.png")
-    Image.fromarray(strip).save(tmp)
-    tmp.replace(path)
+    png = io.BytesIO()
+    Image.fromarray(strip).save(png, format="PNG")
+    atomic_write_bytes(png.getvalue(), path)
+
+
+def parse_args() -> Args:
+    """The arguments, checked before anything runs (the demo takes minutes)."""
+    args = parse_dataclass_args(Args, __doc__)
+    for name, low in (("policy_objects", 1), ("iterations", 0), ("executions", 1), ("frames", 1), ("seed", 0)):
+        if getattr(args, name) < low:
+            raise SystemExit(f"--{name.replace('_', '-')} must be at least {low}; got {getattr(args, name)}")
+    if args.seed >= 2**32:  # np.random.seed's range
+        raise SystemExit(f"--seed must be below 2**32; got {args.seed}")
+    return args
 
 
 def main() -> None:
-    args = parse_dataclass_args(Args, __doc__)
+    args = parse_args()
     out = Path(args.out)
     # seeding: one block; every random choice below derives from args.seed
     torch.manual_seed(args.seed)
@@ -84,6 +98,8 @@ def main() -> None:
     if args.novel not in task.catalogue:
         raise SystemExit(f"--novel {args.novel!r} is not a catalogue cup: {list(task.catalogue)}")
     known = [n for n in task.catalogue if n != args.novel]
+    if args.policy_objects > len(known) - 1:  # neither the novel cup nor the canonical one is a policy object
+        raise SystemExit(f"--policy-objects must be at most {len(known) - 1}; got {args.policy_objects}")
     space = ShapeSpace.fit([task.clouds[n] for n in known], config=ShapeSpaceConfig(n_components=5))
     canonical = known[space.canonical_index]
     print(f"{_elapsed(start)} shape space: {len(known)} cups, canonical {canonical}, k=5")
