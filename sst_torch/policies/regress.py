@@ -21,6 +21,7 @@ from torch import Tensor
 from sst_torch.cost_model import _FIT_ERRORS, _FIT_SEED, PSI_DIM, latent_bounds
 from sst_torch.errors import InputDataError, ModelFitWarning
 from sst_torch.policies.base import Policy
+from sst_torch.policies.sst import _as_latent
 from sst_torch.shape_space import LatentFitConfig, ShapeSpace
 
 __all__ = ["RegressPolicy", "pick_demonstrations"]
@@ -53,7 +54,8 @@ class RegressPolicy(Policy):
 
     Args:
         shape_space: The fitted shape space that encodes clouds.
-        theta: A `n x k` tensor of the policy objects' latents (n >= 1).
+        theta: A `n x k` tensor of the policy objects' latents in ``shape_space``
+            (n >= 1, k its ``n_components``).
         psi: A `n x 6` tensor of one demonstration per object.
         latent_fit: Settings of the latent fit for partial clouds.
     """
@@ -77,6 +79,11 @@ class RegressPolicy(Policy):
             )
         if not (torch.isfinite(theta).all() and torch.isfinite(psi).all()):
             raise InputDataError("theta or psi contain NaN or inf")
+        if theta.shape[1] != shape_space.n_components:
+            raise InputDataError(
+                f"theta has k={theta.shape[1]} but the shape space has k={shape_space.n_components}; "
+                "pass the policy objects' latents in this shape space (its training_latents)."
+            )
         self.shape_space = shape_space
         self.latent_fit = latent_fit if latent_fit is not None else LatentFitConfig()
         self.theta, self.psi = theta, psi
@@ -107,14 +114,15 @@ class RegressPolicy(Policy):
 
     def act_latent(self, theta: Tensor) -> Tensor:
         r"""The predicted control for a `k` latent: a `6` float64 tensor."""
-        theta = torch.as_tensor(theta, dtype=DTYPE).reshape(1, -1)
+        theta = _as_latent(theta, k=self.theta.shape[1]).reshape(1, -1)
         with torch.no_grad():
             return self.model.posterior(theta).mean.reshape(PSI_DIM)
 
     def act(self, cloud: Tensor, *, partial: bool = False) -> Tensor:
+        cloud = torch.as_tensor(cloud)
+        if cloud.dim() != 2:
+            raise InputDataError(f"cloud must be one `n x 3` cloud; got shape {tuple(cloud.shape)}.")
         theta = self.shape_space.encode(
-            torch.as_tensor(cloud).to(self.shape_space.canonical.dtype),
-            partial=partial,
-            fit=self.latent_fit,
+            cloud.to(self.shape_space.canonical.dtype), partial=partial, fit=self.latent_fit
         )
         return self.act_latent(theta)

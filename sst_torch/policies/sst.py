@@ -96,8 +96,9 @@ class SSTPolicy(Policy):
     Args:
         shape_space: The fitted shape space that encodes clouds to ``theta``.
         cost_model: The fitted cost model over ``(theta, psi)``.
-        psi_bounds: A `2 x 6` tensor of the bounds random controls are drawn in; None
-            uses the cost model's psi bounds.
+        psi_bounds: A `2 x 6` tensor of the bounds random controls are drawn in, inside
+            the cost model's psi bounds (e.g. one object's box within the union box the
+            model was trained on); None uses the cost model's psi bounds.
         config: Settings; None means :class:`SSTPolicyConfig` defaults.
     """
 
@@ -122,6 +123,7 @@ class SSTPolicy(Policy):
         self.cost_model = cost_model
         bounds = cost_model.psi_bounds if psi_bounds is None else psi_bounds
         self.psi_bounds = _as_bounds(bounds, dim=PSI_DIM, name="psi_bounds")
+        _check_inside(self.psi_bounds, cost_model.psi_bounds)
         self.config = config if config is not None else SSTPolicyConfig()
 
     # ------------------------------------------------------------------ scoring
@@ -186,26 +188,9 @@ class SSTPolicy(Policy):
             return out, self.score(theta, out)
 
     # ------------------------------------------------------------------ acting
-    def _theta(self, theta: Tensor) -> Tensor:
-        """``theta`` as a finite `k` float64 tensor, or an InputDataError."""
-        theta = torch.as_tensor(theta, dtype=DTYPE)
-        k = self.cost_model.dim_theta
-        if theta.numel() != k or theta.dim() > 2 or (theta.dim() == 2 and theta.shape[0] != 1):
-            raise InputDataError(
-                f"theta must be one `k` latent with k={k}; got shape {tuple(theta.shape)}. "
-                "Encode one object with the policy's shape space."
-            )
-        theta = theta.reshape(-1)
-        if not torch.isfinite(theta).all():
-            raise InputDataError(
-                f"theta contains NaN or inf ({theta.tolist()}); it would give an arbitrary "
-                "control. Check the shape encoding of the object."
-            )
-        return theta
-
     def act_latent(self, theta: Tensor) -> Tensor:
         r"""The best control for a `k` latent: a `6` float64 tensor."""
-        theta = self._theta(theta)
+        theta = _as_latent(theta, k=self.cost_model.dim_theta)
         psi, scores = self._scored(theta)
         if self.config.refine_steps == 0:
             return psi[0].clone()
@@ -240,7 +225,7 @@ class SSTPolicy(Policy):
             raise ConfigError(f"k={k!r} must be an integer >= 1.")
         if k > self.config.n_samples:
             raise ConfigError(f"k={k} exceeds n_samples={self.config.n_samples}; raise n_samples.")
-        theta = self._theta(theta)
+        theta = _as_latent(theta, k=self.cost_model.dim_theta)
         psi, scores = self._scored(theta)
         seeds = self._spread(psi, self.config.min_separation / 2, max(k, self.config.refine_top))
         psi, scores = psi[seeds], scores[seeds]
@@ -278,6 +263,43 @@ class SSTPolicy(Policy):
         """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``)."""
         state, parts = _read_policy(path, _FORMAT, "SSTPolicy")
         return cls(shape_space=ShapeSpace.from_state_dict(state["shape_space"]), **parts)
+
+
+def _as_latent(theta: Tensor, *, k: int) -> Tensor:
+    r"""``theta`` as a finite `k` float64 tensor, or an InputDataError.
+
+    Args:
+        theta: A `k` (or `1 x k`) latent of one object.
+        k: The latent dimension the policy's model was trained on.
+    """
+    theta = torch.as_tensor(theta, dtype=DTYPE)
+    if theta.numel() != k or theta.dim() > 2 or (theta.dim() == 2 and theta.shape[0] != 1):
+        raise InputDataError(
+            f"theta must be one `k` latent with k={k}; got shape {tuple(theta.shape)}. "
+            "Encode one object with the policy's shape space."
+        )
+    theta = theta.reshape(-1)
+    if not torch.isfinite(theta).all():
+        raise InputDataError(
+            f"theta contains NaN or inf ({theta.tolist()}); it would give an arbitrary "
+            "control. Check the shape encoding of the object."
+        )
+    return theta
+
+
+def _check_inside(bounds: Tensor, model_bounds: Tensor) -> None:
+    """A ConfigError unless the `2 x 6` ``bounds`` lie inside ``model_bounds`` (to 1e-6 of its range)."""
+    model_bounds = model_bounds.to(bounds)
+    tol = 1e-6 * (model_bounds[1] - model_bounds[0])
+    out = ((bounds[0] < model_bounds[0] - tol) | (bounds[1] > model_bounds[1] + tol)).nonzero().flatten()
+    if out.numel():
+        raise ConfigError(
+            f"psi_bounds (lower={bounds[0].tolist()}, upper={bounds[1].tolist()}) extend outside "
+            f"the cost model's psi_bounds (lower={model_bounds[0].tolist()}, upper="
+            f"{model_bounds[1].tolist()}) in dims {out.tolist()}; the model was not trained "
+            "there, so its predictions would be extrapolation. Pass bounds inside the cost "
+            "model's (e.g. one object's box), or None to use them."
+        )
 
 
 def _write_policy(policy: SSTPolicy, path: str | PathLike[str], fmt: str, **space: object) -> None:

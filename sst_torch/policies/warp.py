@@ -10,6 +10,8 @@ evaluation averages over them.
 
 from __future__ import annotations
 
+from numbers import Integral
+
 import torch
 from torch import Tensor
 
@@ -37,7 +39,7 @@ class WarpPolicy(Policy):
             define the warp.
         demonstrations: A `d x 6` tensor of metric demonstrations on the canonical
             object, in its frame.
-        demonstration: Which demonstration :meth:`act` warps.
+        demonstration: Which demonstration :meth:`act` warps: an int index (not a bool).
         latent_fit: Settings of the latent fit used for partial clouds, where CPD of a
             full cloud is not possible: the warp is then the field decoded from the
             fitted latent.
@@ -63,6 +65,11 @@ class WarpPolicy(Policy):
             )
         if not torch.isfinite(demos).all():
             raise InputDataError("demonstrations contain NaN or inf; fix the demonstration file")
+        if isinstance(demonstration, bool) or not isinstance(demonstration, Integral):
+            raise InputDataError(
+                f"demonstration={demonstration!r} must be an int index into the "
+                f"{demos.shape[0]} demonstrations, e.g. 0 for the first"
+            )
         if not -demos.shape[0] <= demonstration < demos.shape[0]:
             raise InputDataError(
                 f"demonstration={demonstration} is not an index of the {demos.shape[0]} "
@@ -70,7 +77,7 @@ class WarpPolicy(Policy):
             )
         self.shape_space = shape_space
         self.demonstrations = demos
-        self.demonstration = demonstration
+        self.demonstration = int(demonstration)
         self.latent_fit = latent_fit if latent_fit is not None else LatentFitConfig()
 
     def candidates(self, cloud: Tensor, *, partial: bool = False) -> Tensor:

@@ -65,6 +65,10 @@ def test_warp_bad_input(space):
         WarpPolicy(shape_space=space, demonstrations=torch.full((1, 6), float("nan")))
     with pytest.raises(InputDataError, match="demonstration=3"):
         WarpPolicy(shape_space=space, demonstrations=torch.zeros(1, 6), demonstration=3)
+    # a bool passed the range check and act returned `1 x 2 x 6`; a float gave an IndexError
+    for bad in (True, 1.5):
+        with pytest.raises(InputDataError, match=rf"demonstration={bad} must be an int index"):
+            WarpPolicy(shape_space=space, demonstrations=torch.zeros(2, 6), demonstration=bad)
 
 
 def test_regress_interpolates_one_mode(space):
@@ -89,6 +93,26 @@ def test_regress_averages_two_modes(space):
     policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
     pred = policy.act_latent(t[0])
     assert abs(pred[0].item()) < 0.01
+
+
+def test_regress_rejects_a_bad_latent_or_cloud(space):
+    theta = space.training_latents[:4]
+    psi = torch.zeros(4, 6, dtype=DTYPE)
+    psi[:, 0] = 0.01 * theta[:, 0]
+    policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
+    # NaN gave `[nan] * 6` silently; a wrong size gave BoTorch's "Received 6, expected 3"
+    with pytest.raises(InputDataError, match=r"theta contains NaN or inf \(\[0.1, nan, 0.0\]\)"):
+        policy.act_latent(torch.tensor([0.1, float("nan"), 0.0], dtype=DTYPE))
+    with pytest.raises(InputDataError, match=r"one `k` latent with k=3; got shape \(6,\)"):
+        policy.act_latent(torch.zeros(6, dtype=DTYPE))
+    with pytest.raises(InputDataError, match=r"k=3; got shape \(2, 3\)"):
+        policy.act_latent(theta[:2])
+    assert policy.act_latent(theta[:1]).shape == (6,)
+    with pytest.raises(InputDataError, match=r"one `n x 3` cloud; got shape \(2, 150, 3\)"):
+        policy.act(torch.stack([space.canonical, space.canonical]))
+    # a training theta of another k was accepted and failed only at act time
+    with pytest.raises(InputDataError, match="theta has k=2 but the shape space has k=3"):
+        RegressPolicy(shape_space=space, theta=theta[:, :2], psi=psi)
 
 
 def test_pick_demonstrations_is_seeded():

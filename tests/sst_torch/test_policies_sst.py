@@ -121,6 +121,24 @@ def test_bad_settings_raise(trained: tuple[ShapeSpace, CostModel]) -> None:
         SSTPolicy(shape_space=space, cost_model=CostModel(psi_bounds=PSI_BOUNDS))
 
 
+def test_psi_bounds_must_lie_inside_the_cost_models(trained: tuple[ShapeSpace, CostModel]) -> None:
+    space, model = trained
+    # 10x the model's box was accepted and gave controls far outside the training data
+    with pytest.raises(ConfigError, match=r"extend outside the cost model's psi_bounds .* in dims \[0, 1, 2, 3, 4, 5\]"):
+        SSTPolicy(shape_space=space, cost_model=model, psi_bounds=PSI_BOUNDS * 10)
+    wider = PSI_BOUNDS.clone()
+    wider[1, 4] += 0.01
+    with pytest.raises(ConfigError, match=r"in dims \[4\]"):
+        SSTPolicy(shape_space=space, cost_model=model, psi_bounds=wider)
+    # an object's box inside the union box is what the protocol passes; rounding is tolerated
+    mid, half = PSI_BOUNDS.mean(0), (PSI_BOUNDS[1] - PSI_BOUNDS[0]) / 2
+    inner = torch.stack([mid - 0.5 * half, mid + 0.5 * half])
+    policy = SSTPolicy(shape_space=space, cost_model=model, psi_bounds=inner, config=SSTPolicyConfig(n_samples=64))
+    psi = policy.act(cloud(HELD_OUT))
+    assert (psi >= inner[0]).all() and (psi <= inner[1]).all()
+    SSTPolicy(shape_space=space, cost_model=model, psi_bounds=PSI_BOUNDS + 1e-12)
+
+
 def test_data_candidates_find_narrow_low_cost_regions(trained: tuple[ShapeSpace, CostModel]) -> None:
     space, model = trained
     theta = space.encode(cloud(HELD_OUT, seed=5))
