@@ -39,6 +39,10 @@ class InvalidArgumentError(EnvError, ValueError):
     """An environment argument, reset option or helper argument has an invalid value."""
 
 
+class InvalidArgumentTypeError(EnvError, TypeError):
+    """An environment argument or reset option has the wrong type (e.g. ``options`` is not a dict)."""
+
+
 class SceneError(EnvError, ValueError):
     """A scene cannot be built or observed (a camera that sees nothing, a container too
     small for its particles, a collision shape PyBullet rejects, a name taken twice)."""

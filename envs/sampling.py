@@ -13,9 +13,9 @@ import trimesh
 from envs.errors import MeshError, ParameterError
 
 
-def _check_count(n: int) -> int:
+def _check_count(n: int, what: str = "points") -> int:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ParameterError(f"the number of points must be a positive integer; got {n!r}")
+        raise ParameterError(f"the number of {what} must be a positive integer; got {n!r}")
     return int(n)
 
 

@@ -32,6 +32,11 @@ from sst_torch.registration import CPDConfig, CPDResult, LowRankG, gaussian_kern
 
 __all__ = ["LatentFitConfig", "ShapeSpace", "ShapeSpaceConfig", "register_all"]
 
+#: Format tag of the files that :meth:`ShapeSpace.save` writes. Files written before the
+#: tag existed have none and are recognised by :data:`_KEYS`.
+_FORMAT = "sst_torch.ShapeSpace/1"
+_KEYS = frozenset({"canonical", "canonical_index", "encoder", "cpd", "training_latents"})
+
 
 @dataclass(frozen=True, kw_only=True)
 class ShapeSpaceConfig:
@@ -506,12 +511,33 @@ class ShapeSpace:
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the space to ``path`` atomically (temp file, fsync, rename) for :meth:`load`."""
-        atomic_torch_save(self.state_dict(), path)
+        atomic_torch_save({"format": _FORMAT, **self.state_dict()}, path)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ShapeSpace:
-        """Read a space written by :meth:`save` (``torch.load(weights_only=True)``)."""
-        return cls.from_state_dict(torch.load(os.fspath(path), weights_only=True))
+        """Read a space written by :meth:`save` (``torch.load(weights_only=True)``).
+
+        Files written before :meth:`save` tagged its format load too, as long as they
+        hold a shape space's keys.
+
+        Raises:
+            InputDataError: If ``path`` holds something else (e.g. a saved cost model or
+                dataset).
+        """
+        state = torch.load(os.fspath(path), weights_only=True)
+        tag = state.get("format") if isinstance(state, dict) else None
+        if not isinstance(state, dict) or not (tag == _FORMAT or (tag is None and _KEYS <= state.keys())):
+            if not isinstance(state, dict):
+                found = f"a {type(state).__name__}"
+            else:
+                found = f"format {tag!r}" if tag is not None else f"the keys {sorted(map(str, state))}"
+            raise InputDataError(
+                f"{os.fspath(path)} is not a saved shape space (expected format {_FORMAT!r}, or the keys "
+                f"{sorted(_KEYS)} of an older file); found {found}. Load it with the class that saved it "
+                "(e.g. CostModel.load or Dataset.load), or write the shape space with ShapeSpace.save."
+            )
+        state = {key: value for key, value in state.items() if key != "format"}
+        return cls.from_state_dict(state)
 
 
 def register_all(

@@ -279,6 +279,6 @@ def random_cup_params(rng: np.random.Generator) -> CupParams:
 
 def generate_cups(n: int, seed: int = 0, *, prefix: str = "gen_cup") -> list[CupObject]:
     """Make ``n`` random cups from a seed; the same seed gives the same cups."""
-    n = _check_count(n)
+    n = _check_count(n, "cups")
     rng = np.random.default_rng(seed)
     return [make_cup(random_cup_params(rng), name=f"{prefix}_{seed}_{i:04d}") for i in range(n)]

@@ -169,7 +169,7 @@ def random_spatula_params(rng: np.random.Generator) -> SpatulaParams:
 
 def generate_spatulas(n: int, seed: int = 0, *, prefix: str = "gen_spatula") -> list[SpatulaObject]:
     """Make ``n`` random spatulas from a seed; the same seed gives the same spatulas."""
-    n = _check_count(n)
+    n = _check_count(n, "spatulas")
     rng = np.random.default_rng(seed)
     return [
         make_spatula(random_spatula_params(rng), name=f"{prefix}_{seed}_{i:04d}") for i in range(n)

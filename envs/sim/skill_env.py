@@ -10,7 +10,7 @@ sets ``family`` and ``task`` and implements :meth:`SkillEnv._build_scene` and
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -18,7 +18,13 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
-from envs.errors import EnvError, InvalidActionError, InvalidArgumentError, ResetNeededError, UnknownObjectError
+from envs.errors import (
+    InvalidActionError,
+    InvalidArgumentError,
+    InvalidArgumentTypeError,
+    ResetNeededError,
+    UnknownObjectError,
+)
 from envs.sim.camera import DepthCamera
 from envs.sim.psi import DEFAULT_MARGIN, action_to_psi, psi_bounds, psi_to_action
 
@@ -78,6 +84,11 @@ class SkillEnv(gym.Env, EzPickle):
             raise InvalidArgumentError(f"psi_margin must be a length in m (a number); got {psi_margin!r}")
         if not np.isfinite(psi_margin) or psi_margin < 0:
             raise InvalidArgumentError(f"psi_margin must be a finite, non-negative length in m; got {psi_margin!r}")
+        if camera is not None and not isinstance(camera, DepthCamera):
+            raise InvalidArgumentTypeError(
+                f"camera must be an envs.sim.camera.DepthCamera or None (the default camera); got {camera!r} "
+                f"(type {type(camera).__name__}), e.g. camera=DepthCamera(azimuth_deg=30.0)"
+            )
         self.observation_mode = observation_mode
         self.num_points = int(num_points)
         self.psi_margin = float(psi_margin)
@@ -220,9 +231,15 @@ class SkillEnv(gym.Env, EzPickle):
         return psi_to_action(psi, *self.psi_bounds(name))
 
     # ------------------------------------------------------------------ gym API
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
         super().reset(seed=seed)
         self._ready, self._last_obs = False, None  # until this reset has built its scene
+        if options is not None and not isinstance(options, Mapping):
+            example = options if isinstance(options, (str, int, np.integer)) else self.object_names[0]
+            raise InvalidArgumentTypeError(
+                f"reset options must be a dict or None; got {options!r} (type {type(options).__name__}). "
+                f"Pick an object by name or index with options={{\"object\": {example!r}}}"
+            )
         options = dict(options or {})
         unknown = set(options) - {"object"}
         if unknown:
@@ -354,7 +371,7 @@ def _check_display() -> None:
     import sys
 
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise EnvError(
+        raise InvalidArgumentError(
             'render_mode="human" needs a display (DISPLAY is not set) and PyBullet\'s GUI would end '
             'the process; use render_mode="rgb_array" for frames on a headless machine'
         )

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import re
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import trimesh
 
 import envs  # noqa: F401  (registers the ids)
-from envs.errors import EnvError, InvalidActionError, InvalidArgumentError, ResetNeededError
+from envs.errors import EnvError, InvalidActionError, InvalidArgumentError, InvalidArgumentTypeError, ResetNeededError
 from envs.objects.base import SSTObject
 from envs.pour import PourEnv
 from envs.scoop import ScoopEnv
@@ -91,6 +94,30 @@ def test_human_render_without_a_display_raises_instead_of_ending_the_process(mon
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     env = ScoopEnv(render_mode="human")
-    with pytest.raises(EnvError, match='use render_mode="rgb_array"'):
+    with pytest.raises(InvalidArgumentError, match='use render_mode="rgb_array"') as caught:
         env.reset(seed=0)
+    assert isinstance(caught.value, EnvError) and isinstance(caught.value, ValueError)  # as README says
     env.close()
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ("cup_jar", """got 'cup_jar' (type str). Pick an object by name or index with options={"object": 'cup_jar'}"""),
+        (["cup_jar"], """got ['cup_jar'] (type list). Pick an object by name or index with options={"object": 'cup_"""),
+    ],
+    ids=["str", "list"],
+)
+def test_reset_options_that_are_not_a_dict_are_named(options, message):
+    env = gym.make("sst/Pour-v0")
+    with pytest.raises(InvalidArgumentTypeError, match=re.escape(message)) as caught:  # an EnvError and a TypeError
+        env.reset(seed=0, options=options)
+    assert isinstance(caught.value, EnvError) and isinstance(caught.value, TypeError)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", envs.ENV_IDS)
+def test_a_camera_that_is_not_a_depth_camera_is_refused_at_construction(env_id):
+    message = "camera must be an envs.sim.camera.DepthCamera or None (the default camera); got 'x' (type str)"
+    with pytest.raises(InvalidArgumentTypeError, match=re.escape(message)):
+        gym.make(env_id, camera="x", observation_mode="partial")

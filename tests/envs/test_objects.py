@@ -120,6 +120,14 @@ def test_generator_is_seeded_and_scales_to_510_spatulas():
     assert all(s.mesh.is_watertight for s in a[::50])
 
 
+@pytest.mark.parametrize("n", [-1, 0, 2.5, True])
+def test_a_bad_object_count_names_the_objects(n):
+    with pytest.raises(ParameterError, match=rf"number of spatulas must be a positive integer; got {n!r}"):
+        generate_spatulas(n)
+    with pytest.raises(ParameterError, match=rf"number of cups must be a positive integer; got {n!r}"):
+        generate_cups(n)
+
+
 def test_outer_radius_is_widest_at_widest_height():
     p = cup_params("cup_barrel")
     z = np.linspace(0, p.height, 1001)

@@ -8,6 +8,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sst_torch.acquisition import Dataset
+from sst_torch.cost_model import CostModel
 from sst_torch.encoders import AutoencoderConfig, PCAEncoder
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.geometry import nn_distances
@@ -186,6 +188,34 @@ def test_save_load_round_trip(tmp_path, kind):
     assert torch.equal(loaded.decode(theta), space.decode(theta))
     assert torch.allclose(loaded.displacement_at(CLOUDS[0][:4], theta), space.displacement_at(CLOUDS[0][:4], theta))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["space.pt"]  # no temp file left
+
+
+def test_load_reads_a_file_saved_before_the_format_tag(tmp_path, space):
+    path = tmp_path / "old_space.pt"
+    torch.save(space.state_dict(), path)  # what save wrote before it tagged the format
+    loaded = ShapeSpace.load(path)
+    assert torch.equal(loaded.training_latents, space.training_latents)
+    space.save(tmp_path / "new_space.pt")
+    assert torch.load(tmp_path / "new_space.pt", weights_only=True)["format"] == "sst_torch.ShapeSpace/1"
+
+
+def test_load_refuses_a_file_that_is_not_a_shape_space(tmp_path):
+    theta = torch.rand(8, 2, dtype=torch.float64)
+    psi = torch.rand(8, 6, dtype=torch.float64)
+    psi_bounds = torch.stack([torch.zeros(6), torch.ones(6)]).to(torch.float64)
+    CostModel(psi_bounds=psi_bounds).fit(theta, psi, psi.sum(-1)).save(tmp_path / "cost.pt")
+    Dataset().save(tmp_path / "data.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    torch.save([1, 2], tmp_path / "list.pt")
+    for name, found in [
+        ("cost.pt", "format 'sst_torch.CostModel/1'"),
+        ("data.pt", "format 'sst_torch.Dataset/1'"),
+        ("other.pt", "the keys ['weights']"),
+        ("list.pt", "a list"),
+    ]:
+        with pytest.raises(InputDataError, match="is not a saved shape space") as caught:
+            ShapeSpace.load(tmp_path / name)
+        assert name in str(caught.value) and found in str(caught.value)
 
 
 def test_canonical_can_be_given_and_encoder_swapped():
