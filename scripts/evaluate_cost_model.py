@@ -91,6 +91,8 @@ class Args:
     """UCB exploration weight."""
     kernel: str = "product"
     """Cost-model kernel: "product" or "rbf"."""
+    control_nu: float = 2.5
+    """Matern smoothness of the product kernel's control factor: 2.5, 1.5 or 0.5."""
     psi_features: str = "points"
     """What the cost model's kernel sees of psi: "points" (p1, p2) or "direction" (p1 and the unit p2 - p1)."""
     prior_mean: str = "learned"
@@ -133,7 +135,8 @@ def main() -> None:
     config = CollectionConfig(
         env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
         acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(
-            kernel=args.kernel, psi_features=args.psi_features, prior_mean=args.prior_mean, warm_start=args.warm_start
+            kernel=args.kernel, control_nu=args.control_nu, psi_features=args.psi_features, prior_mean=args.prior_mean,
+            warm_start=args.warm_start,
         ),
     )
     runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
@@ -272,10 +275,33 @@ def main() -> None:
         executed = runner.n_executed
     finite = torch.isfinite(data.model_cost)
     group = torch.tensor([objects.index(o) for o in data.objects])
+    # the kernels compared on the collected data: leave one policy object out, and fitted
+    # on all of it and scored on the random controls (no new simulation)
+    base = dataclasses.replace(config.cost_model, warm_start=False)
+    configs = {
+        "product": dataclasses.replace(base, kernel="product", control_nu=2.5),
+        "product_nu1.5": dataclasses.replace(base, kernel="product", control_nu=1.5),
+        "product_nu0.5": dataclasses.replace(base, kernel="product", control_nu=0.5),
+        "rbf": dataclasses.replace(base, kernel="rbf"),
+    }
     kernels = compare_kernels(
-        data.theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite], seed=args.seed,
-        psi_features=args.psi_features,
+        data.theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite],
+        seed=args.seed, configs=configs,
     )
+    kernels_on_random = {}
+    for name, kernel_config in configs.items():
+        fitted = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=kernel_config)
+        fitted.fit(data.theta, data.psi, data.model_cost)
+        scores = {}
+        with torch.no_grad():
+            for group_name, names in (("policy_objects", objects), ("held_out", held_out)):
+                pred, sim = [], []
+                for o in names:
+                    ok = torch.isfinite(random_cost[o])
+                    pred.append(fitted.predict(theta[o], random_psi[o][ok])[0])
+                    sim.append(random_cost[o][ok])
+                scores[group_name] = spearman(torch.cat(pred), torch.cat(sim))
+        kernels_on_random[name] = scores
     report = {
         "task": args.task, "env_id": env_id, "objects": objects, "held_out": held_out,
         "spearman": pooled["held_out"],
@@ -291,8 +317,10 @@ def main() -> None:
         "ucb_best_mean": sum(ucb_best.values()) / len(ucb_best),
         "random_best_mean": sum(random_best.values()) / len(random_best),
         "kernels_leave_one_object_out": kernels,
+        "kernels_on_random_controls": kernels_on_random,
         "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,
-        "iterations": args.iterations, "initial": args.initial, "kernel": args.kernel, "psi_features": args.psi_features,
+        "iterations": args.iterations, "initial": args.initial, "kernel": args.kernel, "control_nu": args.control_nu,
+        "psi_features": args.psi_features,
         "prior_mean": args.prior_mean, "seed": args.seed, "executed": executed,
         "wall_s": round(time.monotonic() - start, 1),
     }

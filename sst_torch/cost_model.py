@@ -20,7 +20,9 @@ The model is a BoTorch :class:`~botorch.models.SingleTaskGP` over GP inputs
     ARD lengthscales and BoTorch's dimension-scaled log-normal lengthscale prior. The
     product says: two executions are alike only if both the shapes and the controls are
     alike. Matern-5/2 lets the cost change faster than an RBF allows, which the pour
-    cost (a fraction of particles, with sharp edges between spilling and not) needs.
+    cost (a fraction of particles, with sharp edges between spilling and not) needs;
+    :attr:`CostModelConfig.control_nu` makes the control factor rougher still (1.5 or
+    0.5).
   * ``"rbf"``: BoTorch's default, one RBF kernel with ARD over all `k + 6` dims and the
     dimension-scaled prior, no output scale.
 
@@ -37,6 +39,7 @@ from __future__ import annotations
 import copy
 import math
 import warnings
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from os import PathLike
 from pathlib import Path
@@ -85,6 +88,8 @@ PsiFeatures = Literal["points", "direction"]
 _PSI_FEATURES = ("points", "direction")
 PriorMean = Literal["learned", "worst"]
 _PRIOR_MEANS = ("learned", "worst")
+#: The Matern smoothness values GPyTorch's MaternKernel supports.
+_NUS = (0.5, 1.5, 2.5)
 #: Length (m) below which ``p2 - p1`` counts as no direction in the ``"direction"`` features.
 _DIRECTION_EPS = 1e-6
 #: A latent dim whose range is at most ``_ZERO_WIDTH_ATOL + _ZERO_WIDTH_RTOL * max|theta|``
@@ -106,6 +111,11 @@ class CostModelConfig:
         kernel: ``"product"`` (shape kernel times control kernel, Matern-5/2, ARD) or
             ``"rbf"`` (one RBF with ARD over all dims). Ignored when a ``covar_module``
             is passed to :class:`CostModel`.
+        control_nu: Smoothness of the product kernel's Matern control factor: 2.5
+            (default), 1.5 or 0.5 (the roughest: the exponential kernel, whose sample
+            paths are continuous but nowhere differentiable). Ignored by ``"rbf"``.
+            The shape factor stays Matern-5/2. Compared on pouring and scooping data in
+            the project README (*Cost model*).
         theta_margin: Margin added on each side of the theta range of the training
             latents, as a fraction of that range, when the theta bounds are derived
             from data.
@@ -139,6 +149,7 @@ class CostModelConfig:
     """
 
     kernel: KernelName = "product"
+    control_nu: float = 2.5
     psi_features: PsiFeatures = "points"
     prior_mean: PriorMean = "learned"
     theta_margin: float = 0.1
@@ -148,6 +159,8 @@ class CostModelConfig:
     def __post_init__(self) -> None:
         if self.kernel not in _KERNELS:
             raise ConfigError(f"kernel={self.kernel!r} is unknown; use one of {_KERNELS}.")
+        if self.control_nu not in _NUS:
+            raise ConfigError(f"control_nu={self.control_nu!r} is not a Matern smoothness; use one of {_NUS}.")
         if self.prior_mean not in _PRIOR_MEANS:
             raise ConfigError(f"prior_mean={self.prior_mean!r} is unknown; use one of {_PRIOR_MEANS}.")
         if self.psi_features not in _PSI_FEATURES:
@@ -206,12 +219,14 @@ def latent_bounds(latents: Tensor, *, margin: float = 0.1) -> Tensor:
     return torch.stack([lo - pad, hi + pad])
 
 
-def build_kernel(name: KernelName, *, dim_theta: int) -> Kernel:
+def build_kernel(name: KernelName, *, dim_theta: int, control_nu: float = 2.5) -> Kernel:
     r"""Build one of the named kernels over GP inputs `n x (k + 6)`.
 
     Args:
         name: ``"product"`` or ``"rbf"`` (see the module docstring).
         dim_theta: ``k``, the latent dimension; the psi dims follow the theta dims.
+        control_nu: The Matern smoothness of the product kernel's control factor
+            (:attr:`CostModelConfig.control_nu`).
 
     Returns:
         A GPyTorch kernel, in float64.
@@ -224,9 +239,12 @@ def build_kernel(name: KernelName, *, dim_theta: int) -> Kernel:
     shape = get_covar_module_with_dim_scaled_prior(
         ard_num_dims=dim_theta, use_rbf_kernel=False, active_dims=list(range(dim_theta))
     )
+    if control_nu not in _NUS:
+        raise ConfigError(f"control_nu={control_nu!r} is not a Matern smoothness; use one of {_NUS}.")
     control = get_covar_module_with_dim_scaled_prior(
         ard_num_dims=PSI_DIM, use_rbf_kernel=False, active_dims=list(range(dim_theta, d))
     )
+    control.nu = control_nu
     return ScaleKernel(shape * control).to(DTYPE)
 
 
@@ -502,7 +520,7 @@ class CostModel:
         if self._covar_template is not None:
             covar = copy.deepcopy(self._covar_template)
         else:
-            covar = build_kernel(self.config.kernel, dim_theta=k)
+            covar = build_kernel(self.config.kernel, dim_theta=k, control_nu=self.config.control_nu)
         likelihood = (
             copy.deepcopy(self._likelihood_template) if self._likelihood_template is not None else None
         )
@@ -665,6 +683,7 @@ def compare_kernels(
     group: Tensor | None = None,
     seed: int = 0,
     psi_features: PsiFeatures = "points",
+    configs: Mapping[str, CostModelConfig] | None = None,
 ) -> dict[str, dict[str, float]]:
     r"""Compare kernels by cross-validation on held-out data.
 
@@ -679,9 +698,12 @@ def compare_kernels(
         group: Optional `n` integer tensor, e.g. the object index of each point.
         seed: Seed of the random fold assignment.
         psi_features: :attr:`CostModelConfig.psi_features` of every model compared.
+        configs: Named model settings to compare instead of ``kernels`` (e.g. kernels
+            with another :attr:`CostModelConfig.control_nu`); ``psi_features`` is then
+            each config's own.
 
     Returns:
-        For each kernel: ``rmse``, ``nlpd`` (mean negative log predictive density, with
+        For each kernel (or each name of ``configs``): ``rmse``, ``nlpd`` (mean negative log predictive density, with
         the fitted noise) and ``spearman`` of the held-out predictions.
     """
     X = _inputs(theta, psi)
@@ -700,12 +722,14 @@ def compare_kernels(
     else:
         folds = torch.unique(torch.as_tensor(group), return_inverse=True)[1]
     tb = latent_bounds(X[:, :k])
+    if configs is None:
+        configs = {name: CostModelConfig(kernel=name, psi_features=psi_features) for name in kernels}
     out: dict[str, dict[str, float]] = {}
-    for name in kernels:
+    for name, config in configs.items():
         mus, sds, noises, ys = [], [], [], []
         for f in folds.unique():
             test = folds == f
-            m = CostModel(psi_bounds=psi_bounds, theta_bounds=tb, config=CostModelConfig(kernel=name, psi_features=psi_features))
+            m = CostModel(psi_bounds=psi_bounds, theta_bounds=tb, config=config)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ModelFitWarning)
                 m.fit(X[~test, :k], X[~test, k:], cost[~test])

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 TOY = ROOT / "tests" / "sst_torch"
 
@@ -41,7 +43,14 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert set(report["spearman_own_half"]) == set(report["spearman_retest"]) == set(report["held_out"])
     # the toy cost is deterministic, so a re-run with other seeds ranks identically
     assert all(v > 0.999 for v in report["spearman_retest"].values())
-    assert set(report["kernels_leave_one_object_out"]) == {"product", "rbf"}
+    kernels = {"product", "product_nu1.5", "product_nu0.5", "rbf"}
+    assert set(report["kernels_leave_one_object_out"]) == kernels
+    # each kernel fitted on the collected data, scored on the random controls; the
+    # collecting kernel (the default product) is the model scored above
+    on_random = report["kernels_on_random_controls"]
+    assert set(on_random) == kernels and report["control_nu"] == 2.5
+    assert on_random["product"]["held_out"] == pytest.approx(report["spearman"], abs=1e-9)
+    assert on_random["product"]["policy_objects"] == pytest.approx(report["spearman_policy_objects"], abs=1e-9)
     # On the smooth toy cost, more controls drawn like the test controls rank them
     # better (measured: 5 per object 0.40, 20 per object 0.70, and 0.86 with the
     # collected data added, against the collection's 0.45): this separates coverage from

@@ -190,6 +190,22 @@ def test_save_load_roundtrip_weights_only(tmp_path: Path) -> None:
     )
 
 
+def test_control_nu_sets_the_control_factor_and_survives_save_and_load(tmp_path: Path) -> None:
+    theta, psi, cost = data(30)
+    model = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(control_nu=0.5)).fit(theta, psi, cost)
+    shape, control = model.model.covar_module.base_kernel.kernels
+    assert shape.nu == 2.5 and control.nu == 0.5  # the shape factor stays Matern-5/2
+    assert list(control.active_dims) == list(range(2, 8))
+    default = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
+    # a rougher kernel is another model: its predictions between the data differ
+    between = (psi[:10] + psi[10:20]) / 2
+    assert not torch.allclose(model.predict(theta[:10], between)[0], default.predict(theta[:10], between)[0], atol=1e-3)
+    model.save(tmp_path / "m.pt")
+    loaded = CostModel.load(tmp_path / "m.pt")
+    assert loaded.config.control_nu == 0.5 and loaded.model.covar_module.base_kernel.kernels[1].nu == 0.5
+    torch.testing.assert_close(loaded.predict(theta, between[0])[0], model.predict(theta, between[0])[0])
+
+
 def test_bad_settings_raise() -> None:
     with pytest.raises(InputDataError, match="out of order"):
         CostModel(psi_bounds=PSI_BOUNDS.flip(0))
@@ -197,6 +213,8 @@ def test_bad_settings_raise() -> None:
         CostModel(psi_bounds=torch.zeros(2, 5))
     with pytest.raises(ConfigError, match="kernel"):
         CostModelConfig(kernel="linear")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"control_nu=1.0 is not a Matern smoothness; use one of \(0.5, 1.5, 2.5\)"):
+        CostModelConfig(control_nu=1.0)
     with pytest.raises(ConfigError, match="theta_margin"):
         CostModelConfig(theta_margin=-1.0)
     with pytest.raises(ConfigError, match="prior_mean='zero'"):
