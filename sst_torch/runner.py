@@ -9,7 +9,8 @@ per job, in order.
   loaded). Each worker keeps one environment, so one PyBullet client, per env id and
   kwargs, and reuses it across jobs and batches. A worker that crashes (segfault,
   ``os._exit``) or runs past ``job_timeout_s`` gives that job an error result and is
-  replaced; the rest of the batch goes on.
+  replaced; the rest of the batch goes on. One found dead between jobs (killed, OOM)
+  is replaced before it is given one.
 - ``backend="ray"``: the same jobs as Ray tasks, on ``ray.init(address=...)`` or a
   local instance (the optional ``ray`` extra).
 - With ``cache_dir``, every finished job is written atomically to
@@ -239,6 +240,7 @@ class RunnerConfig:
     Attributes:
         backend: ``"local"`` (spawned process pool) or ``"ray"``.
         n_workers: Local worker processes; None means ``min(os.cpu_count(), jobs)``.
+            Ignored by ``backend="ray"``, which uses the cluster's CPUs.
         cache_dir: Folder of the on-disk result cache; None disables caching. A result
             is stored under :attr:`Job.key`, a hash of the env id, env module, env
             kwargs, object, psi and seed: not of the env's code or physics. After a
@@ -247,8 +249,9 @@ class RunnerConfig:
             of the old env are reused.
         progress: Show a tqdm progress bar.
         job_timeout_s: A local job running longer than this is killed and gets an
-            error result; None means no limit.
+            error result; None means no limit. Ignored by ``backend="ray"``.
         ray_address: Address for ``ray.init``; None starts (or joins) a local instance.
+            Only with ``backend="ray"``.
     """
 
     backend: Literal["local", "ray"] = "local"
@@ -265,6 +268,11 @@ class RunnerConfig:
             raise ConfigError(f"n_workers={self.n_workers} must be >= 1 (or None for the CPU count).")
         if self.job_timeout_s is not None and not self.job_timeout_s > 0:
             raise ConfigError(f"job_timeout_s={self.job_timeout_s} must be > 0 (or None).")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ConfigError(
+                f"ray_address={self.ray_address!r} needs backend='ray', but backend={self.backend!r}; "
+                "pass backend='ray' to use that cluster, or ray_address=None to run locally."
+            )
 
 
 class _Worker:
@@ -275,6 +283,17 @@ class _Worker:
         child.close()
         self.job: Job | None = None
         self.started = 0.0
+        self.used = False  # whether it was ever sent a job
+
+    def exit_status(self) -> str:
+        """How the process ended, e.g. ``"exit code -9, SIGKILL"`` (a segfault is SIGSEGV)."""
+        code = self.proc.exitcode
+        if code is not None and code < 0:
+            try:
+                return f"exit code {code}, {signal.Signals(-code).name}"
+            except ValueError:
+                pass
+        return f"exit code {code}"
 
     def stop(self, *, kill: bool = False) -> None:
         if not kill:
@@ -331,7 +350,14 @@ class Runner:
             data = json.loads(path.read_text())
         except (OSError, ValueError):
             return None  # unreadable: run again
-        return JobResult(key=key, cost=float(data["cost"]), info=data["info"], cached=True)
+        if not isinstance(data, dict):
+            return None  # wrong shape (a hand edit, another writer): run again
+        cost, info, error = data.get("cost"), data.get("info"), data.get("error")
+        if isinstance(cost, bool) or not isinstance(cost, (int, float)) or not isinstance(info, dict):
+            return None  # NaN is fine: json writes and reads it as the bare token NaN
+        if error is not None:
+            return None  # error results are never cached but retried: not an entry of ours
+        return JobResult(key=key, cost=float(cost), info=info, cached=True)
 
     def _store(self, job: Job, result: JobResult) -> None:
         path = self._cache_path(job.key)
@@ -403,8 +429,18 @@ class Runner:
             while queue and idle:
                 w = idle.pop()
                 job = queue.pop()
-                w.job, w.started = job, time.monotonic()
-                w.conn.send(job)
+                sent = w.proc.is_alive()
+                if sent:
+                    try:
+                        w.conn.send(job)
+                    except OSError:  # BrokenPipeError, ConnectionResetError: it died just now
+                        sent = False
+                if not sent and w.used:  # it died while idle (killed, OOM): a fresh one takes the job
+                    idle.append(self._replace(w))
+                    queue.append(job)
+                    continue
+                # Not sent to a fresh worker: it died at start, and the job gets a WorkerCrash below.
+                w.job, w.started, w.used = job, time.monotonic(), True
                 busy.append(w)
             wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=1.0)
             for w in list(busy):
@@ -416,10 +452,11 @@ class Runner:
                     if w.conn.poll():
                         raw = w.conn.recv()
                 except (EOFError, OSError):
-                    crashed = "the worker process closed its pipe"
+                    w.proc.join(timeout=5)  # the pipe closes as it dies: wait for its exit code
+                    crashed = f"the worker process closed its pipe ({w.exit_status()})"
                 if raw is None and crashed is None:
                     if not w.proc.is_alive():
-                        crashed = f"the worker process died (exit code {w.proc.exitcode})"
+                        crashed = f"the worker process died ({w.exit_status()})"
                     elif timeout is not None and time.monotonic() - w.started > timeout:
                         crashed = f"the job ran past job_timeout_s={timeout} and was killed"
                     else:
@@ -427,13 +464,18 @@ class Runner:
                 busy.remove(w)
                 w.job = None
                 if crashed is not None:
-                    w.stop(kill=True)
-                    self._workers.remove(w)
-                    w = _Worker(self._ctx)
-                    self._workers.append(w)
+                    w = self._replace(w)
                     raw = {"cost": float("nan"), "info": {}, "error": f"WorkerCrash: {crashed}"}
                 idle.append(w)
                 finish(job, raw)
+
+    def _replace(self, w: _Worker) -> _Worker:
+        """Kill ``w`` and put a fresh worker in its place in the pool."""
+        w.stop(kill=True)
+        self._workers.remove(w)
+        fresh = _Worker(self._ctx)
+        self._workers.append(fresh)
+        return fresh
 
     def _run_ray(self, jobs: list[Job], finish: Any) -> None:
         try:

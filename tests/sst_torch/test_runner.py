@@ -19,6 +19,7 @@ if str(HERE) not in sys.path:
 import sst_toy_env  # noqa: E402
 from sst_toy_env import ENV_ID, targets, toy_cost  # noqa: E402
 
+from sst_torch.atomic import atomic_json_dump  # noqa: E402
 from sst_torch.errors import ConfigError, InputDataError  # noqa: E402
 from sst_torch.runner import Job, Runner, RunnerConfig  # noqa: E402
 
@@ -67,10 +68,29 @@ def test_crashing_worker_gives_error_result_only_for_its_job(tmp_path: Path) -> 
     for job, res, crash in zip(jobs, results, crashing):
         if crash:
             assert not res.ok and "WorkerCrash" in res.error
+            assert "exit code 3" in res.error  # the toy env's os._exit(3): tells a segfault from a kill
             assert res.cost != res.cost  # NaN
         else:
             assert res.ok and res.cost == pytest.approx(toy_cost(job.object, job.psi), abs=1e-5)
     assert all(r.ok for r in after)
+
+
+def test_worker_killed_while_idle_is_replaced_and_no_job_lost(tmp_path: Path) -> None:
+    log = tmp_path / "log.jsonl"
+    jobs = make_jobs(6, log_path=str(log))
+    with Runner(RunnerConfig(n_workers=2, progress=False)) as runner:
+        runner.run(make_jobs(2))
+        victim = runner._workers[0].proc
+        os.kill(victim.pid, signal.SIGKILL)  # dies while idle (OOM killer, a user's kill)
+        victim.join(timeout=30)
+        assert victim.exitcode == -signal.SIGKILL
+        results = runner.run(jobs)
+        again = runner.run(make_jobs(2))  # the pool stays usable
+        assert victim not in [w.proc for w in runner._workers]
+    assert all(r.ok for r in results + again)
+    for job, res in zip(jobs, results):
+        assert res.cost == pytest.approx(toy_cost(job.object, job.psi), abs=1e-5)
+    assert sorted(e["seed"] for e in read_log(log)) == [j.seed for j in jobs]  # each ran exactly once
 
 
 def test_env_exception_and_timeout_become_error_results(tmp_path: Path) -> None:
@@ -105,6 +125,45 @@ def test_cache_skips_finished_jobs_but_retries_errors(tmp_path: Path) -> None:
             assert a.cost == b.cost
     assert len(list(cache.glob("*.json"))) == n_ok
     assert not list(cache.glob(".*.tmp"))
+
+
+_BAD_CACHE_ENTRIES = [
+    "[]",
+    "{}",
+    "null",
+    '{"cost": null, "info": {}}',
+    '{"cost": "0.5", "info": {}}',
+    '{"cost": true, "info": {}}',
+    '{"cost": 0.5, "info": []}',
+    '{"cost": 0.5, "info": {}, "error": 1}',
+    '{"cost": 0.5, "info": {}, "error": "boom"}',  # error results are retried, never cached
+]
+
+
+@pytest.mark.parametrize("content", _BAD_CACHE_ENTRIES)
+def test_cache_entry_of_wrong_shape_is_run_again_and_replaced(tmp_path: Path, content: str) -> None:
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    job = make_jobs(1)[0]
+    (cache / f"{job.key}.json").write_text(content)
+    with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(cache))) as runner:
+        (res,) = runner.run([job])
+        assert runner.n_executed == 1
+    assert res.ok and not res.cached
+    assert res.cost == pytest.approx(toy_cost(job.object, job.psi), abs=1e-5)
+    assert json.loads((cache / f"{job.key}.json").read_text())["cost"] == res.cost  # overwritten
+
+
+def test_cache_entry_with_nan_cost_is_a_hit(tmp_path: Path) -> None:
+    # A finished job may report a NaN cost; json stores it as the bare token NaN.
+    cache = tmp_path / "cache"
+    job = make_jobs(1)[0]
+    entry = {"job": job.to_dict(), "cost": float("nan"), "info": {"name": job.object}}
+    atomic_json_dump(entry, cache / f"{job.key}.json")
+    with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(cache))) as runner:
+        (res,) = runner.run([job])
+        assert runner.n_executed == 0
+    assert res.ok and res.cached and res.cost != res.cost and res.info == {"name": job.object}
 
 
 def test_interrupted_batch_leaves_no_stale_result_for_the_next(tmp_path: Path) -> None:
@@ -195,5 +254,8 @@ def test_bad_jobs_and_settings_raise() -> None:
         RunnerConfig(backend="dask")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="n_workers"):
         RunnerConfig(n_workers=0)
+    with pytest.raises(ConfigError, match=r"ray_address='10\.0\.0\.1:6379'.*backend='local'"):
+        RunnerConfig(backend="local", ray_address="10.0.0.1:6379")
+    assert RunnerConfig(backend="ray", ray_address="10.0.0.1:6379").ray_address == "10.0.0.1:6379"
     a = Job(ENV_ID, "cup_a", (0.0,) * 6, seed=0)
     assert a.key == Job(ENV_ID, "cup_a", [0] * 6, seed=0).key != Job(ENV_ID, "cup_a", (0.0,) * 6, seed=1).key
