@@ -46,8 +46,17 @@ def synthetic(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
     return theta, psi, cost
 
 
-def main() -> None:
+def parse_args() -> Args:
+    """The arguments, checked before any fit."""
     args = parse_dataclass_args(Args, __doc__)
+    for name in ("start", "add", "rounds"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name} must be at least 1; got {getattr(args, name)}")
+    return args
+
+
+def main() -> None:
+    args = parse_args()
     if args.quick:
         args.start, args.rounds = 30, 2
     torch.manual_seed(args.seed)  # seeding: the data come from args.seed

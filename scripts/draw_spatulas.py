@@ -8,9 +8,11 @@ expert (:func:`envs.demos.find_scoop_demo`: the grid, re-scored and verified on
 held-out reset seeds, succeeding on at least half of them) finds a demonstration. It
 stops after ``--count`` admissions or ``--max-draws`` draws, and writes every draw with
 its verdict (admitted or why not) to the JSON, atomically after each draw; ``--resume``
-continues a file. Nothing about the physics or the expert depends on the draws: this
-is rejection sampling of the shape family against the expert. The five spatulas added
-to the catalogue in version 0.2 came from::
+continues a file. An existing ``--json`` is refused unless ``--resume`` (continue it) or
+``--overwrite`` (start again, replacing it at the first draw) is given. Nothing about
+the physics or the expert depends on the draws: this is rejection sampling of the shape
+family against the expert. The five spatulas added to the catalogue in version 0.2
+came from::
 
     python scripts/draw_spatulas.py --seed 2026 --count 5 --json results/spatula_draws.json
 """
@@ -42,6 +44,8 @@ class Args:
     """Where to write the draws and their verdicts (atomically, after each draw)."""
     resume: bool = False
     """Continue the draws recorded in --json instead of starting again."""
+    overwrite: bool = False
+    """Start again even though --json exists, replacing its draws (refused with --resume)."""
 
 
 def parse_args() -> Args:
@@ -49,6 +53,13 @@ def parse_args() -> Args:
     for name in ("count", "max_draws"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be at least 1; got {getattr(args, name)}")
+    if args.resume and args.overwrite:
+        raise SystemExit("--resume continues --json and --overwrite replaces it; give one of them, not both.")
+    if Path(args.json).exists() and not (args.resume or args.overwrite):
+        raise SystemExit(
+            f"{args.json} exists; add --resume to continue its draws, --overwrite to replace them, "
+            "or choose another --json."
+        )
     return args
 
 

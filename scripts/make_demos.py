@@ -4,7 +4,10 @@ The experts are scripted from each object's geometry and verified in simulation;
 :func:`envs.demos.find_pour_demo` and :func:`envs.demos.find_scoop_demo`. A spatula whose
 scripted scoop grid finds nothing within the bound gets a seeded cross-entropy search
 over psi from the grid's best (:func:`envs.demos.search_scoop_demo`, seed ``--seed``);
-objects that still fail are listed under ``"failed"`` in the JSON. Example::
+objects that still fail are listed under ``"failed"`` in the JSON; when every requested
+object fails, nothing is written (the script exits non-zero and the file stays as it was).
+``--update`` checks the existing file (a demo file of the same ``--task``) before any
+search starts. Example::
 
     python scripts/make_demos.py --task pour
 
@@ -51,7 +54,39 @@ class Args:
 
 
 def parse_args() -> Args:
-    return parse_dataclass_args(Args, __doc__)
+    """The arguments, checked before anything runs (a scoop search takes minutes)."""
+    args = parse_dataclass_args(Args, __doc__)
+    for name, low in (("num_seeds", 1), ("cem_iterations", 1), ("cem_population", 1), ("seed", 0)):
+        if getattr(args, name) < low:
+            raise SystemExit(f"--{name.replace('_', '-')} must be at least {low}; got {getattr(args, name)}")
+    if args.seed >= 2**32:  # np.random.seed's range
+        raise SystemExit(f"--seed must be below 2**32; got {args.seed}")
+    return args
+
+
+def read_existing(path: Path, task: str) -> dict:
+    """The demo file ``path`` that ``--update`` merges into (``{}`` if there is none),
+    checked before any search so that a bad file cannot lose a search's result."""
+    if not path.exists():
+        return {}
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SystemExit(f"--update: cannot read {path} as JSON ({exc}); fix it, or write to --out PATH.") from None
+    if not isinstance(old, dict) or not isinstance(old.get("demos"), dict):
+        raise SystemExit(
+            f'--update: {path} is not a demo file (no "demos" object); fix it, or write to --out PATH.'
+        )
+    if not isinstance(old.get("failed", {}), dict):
+        raise SystemExit(
+            f'--update: {path} has a "failed" entry that is not an object; fix it, or write to --out PATH.'
+        )
+    if old.get("task") != task:
+        raise SystemExit(
+            f"--update: {path} holds demonstrations of task {old.get('task')!r}, not --task {task!r}; "
+            "pick the matching --task, or write to --out PATH."
+        )
+    return old
 
 
 def main() -> None:
@@ -76,6 +111,7 @@ def main() -> None:
             f"--objects without --update would rewrite {package_file} with only {names}, losing every "
             "other object's demonstrations; add --update to replace just these, or write to --out PATH."
         )
+    old = read_existing(out, args.task) if args.update else {}
     # objects outside the catalogue (e.g. retired spatulas) are still built by name
     env = gym.make(env_id, **({"objects": names} if names else {})).unwrapped
     names = names or list(env.object_names)
@@ -107,9 +143,12 @@ def main() -> None:
         print(name, [(d["label"], round(d["cost"], 3), [round(x, 4) for x in d["psi"]]) for d in found if d["meets_bound"]],
               f"{time.time() - t0:.0f}s", flush=True)
     env.close()
-    old: dict = {}
-    if args.update and out.exists():
-        old = json.loads(out.read_text())
+    if not result:  # an empty file would replace every demonstration there was
+        raise SystemExit(
+            f"every requested object failed ({', '.join(failures)}; see the FAILED lines above); "
+            f"nothing was written, {out} is unchanged."
+        )
+    if old:
         result = {**{k: v for k, v in old["demos"].items() if k not in names}, **result}
         failures = {**{k: v for k, v in old.get("failed", {}).items() if k not in names}, **failures}
     payload = {

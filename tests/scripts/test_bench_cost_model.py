@@ -40,3 +40,16 @@ def test_bench_cost_model_quick_writes_json(tmp_path, script_module):
     # can stay in a slightly worse likelihood basin (1.18x cold at seed 0, up to 1.28x
     # on seeds 1-3; equal from 60 points on), so 1.5x cold, not equality.
     assert result["warm_rmse"] < 1.5 * result["cold_rmse"]
+
+
+def test_bench_cost_model_refuses_counts_below_one_before_fitting(tmp_path):
+    out = tmp_path / "bench.json"
+    out.write_text('{"kept": true}\n')
+    for flag in ("--rounds", "--add", "--start"):
+        proc = subprocess.run(
+            [sys.executable, str(ROOT / "scripts" / "bench_cost_model.py"), flag, "0", "--json", str(out)],
+            capture_output=True, text=True, cwd=ROOT, timeout=120,
+        )
+        assert proc.returncode != 0 and f"{flag} must be at least 1; got 0" in proc.stderr, proc.stderr[-2000:]
+        assert proc.stdout == ""  # nothing was fitted or printed
+        assert out.read_text() == '{"kept": true}\n'

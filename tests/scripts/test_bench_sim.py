@@ -34,3 +34,23 @@ def test_bench_sim_quick_writes_json(tmp_path):
     # cycles still allocate (about 20 MB measured, then about 0 per further 5 cycles), so
     # this is no leak check; tests/envs/test_env_api.py checks 20 cycles after warm-up.
     assert math.isfinite(result["rss_growth_mb"]) and result["rss_growth_mb"] < 100.0
+
+
+def test_bench_sim_refuses_bad_counts_before_any_episode(tmp_path):
+    out = tmp_path / "bench.json"
+    out.write_text('{"kept": true}\n')
+    cases = [
+        (["--episodes", "0"], "--episodes must be at least 1; got 0"),
+        (["--parallel-episodes", "0"], "--parallel-episodes must be at least 1; got 0"),
+        (["--rss-cycles", "-1"], "--rss-cycles must be at least 0; got -1"),
+        (["--seed", "-1"], "--seed must be at least 0; got -1"),
+        (["--task", "pur"], "--task 'pur' is unknown"),
+    ]
+    for argv, message in cases:
+        proc = subprocess.run(
+            [sys.executable, str(ROOT / "scripts" / "bench_sim.py"), *argv, "--json", str(out)],
+            capture_output=True, text=True, cwd=ROOT, timeout=120,
+        )
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+        assert proc.stdout == ""  # no result was printed
+        assert out.read_text() == '{"kept": true}\n'

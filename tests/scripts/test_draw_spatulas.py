@@ -47,3 +47,15 @@ def test_bad_input_is_refused(tmp_path):
     assert wrong_seed.returncode != 0 and "--seed 2" in wrong_seed.stderr
     zero = _run("--count", "0", "--json", str(path))
     assert zero.returncode != 0 and "--count must be at least 1" in zero.stderr
+
+
+def test_an_existing_output_is_kept_unless_resumed_or_overwritten(tmp_path):
+    path = tmp_path / "draws.json"
+    path.write_text(json.dumps({"seed": 1, "count": 1, "draws": [{"index": 0, "admitted": False, "reason": "old"}]}))
+    before = path.read_bytes()
+    fresh = _run("--seed", "1", "--json", str(path))  # would have replaced the file at its first draw
+    assert fresh.returncode != 0 and "exists; add --resume to continue its draws, --overwrite" in fresh.stderr
+    both = _run("--seed", "1", "--json", str(path), "--resume", "--overwrite")
+    assert both.returncode != 0 and "give one of them, not both" in both.stderr
+    assert "draw 0" not in fresh.stdout + both.stdout  # nothing was simulated
+    assert path.read_bytes() == before

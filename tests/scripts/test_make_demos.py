@@ -40,3 +40,98 @@ def test_make_demos_checks_names_and_protects_the_stored_file() -> None:
         proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert (ROOT / "envs" / "data" / "scoop_demos.json").read_bytes() == stored
+
+
+SCRIPT = ROOT / "scripts" / "make_demos.py"
+
+#: Runs make_demos.py with envs.demos.find_pour_demo replaced (argv: the script's flags),
+#: so that a run whose every search fails, or only some, takes seconds, not a search.
+#: The replacement finds a demonstration for the cups in FOUND and none for the others.
+PATCHED_RUN = """
+import runpy, sys
+sys.path.insert(0, {scripts!r})
+from envs import demos
+from envs.errors import DemoSearchError
+
+def find_pour_demo(env, name, side, *, seeds=(0, 1), bound=0.1):
+    if name in {found!r}:
+        return {{"label": side, "psi": [0.0] * 6, "cost": 0.0}}
+    raise DemoSearchError(f"test: no {{side}} pour of {{name}}")
+
+demos.find_pour_demo = find_pour_demo
+sys.argv = [{script!r}, *sys.argv[1:]]
+runpy.run_path({script!r}, run_name="__main__")
+"""
+
+
+def _run_patched(argv: list[str], found: list[str]) -> subprocess.CompletedProcess:
+    code = PATCHED_RUN.format(scripts=str(ROOT / "scripts"), script=str(SCRIPT), found=found)
+    return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=300, cwd=ROOT)
+
+
+def test_make_demos_refuses_counts_below_one_before_anything_runs(tmp_path: Path) -> None:
+    stored = (ROOT / "envs" / "data" / "pour_demos.json").read_bytes()
+    out = tmp_path / "pour.json"
+    out.write_bytes(stored)
+    cases = [
+        (["--num-seeds", "0"], "--num-seeds must be at least 1; got 0"),
+        (["--cem-iterations", "0"], "--cem-iterations must be at least 1; got 0"),
+        (["--cem-population", "-1"], "--cem-population must be at least 1; got -1"),
+        (["--seed", "-1"], "--seed must be at least 0; got -1"),
+    ]
+    for argv, message in cases:
+        proc = subprocess.run(
+            [sys.executable, str(SCRIPT), "--task", "pour", *argv, "--out", str(out)],
+            capture_output=True, text=True, timeout=120, cwd=ROOT,
+        )
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+        assert out.read_bytes() == stored
+    # without --out the target is the package's own file, which used to be emptied
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--task", "pour", "--num-seeds", "0"],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )
+    assert proc.returncode != 0 and "--num-seeds must be at least 1; got 0" in proc.stderr, proc.stderr[-2000:]
+    assert (ROOT / "envs" / "data" / "pour_demos.json").read_bytes() == stored
+
+
+def test_make_demos_writes_nothing_when_every_object_fails(tmp_path: Path) -> None:
+    stored = (ROOT / "envs" / "data" / "pour_demos.json").read_bytes()
+    out = tmp_path / "pour.json"
+    out.write_bytes(stored)
+    for update in ([], ["--update"]):  # --update would drop the old demos of these cups
+        proc = _run_patched(["--task", "pour", "--objects", "cup_mug,cup_bowl", *update, "--out", str(out)], found=[])
+        assert proc.returncode != 0, proc.stderr[-2000:]
+        assert "every requested object failed (cup_mug, cup_bowl" in proc.stderr, proc.stderr[-2000:]
+        assert "nothing was written" in proc.stderr
+        assert "FAILED cup_mug: test: no left pour of cup_mug" in proc.stdout
+        assert out.read_bytes() == stored
+
+
+def test_make_demos_writes_the_found_and_lists_the_failed_when_some_fail(tmp_path: Path) -> None:
+    out = tmp_path / "pour.json"
+    proc = _run_patched(["--task", "pour", "--objects", "cup_mug,cup_bowl", "--out", str(out)], found=["cup_mug"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    made = json.loads(out.read_text())
+    assert list(made["demos"]) == ["cup_mug"] and [d["label"] for d in made["demos"]["cup_mug"]] == ["left", "right"]
+    assert made["failed"] == {"cup_bowl": ["test: no left pour of cup_bowl", "test: no right pour of cup_bowl"]}
+
+
+def test_make_demos_update_checks_the_existing_file_before_searching(tmp_path: Path) -> None:
+    pour = (ROOT / "envs" / "data" / "pour_demos.json").read_bytes()
+    cases = [
+        (json.dumps({"task": "scoop", "frame": "object frame"}).encode(), 'is not a demo file (no "demos" object)'),
+        (pour, "holds demonstrations of task 'pour', not --task 'scoop'"),
+        (b"{not json", "cannot read"),
+    ]
+    for i, (content, message) in enumerate(cases):
+        path = tmp_path / f"existing_{i}.json"
+        path.write_bytes(content)
+        # a scoop search takes minutes: the refusal has to come before it (and the timeout)
+        argv = ["--task", "scoop", "--objects", "spatula_wide", "--update", "--out", str(path)]
+        proc = subprocess.run(
+            [sys.executable, str(SCRIPT), *argv], capture_output=True, text=True, timeout=120, cwd=ROOT
+        )
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+        assert "spatula_wide" not in proc.stdout  # no object was searched
+        assert path.read_bytes() == content
