@@ -34,7 +34,7 @@ from _cli import parse_dataclass_args, task_env_id
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
 from sst_torch.cost_model import CostModelConfig
-from sst_torch.evaluation import Execution
+from sst_torch.evaluation import Execution, format_mean_ci
 from sst_torch.experiment import (
     ProtocolConfig,
     ProtocolResult,
@@ -88,6 +88,8 @@ class Args:
     """SST/FSST also score the controls in the cost model's data and this many perturbations of the best (SSTPolicyConfig.data_candidates; 0: uniform samples only, as in the paper)."""
     warm_start: bool = False
     """Warm-start the GP refits (7.4x faster refits; the committed results/ used it; a resumed run continues from the models saved beside each dataset, so it repeats the controls exactly)."""
+    control_nu: float = 2.5
+    """Matern smoothness of the cost model's control factor: 2.5, 1.5 or 0.5 (CostModelConfig.control_nu)."""
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
     no_progress: bool = False
@@ -103,15 +105,37 @@ def write_csv(executions: list[Execution], path: Path) -> None:
     atomic_write_bytes(buf.getvalue().encode(), path)
 
 
+#: The columns every ``executions.csv`` has (``anomaly`` and ``predicted`` came later).
+_CSV_COLUMNS = ("repetition", "object", "method", "seed", "cost")
+
+
 def read_csv(path: Path) -> list[Execution]:
     """The executions of a run's ``executions.csv`` (as :func:`write_csv` wrote them; files
-    written before a column was added read it as not recorded: no anomaly, NaN prediction)."""
+    written before a column was added read it as not recorded: no anomaly, NaN prediction).
+    A missing file, missing columns, a value that does not parse (named with its line) or
+    a file without executions exit with a message."""
+    if not path.is_file():
+        raise SystemExit(f"--from-csv {path}: no such file; give the executions.csv of a reproduce.py run.")
+    executions = []
     with path.open(newline="") as f:
-        return [
-            Execution(int(r["repetition"]), r["object"], r["method"], int(r["seed"]), float(r["cost"]),
-                      bool(int(r.get("anomaly") or 0)), float(r.get("predicted") or "nan"))
-            for r in csv.DictReader(f)
-        ]
+        reader = csv.DictReader(f)
+        missing = [c for c in _CSV_COLUMNS if c not in (reader.fieldnames or ())]
+        if missing:
+            raise SystemExit(
+                f"--from-csv {path}: the columns {missing} are missing (header {reader.fieldnames}); "
+                "give the executions.csv of a reproduce.py run."
+            )
+        for r in reader:
+            try:
+                executions.append(
+                    Execution(int(r["repetition"]), r["object"], r["method"], int(r["seed"]), float(r["cost"]),
+                              bool(int(r.get("anomaly") or 0)), float(r.get("predicted") or "nan"))
+                )
+            except (TypeError, ValueError) as exc:
+                raise SystemExit(f"--from-csv {path}, line {reader.line_num}: {exc} (row {dict(r)}).") from None
+    if not executions:
+        raise SystemExit(f"--from-csv {path} holds no executions.")
+    return executions
 
 
 def markdown_table(task: str, result: ProtocolResult) -> str:
@@ -121,7 +145,7 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
         if method in result.table:
             mean, ci, n = result.table[method]
             pm, pci, pn = per_object[method]
-            lines.append(f"| {method}-W | {mean:+.3f} ± {ci:.3f} (n={n}) | {pm:+.3f} ± {pci:.3f} (n={pn}) |")
+            lines.append(f"| {method}-W | {format_mean_ci(mean, ci)} (n={n}) | {format_mean_ci(pm, pci)} (n={pn}) |")
     lines += [
         "",
         "The paper's interval counts every execution; the last column averages each method's "
@@ -136,8 +160,16 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
             f"Left out: {sum(anomalous.values())} executions the env flagged anomalous ("
             + ", ".join(f"{m} {k}" for m, k in anomalous.items())
             + "). Counted at their simulated cost: "
-            + ", ".join(f"{m}-W {counted[m][0]:+.3f} ± {counted[m][1]:.3f}" for m in counted)
+            + ", ".join(f"{m}-W {format_mean_ci(*counted[m][:2])}" for m in counted)
             + ".",
+        ]
+    failed = {m: k for m, k in result.failed_executions.items() if k}
+    if failed:
+        lines += [
+            "",
+            f"Failed and left out (a failed simulation or a non-finite control): {sum(failed.values())} executions ("
+            + ", ".join(f"{m} {k}" for m, k in failed.items())
+            + "); a method is scored only where it ran.",
         ]
     return "\n".join(lines)
 
@@ -232,7 +264,7 @@ def main() -> None:
         executions=args.executions,
         n_components=args.n_components,
         acquisition=acquisition,
-        cost_model=CostModelConfig(warm_start=args.warm_start),
+        cost_model=CostModelConfig(warm_start=args.warm_start, control_nu=args.control_nu),
         policy=policy,
         seed=args.seed,
     )

@@ -18,7 +18,16 @@ from scipy import stats
 
 from sst_torch.errors import ConfigError, InputDataError
 
-__all__ = ["Execution", "Split", "mean_ci", "prediction_check", "protocol_splits", "relative_to_baseline"]
+__all__ = [
+    "Execution",
+    "Split",
+    "format_mean_ci",
+    "mean_ci",
+    "prediction_check",
+    "protocol_splits",
+    "relative_to_baseline",
+    "summarise",
+]
 
 
 @dataclass(frozen=True)
@@ -103,7 +112,8 @@ def mean_ci(values: Iterable[float], *, confidence: float = 0.95) -> tuple[float
         confidence: The interval's coverage, in ``(0, 1)``.
 
     Returns:
-        ``(mean, half_width)``; the half-width is 0 for a single value.
+        ``(mean, half_width)``; the half-width is NaN for a single value, whose spread
+        is unknown (:func:`format_mean_ci` prints it as ``n/a``).
     """
     x = np.asarray(list(values), dtype=float)
     if x.size == 0:
@@ -113,7 +123,7 @@ def mean_ci(values: Iterable[float], *, confidence: float = 0.95) -> tuple[float
     if not 0 < confidence < 1:
         raise ConfigError(f"confidence must lie in (0, 1); got {confidence}")
     if x.size == 1:
-        return float(x[0]), 0.0
+        return float(x[0]), math.nan
     sem = x.std(ddof=1) / math.sqrt(x.size)
     return float(x.mean()), float(stats.t.ppf(0.5 + confidence / 2, x.size - 1) * sem)
 
@@ -227,8 +237,13 @@ def summarise(results: Mapping[str, tuple[float, float, int]], *, baseline: str 
     short = baseline[0]
     lines = ["| | mean ± 95% CI | n |", "|---|---|---|"]
     for method, (mean, ci, n) in results.items():
-        lines.append(f"| {method}-{short} | {mean:+.3f} ± {ci:.3f} | {n} |")
+        lines.append(f"| {method}-{short} | {format_mean_ci(mean, ci)} | {n} |")
     return "\n".join(lines)
+
+
+def format_mean_ci(mean: float, half_width: float) -> str:
+    """``+0.123 ± 0.045``; ``+0.123 ± n/a`` where the interval is unknown (one sample)."""
+    return f"{mean:+.3f} ± {half_width:.3f}" if math.isfinite(half_width) else f"{mean:+.3f} ± n/a"
 
 
 def prediction_check(executions: Sequence[Execution]) -> dict[str, dict[str, float | int]]:

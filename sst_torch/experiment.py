@@ -125,6 +125,18 @@ class ProtocolConfig:
                 raise ConfigError(f"{name}={value!r} must be an integer >= 1")
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ConfigError(f"iterations={self.iterations!r} must be an integer >= 0")
+        # the sizes against each other, before the catalogue is read and CPD runs
+        if not (isinstance(self.n_shape, int) and isinstance(self.n_policy, int) and 0 < self.n_policy <= self.n_shape):
+            raise ConfigError(
+                f"need integers 0 < n_policy ({self.n_policy!r}) <= n_shape ({self.n_shape!r}): the policy "
+                "objects are drawn from the shape set"
+            )
+        if self.shape_space.encoder == "pca" and self.n_components > self.n_shape - 1:
+            raise ConfigError(
+                f"n_components={self.n_components} is too large for PCA on a shape set of n_shape={self.n_shape} "
+                f"objects (PCA needs n_shape >= n_components + 1); use n_components <= {self.n_shape - 1} "
+                "or a larger n_shape"
+            )
         if not isinstance(self.cross_demonstrations, bool):
             raise ConfigError(f"cross_demonstrations={self.cross_demonstrations!r} must be True or False")
         if self.trust_region is not None and not isinstance(self.trust_region, TrustRegionConfig):
@@ -383,6 +395,14 @@ class ProtocolResult:
         return dict(sorted(counts.items()))
 
     @property
+    def failed_executions(self) -> dict[str, int]:
+        """How many executions of each method failed (a NaN or inf cost: the simulation
+        failed, or the method gave a non-finite control); every method is listed. The
+        tables leave them out, so a method is scored only where it ran."""
+        counts = Counter(e.method for e in self.executions if not math.isfinite(e.cost))
+        return {m: counts.get(m, 0) for m in sorted({e.method for e in self.executions})}
+
+    @property
     def table_including_anomalous(self) -> dict[str, tuple[float, float, int]]:
         """:attr:`table` with the executions flagged anomalous counted at their cost."""
         return relative_to_baseline(self.executions, baseline="WARP", include_anomalous=True)
@@ -399,7 +419,8 @@ class ProtocolResult:
         with anomalous executions counted under ``"including_anomalous"``, and with one
         sample per (repetition, test object) under ``"per_object"``, and under
         ``"cost_model_on_test_objects"`` how the SST cost model's predictions at the
-        executed controls match their costs (:func:`prediction_check`)."""
+        executed controls match their costs (:func:`prediction_check`), and under
+        ``"failed"`` each method's failed executions (:attr:`failed_executions`)."""
         out: dict[str, Any] = {f"{m}-W": [mean, ci] for m, (mean, ci, _) in self.table.items()}
         out["n"] = {f"{m}-W": n for m, (_, _, n) in self.table.items()}
         out["including_anomalous"] = {
@@ -407,6 +428,7 @@ class ProtocolResult:
         }
         out["per_object"] = {f"{m}-W": [mean, ci, n] for m, (mean, ci, n) in self.table_per_object.items()}
         out["cost_model_on_test_objects"] = prediction_check(self.executions)
+        out["failed"] = self.failed_executions
         return out
 
 

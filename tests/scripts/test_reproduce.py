@@ -136,3 +136,37 @@ def test_executions_csv_round_trip_and_older_files(tmp_path, script_module):
     old.write_text("repetition,object,method,seed,cost\n0,cup_a,WARP,11,0.25\n")
     (row,) = reproduce.read_csv(old)
     assert row.cost == 0.25 and row.anomaly is False and math.isnan(row.predicted)
+
+
+def test_a_bad_executions_csv_is_named_with_its_line(tmp_path, script_module):
+    reproduce = script_module("reproduce")
+    header = "repetition,object,method,seed,cost\n"
+    cases = {
+        "missing.csv": (None, "no such file"),
+        "columns.csv": ("a,b\n1,2\n", "the columns ['repetition', 'object', 'method', 'seed', 'cost'] are missing"),
+        "blank.csv": (header + "0,cup_a,WARP,11,0.25\n0,cup_a,SST,11,\n", "line 3: could not convert string to float"),
+        "empty.csv": (header, "holds no executions"),
+    }
+    for name, (text, message) in cases.items():
+        path = tmp_path / name
+        if text is not None:
+            path.write_text(text)
+        with pytest.raises(SystemExit, match=re.escape(message)):
+            reproduce.read_csv(path)
+
+
+def test_the_table_names_failed_executions(script_module):
+    from sst_torch.evaluation import Execution
+    from sst_torch.experiment import ProtocolResult
+
+    reproduce = script_module("reproduce")
+    ex = [Execution(0, o, m, s, c) for o, m, s, c in [
+        ("cup_a", "WARP", 1, 0.5), ("cup_a", "SST", 1, 0.2), ("cup_a", "R", 1, float("nan")),
+        ("cup_b", "WARP", 2, 0.4), ("cup_b", "SST", 2, float("nan")), ("cup_b", "R", 2, float("nan")),
+    ]]
+    result = ProtocolResult.from_executions(ex)
+    assert result.failed_executions == {"R": 2, "SST": 1, "WARP": 0}
+    table = reproduce.markdown_table("pour", result)
+    # SST is scored on its one execution that ran, whose interval is unknown; R on none
+    assert "| SST-W | -0.300 ± n/a (n=1) | -0.300 ± n/a (n=1) |" in table and "| R-W" not in table
+    assert "Failed and left out (a failed simulation or a non-finite control): 3 executions (R 2, SST 1)" in table

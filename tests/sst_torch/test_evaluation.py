@@ -9,7 +9,15 @@ import pytest
 from scipy import stats
 
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.evaluation import Execution, mean_ci, prediction_check, protocol_splits, relative_to_baseline, summarise
+from sst_torch.evaluation import (
+    Execution,
+    format_mean_ci,
+    mean_ci,
+    prediction_check,
+    protocol_splits,
+    relative_to_baseline,
+    summarise,
+)
 
 NAMES = [f"obj{i}" for i in range(12)]
 
@@ -47,7 +55,12 @@ def test_mean_ci_matches_the_t_interval():
     lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
     assert mean == pytest.approx(x.mean())
     assert half == pytest.approx((hi - lo) / 2)
-    assert mean_ci([0.3]) == (0.3, 0.0)
+    # one sample: its spread is unknown, not zero
+    single = mean_ci([0.3])
+    assert single[0] == 0.3 and math.isnan(single[1])
+    assert format_mean_ci(*single) == "+0.300 ± n/a"
+    assert format_mean_ci(mean, half) == f"{mean:+.3f} ± {half:.3f}"
+    assert summarise({"SST": (-0.3, math.nan, 1)}) == "| | mean ± 95% CI | n |\n|---|---|---|\n| SST-W | -0.300 ± n/a | 1 |"
     with pytest.raises(InputDataError, match="at least one"):
         mean_ci([])
     with pytest.raises(InputDataError, match="NaN"):

@@ -68,8 +68,10 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     assert set(result.table) == set(METHODS) - {"WARP"}
     out = result.to_json()
     assert set(out) == {
-        "SST-W", "FSST-W", "R-W", "SSTpartial-W", "n", "including_anomalous", "per_object", "cost_model_on_test_objects"
+        "SST-W", "FSST-W", "R-W", "SSTpartial-W", "n", "including_anomalous", "per_object", "cost_model_on_test_objects",
+        "failed",
     }
+    assert out["failed"] == {m: 0 for m in sorted(METHODS)}
     # the SST model's prediction is recorded at every executed control, of every method
     check = out["cost_model_on_test_objects"]
     assert set(check) == set(METHODS) | {"all"}
@@ -185,6 +187,13 @@ def test_bad_protocol_settings():
         _config(cross_demonstrations="yes")
     with pytest.raises(ConfigError, match="trust_region=True"):
         _config(trust_region=True)
+    # the sizes against each other, before any work
+    with pytest.raises(ConfigError, match=r"0 < n_policy \(5\) <= n_shape \(4\)"):
+        _config(n_policy=5)
+    with pytest.raises(ConfigError, match=r"n_policy \(0\)"):
+        _config(n_policy=0)
+    with pytest.raises(ConfigError, match=r"n_components=4 is too large for PCA on a shape set of n_shape=4 .* <= 3"):
+        _config(n_components=4)
 
 
 def test_protocol_records_a_non_finite_control_as_failed_and_unpredicted(tmp_path, monkeypatch):
@@ -207,3 +216,4 @@ def test_protocol_records_a_non_finite_control_as_failed_and_unpredicted(tmp_pat
     assert check["WARP"]["n"] == 4 and check["all"]["n"] == 4
     assert "R" not in check  # no valid execution
     assert result.table == {}  # R has no finite execution to compare with WARP
+    assert result.to_json()["failed"] == {"R": 4, "WARP": 0}  # but its failures are on record
