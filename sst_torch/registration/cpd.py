@@ -29,7 +29,9 @@ __all__ = ["CPDConfig", "CPDResult", "LowRankG", "gaussian_kernel", "pad_clouds"
 # exp() of arguments below about -87 (float32) takes a slow path on x86 CPUs (30x
 # slower), so the shifted log-posterior is clamped here; exp(-80) ~ 1e-35 is negligible
 # next to the row maximum exp(0) = 1.
-_LOG_CLAMP = {torch.float16: -15.0, torch.bfloat16: -80.0, torch.float32: -80.0, torch.float64: -700.0}
+_LOG_CLAMP = {torch.float32: -80.0, torch.float64: -700.0}
+#: The dtypes CPD computes in: those torch's linear solvers (the M-step) accept.
+_SOLVER_DTYPES = (torch.float32, torch.float64)
 # Largest block of the posterior handled at once (elements).
 _BLOCK_CPU = 1 << 22
 _BLOCK_CUDA = 1 << 27
@@ -121,11 +123,10 @@ class CPDConfig:
             raise ConfigError(
                 f"CPDConfig.low_rank must be None (exact) or an integer >= 1; got {self.low_rank!r}."
             )
-        if self.dtype is not None and not (
-            isinstance(self.dtype, torch.dtype) and self.dtype.is_floating_point
-        ):
+        if self.dtype is not None and self.dtype not in _SOLVER_DTYPES:
             raise ConfigError(
-                f"CPDConfig.dtype must be None or a floating torch.dtype; got {self.dtype!r}."
+                f"CPDConfig.dtype must be None, torch.float32 or torch.float64; got {self.dtype!r} "
+                "(torch's linear solvers, which the M-step uses, take no lower precision)."
             )
 
 
@@ -424,6 +425,11 @@ def register(
         target = target.unsqueeze(0)
         target_mask = None if target_mask is None else target_mask.unsqueeze(0)
     dtype = config.dtype or torch.promote_types(source.dtype, target.dtype)
+    if dtype not in _SOLVER_DTYPES:
+        raise InputDataError(
+            f"CPD computes in the clouds' dtype, here {dtype}, but torch's linear solvers take only "
+            "float32 or float64; pass the clouds as float32 (cloud.float()) or set CPDConfig(dtype=torch.float32)."
+        )
     device = target.device
     source = source.to(device)
     if low_rank is None and config.low_rank is not None:

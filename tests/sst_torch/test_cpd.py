@@ -199,6 +199,15 @@ def test_bad_clouds_raise(bad):
         register(bad, TGT)
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_clouds_are_refused_with_the_fix(dtype):
+    # torch's solvers (the M-step) take no half precision: named, not a NotImplementedError
+    with pytest.raises(InputDataError, match=r"float32 or float64; pass the clouds as float32"):
+        register(SRC.to(dtype), TGT.to(dtype))
+    out = register(SRC.to(dtype), TGT.to(dtype), config=CPDConfig(dtype=torch.float32, max_iter=5))
+    assert out.warped.dtype == torch.float32
+
+
 def test_bad_masks_raise():
     batch, mask = pad_clouds([TGT, TGT[:50]])
     with pytest.raises(InputDataError, match="shape"):
@@ -226,6 +235,8 @@ def test_bad_masks_raise():
         {"sigma2_min": 0.0},
         {"low_rank": 0},
         {"dtype": torch.int32},
+        {"dtype": torch.float16},
+        {"dtype": torch.bfloat16},
         {"refine_beta": 0.0},
         {"refine_beta": 0.5, "refine_lambda": -1.0},
         {"refine_lambda": 3.0},
