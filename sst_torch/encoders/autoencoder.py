@@ -42,9 +42,9 @@ class AutoencoderConfig:
             raise ConfigError(f"AutoencoderConfig.hidden must be an integer >= 1; got {self.hidden!r}.")
         if not (isinstance(self.epochs, int) and self.epochs >= 0):
             raise ConfigError(f"AutoencoderConfig.epochs must be an integer >= 0; got {self.epochs!r}.")
-        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
-            raise ConfigError(f"AutoencoderConfig.lr must be positive; got {self.lr!r}.")
-        if not (isinstance(self.weight_decay, (int, float)) and self.weight_decay >= 0):
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError(f"AutoencoderConfig.lr must be a finite number > 0 (e.g. 3e-3); got {self.lr!r}.")
+        if not (isinstance(self.weight_decay, (int, float)) and math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ConfigError(
                 f"AutoencoderConfig.weight_decay must be >= 0; got {self.weight_decay!r}."
             )
@@ -84,13 +84,22 @@ class AutoencoderEncoder(ShapeEncoder):
         for p in params.values():
             p.requires_grad_(True)
         opt = torch.optim.Adam(params.values(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        loss = torch.tensor(float("nan"))
-        for _ in range(cfg.epochs):
+        loss = first = torch.tensor(float("nan"))
+        for epoch in range(cfg.epochs):
             opt.zero_grad(set_to_none=True)
             recon = self._forward_decode(params, self._forward_encode(params, z))
             loss = (recon - z).pow(2).mean()
+            if epoch == 0:
+                first = loss.detach()
             loss.backward()
             opt.step()
+        finite = torch.isfinite(loss) and all(torch.isfinite(p).all() for p in params.values())
+        if cfg.epochs and not (finite and loss <= first):
+            # the encoder keeps what it had (nothing fitted, or the previous fit)
+            raise ConfigError(
+                f"The autoencoder's training diverged: loss {float(first)} at the start, {float(loss.detach())} "
+                f"after {cfg.epochs} epochs at lr={cfg.lr}; lower AutoencoderConfig.lr (the default is 3e-3)."
+            )
         self.params = {name: p.detach() for name, p in params.items()}
         self.final_loss = float(loss.detach())
 

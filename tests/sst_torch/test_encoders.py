@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 
 import pytest
 import torch
@@ -185,8 +186,20 @@ class TestAutoencoderEncoder(ShapeEncoderTestMixin):
         assert long.final_loss < 0.5 * short.final_loss
 
     @pytest.mark.parametrize(
-        "kwargs", [{"hidden": 0}, {"epochs": -1}, {"lr": 0.0}, {"weight_decay": -1.0}]
+        "kwargs",
+        [{"hidden": 0}, {"epochs": -1}, {"lr": 0.0}, {"lr": float("inf")}, {"weight_decay": -1.0},
+         {"weight_decay": float("nan")}],
     )
     def test_bad_config_raises(self, kwargs):
         with pytest.raises(ConfigError, match=next(iter(kwargs))):
             AutoencoderConfig(**kwargs)
+
+    def test_diverged_training_raises_and_keeps_the_previous_fit(self):
+        warps = low_dim_warps(20)
+        enc = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=20)).fit(warps)
+        before = {k: v.clone() for k, v in enc.params.items()}
+        for lr in (50.0, 1e200):  # a loss that grew, and one that overflowed
+            enc.config = AutoencoderConfig(epochs=20, lr=lr)
+            with pytest.raises(ConfigError, match=rf"training diverged: loss .* after 20 epochs at lr={re.escape(str(lr))}; lower"):
+                enc.fit(warps)
+            assert all(torch.equal(enc.params[k], v) for k, v in before.items())
