@@ -64,3 +64,20 @@ def parse_dataclass_args(cls: type[T], description: str | None, argv: list[str] 
         else:  # pragma: no cover - guards against a new field type
             raise TypeError(f"unsupported argument type {field.type!r} for --{field.name}")
     return cls(**vars(parser.parse_args(argv)))
+
+
+def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = None) -> None:
+    """Exit naming the first option of ``args`` below its minimum.
+
+    Args:
+        args: The parsed arguments (a dataclass instance).
+        minimums: ``{field_name: minimum}``, e.g. ``{"frames": 1}`` for ``--frames``.
+        seed: A field holding a numpy seed, which must lie in ``[0, 2**32)``.
+    """
+    for name, low in minimums.items():
+        value = getattr(args, name)
+        if value < low:
+            raise SystemExit(f"--{name.replace('_', '-')} must be at least {low}; got {value}")
+    if seed is not None and not 0 <= getattr(args, seed) < 2**32:
+        value = getattr(args, seed)
+        raise SystemExit(f"--{seed.replace('_', '-')} must be at least 0 and below 2**32 (numpy's seed range); got {value}")

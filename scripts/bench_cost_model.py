@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 
 import torch
-from _cli import parse_dataclass_args
+from _cli import check_at_least, parse_dataclass_args
 
 from sst_torch.atomic import atomic_json_dump
 from sst_torch.cost_model import CostModel, CostModelConfig
@@ -49,9 +49,7 @@ def synthetic(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
 def parse_args() -> Args:
     """The arguments, checked before any fit."""
     args = parse_dataclass_args(Args, __doc__)
-    for name in ("start", "add", "rounds"):
-        if getattr(args, name) < 1:
-            raise SystemExit(f"--{name} must be at least 1; got {getattr(args, name)}")
+    check_at_least(args, {"start": 1, "add": 1, "rounds": 1})
     return args
 
 

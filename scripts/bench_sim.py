@@ -14,7 +14,7 @@ from dataclasses import dataclass
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per process, spawned workers too
 
 import numpy as np  # noqa: E402
-from _cli import parse_dataclass_args, task_env_id
+from _cli import check_at_least, parse_dataclass_args, task_env_id
 
 from envs.demos import write_json_atomic  # noqa: E402
 from envs.sim.experiments import (  # noqa: E402
@@ -46,11 +46,7 @@ def parse_args() -> Args:
     """The arguments, checked before any episode runs."""
     args = parse_dataclass_args(Args, __doc__)
     task_env_id(args.task)  # an exit naming the tasks there are
-    for name, low in (("episodes", 1), ("parallel_episodes", 1), ("rss_cycles", 0), ("seed", 0)):
-        if getattr(args, name) < low:
-            raise SystemExit(f"--{name.replace('_', '-')} must be at least {low}; got {getattr(args, name)}")
-    if args.seed >= 2**32:  # np.random.seed's range
-        raise SystemExit(f"--seed must be below 2**32; got {args.seed}")
+    check_at_least(args, {"episodes": 1, "parallel_episodes": 1, "rss_cycles": 0}, seed="seed")
     return args
 
 

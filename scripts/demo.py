@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _cli import parse_dataclass_args
+from _cli import check_at_least, parse_dataclass_args
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -77,11 +77,7 @@ def save_strip(frames: list[np.ndarray], n: int, path: Path) -> None:
 def parse_args() -> Args:
     """The arguments, checked before anything runs (the demo takes minutes)."""
     args = parse_dataclass_args(Args, __doc__)
-    for name, low in (("policy_objects", 1), ("iterations", 0), ("executions", 1), ("frames", 1), ("seed", 0)):
-        if getattr(args, name) < low:
-            raise SystemExit(f"--{name.replace('_', '-')} must be at least {low}; got {getattr(args, name)}")
-    if args.seed >= 2**32:  # np.random.seed's range
-        raise SystemExit(f"--seed must be below 2**32; got {args.seed}")
+    check_at_least(args, {"policy_objects": 1, "iterations": 0, "executions": 1, "frames": 1}, seed="seed")
     return args
 
 

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from _cli import parse_dataclass_args
+from _cli import check_at_least, parse_dataclass_args
 
 from envs import demos
 from envs.objects.spatulas import make_spatula, random_spatula_params
@@ -50,9 +50,7 @@ class Args:
 
 def parse_args() -> Args:
     args = parse_dataclass_args(Args, __doc__)
-    for name in ("count", "max_draws"):
-        if getattr(args, name) < 1:
-            raise SystemExit(f"--{name.replace('_', '-')} must be at least 1; got {getattr(args, name)}")
+    check_at_least(args, {"count": 1, "max_draws": 1})
     if args.resume and args.overwrite:
         raise SystemExit("--resume continues --json and --overwrite replaces it; give one of them, not both.")
     if Path(args.json).exists() and not (args.resume or args.overwrite):

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from _cli import parse_dataclass_args, task_env_id
+from _cli import check_at_least, parse_dataclass_args, task_env_id
 
 import envs
 import envs.registration  # noqa: F401  (registers the ids)
@@ -56,11 +56,7 @@ class Args:
 def parse_args() -> Args:
     """The arguments, checked before anything runs (a scoop search takes minutes)."""
     args = parse_dataclass_args(Args, __doc__)
-    for name, low in (("num_seeds", 1), ("cem_iterations", 1), ("cem_population", 1), ("seed", 0)):
-        if getattr(args, name) < low:
-            raise SystemExit(f"--{name.replace('_', '-')} must be at least {low}; got {getattr(args, name)}")
-    if args.seed >= 2**32:  # np.random.seed's range
-        raise SystemExit(f"--seed must be below 2**32; got {args.seed}")
+    check_at_least(args, {"num_seeds": 1, "cem_iterations": 1, "cem_population": 1}, seed="seed")
     return args
 
 

@@ -43,7 +43,7 @@ def test_bench_sim_refuses_bad_counts_before_any_episode(tmp_path):
         (["--episodes", "0"], "--episodes must be at least 1; got 0"),
         (["--parallel-episodes", "0"], "--parallel-episodes must be at least 1; got 0"),
         (["--rss-cycles", "-1"], "--rss-cycles must be at least 0; got -1"),
-        (["--seed", "-1"], "--seed must be at least 0; got -1"),
+        (["--seed", "-1"], "--seed must be at least 0 and below 2**32 (numpy's seed range); got -1"),
         (["--task", "pur"], "--task 'pur' is unknown"),
     ]
     for argv, message in cases:
