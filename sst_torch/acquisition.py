@@ -493,13 +493,15 @@ def collect(
         # named once, in the round it arrives.
         nonlocal warned
         left_out = (~torch.isfinite(data.model_cost)).nonzero().flatten().tolist()
-        # the runner's error of the first failed execution: why simulations fail
-        why = next((f" The first failure: {data.errors[r].splitlines()[0][:500]}" for r in left_out if data.errors[r]), "")
+
+        def why(rows: list[int]) -> str:  # the runner's error of the first failure among rows
+            return next((f" The first failure: {data.errors[r].splitlines()[0][:500]}" for r in rows if data.errors[r]), "")
+
         if len(left_out) == len(data):
             raise InputDataError(
                 f"All {len(data)} executions so far failed or were flagged anomalous, so there is "
                 f"nothing to fit the cost model on; they are kept in the dataset{' at ' + str(out_path) if out_path else ''}."
-                f"{why} Check the env id, the object names and the controls' box."
+                f"{why(left_out)} Check the env id, the object names and the controls' box."
             )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DroppedDataWarning)
@@ -509,7 +511,7 @@ def collect(
             warnings.warn(
                 f"Left {len(new)} execution(s) out of the cost model (dataset rows {new}): a NaN or "
                 f"inf cost (failed simulation) or flagged anomalous; they stay in the dataset "
-                f"({len(left_out)} of {len(data)} left out so far).{why}",
+                f"({len(left_out)} of {len(data)} left out so far).{why(new)}",
                 DroppedDataWarning,
                 stacklevel=3,
             )

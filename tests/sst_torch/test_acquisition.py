@@ -321,6 +321,8 @@ def test_collect_names_each_failed_execution_once(tmp_path: Path) -> None:
     messages = [str(w.message) for w in caught if issubclass(w.category, DroppedDataWarning)]
     named = [int(i) for m in messages for i in re.search(r"rows \[([\d, ]+)\]", m).group(1).split(",")]
     assert named == failed  # each failed execution named once, in the round it arrived
+    # with why: the runner's error of the round's first failure
+    assert all("The first failure: ValueError: simulated failure at x1=" in m for m in messages)
 
 
 def test_collect_where_every_simulation_fails_names_the_runners_error(tmp_path: Path) -> None:
