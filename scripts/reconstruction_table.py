@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from _cli import parse_dataclass_args
+from _cli import check_at_least, parse_dataclass_args
 
 from envs.objects import generate_spatulas
 from sst_torch.atomic import atomic_json_dump
@@ -64,7 +64,24 @@ class Args:
 
 
 def parse_args() -> Args:
-    return parse_dataclass_args(Args, __doc__)
+    """The arguments, checked before the CPD warps (minutes at the default sizes)."""
+    args = parse_dataclass_args(Args, __doc__)
+    check_at_least(
+        args,
+        {"n_novel": 1, "n_points": 2, "n_components": 1, "restarts": 1, "fit_steps": 1, "fit_points": 2,
+         "ae_epochs": 1, "rank": 1, "threads": 1},
+        seed="seed",
+    )
+    try:
+        sizes = [int(s) for s in args.train_sizes.split(",")]
+    except ValueError:
+        raise SystemExit(f"--train-sizes must be comma-separated integers, e.g. 6,50; got {args.train_sizes!r}") from None
+    if not args.quick and min(sizes) <= args.n_components:
+        raise SystemExit(
+            f"--train-sizes {args.train_sizes}: PCA with --n-components {args.n_components} needs more training "
+            f"spatulas than that in every set; use sizes above {args.n_components} or a smaller --n-components."
+        )
+    return args
 
 
 def main() -> None:

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from _cli import parse_dataclass_args, task_env_id
+from _cli import check_at_least, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
@@ -235,6 +235,8 @@ def _commit() -> str:
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
     env_id = task_env_id(args.task)
+    # checked before --quick replaces the counts, so a bad value is named, not hidden
+    check_at_least(args, {"repetitions": 1, "iterations": 0, "executions": 1, "n_components": 1, "batch": 1}, seed="seed")
     if args.from_csv:
         executions = read_csv(Path(args.from_csv))
         result = ProtocolResult.from_executions(executions)

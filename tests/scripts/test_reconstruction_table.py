@@ -30,3 +30,16 @@ def test_reconstruction_table_quick(tmp_path: Path) -> None:
             assert 0 < mean < 0.05 and math.isfinite(std) and std >= 0
     assert "| pca |" in proc.stdout and "| autoencoder |" in proc.stdout
     assert sorted(p.name for p in tmp_path.iterdir()) == ["table.json"]
+
+
+def test_reconstruction_table_refuses_bad_sizes_before_any_warp(tmp_path: Path) -> None:
+    script = [sys.executable, str(ROOT / "scripts" / "reconstruction_table.py"), "--json", str(tmp_path / "t.json")]
+    cases = [
+        (["--train-sizes", "5,40"], "PCA with --n-components 5 needs more training spatulas"),
+        (["--train-sizes", "6,x"], "--train-sizes must be comma-separated integers"),
+        (["--n-novel", "0"], "--n-novel must be at least 1; got 0"),
+    ]
+    for argv, message in cases:
+        proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+    assert not (tmp_path / "t.json").exists()

@@ -170,3 +170,14 @@ def test_the_table_names_failed_executions(script_module):
     # SST is scored on its one execution that ran, whose interval is unknown; R on none
     assert "| SST-W | -0.300 ± n/a (n=1) | -0.300 ± n/a (n=1) |" in table and "| R-W" not in table
     assert "Failed and left out (a failed simulation or a non-finite control): 3 executions (R 2, SST 1)" in table
+
+
+def test_reproduce_names_a_bad_count_even_with_quick(tmp_path):
+    script = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--out", str(tmp_path / "out"), "--no-progress"]
+    for argv, message in [
+        (["--quick", "--iterations", "-1"], "--iterations must be at least 0; got -1"),
+        (["--repetitions", "0"], "--repetitions must be at least 1; got 0"),
+    ]:
+        proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+    assert not (tmp_path / "out").exists()  # nothing ran
