@@ -115,7 +115,9 @@ class CostModelConfig:
             (default), 1.5 or 0.5 (the roughest: the exponential kernel, whose sample
             paths are continuous but nowhere differentiable). Ignored by ``"rbf"``.
             The shape factor stays Matern-5/2. Compared on pouring and scooping data in
-            the project README (*Cost model*).
+            the project README (*Cost model*): no better than 2.5 on data it collected
+            itself, and with ``warm_start`` 0.5 let two of three pouring collections end
+            in a model that predicts a constant (fitted cold, it did not).
         theta_margin: Margin added on each side of the theta range of the training
             latents, as a fraction of that range, when the theta bounds are derived
             from data.
