@@ -190,19 +190,29 @@ def main() -> None:
             jobs = [Job(env_id, o, tuple(p.tolist()), seed=job_seed(args.seed, 100 + h, i), env_module=args.env_module) for i, p in enumerate(psi)]
             random_psi[o] = psi
             random_cost[o] = torch.tensor([r.cost for r in runner.run(jobs)], dtype=torch.float64)
-        per_object, pooled = {}, {}
-        with torch.no_grad():
-            for group, names in (("held_out", held_out), ("policy", objects)):
-                pred, sim = [], []
-                for o in names:
-                    ok = torch.isfinite(random_cost[o])
-                    mu = model.predict(theta[o], random_psi[o][ok])[0]
-                    per_object[o] = spearman(mu, random_cost[o][ok])
-                    pred.append(mu)
-                    sim.append(random_cost[o][ok])
-                pooled[group] = spearman(torch.cat(pred), torch.cat(sim))
-                if group == "held_out":
-                    held_pred, held_sim = torch.cat(pred), torch.cat(sim)
+
+        def on_random(fitted: CostModel, names: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+            """A model's predictions at the finite random controls of ``names``, and their costs."""
+            return pool({o: predict_random(fitted, o) for o in names})
+
+        def predict_random(fitted: CostModel, o: str) -> tuple[torch.Tensor, torch.Tensor]:
+            ok = torch.isfinite(random_cost[o])
+            with torch.no_grad():
+                return fitted.predict(theta[o], random_psi[o][ok])[0], random_cost[o][ok]
+
+        def pool(per: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
+            return torch.cat([p for p, _ in per.values()]), torch.cat([c for _, c in per.values()])
+
+        def fitted_on(
+            theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor, model_config: CostModelConfig | None = None
+        ) -> CostModel:
+            fitted = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=model_config or config.cost_model)
+            return fitted.fit(theta_rows, psi_rows, cost_rows)
+
+        per = {o: predict_random(model, o) for o in held_out + objects}
+        per_object = {o: spearman(*ps) for o, ps in per.items()}
+        held_pred, held_sim = pool({o: per[o] for o in held_out})
+        pooled = {"held_out": spearman(held_pred, held_sim), "policy": spearman(*pool({o: per[o] for o in objects}))}
         # the ceiling that ties set: most random controls cost exactly the same (nothing
         # poured), and a model that never predicts exact ties, however good, orders them
         # arbitrarily; the best it can score ranks every control in the simulated order
@@ -230,8 +240,7 @@ def main() -> None:
             ok = torch.isfinite(random_cost[o])
             psi_o, cost_o = random_psi[o][ok], random_cost[o][ok]
             half = len(cost_o) // 2
-            own = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=config.cost_model)
-            own.fit(theta[o].expand(half, -1), psi_o[:half], cost_o[:half])
+            own = fitted_on(theta[o].expand(half, -1), psi_o[:half], cost_o[:half])
             with torch.no_grad():
                 ceiling[o] = spearman(own.predict(theta[o], psi_o[half:])[0], cost_o[half:])
         # the data's share: the same GP fitted on the policy objects' random controls (drawn
@@ -239,11 +248,7 @@ def main() -> None:
         # collection's budget and at all of them), and on all of them added to the
         # collected data, scored on the held-out random controls (no new simulation)
         def fit_score(theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor) -> float:
-            fitted = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=config.cost_model)
-            fitted.fit(theta_rows, psi_rows, cost_rows)
-            with torch.no_grad():
-                pred = [fitted.predict(theta[o], random_psi[o][torch.isfinite(random_cost[o])])[0] for o in held_out]
-            return spearman(torch.cat(pred), held_sim)
+            return spearman(*on_random(fitted_on(theta_rows, psi_rows, cost_rows), held_out))
 
         def random_rows(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             return (
@@ -290,18 +295,11 @@ def main() -> None:
     )
     kernels_on_random = {}
     for name, kernel_config in configs.items():
-        fitted = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=kernel_config)
-        fitted.fit(data.theta, data.psi, data.model_cost)
-        scores = {}
-        with torch.no_grad():
-            for group_name, names in (("policy_objects", objects), ("held_out", held_out)):
-                pred, sim = [], []
-                for o in names:
-                    ok = torch.isfinite(random_cost[o])
-                    pred.append(fitted.predict(theta[o], random_psi[o][ok])[0])
-                    sim.append(random_cost[o][ok])
-                scores[group_name] = spearman(torch.cat(pred), torch.cat(sim))
-        kernels_on_random[name] = scores
+        fitted = fitted_on(data.theta, data.psi, data.model_cost, kernel_config)
+        kernels_on_random[name] = {
+            "policy_objects": spearman(*on_random(fitted, objects)),
+            "held_out": spearman(*on_random(fitted, held_out)),
+        }
     report = {
         "task": args.task, "env_id": env_id, "objects": objects, "held_out": held_out,
         "spearman": pooled["held_out"],
