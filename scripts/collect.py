@@ -143,14 +143,15 @@ def main() -> None:
         space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))
     thetas = torch.stack([space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects])
 
-    saved = [bool(args.shape_space)]  # a given shape-space file is not rewritten
+    saved = bool(args.shape_space)  # a given shape-space file is not rewritten
 
     def save_space(*_: object) -> None:
         # the space the dataset's latents live in, for evaluating or transferring later;
         # saved once collect has accepted the output, so a refused resume changes nothing
-        if not saved[0]:
+        nonlocal saved
+        if not saved:
             space.save(space_path)
-            saved[0] = True
+            saved = True
 
     with Runner(runner_config) as runner:
         data, model = collect(
