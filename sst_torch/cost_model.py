@@ -161,8 +161,7 @@ class CostModelConfig:
     def __post_init__(self) -> None:
         if self.kernel not in _KERNELS:
             raise ConfigError(f"kernel={self.kernel!r} is unknown; use one of {_KERNELS}.")
-        if self.control_nu not in _NUS:
-            raise ConfigError(f"control_nu={self.control_nu!r} is not a Matern smoothness; use one of {_NUS}.")
+        _check_control_nu(self.control_nu)
         if self.prior_mean not in _PRIOR_MEANS:
             raise ConfigError(f"prior_mean={self.prior_mean!r} is unknown; use one of {_PRIOR_MEANS}.")
         if self.psi_features not in _PSI_FEATURES:
@@ -175,6 +174,11 @@ class CostModelConfig:
             )
         if self.max_fit_attempts < 1:
             raise ConfigError(f"max_fit_attempts={self.max_fit_attempts} must be >= 1.")
+
+
+def _check_control_nu(nu: float) -> None:
+    if nu not in _NUS:
+        raise ConfigError(f"control_nu={nu!r} is not a Matern smoothness; use one of {_NUS}.")
 
 
 def _as_bounds(bounds: Tensor, *, dim: int | None, name: str) -> Tensor:
@@ -241,8 +245,7 @@ def build_kernel(name: KernelName, *, dim_theta: int, control_nu: float = 2.5) -
     shape = get_covar_module_with_dim_scaled_prior(
         ard_num_dims=dim_theta, use_rbf_kernel=False, active_dims=list(range(dim_theta))
     )
-    if control_nu not in _NUS:
-        raise ConfigError(f"control_nu={control_nu!r} is not a Matern smoothness; use one of {_NUS}.")
+    _check_control_nu(control_nu)
     control = get_covar_module_with_dim_scaled_prior(
         ard_num_dims=PSI_DIM, use_rbf_kernel=False, active_dims=list(range(dim_theta, d))
     )
