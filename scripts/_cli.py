@@ -12,7 +12,11 @@ import ast
 import dataclasses
 import inspect
 import textwrap
-from typing import Any, TypeVar
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:
+    from sst_torch.cost_model import CostModelConfig
 
 T = TypeVar("T")
 
@@ -29,19 +33,54 @@ def task_env_id(task: str) -> str:
 _TYPES = {"str": str, "int": int, "float": float}
 
 
+@dataclass
+class CostModelArgs:
+    """The cost model's flags (:class:`~sst_torch.cost_model.CostModelConfig`), shared by
+    the scripts that fit one: a script's ``Args`` subclasses this, and
+    :meth:`cost_model_config` builds the configuration from them."""
+
+    kernel: str = "product"
+    """Cost-model kernel: "product" (shape kernel times control kernel) or "rbf"."""
+    control_nu: float = 2.5
+    """Matern smoothness of the product kernel's control factor: 2.5, 1.5 or 0.5."""
+    psi_features: str = "points"
+    """What the cost model's kernel sees of psi: "points" (p1, p2) or "direction" (p1 and the unit p2 - p1)."""
+    prior_mean: str = "learned"
+    """The GP's constant prior mean: "learned" (fitted) or "worst" (fixed at the highest training cost)."""
+    warm_start: bool = False
+    """Warm-start each GP refit from the previous fit (7.4x faster refits; the committed results/ used it). A rerun
+    replays the same chain of fits, and a resumed one continues from the model saved beside its dataset, so both
+    repeat the first run."""
+
+    def cost_model_config(self) -> CostModelConfig:
+        """The :class:`CostModelConfig` of these flags (a ConfigError names a bad value)."""
+        from sst_torch.cost_model import CostModelConfig  # (botorch is slow to import; few scripts need it)
+
+        return CostModelConfig(
+            kernel=self.kernel,
+            control_nu=self.control_nu,
+            psi_features=self.psi_features,
+            prior_mean=self.prior_mean,
+            warm_start=self.warm_start,
+        )
+
+
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of the dataclass ``cls``."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body
+    """The docstring under each field of the dataclass ``cls`` (and of its dataclass bases)."""
     docs = {}
-    for a, b in zip(body, body[1:]):
-        if (
-            isinstance(a, ast.AnnAssign)
-            and isinstance(a.target, ast.Name)
-            and isinstance(b, ast.Expr)
-            and isinstance(b.value, ast.Constant)
-        ):
-            docs[a.target.id] = str(b.value.value)
+    for klass in reversed(cls.__mro__):
+        if klass is object or not dataclasses.is_dataclass(klass):
+            continue
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        body = tree.body[0].body
+        for a, b in zip(body, body[1:]):
+            if (
+                isinstance(a, ast.AnnAssign)
+                and isinstance(a.target, ast.Name)
+                and isinstance(b, ast.Expr)
+                and isinstance(b.value, ast.Constant)
+            ):
+                docs[a.target.id] = str(b.value.value)
     return docs
 
 
@@ -51,7 +90,9 @@ def parse_dataclass_args(cls: type[T], description: str | None, argv: list[str] 
         description=description, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     docs = field_docs(cls)
-    for field in dataclasses.fields(cls):
+    own = cls.__dict__.get("__annotations__", {})
+    # the script's own flags first, then those it inherits (e.g. CostModelArgs')
+    for field in sorted(dataclasses.fields(cls), key=lambda f: f.name not in own):
         flag = "--" + field.name.replace("_", "-")
         kind = field.type if isinstance(field.type, str) else field.type.__name__
         kind = kind.replace(" | None", "").replace("None | ", "")

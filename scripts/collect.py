@@ -15,7 +15,6 @@ simulations). The fitted cost model is saved beside it, and so is the shape spac
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
@@ -23,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import parse_dataclass_args, task_env_id
+from _cli import CostModelArgs, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -39,7 +38,7 @@ from sst_torch.trust_region import TrustRegionConfig
 
 
 @dataclass
-class Args:
+class Args(CostModelArgs):
     task: str = "pour"
     """The skill: "pour" or "scoop"."""
     env_id: str | None = None
@@ -64,8 +63,6 @@ class Args:
     """UCB exploration weight (bound: mu - sqrt(beta) * sigma)."""
     batch: int = 1
     """q: simulations proposed per object and round (qUCB when > 1)."""
-    kernel: str = "product"
-    """Cost-model kernel: "product" or "rbf"."""
     seed: int = 0
     """Seed of every random choice."""
     output: str | None = None
@@ -109,7 +106,7 @@ def main() -> None:
         trust_region=TrustRegionConfig() if args.trust_region else None,
         seed=args.seed,
         acquisition=acq,
-        cost_model=dataclasses.replace(CollectionConfig(env_id=env_id).cost_model, kernel=args.kernel),
+        cost_model=args.cost_model_config(),
         env_module=args.env_module,
     )
     output = Path(args.output or f"runs/collect_{args.task}.pt")

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import parse_dataclass_args, task_env_id
+from _cli import CostModelArgs, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -59,7 +59,7 @@ from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 
 
 @dataclass
-class Args:
+class Args(CostModelArgs):
     task: str = "pour"
     """The skill: "pour" or "scoop"."""
     env_id: str | None = None
@@ -89,14 +89,6 @@ class Args:
     """Executions per held-out object for the UCB-versus-random comparison."""
     beta: float = 2.0
     """UCB exploration weight."""
-    kernel: str = "product"
-    """Cost-model kernel: "product" or "rbf"."""
-    control_nu: float = 2.5
-    """Matern smoothness of the product kernel's control factor: 2.5, 1.5 or 0.5."""
-    psi_features: str = "points"
-    """What the cost model's kernel sees of psi: "points" (p1, p2) or "direction" (p1 and the unit p2 - p1)."""
-    prior_mean: str = "learned"
-    """The GP's constant prior mean: "learned" (fitted) or "worst" (fixed at the highest training cost)."""
     seed: int = 0
     """Seed of every random choice."""
     workers: int | None = None
@@ -105,8 +97,6 @@ class Args:
     """Runner backend: "local" or "ray"."""
     cache_dir: str = "runs/eval_cache"
     """The runner's result cache (reruns skip finished simulations)."""
-    warm_start: bool = False
-    """Warm-start the GP refits from the previous fit (7.4x faster; a rerun replays the same chain of fits, so it repeats the first run)."""
     quick: bool = False
     """A tiny run: 5 iterations, 20 random controls, budget 5."""
     no_progress: bool = False
@@ -134,10 +124,7 @@ def main() -> None:
     fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
     config = CollectionConfig(
         env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
-        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=CostModelConfig(
-            kernel=args.kernel, control_nu=args.control_nu, psi_features=args.psi_features, prior_mean=args.prior_mean,
-            warm_start=args.warm_start,
-        ),
+        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=args.cost_model_config(),
     )
     runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
 

@@ -29,11 +29,10 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from _cli import check_at_least, parse_dataclass_args, task_env_id
+from _cli import CostModelArgs, check_at_least, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
-from sst_torch.cost_model import CostModelConfig
 from sst_torch.evaluation import Execution, format_mean_ci
 from sst_torch.experiment import (
     ProtocolConfig,
@@ -49,7 +48,7 @@ from sst_torch.trust_region import TrustRegionConfig
 
 
 @dataclass
-class Args:
+class Args(CostModelArgs):
     task: str = "pour"
     """The skill: "pour" or "scoop"."""
     out: str | None = None
@@ -86,10 +85,6 @@ class Args:
     """SST/FSST's weight of the posterior std in mu + kappa * sigma (0.25 as in the paper)."""
     data_candidates: int = 0
     """SST/FSST also score the controls in the cost model's data and this many perturbations of the best (SSTPolicyConfig.data_candidates; 0: uniform samples only, as in the paper)."""
-    warm_start: bool = False
-    """Warm-start the GP refits (7.4x faster refits; the committed results/ used it; a resumed run continues from the models saved beside each dataset, so it repeats the controls exactly)."""
-    control_nu: float = 2.5
-    """Matern smoothness of the cost model's control factor: 2.5, 1.5 or 0.5 (CostModelConfig.control_nu)."""
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
     no_progress: bool = False
@@ -266,7 +261,7 @@ def main() -> None:
         executions=args.executions,
         n_components=args.n_components,
         acquisition=acquisition,
-        cost_model=CostModelConfig(warm_start=args.warm_start, control_nu=args.control_nu),
+        cost_model=args.cost_model_config(),
         policy=policy,
         seed=args.seed,
     )

@@ -79,3 +79,23 @@ def test_collect_quick_on_pour(tmp_path: Path) -> None:
     # the demonstrations pour on other reset seeds too (worst 0.125 over 10 seeds in
     # results/demo_robustness_pour.json; a random control spills about 0.8)
     assert all(c <= 0.2 for c, s in zip(data.cost.tolist(), data.source) if s == "demo")
+
+
+def test_collect_passes_the_cost_model_flags(tmp_path: Path) -> None:
+    from sst_torch.acquisition import Dataset
+    from sst_torch.cost_model import CostModel
+
+    output = tmp_path / "data.pt"
+    common = ("--env-id", "sst_test/ToyPour-v0", "--env-module", "sst_toy_env", "--quick", "--output", str(output),
+              "--iterations", "1")
+    bad = run(*common, "--control-nu", "3", check=False)
+    assert bad.returncode != 0 and "control_nu=3.0 is not a Matern smoothness" in bad.stderr, bad.stderr[-2000:]
+    assert not output.exists()  # checked before anything ran
+    run(*common, "--warm-start", "--control-nu", "1.5", "--kernel", "product")
+    stored = Dataset.load(output).config["collection"]["cost_model"]
+    assert stored["warm_start"] is True and stored["control_nu"] == 1.5
+    model = CostModel.load(tmp_path / "data_cost_model.pt")
+    assert model.config.warm_start and model.config.control_nu == 1.5
+    # a resume with other cost-model flags is refused: its fits would not continue these
+    proc = run(*common, "--resume", check=False)
+    assert proc.returncode != 0 and "resume: " in proc.stderr and "warm_start" in proc.stderr, proc.stderr[-2000:]
