@@ -31,7 +31,8 @@ from botorch.sampling import SobolQMCNormalSampler
 from botorch.utils.sampling import draw_sobol_samples
 from torch import Tensor
 
-from sst_torch.atomic import atomic_torch_save
+from sst_torch.atomic import atomic_torch_save, load_torch_file
+from sst_torch.config_values import normalise_numbers
 from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds
 from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
 from sst_torch.runner import Job, JobResult, Runner
@@ -72,6 +73,7 @@ class AcquisitionConfig:
     mc_samples: int = 256
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         if not (isinstance(self.beta, (int, float)) and math.isfinite(self.beta) and self.beta >= 0):
             raise ConfigError(f"beta={self.beta} must be a finite number >= 0 (e.g. 2.0).")
         for name in ("batch", "num_restarts", "raw_samples", "mc_samples"):
@@ -231,8 +233,8 @@ class Dataset:
 
     @classmethod
     def load(cls, path: str | PathLike[str]) -> Dataset:
-        """Load a dataset written by :meth:`save`."""
-        state = torch.load(Path(path), weights_only=True)
+        """Load a dataset written by :meth:`save` (on the CPU)."""
+        state = load_torch_file(path, what="a saved SST dataset", writer="Dataset.save")
         if not isinstance(state, dict) or state.pop("format", None) != _FORMAT:
             raise InputDataError(f"{path} is not a saved SST dataset (format {_FORMAT!r}).")
         return cls(**state)
@@ -289,6 +291,7 @@ class CollectionConfig:
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ConfigError(f"iterations={self.iterations!r} must be an integer >= 0.")
         if not isinstance(self.initial, int) or not 0 <= self.initial <= self.iterations:

@@ -1,4 +1,5 @@
-"""Crash-safe file writes: write a temporary file, fsync it, then ``os.replace``.
+"""Crash-safe file writes: write a temporary file, fsync it, then ``os.replace``; and the
+safe read of the torch files they write.
 
 Use these helpers for anything that a killed process must never leave half-written:
 simulation caches, datasets collected over hours, saved models.
@@ -9,12 +10,15 @@ from __future__ import annotations
 import io
 import json
 import os
+import pickle
 import tempfile
 from pathlib import Path
 
 import torch
 
-__all__ = ["atomic_json_dump", "atomic_torch_save", "atomic_write_bytes"]
+from .errors import InputDataError
+
+__all__ = ["atomic_json_dump", "atomic_torch_save", "atomic_write_bytes", "load_torch_file"]
 
 
 def _umask() -> int:
@@ -79,3 +83,34 @@ def atomic_torch_save(obj: object, path: str | os.PathLike[str]) -> None:
     buf = io.BytesIO()
     torch.save(obj, buf)
     atomic_write_bytes(buf.getvalue(), path)
+
+
+def load_torch_file(path: str | os.PathLike[str], *, what: str, writer: str) -> object:
+    """``torch.load(path, weights_only=True, map_location="cpu")``, with errors that name the file.
+
+    Tensors come back on the CPU whatever device they were saved from, so a model fitted on
+    a GPU machine loads on a CPU-only one (move it afterwards if needed).
+
+    Args:
+        path: The file.
+        what: What the file should hold, for the error, e.g. ``"a saved shape space"``.
+        writer: What writes such files, for the error, e.g. ``"ShapeSpace.save"``.
+
+    Raises:
+        FileNotFoundError: If there is no file at ``path``.
+        InputDataError: If torch cannot read it (not a torch file, truncated, or holding
+            objects other than tensors and plain containers).
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise InputDataError(f"{path} is a folder, not {what}; give the file written by {writer}.")
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise
+    except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, ValueError, AttributeError, IndexError) as exc:
+        detail = (str(exc).strip().splitlines() or [""])[0][:200]
+        raise InputDataError(
+            f"{path} is not {what}: torch.load could not read it ({type(exc).__name__}: {detail}). "
+            f"It may be truncated or another kind of file; write it with {writer}."
+        ) from exc

@@ -58,6 +58,7 @@ from gpytorch.mlls import ExactMarginalLogLikelihood
 from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
+from sst_torch.config_values import normalise_numbers
 from sst_torch.errors import (
     ConfigError,
     DroppedDataWarning,
@@ -159,6 +160,7 @@ class CostModelConfig:
     warm_start: bool = False
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         if self.kernel not in _KERNELS:
             raise ConfigError(f"kernel={self.kernel!r} is unknown; use one of {_KERNELS}.")
         _check_control_nu(self.control_nu)
@@ -659,8 +661,15 @@ class CostModel:
         covar_module: Kernel | None = None,
         likelihood: Likelihood | None = None,
     ) -> CostModel:
-        """Load a model saved by :meth:`save` (uses ``torch.load(weights_only=True)``)."""
-        state = torch.load(Path(path), weights_only=True)
+        """Load a model saved by :meth:`save` (uses ``torch.load(weights_only=True)``, on the CPU)."""
+        from sst_torch.atomic import load_torch_file
+
+        state = load_torch_file(path, what="a saved cost model", writer="CostModel.save")
+        if not isinstance(state, dict) or state.get("format") != _FORMAT:
+            raise InputDataError(
+                f"{path} is not a saved CostModel (expected format {_FORMAT!r}); load it with the class that "
+                "saved it (e.g. ShapeSpace.load or Dataset.load)."
+            )
         return cls.from_state(state, covar_module=covar_module, likelihood=likelihood)
 
 

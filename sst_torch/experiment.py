@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, TaskSpec, collect, derive_seed, read_task
+from sst_torch.config_values import normalise_numbers
 from sst_torch.cost_model import CostModel, CostModelConfig, latent_bounds
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.evaluation import Execution, Split, prediction_check, protocol_splits, relative_to_baseline
@@ -116,6 +117,7 @@ class ProtocolConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown:
             raise ConfigError(f"unknown methods {unknown}; choose from {list(METHODS)}")

@@ -7,6 +7,7 @@ torch tensors and runs on any device; nothing here needs trimesh or pybullet.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -61,7 +62,8 @@ def as_cloud(cloud: Tensor, *, name: str = "cloud", min_points: int = 1) -> Tens
         bad = (~torch.isfinite(cloud)).any(dim=-1).sum().item()
         raise InputDataError(
             f"{name} contains {bad} point(s) with NaN or inf coordinates; remove them "
-            "first, e.g. cloud[torch.isfinite(cloud).all(-1)]."
+            "first, e.g. cloud[torch.isfinite(cloud).all(-1)], or, for a padded batch (pad_clouds), "
+            "pass its mask as target_mask."
         )
     return cloud
 
@@ -149,12 +151,29 @@ def nn_distances(a: Tensor, b: Tensor, *, chunk_size: int = 4096) -> Tensor:
     """
     a = as_cloud(a, name="a")
     b = as_cloud(b, name="b")
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise InputDataError(f"chunk_size must be an integer >= 1; got {chunk_size!r}.")
     dtype = torch.promote_types(a.dtype, b.dtype)
     a, b = a.to(dtype), b.to(dtype)
-    batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    try:
+        batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    except RuntimeError:
+        raise InputDataError(
+            f"the batch shapes of a {tuple(a.shape)} and b {tuple(b.shape)} do not broadcast; give "
+            "`batch_shape x n x 3` and `batch_shape x m x 3` clouds with matching (or size-1) batch dims."
+        ) from None
     a = a.expand(*batch, *a.shape[-2:])
     b = b.expand(*batch, *b.shape[-2:])
-    tiny = torch.finfo(dtype).tiny
+    # The nearest-neighbour search works relative to b's centre and in at least float32:
+    # the expansion below loses the digits of |x|^2 that the clouds' offset from the origin
+    # takes up (in float32, a cloud 5 m from the origin got D(a, a) = 0.23), and half
+    # precision has too few for any cloud.
+    work = torch.promote_types(dtype, torch.float32)
+    tiny = torch.finfo(work).tiny  # (half precision's is 6e-5: sqrt(d^2 + tiny) would double a 5 mm distance)
+    with torch.no_grad():
+        centre = b.to(work).mean(-2, keepdim=True)
+        b_rel = b.to(work) - centre
+        b_sq = b_rel.pow(2).sum(-1).unsqueeze(-2)
     out = []
     for start in range(0, a.shape[-2], chunk_size):
         part = a[..., start : start + chunk_size, :]
@@ -162,14 +181,11 @@ def nn_distances(a: Tensor, b: Tensor, *, chunk_size: int = 4096) -> Tensor:
         # measure the distance to it exactly, so D(a, a) == 0 and the gradient is
         # that of the true distance (finite at coincidence thanks to ``tiny``).
         with torch.no_grad():
-            d2 = (
-                part.pow(2).sum(-1, keepdim=True)
-                - 2.0 * part @ b.transpose(-1, -2)
-                + b.pow(2).sum(-1).unsqueeze(-2)
-            )
+            rel = part.to(work) - centre
+            d2 = rel.pow(2).sum(-1, keepdim=True) - 2.0 * rel @ b_rel.transpose(-1, -2) + b_sq
             idx = d2.argmin(dim=-1)
         nearest = torch.gather(b, -2, idx.unsqueeze(-1).expand(*idx.shape, 3))
-        out.append(torch.sqrt((part - nearest).pow(2).sum(-1) + tiny))
+        out.append(torch.sqrt((part - nearest).to(work).pow(2).sum(-1) + tiny).to(dtype))
     return torch.cat(out, dim=-1)
 
 
@@ -184,9 +200,11 @@ def summed_distance(a: Tensor, b: Tensor) -> Tensor:
         b: A `batch_shape x m x 3` tensor.
 
     Returns:
-        A `batch_shape` tensor of summed distances (in the units of the clouds).
+        A `batch_shape` tensor of summed distances (in the units of the clouds), in the
+        clouds' dtype; half-precision sums are accumulated in float32.
     """
-    return nn_distances(a, b).sum(dim=-1)
+    d = nn_distances(a, b)
+    return d.sum(dim=-1, dtype=torch.promote_types(d.dtype, torch.float32)).to(d.dtype)
 
 
 def pairwise_summed_distance(clouds: Sequence[Tensor] | Tensor) -> Tensor:
@@ -223,16 +241,24 @@ def select_canonical(
         The index of the cloud with the smallest summed distance to all others. Ties
         go to the lowest index.
     """
-    dist = pairwise_summed_distance(clouds)
-    totals = dist.sum(dim=1)
-    if candidates is None:
-        return int(torch.argmin(totals).item())
-    allowed = sorted({int(c) for c in candidates})
-    if not allowed or allowed[0] < 0 or allowed[-1] >= len(totals):
-        raise InputDataError(
-            f"candidates must be a non-empty list of indices into the {len(totals)} clouds; "
-            f"got {list(candidates)}"
+    n = clouds.shape[0] if isinstance(clouds, Tensor) else len(clouds)
+    allowed = None
+    if candidates is not None:  # checked before the quadratic distance matrix
+        wrong = InputDataError(
+            f"candidates must be a non-empty list of integer indices into the {n} clouds; got {candidates!r}"
         )
+        try:
+            items = list(candidates)
+        except TypeError:
+            raise wrong from None
+        if not items or any(isinstance(c, bool) or not isinstance(c, numbers.Integral) for c in items):
+            raise wrong
+        allowed = sorted({int(c) for c in items})
+        if allowed[0] < 0 or allowed[-1] >= n:
+            raise wrong
+    totals = pairwise_summed_distance(clouds).sum(dim=1)
+    if allowed is None:
+        return int(torch.argmin(totals).item())
     return allowed[int(torch.argmin(totals[allowed]).item())]
 
 

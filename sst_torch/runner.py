@@ -44,6 +44,7 @@ from typing import Any, Literal
 from tqdm.auto import tqdm
 
 from sst_torch.atomic import atomic_json_dump
+from sst_torch.config_values import normalise_numbers
 from sst_torch.errors import ConfigError, InputDataError
 
 __all__ = ["ACTION_MAPPING", "Job", "JobResult", "Runner", "RunnerConfig", "execute_job"]
@@ -262,6 +263,7 @@ class RunnerConfig:
     ray_address: str | None = None
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         if self.backend not in ("local", "ray"):
             raise ConfigError(f"backend={self.backend!r} is unknown; use 'local' or 'ray'.")
         if self.n_workers is not None and self.n_workers < 1:

@@ -18,7 +18,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from sst_torch.atomic import atomic_torch_save
+from sst_torch.atomic import atomic_torch_save, load_torch_file
+from sst_torch.config_values import normalise_numbers
 from sst_torch.encoders import (
     AutoencoderConfig,
     AutoencoderEncoder,
@@ -58,6 +59,7 @@ class ShapeSpaceConfig:
     batch_size: int = 16
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         if not (isinstance(self.n_components, int) and self.n_components >= 1):
             raise ConfigError(
                 f"ShapeSpaceConfig.n_components must be an integer >= 1; got {self.n_components!r}."
@@ -98,6 +100,7 @@ class LatentFitConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         for name in ("n_restarts", "n_steps"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
@@ -113,8 +116,9 @@ class LatentFitConfig:
 class ShapeSpace:
     r"""Canonical cloud ``s_C`` (`M x 3`), warps ``W_i`` and an encoder ``theta <-> W``.
 
-    Build it with :meth:`fit` or :meth:`load`. All latents are float64; clouds come
-    back in the dtype of the canonical cloud.
+    Build it with :meth:`fit` or :meth:`load`. All latents and decoded clouds are
+    float64; warps (:meth:`warp`) come back in CPD's dtype (:attr:`CPDConfig.dtype`, or
+    the promoted dtype of the canonical and the given cloud).
     """
 
     def __init__(
@@ -163,10 +167,12 @@ class ShapeSpace:
             The fitted shape space.
         """
         cloud_list = _as_cloud_list(clouds)
-        if canonical is None:
-            index = select_canonical(cloud_list)
-            s_c = cloud_list[index]
-        elif isinstance(canonical, bool):
+        if encoder is None:
+            if config.encoder == "pca":
+                encoder = PCAEncoder(config.n_components)
+            else:
+                encoder = AutoencoderEncoder(config.n_components, config=config.autoencoder)
+        if isinstance(canonical, bool):
             raise InputDataError(
                 f"canonical={canonical!r} is a bool; pass an integer index of the "
                 f"{len(cloud_list)} clouds, a `M x 3` tensor, or None."
@@ -180,16 +186,17 @@ class ShapeSpace:
                 )
             index = position % len(cloud_list)
             s_c = cloud_list[index]
-        else:
+        elif canonical is not None:
             index = -1
             s_c = as_cloud(canonical, name="canonical", min_points=2)
             if s_c.dim() != 2:
                 raise InputDataError(f"canonical must be `M x 3`; got {tuple(s_c.shape)}.")
-        if encoder is None:
-            if config.encoder == "pca":
-                encoder = PCAEncoder(config.n_components)
-            else:
-                encoder = AutoencoderEncoder(config.n_components, config=config.autoencoder)
+        # k is checked before the canonical selection and the registrations, which take
+        # minutes on many clouds (encoder.fit checks it again, with the canonical's size)
+        encoder._check_n_components(len(cloud_list), 3 * max(c.shape[0] for c in cloud_list))
+        if canonical is None:
+            index = select_canonical(cloud_list)
+            s_c = cloud_list[index]
         low_rank = None
         if config.cpd.low_rank is not None:
             low_rank = LowRankG.build(
@@ -229,6 +236,7 @@ class ShapeSpace:
             The fitted shape space.
         """
         canonical = as_cloud(canonical, name="canonical", min_points=2)
+        warps = torch.as_tensor(warps)
         if warps.dim() != 3 or warps.shape[1:] != canonical.shape:
             raise InputDataError(
                 f"warps must have shape `N x {canonical.shape[0]} x 3` to match the canonical "
@@ -328,11 +336,50 @@ class ShapeSpace:
 
         Returns:
             A `batch_shape x k` float64 latent.
+
+        Raises:
+            InputDataError: If a cloud's points lie, on average, more than
+                :attr:`max_scale_ratio` (10) times the canonical cloud's RMS radius from
+                its centre, or less than a tenth of it: a cloud in millimetres, or in
+                another frame than the training clouds'.
         """
+        if partial and not isinstance(fit, LatentFitConfig):
+            raise ConfigError(
+                f"fit must be a LatentFitConfig; got {type(fit).__name__} {fit!r}. Pass e.g. "
+                "fit=LatentFitConfig(n_steps=100)."
+            )
+        self._check_frame(cloud, target_mask)
         if not partial:
             warps = self.warp(cloud, target_mask=target_mask)
             return self.encoder.encode(warps.flatten(-2).to(torch.float64)).detach()
         return self._fit_partial(cloud, target_mask=target_mask, config=fit)
+
+    #: How many times farther from the canonical cloud's centre than its RMS radius a
+    #: cloud's points may lie, on average, before :meth:`encode` refuses it. Shapes of one
+    #: category differ by far less; a cloud in millimetres lies 1000 times farther, one in
+    #: centimetres 100 times, one left in a robot frame a metre away some 10-20 times.
+    max_scale_ratio: float = 10.0
+
+    def _check_frame(self, cloud: Tensor, target_mask: Tensor | None) -> None:
+        """Refuse a cloud that is not in metres in the training clouds' frame (see :attr:`max_scale_ratio`)."""
+        cloud, target_mask = masked_cloud(cloud, target_mask, name="cloud", purpose="encode")
+        cloud = as_cloud(cloud, name="cloud", min_points=2)
+        y = self.canonical.to(device=cloud.device, dtype=torch.float64)
+        centre, radius = y.mean(0), rms_radius(y).clamp_min(1e-12)
+        sq = (cloud.to(torch.float64) - centre).pow(2).sum(-1)  # `batch_shape x n`
+        weight = torch.ones_like(sq) if target_mask is None else target_mask.to(sq)
+        spread = ((sq * weight).sum(-1) / weight.sum(-1).clamp_min(1.0)).sqrt().reshape(-1)
+        ratio = spread / radius
+        bad = ((ratio > self.max_scale_ratio) | (ratio < 1.0 / self.max_scale_ratio)).nonzero().flatten()
+        if bad.numel():
+            i = int(bad[0])
+            which = "" if spread.numel() == 1 else f" {i} of the batch"
+            raise InputDataError(
+                f"cloud{which} lies {float(spread[i]):.4g} (RMS) from the canonical cloud's centre, "
+                f"{float(ratio[i]):.3g} times the canonical's RMS radius ({float(radius):.4g}): clouds must be in "
+                "metres, in the object frame of the training clouds. Scale a cloud in millimetres by 0.001, "
+                "or transform one in a camera, robot or world frame into the object frame first."
+            )
 
     def decode(self, theta: Tensor) -> Tensor:
         r"""The cloud ``s_C + decode(theta)`` of latents; differentiable in ``theta``.
@@ -344,7 +391,7 @@ class ShapeSpace:
             A `batch_shape x M x 3` cloud (float64).
         """
         theta = torch.as_tensor(theta, dtype=torch.float64)
-        flat = self.encoder.decode(theta)
+        flat = self.encoder.decode(theta)  # (on theta's device, like the result)
         return self.canonical.to(flat) + flat.unflatten(-1, (self.n_points, 3))
 
     def displacement_at(self, points: Tensor, theta: Tensor) -> Tensor:
@@ -363,10 +410,12 @@ class ShapeSpace:
             points. For a cloud rather than a latent, use
             ``register(space.canonical, cloud, ...).displacement_at(points)``.
         """
-        points = as_cloud(points, name="points").to(torch.float64)
+        points = as_cloud(points, name="points")
         if points.dim() != 2:
             raise InputDataError(f"points must be `P x 3`; got {tuple(points.shape)}.")
-        theta = torch.as_tensor(theta, dtype=torch.float64)
+        out_device = points.device  # (the space may live on another device: work on its own)
+        points = points.to(device=self.canonical.device, dtype=torch.float64)
+        theta = torch.as_tensor(theta, dtype=torch.float64).to(self.canonical.device)
         warps = self.decode(theta) - self.canonical.to(torch.float64)  # `batch x M x 3`
         y = self.canonical.to(torch.float64)
         mean = y.mean(0)
@@ -374,7 +423,10 @@ class ShapeSpace:
         y_n, z_n = (y - mean) / scale, (points - mean) / scale
         y_aug = torch.cat([y_n, torch.ones_like(y_n[:, :1])], dim=-1)
         z_aug = torch.cat([z_n, torch.ones_like(z_n[:, :1])], dim=-1)
-        affine = torch.linalg.lstsq(y_aug.expand(*warps.shape[:-2], -1, -1), warps).solution
+        # "gels" (QR; y_aug has full column rank): deterministic to the bit, unlike the CPU
+        # default "gelsy", whose result varies in the last bit from call to call, which
+        # changed WARP's controls and so the runner's cache keys; also CUDA's only driver
+        affine = torch.linalg.lstsq(y_aug.expand(*warps.shape[:-2], -1, -1), warps, driver="gels").solution
         resid = warps - y_aug @ affine
         if self.low_rank is not None:
             q = self.low_rank.q.to(torch.float64)
@@ -382,7 +434,7 @@ class ShapeSpace:
         else:
             g = gaussian_kernel(y_n, y_n, self.cpd.beta)
             coeffs = torch.linalg.solve(g + 1e-6 * torch.eye(len(y_n), dtype=g.dtype, device=g.device), resid)
-        return z_aug @ affine + gaussian_kernel(z_n, y_n, self.cpd.beta) @ coeffs
+        return (z_aug @ affine + gaussian_kernel(z_n, y_n, self.cpd.beta) @ coeffs).to(out_device)
 
     def reconstruction_error(self, cloud: Tensor) -> Tensor:
         r"""Mean per-point error of ``decode(encode(cloud))`` against the cloud itself.
@@ -515,7 +567,7 @@ class ShapeSpace:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ShapeSpace:
-        """Read a space written by :meth:`save` (``torch.load(weights_only=True)``).
+        """Read a space written by :meth:`save` (``torch.load(weights_only=True)``), on the CPU.
 
         Files written before :meth:`save` tagged its format load too, as long as they
         hold a shape space's keys.
@@ -524,7 +576,7 @@ class ShapeSpace:
             InputDataError: If ``path`` holds something else (e.g. a saved cost model or
                 dataset).
         """
-        state = torch.load(os.fspath(path), weights_only=True)
+        state = load_torch_file(path, what="a saved shape space", writer="ShapeSpace.save")
         tag = state.get("format") if isinstance(state, dict) else None
         if not isinstance(state, dict) or not (tag == _FORMAT or (tag is None and _KEYS <= state.keys())):
             if not isinstance(state, dict):
@@ -561,6 +613,8 @@ def register_all(
     Returns:
         A `N x M x 3` tensor of displacements, ordered like ``source``.
     """
+    if len(clouds) == 0:
+        raise InputDataError("register_all needs at least one cloud to register onto; got none.")
     if cpd.low_rank is not None and low_rank is None:
         low_rank = LowRankG.build(
             source, beta=cpd.beta, k=cpd.low_rank, seed=cpd.seed, dtype=cpd.dtype or source.dtype

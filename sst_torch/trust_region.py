@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from sst_torch.config_values import normalise_numbers
 from sst_torch.errors import ConfigError, InputDataError
 
 __all__ = ["LENGTHSCALE_BOUNDS", "TrustRegionConfig", "region_box", "region_length"]
@@ -65,6 +66,7 @@ class TrustRegionConfig:
     failure_tolerance: int | None = None
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         for name in ("length_init", "length_min", "length_max"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)

@@ -13,6 +13,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from sst_torch.config_values import normalise_numbers
 from sst_torch.encoders.base import ShapeEncoder
 from sst_torch.errors import ConfigError
 
@@ -38,6 +39,7 @@ class AutoencoderConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         if not (isinstance(self.hidden, int) and self.hidden >= 1):
             raise ConfigError(f"AutoencoderConfig.hidden must be an integer >= 1; got {self.hidden!r}.")
         if not (isinstance(self.epochs, int) and self.epochs >= 0):

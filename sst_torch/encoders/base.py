@@ -9,6 +9,7 @@ once in :meth:`fit` and then applied explicitly (there is no train/eval mode).
 from __future__ import annotations
 
 import abc
+import numbers
 from typing import Any
 
 import torch
@@ -32,9 +33,10 @@ class ShapeEncoder(abc.ABC):
     """
 
     def __init__(self, n_components: int) -> None:
-        if not (isinstance(n_components, int) and n_components >= 1):
+        # (numpy integers too, e.g. np.argmax(explained > 0.95) + 1; never a bool)
+        if not (isinstance(n_components, numbers.Integral) and not isinstance(n_components, bool) and n_components >= 1):
             raise ConfigError(f"n_components must be an integer >= 1; got {n_components!r}.")
-        self.n_components = n_components
+        self.n_components = int(n_components)
         self.mean: Tensor | None = None
         self.scale: Tensor | None = None
 

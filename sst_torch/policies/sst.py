@@ -20,7 +20,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from sst_torch.atomic import atomic_torch_save
+from sst_torch.atomic import atomic_torch_save, load_torch_file
+from sst_torch.config_values import normalise_numbers
 from sst_torch.cost_model import PSI_DIM, CostModel, _as_bounds
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.policies.base import Policy
@@ -69,6 +70,7 @@ class SSTPolicyConfig:
     data_candidates: int = 0
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         if not isinstance(self.data_candidates, int) or self.data_candidates < 0:
             raise ConfigError(f"data_candidates={self.data_candidates!r} must be an integer >= 0.")
         for name in ("n_samples", "refine_top"):
@@ -318,7 +320,7 @@ def _write_policy(policy: SSTPolicy, path: str | PathLike[str], fmt: str, **spac
 
 def _read_policy(path: str | PathLike[str], fmt: str, kind: str) -> tuple[dict, dict[str, object]]:
     """The saved state at ``path``, and the constructor arguments every policy shares."""
-    state = torch.load(Path(path), weights_only=True)
+    state = load_torch_file(path, what=f"a saved {kind}", writer=f"{kind}.save")
     if not isinstance(state, dict) or state.get("format") != fmt:
         raise InputDataError(f"{path} is not a saved {kind} (format {fmt!r}).")
     parts = {

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from sst_torch.config_values import normalise_numbers
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.geometry import as_cloud, masked_cloud
 
@@ -94,6 +95,7 @@ class CPDConfig:
     refine_lambda: float | None = None
 
     def __post_init__(self) -> None:
+        normalise_numbers(self)
         for name in ("refine_beta", "refine_lambda"):
             value = getattr(self, name)
             if value is not None and not (
@@ -359,8 +361,10 @@ def pad_clouds(clouds: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
         clouds: A list of `n_i x 3` tensors.
 
     Returns:
-        ``(batch, mask)``: a `B x N x 3` tensor (``N = max n_i``, padding is zero) and a
-        `B x N` boolean tensor that is True at real points.
+        ``(batch, mask)``: a `B x N x 3` tensor (``N = max n_i``) and a `B x N` boolean
+        tensor that is True at real points. The padding is NaN, so a batch passed without
+        its mask is refused (non-finite points) rather than registered onto phantom points
+        at the origin.
     """
     if len(clouds) == 0:
         raise InputDataError("pad_clouds needs at least one cloud; got an empty list.")
@@ -372,7 +376,7 @@ def pad_clouds(clouds: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
     dtype = clouds[0].dtype
     for c in clouds[1:]:
         dtype = torch.promote_types(dtype, c.dtype)
-    batch = torch.zeros(len(clouds), n, 3, dtype=dtype, device=clouds[0].device)
+    batch = torch.full((len(clouds), n, 3), float("nan"), dtype=dtype, device=clouds[0].device)
     mask = torch.zeros(len(clouds), n, dtype=torch.bool, device=clouds[0].device)
     for i, c in enumerate(clouds):
         batch[i, : c.shape[0]] = c.to(dtype)

@@ -1,4 +1,5 @@
-"""``sst_torch.atomic``: the files it writes get the umask's mode, as a plain ``open`` gives."""
+"""``sst_torch.atomic``: the files it writes get the umask's mode, as a plain ``open`` gives, and
+``load_torch_file`` names a file it cannot read."""
 
 from __future__ import annotations
 
@@ -34,3 +35,40 @@ def test_atomic_writes_give_the_umask_mode_not_mkstemps_0600(tmp_path, monkeypat
         assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask, path.name
     assert (tmp_path / "sub" / "data.bin").read_bytes() == b"\x00\x01"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt", "result.json", "sub"]  # no temporary left
+
+
+def test_load_torch_file_names_the_file_it_cannot_read(tmp_path) -> None:
+    from sst_torch.atomic import atomic_torch_save, load_torch_file
+    from sst_torch.errors import InputDataError
+
+    good = tmp_path / "good.pt"
+    atomic_torch_save({"x": torch.arange(3.0)}, good)
+    (tmp_path / "text.txt").write_text("hello")
+    (tmp_path / "empty.pt").write_bytes(b"")
+    (tmp_path / "cut.pt").write_bytes(good.read_bytes()[:40])  # a copy that stopped half-way
+    for name, kind in [("text.txt", "KeyError"), ("empty.pt", "EOFError"), ("cut.pt", "RuntimeError")]:
+        with pytest.raises(InputDataError, match=rf"{name} is not a saved thing: torch.load could not read it \({kind}"):
+            load_torch_file(tmp_path / name, what="a saved thing", writer="Thing.save")
+    with pytest.raises(InputDataError, match="is a folder, not a saved thing; give the file written by Thing.save"):
+        load_torch_file(tmp_path, what="a saved thing", writer="Thing.save")
+    with pytest.raises(FileNotFoundError):
+        load_torch_file(tmp_path / "missing.pt", what="a saved thing", writer="Thing.save")
+    assert torch.equal(load_torch_file(good, what="a saved thing", writer="Thing.save")["x"], torch.arange(3.0))
+
+
+def test_load_torch_file_maps_tensors_saved_on_a_gpu_to_the_cpu(tmp_path, monkeypatch) -> None:
+    # A file written on a CUDA machine tags its storages "cuda:0"; plain torch.load then
+    # fails on a machine without CUDA. Here the tag is forged at save time.
+    import torch.serialization as serialization
+
+    from sst_torch.atomic import load_torch_file
+
+    path = tmp_path / "gpu.pt"
+    with monkeypatch.context() as m:
+        m.setattr(serialization, "location_tag", lambda storage: "cuda:0")
+        torch.save({"x": torch.arange(3.0)}, path)
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="CUDA"):
+            torch.load(path, weights_only=True)
+    loaded = load_torch_file(path, what="a saved thing", writer="Thing.save")
+    assert loaded["x"].device.type == "cpu" and torch.equal(loaded["x"], torch.arange(3.0))

@@ -210,6 +210,11 @@ def test_half_precision_clouds_are_refused_with_the_fix(dtype):
 
 def test_bad_masks_raise():
     batch, mask = pad_clouds([TGT, TGT[:50]])
+    # the padding is NaN: a batch without its mask is refused, not registered onto
+    # phantom points at the origin
+    assert batch[1, 50:].isnan().all() and torch.equal(batch[1, :50], TGT[:50].to(batch))
+    with pytest.raises(InputDataError, match="NaN or inf"):
+        register(SRC, batch)
     with pytest.raises(InputDataError, match="shape"):
         register(SRC, batch, target_mask=mask[:, :10])
     with pytest.raises(InputDataError, match="boolean"):

@@ -121,3 +121,32 @@ def test_rms_radius_of_known_clouds():
     assert float(rms_radius(torch.ones(4, 3))) == 0.0
     with pytest.raises(InputDataError):
         rms_radius(torch.ones(4, 2))
+
+
+def test_distance_is_accurate_far_from_the_origin_and_in_half_precision():
+    gen = torch.Generator().manual_seed(0)
+    a = torch.rand(1500, 3, generator=gen, dtype=torch.float64) * 0.1
+    b = torch.rand(1500, 3, generator=gen, dtype=torch.float64) * 0.1
+    ref = summed_distance(a, b)
+    for offset in (1.0, 5.0, 20.0):  # float32 clouds left in a world frame
+        shift = torch.tensor([offset, 0.0, 0.0], dtype=torch.float64)
+        far_a, far_b = (a + shift).float(), (b + shift).float()
+        assert summed_distance(far_a, far_a) < 1e-6
+        torch.testing.assert_close(summed_distance(far_a, far_b).double(), ref, rtol=1e-4, atol=0.0)
+    for dtype in (torch.float16, torch.bfloat16):  # (the sum of 1500 was twice the truth in float16)
+        d = summed_distance(a.to(dtype), b.to(dtype))
+        assert d.dtype == dtype and abs(float(d) - float(ref)) < 0.01 * float(ref)
+
+
+def test_distance_arguments_that_do_not_fit_get_clear_errors():
+    with pytest.raises(InputDataError, match=r"batch shapes of a \(2, 5, 3\) and b \(3, 6, 3\) do not broadcast"):
+        summed_distance(torch.rand(2, 5, 3), torch.rand(3, 6, 3))
+    with pytest.raises(InputDataError, match="chunk_size must be an integer >= 1; got 0"):
+        nn_distances(torch.rand(5, 3), torch.rand(6, 3), chunk_size=0)
+
+
+@pytest.mark.parametrize("candidates", [[1.7], 1, [], [True], [0, 9], ["0"]])
+def test_bad_canonical_candidates_are_refused(candidates):
+    clouds = [_cloud(20, s) for s in range(3)]
+    with pytest.raises(InputDataError, match="candidates must be a non-empty list of integer indices into the 3 clouds"):
+        select_canonical(clouds, candidates=candidates)

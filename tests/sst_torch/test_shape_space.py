@@ -92,9 +92,11 @@ def test_partial_fit_recovers_a_training_theta_from_one_half(space, index, axis,
     assert ((theta - theta_true) / spread).norm() < 0.15
 
 
-def test_partial_fit_prior_keeps_theta_in_the_training_distribution(space):
+def test_partial_fit_prior_keeps_theta_in_the_training_distribution(space, monkeypatch):
     # A few points far outside every training shape: without the prior the shape
-    # would grow to reach them.
+    # would grow to reach them. (They lie farther out than encode's frame check allows,
+    # which is lifted here: this is the prior's test.)
+    monkeypatch.setattr(space, "max_scale_ratio", float("inf"))
     far = torch.tensor([[0.6, 0.0, 0.0], [0.6, 0.05, 0.0], [0.6, 0.0, 0.05]], dtype=torch.float64)
     cfg = LatentFitConfig(n_steps=150, prior_weight=10.0)
     theta = space.encode(far, partial=True, fit=cfg)
@@ -242,6 +244,41 @@ def test_pca_with_as_many_components_as_shapes_raises():
         ShapeSpace.from_warps(CLOUDS[0], warps, encoder=PCAEncoder(4), cpd=CPDConfig(low_rank=None))
     space = ShapeSpace.from_warps(CLOUDS[0], warps, encoder=PCAEncoder(3), cpd=CPDConfig(low_rank=None))
     assert space.training_latents.shape == (4, 3)
+
+
+def test_too_many_components_is_refused_before_any_registration(monkeypatch):
+    import sst_torch.shape_space as shape_space
+
+    def never(*args, **kwargs):
+        raise AssertionError("ran before the component count was checked")
+
+    monkeypatch.setattr(shape_space, "register_all", never)
+    monkeypatch.setattr(shape_space, "select_canonical", never)
+    with pytest.raises(InputDataError, match="n_components=4 is too large for PCA on 4 training samples"):
+        ShapeSpace.fit(CLOUDS[:4], config=ShapeSpaceConfig(n_components=4))
+
+
+def test_displacement_at_is_the_same_to_the_bit_on_every_call(space):
+    # (torch's default CPU least-squares driver, gelsy, varied in the last bit between
+    # calls on the same inputs, which changed WARP's controls and the runner's cache keys)
+    points = CLOUDS[3][:40]
+    theta = space.training_latents[:2]
+    first = space.displacement_at(points, theta)
+    assert all(torch.equal(first, space.displacement_at(points.clone(), theta.clone())) for _ in range(60))
+
+
+def test_encode_refuses_clouds_in_millimetres_or_in_another_frame(space):
+    cloud = CLOUDS[5]
+    for bad, partial in [(cloud * 1000.0, False), (cloud * 1000.0, True), (cloud + torch.tensor([0.0, 3.0, 0.0]), False)]:
+        with pytest.raises(InputDataError, match="clouds must be in metres, in the object frame"):
+            space.encode(bad, partial=partial, fit=LatentFitConfig(n_restarts=1, n_steps=2))
+    # one bad cloud of a batch is named; a masked-out (NaN) padding does not count
+    batch = torch.stack([cloud, cloud * 100.0])
+    with pytest.raises(InputDataError, match="cloud 1 of the batch lies"):
+        space.encode(batch)
+    padded = torch.cat([cloud, torch.full((20, 3), float("nan"), dtype=cloud.dtype)])
+    mask = torch.arange(len(padded)) < len(cloud)
+    torch.testing.assert_close(space.encode(padded, target_mask=mask), space.encode(cloud))
 
 
 def test_bad_input_raises(space):

@@ -1,0 +1,66 @@
+"""The number fields of the settings dataclasses: numpy scalars accepted, bools refused.
+
+Every settings dataclass (``CPDConfig``, ``ShapeSpaceConfig``, ``CostModelConfig``, ...)
+calls :func:`normalise_numbers` first in its ``__post_init__``. A field annotated ``int``
+or ``float`` (or ``int | None``, ...) then
+
+- takes numpy and other numeric scalars, e.g. ``n_components=np.argmax(ratio > 0.95) + 1``
+  or a ``np.float32`` read from a file, stored as the Python ``int`` or ``float`` they
+  equal (so that the setting also goes into JSON);
+- refuses ``True`` and ``False``, which Python counts as integers but which are never meant
+  as a count, a seed or a width;
+- refuses anything else that is not a number (``None`` where the annotation does not allow
+  it, a string), naming the field and the value.
+
+Range checks stay with each dataclass, which knows them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import numbers
+
+from sst_torch.errors import ConfigError
+
+__all__ = ["normalise_numbers"]
+
+
+def _kinds(annotation: object) -> tuple[set[str], bool]:
+    """The number kinds (``"int"``, ``"float"``) an annotation names, and whether it allows None."""
+    parts = {part.strip() for part in str(annotation).split("|")}
+    return parts & {"int", "float"}, "None" in parts
+
+
+def normalise_numbers(config: object) -> None:
+    """Check and normalise the ``int`` and ``float`` fields of the dataclass ``config`` in place.
+
+    Args:
+        config: A dataclass instance, frozen or not, whose annotations are strings (``from
+            __future__ import annotations``) or types.
+
+    Raises:
+        ConfigError: If a number field holds a bool, or something other than a real
+            number (or None where its annotation allows None); an ``int`` field also
+            refuses a number that is not integral, e.g. ``1.5``.
+    """
+    owner = type(config).__name__
+    for field in dataclasses.fields(config):
+        annotation = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", field.type)
+        kinds, optional = _kinds(annotation)
+        if not kinds:
+            continue
+        value = getattr(config, field.name)
+        if value is None and optional:
+            continue
+        if "int" in kinds and "float" not in kinds:
+            ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+            expected, convert = "an integer", int
+        else:
+            ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+            expected, convert = "a number", (int if isinstance(value, numbers.Integral) else float)
+        if not ok:
+            hint = " (True and False are not numbers here)" if isinstance(value, bool) else ""
+            none = " or None" if optional else ""
+            raise ConfigError(f"{owner}.{field.name} must be {expected}{none}; got {value!r}{hint}.")
+        if type(value) not in (int, float):
+            object.__setattr__(config, field.name, convert(value))
