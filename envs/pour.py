@@ -1,6 +1,6 @@
-"""``sst/Pour-v0``: pour 40 particles from a held cup into a receptacle.
+"""``sst/Pour-v1``: pour 40 particles from a held cup into a receptacle.
 
-Use :class:`PourEnv` through ``gym.make("sst/Pour-v0")``. The physical constants are
+Use :class:`PourEnv` through ``gym.make("sst/Pour-v1")``. The physical constants are
 in :data:`POUR_PHYSICS`; they were fixed once, for physical plausibility, before any
 method was evaluated, and are not tuned to favour any method.
 """
@@ -128,7 +128,16 @@ class PourEnv(SkillEnv):
     ## Rewards
 
     ``reward = -cost``; the cost is the fraction of the 40 particles that are not in the
-    receptacle at the end, in ``[0, 1]``.
+    receptacle at the end, in ``[0, 1]``. A particle still inside the cup (its bounding
+    box, in the cup frame) is not in the receptacle, even where the cup was lowered into
+    the receptacle.
+
+    ## Version History
+
+    - v1: particles still in the cup no longer count as landed. In v0, a cup set upright
+      into the receptacle, without pouring, cost 0 (about 10 % of uniformly random
+      controls on `cup_tumbler` did this).
+    - v0: the first version.
 
     ## Starting State
 
@@ -256,8 +265,11 @@ class PourEnv(SkillEnv):
             if self._settled(world):
                 break
         p = world.positions(self._particles)
-        landed = self._in_receptacle(world)
-        in_cup = self._in_cup(world, obj) & ~landed
+        # A particle still inside the cup is not poured, even where the cup itself was
+        # lowered into the receptacle (until v1, such particles counted as landed, so an
+        # upright cup set into the receptacle cost 0)
+        in_cup = self._in_cup(world, obj)
+        landed = self._in_receptacle(world) & ~in_cup
         n = ph.num_particles
         reasons = []
         if self._settled_in_cup < n:

@@ -36,7 +36,7 @@ from sst_torch.policies.warp import WarpPolicy
 from sst_torch.runner import Job, Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 
-ENV_ID = "sst/Pour-v0"
+ENV_ID = "sst/Pour-v1"
 
 
 @dataclass

@@ -76,7 +76,7 @@ class Job:
     """One execution: reset ``env_id`` on ``object`` with ``seed``, then step ``psi``.
 
     Attributes:
-        env_id: The Gymnasium id, e.g. ``"sst/Pour-v0"``.
+        env_id: The Gymnasium id, e.g. ``"sst/Pour-v1"``.
         object: The object's name or catalogue index, passed as
             ``reset(options={"object": object})``.
         psi: The metric control, 6 floats in the object frame.
@@ -315,7 +315,7 @@ class Runner:
 
     Example:
         >>> with Runner(RunnerConfig(cache_dir="runs/cache")) as runner:
-        ...     results = runner.run([Job("sst/Pour-v0", "cup_tumbler", psi, seed=0)])
+        ...     results = runner.run([Job("sst/Pour-v1", "cup_tumbler", psi, seed=0)])
 
     Args:
         config: Settings; None means :class:`RunnerConfig` defaults.

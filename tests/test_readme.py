@@ -48,7 +48,7 @@ def test_readme_example_imports_resolve(index: int) -> None:
 
 
 def test_readme_env_example_runs_as_written() -> None:
-    (block,) = [b for b in _blocks() if 'gym.make("sst/Pour-v0"' in b]
+    (block,) = [b for b in _blocks() if 'gym.make("sst/Pour-v1"' in b]
     namespace: dict[str, object] = {}
     exec(compile(block, "README env example", "exec"), namespace)
     info, reward = namespace["info"], namespace["reward"]

@@ -16,7 +16,7 @@ import numpy as np
 
 from envs.errors import InvalidArgumentError
 
-ENV_OF_TASK = {"pour": "sst/Pour-v0", "scoop": "sst/Scoop-v0"}
+ENV_OF_TASK = {"pour": "sst/Pour-v1", "scoop": "sst/Scoop-v0"}
 
 
 def make_env(task: str, **kwargs):

@@ -109,7 +109,7 @@ def test_human_render_without_a_display_raises_instead_of_ending_the_process(mon
     ids=["str", "list"],
 )
 def test_reset_options_that_are_not_a_dict_are_named(options, message):
-    env = gym.make("sst/Pour-v0")
+    env = gym.make("sst/Pour-v1")
     with pytest.raises(InvalidArgumentTypeError, match=re.escape(message)) as caught:  # an EnvError and a TypeError
         env.reset(seed=0, options=options)
     assert isinstance(caught.value, EnvError) and isinstance(caught.value, TypeError)
