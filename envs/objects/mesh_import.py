@@ -9,6 +9,8 @@ disk under a key of the file's content and the settings.
 from __future__ import annotations
 
 import hashlib
+import math
+import numbers
 import os
 from pathlib import Path
 
@@ -44,7 +46,8 @@ def load_mesh_object(
         name: The object's name (the file's stem by default).
         scale: Factor to metres, e.g. ``0.001`` for a file in millimetres.
         family: The family recorded on the object.
-        threshold: CoACD's concavity threshold (smaller gives more, tighter pieces).
+        threshold: CoACD's concavity threshold, in [0.01, 1] (smaller gives more, tighter
+            pieces; CoACD does not end below its range).
         cache_dir: Where decompositions are cached (:func:`default_cache_dir` by default).
 
     Returns:
@@ -63,8 +66,13 @@ def load_mesh_object(
         )
     if not path.is_file():
         raise MeshError(f"mesh file {str(path)!r} does not exist")
-    if not (np.isfinite(scale) and scale > 0):
-        raise MeshError(f"scale must be a positive number; got {scale!r}")
+    if isinstance(scale, bool) or not isinstance(scale, numbers.Real) or not (math.isfinite(scale) and scale > 0):
+        raise MeshError(f"scale must be a positive number (the factor to metres, e.g. 0.001 for millimetres); got {scale!r}")
+    if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real) or not 0.01 <= threshold <= 1.0:
+        raise MeshError(
+            f"threshold must be a number in CoACD's range [0.01, 1] (smaller: more, tighter convex pieces; "
+            f"0.05 by default); got {threshold!r}"
+        )
     try:
         mesh = trimesh.load(path, force="mesh")
     except Exception as exc:  # trimesh raises many types for corrupt files
@@ -77,11 +85,9 @@ def load_mesh_object(
     extent = float(mesh.extents.max())
     lo, hi = PLAUSIBLE_EXTENT_M
     if not lo <= extent <= hi:
-        suggestion = 0.001 if extent > 100 * hi else 0.01 if extent > hi else 100.0
         raise MeshError(
             f"mesh {str(path)!r} is {extent:g} m across after scale={scale}, outside the "
-            f"plausible range [{lo}, {hi}] m; if the file is in other units, pass "
-            f"scale={scale * suggestion:g}"
+            f"plausible range [{lo}, {hi}] m; {_unit_hint(extent / scale)}"
         )
     pieces = _decompose_cached(path, mesh, threshold, cache_dir)
     return SSTObject(
@@ -92,6 +98,19 @@ def load_mesh_object(
         features={f"extent_{a}": float(e) for a, e in zip("xyz", mesh.extents)},
         params={"path": str(path), "scale": scale, "threshold": threshold},
     )
+
+
+#: Factors to metres of the units mesh files come in.
+_UNITS = (("metres", 1.0), ("millimetres", 0.001), ("centimetres", 0.01), ("inches", 0.0254))
+
+
+def _unit_hint(raw_extent: float) -> str:
+    """Which ``scale`` gives the file (``raw_extent`` across in its own units) a hand-held size."""
+    fits = [(unit, f) for unit, f in _UNITS if 0.02 <= raw_extent * f <= 0.5]
+    if not fits:
+        return "pass scale=<the file's unit in metres> (e.g. 0.001 for millimetres)"
+    options = ", ".join(f"scale={f:g} if it is in {unit} ({raw_extent * f:.3g} m across)" for unit, f in fits)
+    return f"pass {options}"
 
 
 def _repair(mesh: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:

@@ -155,16 +155,27 @@ def make_spatula(params: SpatulaParams, *, name: str = "spatula") -> SpatulaObje
 
 
 def random_spatula_params(rng: np.random.Generator) -> SpatulaParams:
-    """Draw one spatula from the family's natural variation."""
-    thickness = rng.uniform(0.002, 0.006)
-    return SpatulaParams(
-        handle_angle=round(rng.uniform(5.0, 45.0), 2),
-        head_thickness=round(thickness, 4),
-        head_length=round(rng.uniform(0.06, 0.14), 4),
-        head_width=round(rng.uniform(0.05, 0.11), 4),
-        tip_angle=round(rng.uniform(10.0, 45.0), 2),
-        handle_length=round(rng.uniform(0.10, 0.25), 4),
-    )
+    """Draw one spatula from the family's natural variation.
+
+    The ranges are drawn independently, and about 1 draw in 10,000 (a thick head, a
+    sharp tip and a short head together) has a bevel longer than half the head, which
+    :class:`SpatulaParams` refuses; such a draw is drawn again, so a draw that was valid
+    before is unchanged.
+    """
+    while True:
+        thickness = rng.uniform(0.002, 0.006)
+        values = dict(
+            handle_angle=round(rng.uniform(5.0, 45.0), 2),
+            head_thickness=round(thickness, 4),
+            head_length=round(rng.uniform(0.06, 0.14), 4),
+            head_width=round(rng.uniform(0.05, 0.11), 4),
+            tip_angle=round(rng.uniform(10.0, 45.0), 2),
+            handle_length=round(rng.uniform(0.10, 0.25), 4),
+        )
+        try:
+            return SpatulaParams(**values)
+        except ParameterError:
+            continue
 
 
 def generate_spatulas(n: int, seed: int = 0, *, prefix: str = "gen_spatula") -> list[SpatulaObject]:

@@ -13,12 +13,14 @@ above that plane, with the object's ``z`` axis up in the image.
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
 import pybullet
 
-from envs.errors import SceneError
+from envs.errors import InvalidArgumentError, SceneError
 from envs.sim.poses import to_local, to_world
 from envs.sim.world import World
 
@@ -46,6 +48,23 @@ class DepthCamera:
     elevation_deg: float = 35.0
     near: float = 0.05
     far: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 1 <= value <= 4096:
+                raise InvalidArgumentError(f"DepthCamera.{name} must be a whole number of pixels in [1, 4096]; got {value!r}")
+        for name in ("fov_deg", "distance", "azimuth_deg", "elevation_deg", "near", "far"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise InvalidArgumentError(f"DepthCamera.{name} must be a finite number; got {value!r}")
+        if not 0 < self.fov_deg < 180:
+            raise InvalidArgumentError(f"DepthCamera.fov_deg must lie in (0, 180) degrees; got {self.fov_deg!r}")
+        if not 0 < self.near < self.distance < self.far:
+            raise InvalidArgumentError(
+                f"DepthCamera needs 0 < near < distance < far (m), so that the object lies between the clipping "
+                f"planes; got near={self.near}, distance={self.distance}, far={self.far}"
+            )
 
     def eye_in_object(self, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The eye and the target point in the object frame, from the `2 x 3` bounds."""

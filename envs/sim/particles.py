@@ -77,6 +77,11 @@ def cavity_points(obj, radius: float, count: int, *, gap: float = 0.0015) -> np.
         raise SceneError(
             f"the cavity of {obj.name!r} holds only {len(pts)} particles of radius {radius} m "
             f"(needs {count}); use a larger container"
+            + (
+                ". No cavity was found at all: a cup must open towards +z of its frame, with its base "
+                "at the origin (rotate a Y-up OBJ first, e.g. trimesh's apply_transform), and be hollow"
+                if len(pts) == 0 else ""
+            )
         )
     # within a layer, nearest the axis first, so partial layers stay centred
     order = np.lexsort((np.hypot(pts[:, 0], pts[:, 1]), pts[:, 2]))

@@ -147,6 +147,8 @@ class SkillEnv(gym.Env, EzPickle):
             UnknownObjectError: If there is no such object; the message lists the names.
         """
         names = self.object_names
+        if isinstance(name_or_index, np.ndarray) and name_or_index.size == 1 and name_or_index.dtype.kind in "iu":
+            name_or_index = int(name_or_index.reshape(()))  # e.g. np_random.integers(n, size=1)
         if isinstance(name_or_index, (int, np.integer)) and not isinstance(name_or_index, bool):
             if not 0 <= int(name_or_index) < len(names):
                 raise UnknownObjectError(
@@ -154,6 +156,11 @@ class SkillEnv(gym.Env, EzPickle):
                     f"or a name: {list(names)}"
                 )
             return self._objects[names[int(name_or_index)]]
+        if not isinstance(name_or_index, str):
+            raise InvalidArgumentTypeError(
+                f"an object is chosen by its name (str) or its index (int); got {name_or_index!r} "
+                f"({type(name_or_index).__name__}). Valid names are {list(names)}"
+            )
         if name_or_index not in self._objects:
             raise UnknownObjectError(
                 f"unknown object {name_or_index!r}; valid names are {list(names)}"
@@ -185,8 +192,8 @@ class SkillEnv(gym.Env, EzPickle):
         from envs.demos import load_demos
 
         obj = self.get_object(self._name_or_current(name))  # a name or an index
-        if obj.family == "mesh":
-            return []  # a user mesh has none, even if it shares a catalogue object's name
+        if not _is_catalogue_object(obj):
+            return []  # a user mesh or shape has none, even if it shares a catalogue object's name
         records = load_demos(self.task).get(obj.name, [])
         return [dict(d, psi=np.asarray(d["psi"], dtype=np.float64)) for d in records]
 
@@ -288,7 +295,9 @@ class SkillEnv(gym.Env, EzPickle):
         if np.any(np.abs(a) > 1.0 + 1e-6):
             raise InvalidActionError(
                 f"the action {a.tolist()} is outside the action space [-1, 1]^6; clip it, or "
-                "map metric psi with psi_to_action (or call execute_psi)"
+                "map metric psi with psi_to_action (or call execute_psi). If psi_to_action gave it, the "
+                f"control lies outside this object's psi box (psi_margin={self.psi_margin}): execute it with "
+                "execute_psi, or make the env with a larger psi_margin"
             )
         psi = self.action_to_psi(np.clip(a, -1.0, 1.0))
         info = self.execute_psi(psi)
@@ -316,7 +325,11 @@ class SkillEnv(gym.Env, EzPickle):
         p = np.asarray(psi, dtype=np.float64)
         if p.shape != (6,) or not np.all(np.isfinite(p)):
             raise InvalidActionError(f"psi must be 6 finite numbers in metres; got {p.tolist()}")
-        self._ready = False
+        if isinstance(frame_every, bool) or not isinstance(frame_every, (int, np.integer)) or frame_every < 0:
+            raise InvalidArgumentError(
+                f"frame_every must be a whole number of control steps >= 0 (0: no frames); got {frame_every!r}"
+            )
+        self._ready = False  # (only once the arguments are checked: a refused call keeps the episode)
         frames: list[np.ndarray] = []
         steps = 0
 
@@ -375,3 +388,24 @@ def _check_display() -> None:
             'render_mode="human" needs a display (DISPLAY is not set) and PyBullet\'s GUI would end '
             'the process; use render_mode="rgb_array" for frames on a headless machine'
         )
+
+
+def _is_catalogue_object(obj) -> bool:
+    """Whether ``obj`` is the catalogue object of its name (built from the same family and
+    parameters), whose stored demonstrations then apply to it."""
+    from envs.objects import get_object
+
+    try:
+        reference = get_object(obj.name)
+    except UnknownObjectError:
+        return False
+    return obj is reference or (obj.family == reference.family and _same(obj.params, reference.params))
+
+
+def _same(a, b) -> bool:
+    """Equality of parameter values: nested dicts, lists, numbers and numpy arrays."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple, np.ndarray)) or isinstance(b, (list, tuple, np.ndarray)):
+        return bool(np.shape(a) == np.shape(b) and np.array_equal(np.asarray(a), np.asarray(b)))
+    return bool(a == b)

@@ -121,3 +121,73 @@ def test_a_camera_that_is_not_a_depth_camera_is_refused_at_construction(env_id):
     message = "camera must be an envs.sim.camera.DepthCamera or None (the default camera); got 'x' (type str)"
     with pytest.raises(InvalidArgumentTypeError, match=re.escape(message)):
         gym.make(env_id, camera="x", observation_mode="partial")
+
+
+def test_a_user_shape_given_a_catalogue_name_gets_no_demonstrations():
+    # built from the cup family, but from another cup's parameters: cup_jar's stored
+    # demonstrations do not apply to it (they did, by name, until the parameters were compared)
+    from envs.objects import get_object, make_cup
+    from envs.objects.catalogue import cup_params
+
+    other = make_cup(cup_params("cup_shot"), name="cup_jar")
+    env = PourEnv(objects=[other, "cup_tumbler"])
+    assert env.demonstrations("cup_jar").shape == (0, 6)
+    assert env.demonstrations("cup_tumbler").shape == (2, 6)  # the catalogue's own object keeps its own
+    env.close()
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(get_object("cup_jar")))  # the same cup, another Python object
+    env = PourEnv(objects=[copy])
+    assert env.demonstrations("cup_jar").shape == (2, 6)
+    env.close()
+
+
+def test_an_object_chosen_by_a_numpy_index_or_a_wrong_type():
+    env = PourEnv(num_points=32)
+    _, info = env.reset(seed=0, options={"object": np.random.default_rng(0).integers(12, size=1)})
+    assert info["object"] == env.object_names[int(np.random.default_rng(0).integers(12, size=1)[0])]
+    _, info = env.reset(seed=0, options={"object": np.array(3)})
+    assert info["object"] == env.object_names[3]
+    for bad in (["cup_jar"], 2.0):
+        with pytest.raises(InvalidArgumentTypeError, match="an object is chosen by its name .str. or its index .int.; got"):
+            env.reset(seed=0, options={"object": bad})
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"width": -3}, "DepthCamera.width must be a whole number of pixels in [1, 4096]; got -3"),  # (aborted the process)
+        ({"height": 2.5}, "DepthCamera.height must be a whole number of pixels"),
+        ({"fov_deg": 200}, "DepthCamera.fov_deg must lie in (0, 180) degrees; got 200"),
+        ({"distance": 5.0}, "DepthCamera needs 0 < near < distance < far (m)"),
+        ({"near": float("nan")}, "DepthCamera.near must be a finite number; got nan"),
+    ],
+)
+def test_bad_camera_settings_are_named(kwargs, message):
+    from envs.sim.camera import DepthCamera
+
+    with pytest.raises(InvalidArgumentError, match=re.escape(message)):
+        DepthCamera(**kwargs)
+
+
+def test_a_bad_frame_every_is_refused_and_keeps_the_episode():
+    env = PourEnv(num_points=32)
+    env.reset(seed=0, options={"object": "cup_tumbler"})
+    with pytest.raises(InvalidArgumentError, match="frame_every must be a whole number of control steps >= 0"):
+        env.execute_psi(env.demonstrations("cup_tumbler")[0], frame_every="2")
+    info = env.execute_psi(env.demonstrations("cup_tumbler")[0])  # the episode was not used up
+    assert info["cost"] <= 0.1
+    env.close()
+
+
+def test_a_solid_or_sideways_cup_is_told_which_way_to_open():
+    from envs.errors import SceneError
+
+    box = trimesh.creation.box(extents=(0.08, 0.08, 0.1))
+    box.apply_translation((0.0, 0.0, 0.05))
+    solid = SSTObject("solid_cup", "mesh", box, (np.asarray(box.vertices),))
+    env = PourEnv(objects=[solid], num_points=32)
+    with pytest.raises(SceneError, match="a cup must open towards \\+z of its frame"):
+        env.reset(seed=0)
+    env.close()

@@ -33,10 +33,29 @@ def test_import_roundtrip_and_cached_decomposition(tmp_path, suffix):
 def test_millimetre_file_is_flagged_with_the_scale_to_use(tmp_path):
     path = tmp_path / "mm.stl"
     trimesh.creation.box(extents=[80.0, 60.0, 40.0]).export(path)
-    with pytest.raises(MeshError, match="scale=0.01|scale=0.001"):
+    # (an 80 mm part; the suggestion was once scale=0.01, which gave an accepted 0.8 m object)
+    with pytest.raises(MeshError, match=r"80 m across .*; pass scale=0.001 if it is in millimetres \(0.08 m across\)$"):
         load_mesh_object(path, cache_dir=tmp_path)
     obj = load_mesh_object(path, scale=0.001, cache_dir=tmp_path)
     assert obj.mesh.extents.max() == pytest.approx(0.08)
+    metres = tmp_path / "m.stl"
+    trimesh.creation.box(extents=[0.08, 0.06, 0.04]).export(metres)
+    with pytest.raises(MeshError, match=r"pass scale=1 if it is in metres \(0.08 m across\)"):
+        load_mesh_object(metres, scale=0.001, cache_dir=tmp_path)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"threshold": 0}, r"threshold must be a number in CoACD's range \[0.01, 1\]"),  # CoACD never ended
+    ({"threshold": float("nan")}, "threshold must be a number in CoACD's range"),
+    ({"scale": "0.001"}, "scale must be a positive number"),
+    ({"scale": None}, "scale must be a positive number"),
+])
+def test_bad_scale_or_threshold_is_refused_before_any_work(tmp_path, kwargs, match):
+    path = tmp_path / "m.stl"
+    trimesh.creation.box(extents=[0.08, 0.06, 0.04]).export(path)
+    with pytest.raises(MeshError, match=match):
+        load_mesh_object(path, cache_dir=tmp_path / "cache", **kwargs)
+    assert not (tmp_path / "cache").exists()
 
 
 def test_hole_is_repaired(tmp_path):

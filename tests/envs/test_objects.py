@@ -186,3 +186,13 @@ def test_objects_are_picklable():
     back = pickle.loads(pickle.dumps(obj))
     np.testing.assert_array_equal(back.sample_volume(50, 1), obj.sample_volume(50, 1))
     assert isinstance(back.mesh, trimesh.Trimesh)
+
+
+def test_a_random_spatula_draw_with_too_long_a_bevel_is_drawn_again():
+    # seed 35's 20 draws hold one whose bevel is longer than half its head, which
+    # SpatulaParams refuses; generate_spatulas(20, seed=35) raised ParameterError
+    from envs.objects.spatulas import random_spatula_params
+
+    rng = np.random.default_rng(35)
+    params = [random_spatula_params(rng) for _ in range(20)]
+    assert len(params) == 20 and all(p.tip_angle >= 10.0 for p in params)

@@ -47,6 +47,19 @@ def test_upright_cup_that_never_tilts_keeps_its_particles(env):
     assert info["in_cup"] == POUR_PHYSICS.num_particles and info["cost"] == 1.0
 
 
+@pytest.mark.parametrize("name", ["cup_tumbler", "cup_pint", "cup_vase"])
+def test_an_upright_cup_lowered_into_the_receptacle_pours_nothing(env, name):
+    # p1 5 cm above the rim goes to f, 15 cm above the table: the cup's base ends inside
+    # the receptacle, upright (p2 - p1 already points down). v0 counted its particles as
+    # landed, and this cost 0 on these three cups.
+    env.reset(seed=0, options={"object": name})
+    h = env.get_object(name).features["height"]
+    info = env.execute_psi(np.array([0.0, 0.0, h + 0.05, 0.0, 0.0, h + 0.02]))
+    base_z = info["trajectory"][-1, 2]
+    assert base_z < POUR_PHYSICS.receptacle_wall_height  # the cup is in the receptacle
+    assert info["landed"] == 0 and info["in_cup"] == POUR_PHYSICS.num_particles and info["cost"] == 1.0
+
+
 def test_controller_puts_p1_on_f_and_turns_direction_down(env):
     env.reset(seed=0, options={"object": "cup_shot"})
     psi = np.array([0.02, 0.01, 0.05, -0.01, 0.0, 0.07])
