@@ -16,6 +16,7 @@ floor is at ``z = bottom``.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -77,9 +78,12 @@ class CupParams:
     def __post_init__(self) -> None:
         for key, (lo, hi) in CUP_RANGES.items():
             value = getattr(self, key)
+            unit = "" if key == "lower_exponent" else " m"
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ParameterError(f"cup parameter {key} must be a number{' (in' + unit + ')' if unit else ''}; got {value!r}")
             if not np.isfinite(value) or not lo <= value <= hi:
                 raise ParameterError(
-                    f"cup parameter {key}={value!r} is outside its range [{lo}, {hi}]"
+                    f"cup parameter {key}={value!r} is outside its range [{lo}, {hi}]{unit}"
                 )
         if self.lip_diameter > self.max_diameter + 1e-12:
             raise ParameterError(

@@ -14,6 +14,7 @@ decomposition is exact.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -66,9 +67,12 @@ class SpatulaParams:
     def __post_init__(self) -> None:
         for key, (lo, hi) in SPATULA_RANGES.items():
             value = getattr(self, key)
+            unit = " deg" if key.endswith("angle") else " m"
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ParameterError(f"spatula parameter {key} must be a number{' (in' + unit + ')' if unit else ''}; got {value!r}")
             if not np.isfinite(value) or not lo <= value <= hi:
                 raise ParameterError(
-                    f"spatula parameter {key}={value!r} is outside its range [{lo}, {hi}]"
+                    f"spatula parameter {key}={value!r} is outside its range [{lo}, {hi}]{unit}"
                 )
         if self.bevel_length >= 0.5 * self.head_length:
             raise ParameterError(

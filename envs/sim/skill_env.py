@@ -110,6 +110,12 @@ class SkillEnv(gym.Env, EzPickle):
             objects = CUPS if self.family == "cup" else SPATULAS
         if isinstance(objects, str):
             raise InvalidArgumentError(f"objects must be a list of names or objects; got the string {objects!r} (use [{objects!r}])")
+        try:
+            objects = list(objects)
+        except TypeError:
+            raise InvalidArgumentTypeError(
+                f"objects must be a list of catalogue names or objects; got {objects!r} ({type(objects).__name__})"
+            ) from None
         out = {}
         for item in objects:
             obj = get_object(item) if isinstance(item, str) else item

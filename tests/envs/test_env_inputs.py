@@ -62,6 +62,14 @@ def test_bad_constructor_arguments_are_named(kwargs, message):
     assert isinstance(caught.value, EnvError) and isinstance(caught.value, ValueError)
 
 
+def test_objects_that_are_not_a_list_are_named():
+    with pytest.raises(InvalidArgumentTypeError, match=re.escape("objects must be a list of catalogue names or objects; got 5 (int)")):
+        ScoopEnv(objects=5)
+    env = ScoopEnv(objects=np.array(["spatula_turner"]))  # any sequence of names will do
+    assert env.object_names == ("spatula_turner",)
+    env.close()
+
+
 def test_an_object_outside_the_observation_space_is_refused():
     box = trimesh.creation.box(extents=(1.5, 0.1, 0.1))
     box.apply_translation((0.6, 0.0, 0.0))  # reaches 1.35 m: its cloud would be clipped at 1 m

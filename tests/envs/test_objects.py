@@ -150,6 +150,8 @@ def test_unknown_object_lists_valid_names():
         ({"wall": 0.03}, "wall"),
         ({"widest_height": 0.2}, "widest_height"),
         ({"height": float("nan")}, "height"),
+        ({"height": 10.0}, r"height=10.0 is outside its range \[0.05, 0.16\] m$"),  # (a cup given in cm)
+        ({"height": "0.1"}, r"height must be a number \(in m\); got '0.1'"),
     ],
 )
 def test_cup_parameters_out_of_range(kwargs, match):
@@ -164,7 +166,8 @@ def test_cup_parameters_out_of_range(kwargs, match):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"handle_angle": 80.0}, "handle_angle=80.0"),
+        ({"handle_angle": 80.0}, r"handle_angle=80.0 is outside its range \[0.0, 60.0\] deg"),
+        ({"head_width": None}, r"head_width must be a number \(in m\); got None"),
         ({"head_width": 0.5}, "head_width"),
         ({"tip_angle": 5.0, "head_thickness": 0.008, "head_length": 0.04}, "bevel"),
     ],
