@@ -156,7 +156,7 @@ def main() -> None:
             thetas=thetas,
             demonstrations=task.demonstrations,
             psi_bounds=task.psi_bounds,
-            theta_bounds=latent_bounds(space.training_latents),
+            theta_bounds=latent_bounds(space.training_latents, margin=config.cost_model.theta_margin),
             object_psi_bounds=task.object_psi_bounds,
             runner=runner,
             config=config,

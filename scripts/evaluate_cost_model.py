@@ -152,7 +152,9 @@ def main() -> None:
         clouds = [c for n, c in task.clouds.items() if n not in held_out]
         space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))
     theta = {o: space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects + held_out}
-    tb = latent_bounds(torch.cat([space.training_latents, torch.stack(list(theta.values()))]))
+    tb = latent_bounds(
+        torch.cat([space.training_latents, torch.stack(list(theta.values()))]), margin=config.cost_model.theta_margin
+    )
     with Runner(runner_config) as runner:
         # 1. the cost model from the policy objects
         if data is not None:

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save, load_torch_file
 from sst_torch.config_values import normalise_numbers
-from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds
+from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds, check_inside_bounds
 from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
 from sst_torch.runner import Job, JobResult, Runner
 from sst_torch.trust_region import TrustRegionConfig, region_box, region_length
@@ -80,6 +80,11 @@ class AcquisitionConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"{name}={value!r} must be an integer >= 1.")
+        if self.raw_samples < self.num_restarts:
+            raise ConfigError(
+                f"raw_samples={self.raw_samples} must be at least num_restarts={self.num_restarts}: the optimiser "
+                "starts its restarts from the best raw samples."
+            )
 
 
 def propose_controls(
@@ -123,6 +128,7 @@ def propose_controls(
     bounds = model.bounds.clone()
     if psi_bounds is not None:
         bounds[:, k:] = _as_bounds(psi_bounds, dim=PSI_DIM, name="psi_bounds")
+        check_inside_bounds(bounds[:, k:], model.psi_bounds)
     bounds[0, :k] = torch.minimum(bounds[0, :k], theta)
     bounds[1, :k] = torch.maximum(bounds[1, :k], theta)
     with torch.random.fork_rng(), warnings.catch_warnings():
@@ -141,7 +147,9 @@ def propose_controls(
 
 
 def derive_seed(*parts: int) -> int:
-    """A reproducible, well-mixed 31-bit seed from integers (e.g. a run's seed and indices)."""
+    """A reproducible, well-mixed 31-bit seed from integers (e.g. a run's seed and indices), each >= 0."""
+    if any(int(p) < 0 for p in parts):
+        raise ConfigError(f"derive_seed takes integers >= 0 (a seed and indices); got {list(parts)}.")
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] >> 1)
 
 
@@ -291,7 +299,13 @@ class CollectionConfig:
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.env_kwargs is None:
+            object.__setattr__(self, "env_kwargs", {})  # (as read_task takes it)
         normalise_numbers(self)
+        if self.seed < 0:
+            raise ConfigError(f"seed={self.seed} must be >= 0 (numpy's seed sequences take no negative seed).")
+        if not isinstance(self.env_kwargs, Mapping):
+            raise ConfigError(f"env_kwargs must be a dict of gym.make keyword arguments (or None); got {self.env_kwargs!r}.")
         if not isinstance(self.iterations, int) or self.iterations < 0:
             raise ConfigError(f"iterations={self.iterations!r} must be an integer >= 0.")
         if not isinstance(self.initial, int) or not 0 <= self.initial <= self.iterations:
@@ -334,8 +348,43 @@ def _differences(stored: Mapping[str, Any], given: Mapping[str, Any], default: M
     return out
 
 
-def _check_resumable(data: Dataset, path: Path, config: CollectionConfig, objects: Sequence[str], thetas: Tensor) -> None:
-    """Raise if the dataset at ``path`` was collected with other settings, objects or latents."""
+def _inputs_record(
+    objects: Sequence[str],
+    demonstrations: Mapping[str, Tensor],
+    psi_bounds: Tensor,
+    theta_bounds: Tensor,
+    object_psi_bounds: Mapping[str, Tensor] | None,
+) -> dict[str, Any]:
+    """The collection's inputs beside its settings, as plain lists: the boxes and the
+    demonstrations of the collected objects."""
+    def rows(t: Tensor) -> list:
+        return torch.as_tensor(t, dtype=DTYPE).tolist()
+
+    return {
+        "psi_bounds": rows(psi_bounds),
+        "theta_bounds": rows(theta_bounds),
+        "object_psi_bounds": None if object_psi_bounds is None else {
+            name: rows(object_psi_bounds[name]) for name in objects if name in object_psi_bounds
+        },
+        "demonstrations": {name: rows(demonstrations[name]) for name in objects},
+    }
+
+
+def _same_numbers(a: Any, b: Any) -> bool:
+    """Whether two nested lists (or dicts of them, or None) hold the same numbers, to 1e-9."""
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        return a.keys() == b.keys() and all(_same_numbers(a[k], b[k]) for k in a)
+    if a is None or b is None:
+        return a is b
+    ta, tb = torch.as_tensor(a, dtype=DTYPE), torch.as_tensor(b, dtype=DTYPE)
+    return ta.shape == tb.shape and torch.allclose(ta, tb, rtol=1e-9, atol=1e-12)
+
+
+def _check_resumable(
+    data: Dataset, path: Path, config: CollectionConfig, objects: Sequence[str], thetas: Tensor, inputs: Mapping[str, Any]
+) -> None:
+    """Raise if the dataset at ``path`` was collected with other settings, objects, latents,
+    boxes or demonstrations."""
     stored = data.config.get("collection", {})
     default = CollectionConfig(env_id=config.env_id).to_dict()
     differ = _differences(stored, config.to_dict(), default)
@@ -345,6 +394,13 @@ def _check_resumable(data: Dataset, path: Path, config: CollectionConfig, object
         rows = torch.tensor([objects.index(o) for o in data.objects], dtype=torch.long)
         if len(data) and (data.theta.shape[1] != thetas.shape[1] or not torch.allclose(data.theta, thetas[rows], rtol=1e-6, atol=1e-9)):
             differ.append("theta: the objects' latents differ from the dataset's (another shape space)")
+    before = data.config.get("inputs")
+    if isinstance(before, Mapping):  # (datasets saved before the inputs were recorded are not checked)
+        differ += [
+            f"{key}: other values than the dataset's"
+            for key, value in inputs.items()
+            if key in before and not _same_numbers(before[key], value)
+        ]
     if differ:
         raise ConfigError(
             f"resume: {path} was collected with other settings ({'; '.join(differ)}); resume with the "
@@ -423,7 +479,7 @@ def collect(
                 f"got shape {tuple(demo.shape)}."
             )
     for name, bounds in (object_psi_bounds or {}).items():
-        _as_bounds(bounds, dim=PSI_DIM, name=f"object_psi_bounds[{name!r}]")
+        check_inside_bounds(_as_bounds(bounds, dim=PSI_DIM, name=f"object_psi_bounds[{name!r}]"), psi_bounds)
     cross = []
     if config.cross_demonstrations:
         cross = _cross_demonstrations(objects, demonstrations, psi_bounds, object_psi_bounds)
@@ -436,7 +492,12 @@ def collect(
                 "raise iterations or turn cross_demonstrations off."
             )
     out_path = None if output is None else Path(output)
-    record = {"collection": config.to_dict(), "objects": list(objects)}
+    record = {
+        "collection": config.to_dict(),
+        "objects": list(objects),
+        # what a resume must be given again (datasets saved before this key resume unchecked)
+        "inputs": _inputs_record(objects, demonstrations, psi_bounds, theta_bounds, object_psi_bounds),
+    }
 
     if resume and overwrite:
         raise ConfigError("resume=True continues the dataset at output and overwrite=True replaces it; pass one.")
@@ -447,7 +508,7 @@ def collect(
         )
     if resume and out_path is not None and out_path.exists():
         data = Dataset.load(out_path)
-        _check_resumable(data, out_path, config, objects, thetas)
+        _check_resumable(data, out_path, config, objects, thetas, record["inputs"])
     else:
         data = Dataset(config=record)
     data.config = record

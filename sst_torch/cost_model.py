@@ -74,6 +74,7 @@ __all__ = [
     "PsiDirectionFeatures",
     "build_kernel",
     "compare_kernels",
+    "check_inside_bounds",
     "latent_bounds",
     "spearman",
 ]
@@ -121,7 +122,9 @@ class CostModelConfig:
             in a model that predicts a constant (fitted cold, it did not).
         theta_margin: Margin added on each side of the theta range of the training
             latents, as a fraction of that range, when the theta bounds are derived
-            from data.
+            from data: by :class:`CostModel` without ``theta_bounds``, and by
+            :func:`~sst_torch.acquisition.collect`'s callers, the protocol and
+            :func:`compare_kernels`, from the shape space's latents.
         max_fit_attempts: Attempts :func:`botorch.fit.fit_gpytorch_mll` makes before a
             fit counts as failed.
         psi_features: What the kernel sees of ``psi``. ``"points"`` (default, as in the
@@ -198,6 +201,22 @@ def _as_bounds(bounds: Tensor, *, dim: int | None, name: str) -> Tensor:
             "the lower bounds and row 1 the upper bounds."
         )
     return bounds
+
+
+def check_inside_bounds(bounds: Tensor, model_bounds: Tensor) -> None:
+    """A ConfigError unless the `2 x 6` control ``bounds`` lie inside the cost model's
+    ``model_bounds`` (to 1e-6 of its range): outside them, the model only extrapolates."""
+    model_bounds = model_bounds.to(bounds)
+    tol = 1e-6 * (model_bounds[1] - model_bounds[0])
+    out = ((bounds[0] < model_bounds[0] - tol) | (bounds[1] > model_bounds[1] + tol)).nonzero().flatten()
+    if out.numel():
+        raise ConfigError(
+            f"psi_bounds (lower={bounds[0].tolist()}, upper={bounds[1].tolist()}) extend outside "
+            f"the cost model's psi_bounds (lower={model_bounds[0].tolist()}, upper="
+            f"{model_bounds[1].tolist()}) in dims {out.tolist()}; the model was not trained "
+            "there, so its predictions would be extrapolation. Pass bounds inside the cost "
+            "model's (e.g. one object's box), or None to use them."
+        )
 
 
 def latent_bounds(latents: Tensor, *, margin: float = 0.1) -> Tensor:
@@ -731,11 +750,14 @@ def compare_kernels(
     k = X.shape[1] - PSI_DIM
     n = X.shape[0]
     if group is None:
+        if isinstance(n_folds, bool) or not isinstance(n_folds, int) or not 2 <= n_folds <= n:
+            raise ConfigError(f"n_folds must be an integer in [2, n={n}] (each fold is held out once); got {n_folds!r}.")
         gen = torch.Generator().manual_seed(seed)
         folds = torch.randperm(n, generator=gen) % n_folds
     else:
         folds = torch.unique(torch.as_tensor(group), return_inverse=True)[1]
-    tb = latent_bounds(X[:, :k])
+        if int(folds.max()) < 1:
+            raise ConfigError("group must hold at least 2 distinct groups (each is held out once); got 1.")
     if configs is None:
         configs = {name: CostModelConfig(kernel=name, psi_features=psi_features) for name in kernels}
     out: dict[str, dict[str, float]] = {}
@@ -743,6 +765,7 @@ def compare_kernels(
         mus, sds, noises, ys = [], [], [], []
         for f in folds.unique():
             test = folds == f
+            tb = latent_bounds(X[:, :k], margin=config.theta_margin)
             m = CostModel(psi_bounds=psi_bounds, theta_bounds=tb, config=config)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ModelFitWarning)

@@ -118,6 +118,8 @@ class ProtocolConfig:
 
     def __post_init__(self) -> None:
         normalise_numbers(self)
+        if self.seed < 0:
+            raise ConfigError(f"seed={self.seed} must be >= 0 (numpy's seed sequences take no negative seed)")
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown:
             raise ConfigError(f"unknown methods {unknown}; choose from {list(METHODS)}")
@@ -252,7 +254,7 @@ def run_repetition(
         thetas=policy_theta,
         demonstrations=spec.demonstrations,
         psi_bounds=spec.psi_bounds,
-        theta_bounds=latent_bounds(space.training_latents),
+        theta_bounds=latent_bounds(space.training_latents, margin=config.cost_model.theta_margin),
         runner=runner,
         config=CollectionConfig(
             env_id=config.env_id,
@@ -278,7 +280,8 @@ def run_repetition(
         config=config.cost_model,
         psi_bounds=spec.psi_bounds,
         theta_bounds=latent_bounds(
-            torch.stack([features.encode(data.features[n]) for n in split.policy_set])
+            torch.stack([features.encode(data.features[n]) for n in split.policy_set]),
+            margin=config.cost_model.theta_margin,
         ),
     ).fit(feature_theta, dataset.psi, dataset.model_cost)
     regress = RegressPolicy(

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save, load_torch_file
 from sst_torch.config_values import normalise_numbers
-from sst_torch.cost_model import PSI_DIM, CostModel, _as_bounds
+from sst_torch.cost_model import PSI_DIM, CostModel, _as_bounds, check_inside_bounds
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.policies.base import Policy
 from sst_torch.shape_space import LatentFitConfig, ShapeSpace
@@ -125,7 +125,7 @@ class SSTPolicy(Policy):
         self.cost_model = cost_model
         bounds = cost_model.psi_bounds if psi_bounds is None else psi_bounds
         self.psi_bounds = _as_bounds(bounds, dim=PSI_DIM, name="psi_bounds")
-        _check_inside(self.psi_bounds, cost_model.psi_bounds)
+        check_inside_bounds(self.psi_bounds, cost_model.psi_bounds)
         self.config = config if config is not None else SSTPolicyConfig()
 
     # ------------------------------------------------------------------ scoring
@@ -230,6 +230,9 @@ class SSTPolicy(Policy):
         theta = _as_latent(theta, k=self.cost_model.dim_theta)
         psi, scores = self._scored(theta)
         seeds = self._spread(psi, self.config.min_separation / 2, max(k, self.config.refine_top))
+        if len(seeds) < k:  # too few samples that far apart: the best of the others fill up
+            chosen = set(seeds)
+            seeds += [i for i in range(psi.shape[0]) if i not in chosen][: k - len(seeds)]
         psi, scores = psi[seeds], scores[seeds]
         if self.config.refine_steps:
             psi, scores = self._refine(theta, psi)
@@ -287,21 +290,6 @@ def _as_latent(theta: Tensor, *, k: int) -> Tensor:
             "control. Check the shape encoding of the object."
         )
     return theta
-
-
-def _check_inside(bounds: Tensor, model_bounds: Tensor) -> None:
-    """A ConfigError unless the `2 x 6` ``bounds`` lie inside ``model_bounds`` (to 1e-6 of its range)."""
-    model_bounds = model_bounds.to(bounds)
-    tol = 1e-6 * (model_bounds[1] - model_bounds[0])
-    out = ((bounds[0] < model_bounds[0] - tol) | (bounds[1] > model_bounds[1] + tol)).nonzero().flatten()
-    if out.numel():
-        raise ConfigError(
-            f"psi_bounds (lower={bounds[0].tolist()}, upper={bounds[1].tolist()}) extend outside "
-            f"the cost model's psi_bounds (lower={model_bounds[0].tolist()}, upper="
-            f"{model_bounds[1].tolist()}) in dims {out.tolist()}; the model was not trained "
-            "there, so its predictions would be extrapolation. Pass bounds inside the cost "
-            "model's (e.g. one object's box), or None to use them."
-        )
 
 
 def _write_policy(policy: SSTPolicy, path: str | PathLike[str], fmt: str, **space: object) -> None:

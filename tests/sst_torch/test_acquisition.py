@@ -68,6 +68,15 @@ def test_settings_are_validated() -> None:
         AcquisitionConfig(batch=0)
     with pytest.raises(ConfigError, match="iterations"):
         CollectionConfig(env_id=ENV_ID, iterations=-1)
+    with pytest.raises(ConfigError, match="raw_samples=4 must be at least num_restarts=8"):  # (botorch's RuntimeError, after the demos)
+        AcquisitionConfig(raw_samples=4)
+    with pytest.raises(ConfigError, match="seed=-1 must be >= 0"):
+        CollectionConfig(env_id=ENV_ID, seed=-1)
+    with pytest.raises(ConfigError, match="derive_seed takes integers >= 0"):
+        derive_seed(-1, 2)
+    assert CollectionConfig(env_id=ENV_ID, env_kwargs=None).to_dict()["env_kwargs"] == {}  # as read_task takes None
+    with pytest.raises(ConfigError, match="env_kwargs must be a dict"):
+        CollectionConfig(env_id=ENV_ID, env_kwargs=["x"])
     with pytest.raises(InputDataError, match="out of order"):
         collect(
             objects=["cup_a"], thetas=THETA["cup_a"][None], demonstrations={"cup_a": torch.zeros(1, 6)},
@@ -92,6 +101,9 @@ def test_settings_are_validated() -> None:
     for change, message in bad_cases:
         with pytest.raises(InputDataError, match=message):
             collect(**{**good, **change})
+    wide = PSI_BOUNDS + torch.tensor([[-0.5], [0.5]], dtype=D)  # an object's box beyond the model's
+    with pytest.raises(ConfigError, match="extend outside the cost model's psi_bounds"):
+        collect(**{**good, "object_psi_bounds": {"cup_a": wide}})
 
 
 def test_ucb_proposals_fix_theta_stay_in_bounds_and_exploit() -> None:
@@ -113,6 +125,13 @@ def test_ucb_proposals_fix_theta_stay_in_bounds_and_exploit() -> None:
     # exploration: a large beta picks a point with a larger posterior std
     explore = propose_controls(model, theta, config=AcquisitionConfig(beta=100.0, num_restarts=4), seed=1)
     assert model.predict(theta, explore)[1] > model.predict(theta, psi)[1]
+
+
+def test_ucb_proposals_refuse_a_box_beyond_the_models() -> None:
+    model = fitted_model()
+    wide = PSI_BOUNDS + torch.tensor([[-0.5], [0.5]], dtype=D)
+    with pytest.raises(ConfigError, match=r"extend outside the cost model's psi_bounds .* in dims \[0, 1, 2, 3, 4, 5\]"):
+        propose_controls(model, THETA["cup_b"], config=FAST, psi_bounds=wide)
 
 
 def test_qucb_batch_gives_q_distinct_controls() -> None:
@@ -161,6 +180,18 @@ def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
             collect(runner=runner, config=cfg(1), **kw)
         with pytest.raises(ConfigError, match="pass one"):
             collect(runner=runner, config=cfg(1), resume=True, overwrite=True, **kw)
+        assert out.read_bytes() == before
+        # a resume given other boxes or demonstrations is refused, naming them (it ran
+        # with them, unchecked, proposing in the new box after the old one's rounds)
+        narrow = torch.stack([PSI_BOUNDS[0], PSI_BOUNDS[0] + 0.1 * (PSI_BOUNDS[1] - PSI_BOUNDS[0])])
+        shifted = {n: d + 0.05 for n, d in demos.items()}
+        for change, key in [
+            ({"object_psi_bounds": {n: narrow for n in names}}, "object_psi_bounds"),
+            ({"demonstrations": shifted}, "demonstrations"),
+            ({"theta_bounds": tb * 2}, "theta_bounds"),
+        ]:
+            with pytest.raises(ConfigError, match=rf"resume: .*{key}: other values than the dataset's"):
+                collect(runner=runner, config=cfg(6), resume=True, **{**kw, **change})
         assert out.read_bytes() == before
         # asked to, it starts afresh and replaces it
         fresh, _ = collect(runner=runner, config=cfg(1), overwrite=True, **kw)

@@ -254,6 +254,11 @@ def test_compare_kernels_and_spearman() -> None:
     bad[7] = float("nan")
     with pytest.raises(InputDataError, match=r"finite costs; got NaN or inf at indices \[7\]"):
         compare_kernels(theta, psi, bad, psi_bounds=PSI_BOUNDS, group=group)
+    for n_folds in (0, 1, 61):  # (0 was a ZeroDivisionError, 1 left an empty training fold)
+        with pytest.raises(ConfigError, match=r"n_folds must be an integer in \[2, n=60\]"):
+            compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, n_folds=n_folds)
+    with pytest.raises(ConfigError, match="at least 2 distinct groups"):
+        compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=torch.zeros(60))
 
 
 def test_direction_features_see_only_p1_and_the_unit_direction(tmp_path: Path) -> None:

@@ -183,6 +183,8 @@ def test_bad_protocol_settings():
         _config(methods=("WARP", "MAGIC"))
     with pytest.raises(ConfigError, match="executions"):
         _config(executions=0)
+    with pytest.raises(ConfigError, match="seed=-1 must be >= 0"):
+        _config(seed=-1)
     with pytest.raises(ConfigError, match="cross_demonstrations='yes'"):
         _config(cross_demonstrations="yes")
     with pytest.raises(ConfigError, match="trust_region=True"):

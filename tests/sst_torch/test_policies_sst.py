@@ -87,6 +87,11 @@ def test_propose_returns_distinct_modes(trained: tuple[ShapeSpace, CostModel]) -
         assert toy_cost(HELD_OUT, c.numpy()) < 0.5
     with pytest.raises(ConfigError, match="k=0"):
         policy.propose(cloud(HELD_OUT), 0)
+    # so far apart that hardly two samples qualify: the best others fill the k places
+    # (it returned 2 and then 1 row of the 4 asked for)
+    for separation in (3.0, 4.0):
+        far = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=256, min_separation=separation))
+        assert far.propose_latent(far.latent(cloud(HELD_OUT)), 4).shape == (4, 6)
 
 
 def test_save_load_one_file(trained: tuple[ShapeSpace, CostModel], tmp_path: Path) -> None:
