@@ -763,9 +763,9 @@ def compare_kernels(
     out: dict[str, dict[str, float]] = {}
     for name, config in configs.items():
         mus, sds, noises, ys = [], [], [], []
+        tb = latent_bounds(X[:, :k], margin=config.theta_margin)  # (one box per config, shared by its folds)
         for f in folds.unique():
             test = folds == f
-            tb = latent_bounds(X[:, :k], margin=config.theta_margin)
             m = CostModel(psi_bounds=psi_bounds, theta_bounds=tb, config=config)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ModelFitWarning)
