@@ -171,8 +171,9 @@ def nn_distances(a: Tensor, b: Tensor, *, chunk_size: int = 4096) -> Tensor:
     work = torch.promote_types(dtype, torch.float32)
     tiny = torch.finfo(work).tiny  # (half precision's is 6e-5: sqrt(d^2 + tiny) would double a 5 mm distance)
     with torch.no_grad():
-        centre = b.to(work).mean(-2, keepdim=True)
-        b_rel = b.to(work) - centre
+        b_work = b.to(work)
+        centre = b_work.mean(-2, keepdim=True)
+        b_rel = b_work - centre
         b_sq = b_rel.pow(2).sum(-1).unsqueeze(-2)
     out = []
     for start in range(0, a.shape[-2], chunk_size):
