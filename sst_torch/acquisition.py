@@ -42,6 +42,7 @@ __all__ = [
     "AcquisitionConfig",
     "CollectionConfig",
     "Dataset",
+    "check_cross_demonstrations",
     "collect",
     "model_checkpoint_path",
     "TaskSpec",
@@ -147,7 +148,15 @@ def propose_controls(
 
 
 def derive_seed(*parts: int) -> int:
-    """A reproducible, well-mixed 31-bit seed from integers (e.g. a run's seed and indices), each >= 0."""
+    """A reproducible, well-mixed 31-bit seed from integers (e.g. a run's seed and indices), each >= 0.
+
+    Beware: numpy's ``SeedSequence`` pads its entropy with zeros, so trailing zeros do
+    not count (``derive_seed(s, i) == derive_seed(s, i, 0)``), and an integer of
+    ``2**32`` or more is split into 32-bit words (``derive_seed(2**32) ==
+    derive_seed(0, 1)``). Give each use of it its own tag that is not 0 (the protocol's
+    are 3, 5, 7, 11) rather than a shorter tuple. The scheme is kept as it is because
+    every cached simulation and committed result is keyed by these seeds.
+    """
     if any(int(p) < 0 for p in parts):
         raise ConfigError(f"derive_seed takes integers >= 0 (a seed and indices); got {list(parts)}.")
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0] >> 1)
@@ -484,13 +493,7 @@ def collect(
     if config.cross_demonstrations:
         cross = _cross_demonstrations(objects, demonstrations, psi_bounds, object_psi_bounds)
     if cross:
-        per_object = max(sum(1 for i, _ in cross if i == j) for j in range(len(objects)))
-        if per_object + config.initial > config.iterations:
-            raise ConfigError(
-                f"cross_demonstrations gives an object {per_object} executions of the other objects' "
-                f"demonstrations, which with initial={config.initial} exceed iterations={config.iterations}; "
-                "raise iterations or turn cross_demonstrations off."
-            )
+        check_cross_demonstrations(objects, demonstrations, config)
     out_path = None if output is None else Path(output)
     record = {
         "collection": config.to_dict(),
@@ -659,6 +662,29 @@ def _restore_model(
         )
         return None
     return model
+
+
+def check_cross_demonstrations(
+    objects: Sequence[str], demonstrations: Mapping[str, Tensor], config: CollectionConfig
+) -> None:
+    """Refuse ``config.cross_demonstrations`` when the other objects' demonstrations, with
+    ``config.initial``, would exceed an object's ``config.iterations``.
+
+    Cheap: call it before fitting a shape space, as the protocol does for every split.
+
+    Raises:
+        ConfigError: Naming the counts and how to fix them.
+    """
+    if not config.cross_demonstrations or len(objects) < 2:
+        return
+    counts = {name: len(_demo_rows(demonstrations, name)) for name in set(objects)}
+    per_object = max(sum(counts[o] for o in objects if o != name) for name in objects)
+    if per_object + config.initial > config.iterations:
+        raise ConfigError(
+            f"cross_demonstrations gives an object {per_object} executions of the other objects' "
+            f"demonstrations (of {list(objects)}), which with initial={config.initial} exceed "
+            f"iterations={config.iterations}; raise iterations or turn cross_demonstrations off."
+        )
 
 
 def _cross_demonstrations(

@@ -9,6 +9,7 @@ repetition, as a mean with a 95 % confidence interval (Student t).
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -168,6 +169,7 @@ def relative_to_baseline(
     confidence: float = 0.95,
     include_anomalous: bool = False,
     unit: Literal["execution", "object"] = "execution",
+    missing_baseline: Literal["raise", "skip"] = "raise",
 ) -> dict[str, tuple[float, float, int]]:
     """Each method's cost minus the baseline's mean, paired per repetition and object.
 
@@ -191,21 +193,26 @@ def relative_to_baseline(
         include_anomalous: Count executions the env flagged anomalous with their
             simulated cost.
         unit: ``"execution"`` or ``"object"``: what one sample of the interval is.
+        missing_baseline: What to do with a method's executions on a (repetition,
+            object) where the baseline has no valid execution, so there is nothing to
+            pair them with: ``"raise"`` (default) or ``"skip"`` them (count them with
+            :func:`unpaired_executions`).
 
     Returns:
-        ``{method: (mean, half_width, n)}`` for every method other than the baseline;
-        ``n`` counts executions or (repetition, object) pairs, as ``unit`` says.
+        ``{method: (mean, half_width, n)}`` for every method other than the baseline
+        that has a paired execution; ``n`` counts executions or (repetition, object)
+        pairs, as ``unit`` says.
 
     Raises:
-        InputDataError: If some (repetition, object) of a method has no baseline run.
+        InputDataError: If the baseline has no valid execution at all, or (with
+            ``missing_baseline="raise"``) some (repetition, object) of a method has none.
     """
     if unit not in ("execution", "object"):
         raise ConfigError(f"unit={unit!r} is unknown; use 'execution' or 'object'")
+    if missing_baseline not in ("raise", "skip"):
+        raise ConfigError(f"missing_baseline={missing_baseline!r} is unknown; use 'raise' or 'skip'")
     executions = [e for e in executions if include_anomalous or not e.anomaly]
-    base: dict[tuple[int, str], list[float]] = {}
-    for e in executions:
-        if e.method == baseline and math.isfinite(e.cost):
-            base.setdefault((e.repetition, e.object), []).append(e.cost)
+    base = _baseline_costs(executions, baseline)
     if not base:
         raise InputDataError(f"no finite executions of the baseline {baseline!r}")
     diffs: dict[str, dict[tuple[int, str], list[float]]] = {}
@@ -214,11 +221,14 @@ def relative_to_baseline(
             continue
         key = (e.repetition, e.object)
         if key not in base:
+            if missing_baseline == "skip":
+                continue
             raise InputDataError(
                 f"{e.method} ran on {e.object!r} in repetition {e.repetition}, but the "
                 f"baseline {baseline!r} has no valid execution there (none ran, or all had "
                 "a non-finite cost or were flagged anomalous); run the baseline there "
-                "(again, with other seeds), or pass include_anomalous=True"
+                "(again, with other seeds), pass include_anomalous=True, or "
+                "missing_baseline='skip'"
             )
         diffs.setdefault(e.method, {}).setdefault(key, []).append(e.cost - float(np.mean(base[key])))
     out = {}
@@ -230,6 +240,31 @@ def relative_to_baseline(
         )
         out[method] = (*mean_ci(samples, confidence=confidence), len(samples))
     return out
+
+
+def _baseline_costs(executions: Sequence[Execution], baseline: str) -> dict[tuple[int, str], list[float]]:
+    """The baseline's finite costs, keyed by (repetition, object)."""
+    base: dict[tuple[int, str], list[float]] = {}
+    for e in executions:
+        if e.method == baseline and math.isfinite(e.cost):
+            base.setdefault((e.repetition, e.object), []).append(e.cost)
+    return base
+
+
+def unpaired_executions(
+    executions: Sequence[Execution], *, baseline: str = "WARP", include_anomalous: bool = False
+) -> dict[str, int]:
+    """How many valid executions of each method :func:`relative_to_baseline` cannot pair:
+    the baseline has no valid execution on their (repetition, object). Executions left
+    out anyway (non-finite, or anomalous unless ``include_anomalous``) are not counted;
+    only methods with such executions are listed, sorted by name."""
+    executions = [e for e in executions if include_anomalous or not e.anomaly]
+    base = _baseline_costs(executions, baseline)
+    counts = Counter(
+        e.method for e in executions
+        if e.method != baseline and math.isfinite(e.cost) and (e.repetition, e.object) not in base
+    )
+    return dict(sorted(counts.items()))
 
 
 def summarise(results: Mapping[str, tuple[float, float, int]], *, baseline: str = "WARP") -> str:

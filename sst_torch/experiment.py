@@ -33,11 +33,26 @@ import gymnasium
 import torch
 from torch import Tensor
 
-from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, TaskSpec, collect, derive_seed, read_task
+from sst_torch.acquisition import (
+    AcquisitionConfig,
+    CollectionConfig,
+    TaskSpec,
+    check_cross_demonstrations,
+    collect,
+    derive_seed,
+    read_task,
+)
 from sst_torch.config_values import normalise_numbers
 from sst_torch.cost_model import CostModel, CostModelConfig, latent_bounds
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.evaluation import Execution, Split, prediction_check, protocol_splits, relative_to_baseline
+from sst_torch.evaluation import (
+    Execution,
+    Split,
+    prediction_check,
+    protocol_splits,
+    relative_to_baseline,
+    unpaired_executions,
+)
 from sst_torch.geometry import select_canonical
 from sst_torch.policies.fsst import FeatureEncoder, FSSTPolicy
 from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
@@ -89,10 +104,12 @@ class ProtocolConfig:
             the field above).
         acquisition: The UCB settings of the collection.
         cost_model: Settings of the SST and FSST cost models.
-        policy: Settings of SST's (and FSST's) second phase; the seed is replaced per
-            execution.
+        policy: Settings of SST's (and FSST's) second phase; its seed is replaced per
+            execution, and its latent fit's seed (the random starts of SST on partial
+            clouds) by ``seed``.
         methods: Which methods to run; WARP is always run, as the baseline.
-        seed: Seed of the splits, the collection and every execution.
+        seed: Seed of the splits, the collection, the partial clouds' latent fits and
+            every execution. (The shape space's CPD seed is ``shape_space.cpd.seed``.)
     """
 
     env_id: str
@@ -188,6 +205,21 @@ def _read_features(config: ProtocolConfig, names: Sequence[str]) -> dict[str, di
         env.close()
 
 
+def _collection_config(config: ProtocolConfig, rep: int) -> CollectionConfig:
+    """The collection settings of repetition ``rep``."""
+    return CollectionConfig(
+        env_id=config.env_id,
+        iterations=config.iterations,
+        cross_demonstrations=config.cross_demonstrations,
+        trust_region=config.trust_region,
+        seed=derive_seed(config.seed, rep),
+        acquisition=config.acquisition,
+        cost_model=config.cost_model,
+        env_module=config.env_module,
+        env_kwargs=dict(config.env_kwargs),
+    )
+
+
 def read_task_data(config: ProtocolConfig) -> TaskData:
     """Read the catalogue's clouds (full and partial), demonstrations, bounds and features."""
     spec = read_task(
@@ -256,17 +288,7 @@ def run_repetition(
         psi_bounds=spec.psi_bounds,
         theta_bounds=latent_bounds(space.training_latents, margin=config.cost_model.theta_margin),
         runner=runner,
-        config=CollectionConfig(
-            env_id=config.env_id,
-            iterations=config.iterations,
-            cross_demonstrations=config.cross_demonstrations,
-            trust_region=config.trust_region,
-            seed=derive_seed(config.seed, rep),
-            acquisition=config.acquisition,
-            cost_model=config.cost_model,
-            env_module=config.env_module,
-            env_kwargs=dict(config.env_kwargs),
-        ),
+        config=_collection_config(config, rep),
         object_psi_bounds={n: spec.object_psi_bounds[n] for n in split.policy_set},
         output=None if out_dir is None else Path(out_dir) / f"rep{rep}_dataset.pt",
         resume=True,
@@ -310,7 +332,7 @@ def run_repetition(
             theta_partial = space.encode(
                 data.partial_clouds[name].to(space.canonical.dtype),
                 partial=True,
-                fit=config.policy.latent_fit,
+                fit=replace(config.policy.latent_fit, seed=config.seed),
             )
         for method in ("SST", "FSST", "SSTpartial"):
             if method not in config.methods:
@@ -382,7 +404,9 @@ class ProtocolResult:
     """All executions and the summary table of a protocol run."""
 
     executions: list[Execution]
-    #: ``{method: (mean, ci, n)}`` against WARP, without the anomalous executions.
+    #: ``{method: (mean, ci, n)}`` against WARP, without the anomalous executions and
+    #: without those on a (repetition, object) where WARP has no valid execution
+    #: (:attr:`unpaired_executions`).
     table: dict[str, tuple[float, float, int]]
     repetitions: list[RepetitionOutput]
 
@@ -390,8 +414,20 @@ class ProtocolResult:
     def from_executions(
         cls, executions: list[Execution], repetitions: list[RepetitionOutput] | None = None
     ) -> ProtocolResult:
-        """The result of these executions: the table against WARP, without the anomalous ones."""
-        return cls(executions, relative_to_baseline(executions, baseline="WARP"), repetitions or [])
+        """The result of these executions: the table against WARP, without the anomalous ones.
+
+        A (repetition, object) where every WARP execution failed or was flagged
+        anomalous has nothing to pair the other methods with; their executions there are
+        left out of the tables and counted in :attr:`unpaired_executions`, so that one
+        such object does not lose a whole run's summary.
+        """
+        return cls(executions, _against_warp(executions), repetitions or [])
+
+    @property
+    def unpaired_executions(self) -> dict[str, int]:
+        """Valid executions of each method left out of :attr:`table` because WARP has no
+        valid execution on their (repetition, object) (only methods with some)."""
+        return unpaired_executions(self.executions, baseline="WARP")
 
     @property
     def anomalous_executions(self) -> dict[str, int]:
@@ -410,14 +446,14 @@ class ProtocolResult:
     @property
     def table_including_anomalous(self) -> dict[str, tuple[float, float, int]]:
         """:attr:`table` with the executions flagged anomalous counted at their cost."""
-        return relative_to_baseline(self.executions, baseline="WARP", include_anomalous=True)
+        return _against_warp(self.executions, include_anomalous=True)
 
     @property
     def table_per_object(self) -> dict[str, tuple[float, float, int]]:
         """:attr:`table` with one sample per (repetition, test object): the mean of the
         method's differences there (``relative_to_baseline(unit="object")``). Its interval
         does not treat a method's executions on one object as independent."""
-        return relative_to_baseline(self.executions, baseline="WARP", unit="object")
+        return _against_warp(self.executions, unit="object")
 
     def to_json(self) -> dict[str, Any]:
         """``{"SST-W": [mean, ci], ..., "n": ...}`` as in the issue's format, the same
@@ -425,7 +461,9 @@ class ProtocolResult:
         sample per (repetition, test object) under ``"per_object"``, and under
         ``"cost_model_on_test_objects"`` how the SST cost model's predictions at the
         executed controls match their costs (:func:`prediction_check`), and under
-        ``"failed"`` each method's failed executions (:attr:`failed_executions`)."""
+        ``"failed"`` each method's failed executions (:attr:`failed_executions`), and
+        under ``"unpaired"`` those left out for want of a WARP execution to pair with
+        (:attr:`unpaired_executions`)."""
         out: dict[str, Any] = {f"{m}-W": [mean, ci] for m, (mean, ci, _) in self.table.items()}
         out["n"] = {f"{m}-W": n for m, (_, _, n) in self.table.items()}
         out["including_anomalous"] = {
@@ -434,7 +472,13 @@ class ProtocolResult:
         out["per_object"] = {f"{m}-W": [mean, ci, n] for m, (mean, ci, n) in self.table_per_object.items()}
         out["cost_model_on_test_objects"] = prediction_check(self.executions)
         out["failed"] = self.failed_executions
+        out["unpaired"] = self.unpaired_executions
         return out
+
+
+def _against_warp(executions: list[Execution], **kwargs: Any) -> dict[str, tuple[float, float, int]]:
+    """:func:`relative_to_baseline` against WARP, skipping what has no WARP execution to pair with."""
+    return relative_to_baseline(executions, baseline="WARP", missing_baseline="skip", **kwargs)
 
 
 def run_protocol(
@@ -456,6 +500,8 @@ def run_protocol(
         seed=config.seed,
         policy_candidates=None if len(data.demonstrated) == len(data.objects) else data.demonstrated,
     )
+    for s in splits:  # (before any shape space is fitted)
+        check_cross_demonstrations(s.policy_set, data.spec.demonstrations, _collection_config(config, s.repetition))
     reps = [
         run_repetition(s, data, config=config, runner=runner, out_dir=out_dir, log=log)
         for s in splits

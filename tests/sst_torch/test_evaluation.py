@@ -17,6 +17,7 @@ from sst_torch.evaluation import (
     protocol_splits,
     relative_to_baseline,
     summarise,
+    unpaired_executions,
 )
 
 NAMES = [f"obj{i}" for i in range(12)]
@@ -106,6 +107,27 @@ def test_missing_baseline_is_an_error():
         relative_to_baseline(ex)
     with pytest.raises(InputDataError, match="baseline"):
         relative_to_baseline([Execution(0, "A", "SST", 0, 0.5)])
+
+
+def test_missing_baseline_can_be_skipped_and_counted():
+    # WARP's only execution on B was flagged anomalous: SST's two there have no pair
+    ex = [
+        Execution(0, "A", "WARP", 0, 0.5), Execution(0, "A", "SST", 1, 0.1),
+        Execution(0, "B", "WARP", 2, 0.0, anomaly=True), Execution(0, "B", "SST", 3, 0.2),
+        Execution(0, "B", "SST", 4, 0.3), Execution(0, "B", "R", 5, math.nan),
+        Execution(0, "B", "R", 6, 0.9, anomaly=True),
+    ]
+    with pytest.raises(InputDataError, match="missing_baseline='skip'"):
+        relative_to_baseline(ex)
+    skipped = relative_to_baseline(ex, missing_baseline="skip")
+    assert skipped == {"SST": (pytest.approx(-0.4), pytest.approx(math.nan, nan_ok=True), 1)}
+    # the failed and the anomalous R executions are left out anyway, so not counted
+    assert unpaired_executions(ex) == {"SST": 2}
+    # counted with the anomalous ones, WARP's 0.0 on B pairs them all
+    assert unpaired_executions(ex, include_anomalous=True) == {}
+    assert relative_to_baseline(ex, include_anomalous=True)["SST"][0] == pytest.approx((-0.4 + 0.2 + 0.3) / 3)
+    with pytest.raises(ConfigError, match="missing_baseline='drop'"):
+        relative_to_baseline(ex, missing_baseline="drop")
 
 
 def test_per_object_interval_counts_one_sample_per_test_object():

@@ -69,9 +69,9 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     out = result.to_json()
     assert set(out) == {
         "SST-W", "FSST-W", "R-W", "SSTpartial-W", "n", "including_anomalous", "per_object", "cost_model_on_test_objects",
-        "failed",
+        "failed", "unpaired",
     }
-    assert out["failed"] == {m: 0 for m in sorted(METHODS)}
+    assert out["failed"] == {m: 0 for m in sorted(METHODS)} and out["unpaired"] == {}
     # the SST model's prediction is recorded at every executed control, of every method
     check = out["cost_model_on_test_objects"]
     assert set(check) == set(METHODS) | {"all"}
@@ -219,3 +219,42 @@ def test_protocol_records_a_non_finite_control_as_failed_and_unpredicted(tmp_pat
     assert "R" not in check  # no valid execution
     assert result.table == {}  # R has no finite execution to compare with WARP
     assert result.to_json()["failed"] == {"R": 4, "WARP": 0}  # but its failures are on record
+
+
+def test_protocol_summarises_the_objects_where_warp_ran(tmp_path, monkeypatch):
+    # fault injection: WARP's controls on the first test object are non-finite, so it has
+    # no valid execution there to pair the others with; the run still gives its table
+    calls = []
+    candidates = WarpPolicy.candidates
+
+    def first_fails(self, cloud, **kwargs):
+        calls.append(1)
+        out = candidates(self, cloud, **kwargs)
+        return torch.full_like(out, math.nan) if len(calls) == 1 else out
+
+    monkeypatch.setattr(WarpPolicy, "candidates", first_fails)
+    config = _config(methods=("WARP", "R"))
+    runner = Runner(RunnerConfig(n_workers=1, progress=False))
+    result = run_protocol(config, runner=runner, out_dir=tmp_path, data=read_task_data(config), log=lambda s: None)
+    first = result.repetitions[0].split.test_set[0]
+    assert all(math.isnan(e.cost) for e in result.executions if e.method == "WARP" and e.object == first)
+    # R's 2 executions on the other test object are scored, its 2 on the first counted
+    assert result.table["R"][2] == 2 and result.table_per_object["R"][2] == 1
+    assert result.unpaired_executions == {"R": 2}
+    summary = result.to_json()
+    assert summary["unpaired"] == {"R": 2} and summary["failed"] == {"R": 0, "WARP": 2}
+
+
+def test_protocol_refuses_cross_demonstrations_beyond_the_iterations_before_any_fit(monkeypatch):
+    from sst_torch.shape_space import ShapeSpace
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("the shape space was fitted before the settings were checked")
+
+    config = _config(cross_demonstrations=True, iterations=1, methods=("WARP",))
+    data = read_task_data(config)
+    monkeypatch.setattr(ShapeSpace, "fit", no_fit)
+    runner = Runner(RunnerConfig(n_workers=1, progress=False))
+    # 2 policy objects with 2 demonstrations each: 2 cross executions, beyond 1 iteration
+    with pytest.raises(ConfigError, match="gives an object 2 executions .* exceed iterations=1"):
+        run_protocol(config, runner=runner, data=data, log=lambda s: None)
