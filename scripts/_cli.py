@@ -122,3 +122,37 @@ def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = No
     if seed is not None and not 0 <= getattr(args, seed) < 2**32:
         value = getattr(args, seed)
         raise SystemExit(f"--{seed.replace('_', '-')} must be at least 0 and below 2**32 (numpy's seed range); got {value}")
+
+
+def check_output_paths(
+    *, files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None
+) -> None:
+    """Exit before any work when an output cannot be written, naming the flag.
+
+    Args:
+        files: ``{flag: path}`` of files the script will write (``None``: not asked
+            for): refused if the path is a folder, or lies under an existing file.
+        folders: ``{flag: path}`` of folders it will write into: refused if the path is
+            an existing file, or lies under one.
+    """
+    from pathlib import Path
+
+    def file_above(path: Path) -> Path | None:
+        return next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+
+    for flag, value in (files or {}).items():
+        if value is None:
+            continue
+        path = Path(value)
+        if path.is_dir():
+            raise SystemExit(f"--{flag} {value} is a folder; give a file path, e.g. {path / 'results.json'}.")
+        if (above := file_above(path)) is not None:
+            raise SystemExit(f"--{flag} {value}: {above} is a file, not a folder; choose another path.")
+    for flag, value in (folders or {}).items():
+        if value is None:
+            continue
+        path = Path(value)
+        if path.exists() and not path.is_dir():
+            raise SystemExit(f"--{flag} {value} is a file; give a folder (it is created if missing).")
+        if (above := file_above(path)) is not None:
+            raise SystemExit(f"--{flag} {value}: {above} is a file, not a folder; choose another path.")

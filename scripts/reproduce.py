@@ -7,7 +7,8 @@ R and SST-on-partial-clouds on each of the 5 test objects) and writes, under --o
 - ``table.md``: the table in the paper's layout (each method's cost minus WARP's);
 - ``results.json`` (and --json PATH): {"SST-W": [mean, ci], ..., "n": ...};
 - ``bars.png``: the differences with their 95 % confidence intervals;
-- ``executions.csv``: every execution (repetition, object, method, seed, cost);
+- ``executions.csv``: every execution (repetition, object, method, seed, cost, anomaly,
+  and the SST cost model's prediction at its control), written first;
 - ``warp_grid.json`` / ``warp_grid.png``: Fig. 3, the first object's demonstration
   warped onto every object.
 
@@ -23,13 +24,14 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import subprocess
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from _cli import CostModelArgs, check_at_least, parse_dataclass_args, task_env_id
+from _cli import CostModelArgs, check_at_least, check_output_paths, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
@@ -87,6 +89,9 @@ class Args(CostModelArgs):
     """SST/FSST also score the controls in the cost model's data and this many perturbations of the best (SSTPolicyConfig.data_candidates; 0: uniform samples only, as in the paper)."""
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
+    overwrite: bool = False
+    """Rerun into an --out that holds a run with other settings, replacing its outputs (without it that is refused;
+    the same settings resume)."""
     no_progress: bool = False
     """Hide the progress bars."""
 
@@ -158,6 +163,13 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
             + ", ".join(f"{m}-W {format_mean_ci(*counted[m][:2])}" for m in counted)
             + ".",
         ]
+    unpaired = result.unpaired_executions
+    if unpaired:
+        lines += [
+            "",
+            f"Unpaired and left out (WARP has no valid execution on their test object): {sum(unpaired.values())} "
+            "executions (" + ", ".join(f"{m} {k}" for m, k in unpaired.items()) + ").",
+        ]
     failed = {m: k for m, k in result.failed_executions.items() if k}
     if failed:
         lines += [
@@ -167,6 +179,45 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
             + "); a method is scored only where it ran.",
         ]
     return "\n".join(lines)
+
+
+#: Flags that do not change a run's results (where it writes, how it runs), left out of
+#: the settings a rerun into the same --out must repeat.
+_NOT_SETTINGS = ("out", "json", "from_csv", "backend", "ray_address", "workers", "no_progress", "overwrite")
+
+
+def check_same_settings(args: Args, out: Path) -> None:
+    """Refuse to rerun into ``out`` with other settings than its run's (``out/settings.json``),
+    which would mix two runs' executions under one table, unless ``--overwrite``; then
+    record this run's settings there."""
+    settings = {k: v for k, v in asdict(args).items() if k not in _NOT_SETTINGS}
+    path = out / "settings.json"
+    if path.is_file() and not args.overwrite:
+        old = json.loads(path.read_text())
+        changed = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        if changed:
+            diff = ", ".join(f"--{k.replace('_', '-')} {old.get(k)!r} -> {settings.get(k)!r}" for k in changed)
+            raise SystemExit(
+                f"--out {out} holds a run with other settings ({diff}); rerun with its settings to resume it, "
+                "choose another --out, or pass --overwrite to replace it."
+            )
+    atomic_json_dump(settings, path)
+
+
+#: The object family of each task's catalogue (its objects are named ``<family>_...``).
+_TASK_FAMILY = {"pour": "cup", "scoop": "spatula"}
+
+
+def check_csv_task(task: str, executions: list[Execution], path: str) -> None:
+    """Exit when --task disagrees with the objects of a --from-csv file: every object
+    named after another task's family (``cup_...`` is pouring, ``spatula_...`` scooping)."""
+    objects = {e.object for e in executions}
+    for other, family in _TASK_FAMILY.items():
+        if other != task and all(o.startswith(family + "_") for o in objects):
+            raise SystemExit(
+                f"--from-csv {path} holds {family} executions (e.g. {sorted(objects)[0]!r}), a {other} run, "
+                f"but --task is {task!r}; add --task {other}."
+            )
 
 
 def _png(fig) -> bytes:
@@ -227,22 +278,34 @@ def _commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
+def apply_quick(args: Args) -> None:
+    """With ``--quick``, cap the counts at 1 repetition, 3 iterations and 2 executions (a
+    smaller value given with it is kept)."""
+    if args.quick:
+        args.repetitions, args.iterations, args.executions = (
+            min(args.repetitions, 1), min(args.iterations, 3), min(args.executions, 2)
+        )
+
+
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
     env_id = task_env_id(args.task)
     # checked before --quick replaces the counts, so a bad value is named, not hidden
     check_at_least(args, {"repetitions": 1, "iterations": 0, "executions": 1, "n_components": 1, "batch": 1}, seed="seed")
     if args.from_csv:
+        check_output_paths(files={"json": args.json})
         executions = read_csv(Path(args.from_csv))
+        check_csv_task(args.task, executions, args.from_csv)
         result = ProtocolResult.from_executions(executions)
         print(markdown_table(args.task, result))
         if args.json:
             atomic_json_dump({**result.to_json(), "task": args.task, "from_csv": args.from_csv,
                               "commit": _commit()}, args.json)
         return
-    if args.quick:
-        args.repetitions, args.iterations, args.executions = 1, 3, 2
+    apply_quick(args)
     out = Path(args.out or f"runs/reproduce_{args.task}{'_quick' if args.quick else ''}")
+    check_output_paths(files={"json": args.json}, folders={"out": str(out)})
+    check_same_settings(args, out)
 
     # seeding: one block; every random choice below derives from args.seed
     torch.manual_seed(args.seed)
@@ -291,12 +354,13 @@ def main() -> None:
     # executions the env flagged as anomalous (simulator failures: kept in the CSV, left
     # out of the table, counted in summary["including_anomalous"])
     summary["anomalous_executions"] = result.anomalous_executions
+    # the executions first: the rest can be re-made from them with --from-csv
+    write_csv(result.executions, out / "executions.csv")
     table = markdown_table(args.task, result)
     atomic_write_bytes((table + "\n").encode(), out / "table.md")
     atomic_json_dump(summary, out / "results.json")
     if args.json:
         atomic_json_dump(summary, args.json)
-    write_csv(result.executions, out / "executions.csv")
     plot_bars(args.task, result, out / "bars.png")
     atomic_json_dump(grid, out / "warp_grid.json")
     plot_grid(args.task, grid, out / "warp_grid.png")

@@ -28,3 +28,21 @@ def test_inherited_cost_model_flags_parse_and_come_after_the_scripts_own(script_
 
     with pytest.raises(ConfigError, match="prior_mean='best' is unknown"):
         cli.parse_dataclass_args(Args, "demo", ["--prior-mean", "best"]).cost_model_config()
+
+
+def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, tmp_path) -> None:
+    cli = script_module("_cli")
+    a_file = tmp_path / "taken.json"
+    a_file.write_text("{}")
+    cli.check_output_paths(files={"json": str(tmp_path / "new" / "r.json"), "skip": None},
+                           folders={"out": str(tmp_path / "out")})  # fine: both can be created
+    cases = [
+        ({"files": {"json": str(tmp_path)}}, "--json .* is a folder; give a file path"),
+        ({"files": {"json": str(a_file / "r.json")}}, "taken.json is a file, not a folder"),
+        ({"folders": {"out": str(a_file)}}, "--out .*taken.json is a file; give a folder"),
+        ({"folders": {"cache-dir": str(a_file / "cache")}}, "--cache-dir .*taken.json is a file, not a folder"),
+    ]
+    for kwargs, message in cases:
+        with pytest.raises(SystemExit, match=message):
+            cli.check_output_paths(**kwargs)
+    assert a_file.read_text() == "{}"

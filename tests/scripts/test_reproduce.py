@@ -84,12 +84,16 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     assert again["SST-W"] == summary["SST-W"]
     # The SST variant that also scores the data's controls reuses the collection: only
     # SST's and FSST's test executions change, WARP's and R's come from the cache.
+    # Into the same --out that needs --overwrite: without it the run is refused, and the
+    # first run's outputs are kept.
     dataset = (out / "rep0_dataset.pt").read_bytes()
-    subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick", "--warm-start",
-         "--no-progress", "--workers", "2", "--out", str(out), "--data-candidates", "64"],
-        check=True, cwd=ROOT, timeout=600,
-    )
+    variant_argv = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick", "--warm-start",
+                    "--no-progress", "--workers", "2", "--out", str(out), "--data-candidates", "64"]
+    first_results = (out / "results.json").read_bytes()
+    proc = subprocess.run(variant_argv, capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode != 0 and "holds a run with other settings (--data-candidates 0 -> 64)" in proc.stderr
+    assert (out / "results.json").read_bytes() == first_results
+    subprocess.run(variant_argv + ["--overwrite"], check=True, cwd=ROOT, timeout=600)
     assert (out / "rep0_dataset.pt").read_bytes() == dataset
     variant = json.loads((out / "results.json").read_text())
     assert variant["args"]["data_candidates"] == 64
@@ -174,10 +178,48 @@ def test_the_table_names_failed_executions(script_module):
 
 def test_reproduce_names_a_bad_count_even_with_quick(tmp_path):
     script = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--out", str(tmp_path / "out"), "--no-progress"]
+    (tmp_path / "taken").write_text("")
     for argv, message in [
         (["--quick", "--iterations", "-1"], "--iterations must be at least 0; got -1"),
         (["--repetitions", "0"], "--repetitions must be at least 1; got 0"),
+        (["--quick", "--json", str(tmp_path)], "is a folder; give a file path"),
+        (["--quick", "--out", str(tmp_path / "taken")], "is a file; give a folder"),
     ]:
         proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "out").exists()  # nothing ran
+
+
+def test_the_table_names_unpaired_executions(script_module):
+    from sst_torch.evaluation import Execution
+    from sst_torch.experiment import ProtocolResult
+
+    reproduce = script_module("reproduce")
+    ex = [Execution(0, o, m, s, c, a) for o, m, s, c, a in [
+        ("cup_a", "WARP", 1, 0.5, False), ("cup_a", "SST", 1, 0.2, False),
+        ("cup_b", "WARP", 2, 0.0, True), ("cup_b", "SST", 2, 0.1, False),
+    ]]
+    table = reproduce.markdown_table("pour", ProtocolResult.from_executions(ex))
+    assert "| SST-W | -0.300 ± n/a (n=1) |" in table
+    assert "Unpaired and left out (WARP has no valid execution on their test object): 1 executions (SST 1)" in table
+
+
+def test_from_csv_refuses_another_tasks_executions(script_module):
+    from sst_torch.evaluation import Execution
+
+    reproduce = script_module("reproduce")
+    scoop = [Execution(0, "spatula_flat", "WARP", 1, 0.4)]
+    with pytest.raises(SystemExit, match="a scoop run, but --task is 'pour'; add --task scoop"):
+        reproduce.check_csv_task("pour", scoop, "x.csv")
+    reproduce.check_csv_task("scoop", scoop, "x.csv")
+    reproduce.check_csv_task("pour", [Execution(0, "my_cup", "WARP", 1, 0.4)], "x.csv")  # a user object: no guess
+
+
+def test_quick_caps_the_counts_and_keeps_smaller_ones(script_module):
+    reproduce = script_module("reproduce")
+    args = reproduce.Args(quick=True, iterations=0, executions=5)
+    reproduce.apply_quick(args)
+    assert (args.repetitions, args.iterations, args.executions) == (1, 0, 2)
+    full = reproduce.Args()
+    reproduce.apply_quick(full)
+    assert (full.repetitions, full.iterations, full.executions) == (5, 50, 20)
