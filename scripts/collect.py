@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import CostModelArgs, parse_dataclass_args, task_env_id
+from _cli import CostModelArgs, check_output_paths, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -101,7 +101,7 @@ def main() -> None:
     config = CollectionConfig(
         env_id=env_id,
         iterations=args.iterations,
-        initial=min(args.initial, args.iterations),
+        initial=min(args.initial, args.iterations) if args.quick else args.initial,
         cross_demonstrations=args.cross_demonstrations,
         trust_region=TrustRegionConfig() if args.trust_region else None,
         seed=args.seed,
@@ -110,6 +110,7 @@ def main() -> None:
         env_module=args.env_module,
     )
     output = Path(args.output or f"runs/collect_{args.task}.pt")
+    check_output_paths(files={"output": str(output)})
     if output.exists() and not (args.resume or args.overwrite):
         raise SystemExit(f"--output {output} exists; pass --resume to continue it, --overwrite to replace it, or another --output.")
     if args.resume and args.overwrite:
@@ -133,14 +134,17 @@ def main() -> None:
     unknown = [o for o in objects if o not in task.catalogue]
     if unknown:
         raise SystemExit(f"--objects {unknown} are not in the catalogue {list(task.catalogue)}.")
-    if args.shape_space:
-        space = ShapeSpace.load(args.shape_space)
+    # a resume continues in the shape space the dataset's latents live in: the given one,
+    # or the one saved beside the dataset (not a refit, which repeats the CPD of every object)
+    resumed_space = args.resume and not args.shape_space and space_path.is_file() and output.exists()
+    if args.shape_space or resumed_space:
+        space = ShapeSpace.load(space_path)
     else:
         clouds = list(task.clouds.values())
         space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))
     thetas = torch.stack([space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects])
 
-    saved = bool(args.shape_space)  # a given shape-space file is not rewritten
+    saved = bool(args.shape_space) or resumed_space  # a given or resumed shape-space file is not rewritten
 
     def save_space(*_: object) -> None:
         # the space the dataset's latents live in, for evaluating or transferring later;
@@ -174,8 +178,9 @@ def main() -> None:
         "rows": len(data),
         "executed": executed,
         "failed": int((~torch.isfinite(data.cost)).sum()),
-        "best_cost": {  # over finite costs; None where every execution failed
-            o: min((c for n, c in zip(data.objects, data.cost.tolist()) if n == o and math.isfinite(c)), default=None)
+        "anomalous": int(sum(data.anomaly)),
+        "best_cost": {  # over valid costs (finite, not anomalous); None where there is none
+            o: min((c for n, c in zip(data.objects, data.model_cost.tolist()) if n == o and math.isfinite(c)), default=None)
             for o in objects
         },
         "wall_s": round(time.monotonic() - start, 1),

@@ -31,7 +31,7 @@ from sst_torch.acquisition import (
 )
 from sst_torch.atomic import atomic_write_bytes
 from sst_torch.cost_model import CostModelConfig, latent_bounds
-from sst_torch.policies import SSTPolicy
+from sst_torch.policies import SSTPolicy, SSTPolicyConfig
 from sst_torch.policies.warp import WarpPolicy
 from sst_torch.runner import Job, Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
@@ -123,7 +123,7 @@ def main() -> None:
         )
         cloud = task.clouds[args.novel]
         bounds = task.object_psi_bounds[args.novel]
-        sst = SSTPolicy(shape_space=space, cost_model=model, psi_bounds=bounds)
+        sst = SSTPolicy(shape_space=space, cost_model=model, psi_bounds=bounds, config=SSTPolicyConfig(seed=args.seed))
         psi_sst = sst.act(cloud)
         warp = WarpPolicy(shape_space=space, demonstrations=task.demonstrations[canonical])
         psi_warp = torch.minimum(torch.maximum(warp.act(cloud), bounds[0]), bounds[1])

@@ -24,6 +24,9 @@ collection's budget) and all ``--n-random``; ``spearman_random_and_collected`` f
 on all of them and the collected data. Neither needs a new simulation. ``--initial N`` makes N of each policy
 object's executions space-filling (Sobol) instead of UCB.
 
+Executions the env flagged anomalous (simulator failures) are left out of every fit and
+every best cost, as they are from the collected data (``Dataset.model_cost``).
+
     python scripts/evaluate_cost_model.py --task pour --json runs/eval_pour.json
 """
 
@@ -31,12 +34,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import CostModelArgs, parse_dataclass_args, task_env_id
+from _cli import CostModelArgs, check_output_paths, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -103,6 +107,43 @@ class Args(CostModelArgs):
     """Hide the progress bars."""
 
 
+def valid_costs(results: list) -> torch.Tensor:
+    """The costs of runner results, with NaN where the simulation failed or the env
+    flagged it anomalous (as :attr:`~sst_torch.acquisition.Dataset.model_cost` masks the
+    collected ones): every fit and every best cost below leaves those out."""
+    return torch.tensor(
+        [math.nan if r.info.get("anomaly", False) else r.cost for r in results], dtype=torch.float64
+    )
+
+
+def choose_objects(args: Args, order: list[str], recorded: list[str] | None) -> tuple[list[str], list[str]]:
+    """The policy and held-out objects: ``--objects`` (else the dataset's ``recorded``
+    ones, else the first 4 of the seeded catalogue ``order`` that are not ``--held-out``)
+    and ``--held-out`` (else the next 2 of ``order``); exits naming a bad choice."""
+    catalogue = sorted(order)
+    given_held_out = args.held_out.split(",") if args.held_out else []
+    objects = args.objects.split(",") if args.objects else recorded or [o for o in order if o not in given_held_out][:4]
+    held_out = given_held_out or [o for o in order if o not in objects][:2]
+    unknown = [o for o in objects + held_out if o not in catalogue]
+    if unknown:
+        raise SystemExit(f"--objects/--held-out: {unknown} are not in the catalogue {catalogue}.")
+    if set(objects) & set(held_out):
+        raise SystemExit(f"--held-out {held_out} must not share objects with the policy objects {objects}.")
+    if len(set(objects)) < 2:
+        raise SystemExit(
+            f"--objects {objects}: the cost model needs at least 2 policy objects (the kernels are compared "
+            "leaving one object out); give more, or a --dataset on more."
+        )
+    if not held_out:
+        raise SystemExit(
+            f"No held-out object is left: the catalogue's objects {catalogue} are all policy objects; "
+            "give fewer --objects, or name --held-out."
+        )
+    if recorded is not None and set(recorded) != set(objects):
+        raise SystemExit(f"--dataset holds {recorded}, not the policy objects {objects}; omit --objects to use the dataset's.")
+    return objects, held_out
+
+
 def parse_args() -> Args:
     return parse_dataclass_args(Args, __doc__)
 
@@ -120,6 +161,12 @@ def main() -> None:
         raise SystemExit(f"--budget must be between 1 and --n-random ({args.n_random}); got {args.budget}.")
     if args.n_components < 1:
         raise SystemExit(f"--n-components must be at least 1; got {args.n_components}.")
+    if args.iterations < 1:
+        raise SystemExit(
+            f"--iterations must be at least 1 (executions per policy object, and the random controls per policy "
+            f"object of spearman_random_trained); got {args.iterations}."
+        )
+    check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
 
     fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
     config = CollectionConfig(
@@ -137,15 +184,7 @@ def main() -> None:
     order = [task.catalogue[i] for i in torch.randperm(len(task.catalogue), generator=gen).tolist()]
     data = Dataset.load(args.dataset) if args.dataset else None
     recorded = None if data is None else list(dict.fromkeys(data.objects))
-    objects = args.objects.split(",") if args.objects else recorded or order[:4]
-    held_out = args.held_out.split(",") if args.held_out else [o for o in order if o not in objects][:2]
-    unknown = [o for o in objects + held_out if o not in task.catalogue]
-    if unknown:
-        raise SystemExit(f"--objects/--held-out: {unknown} are not in the catalogue {list(task.catalogue)}.")
-    if set(objects) & set(held_out):
-        raise SystemExit(f"--held-out {held_out} must not share objects with the policy objects {objects}.")
-    if recorded is not None and set(recorded) != set(objects):
-        raise SystemExit(f"--dataset holds {recorded}, not the policy objects {objects}; omit --objects to use the dataset's.")
+    objects, held_out = choose_objects(args, order, recorded)
     if args.shape_space:
         space = ShapeSpace.load(args.shape_space)
     else:
@@ -178,7 +217,7 @@ def main() -> None:
             psi = lo + torch.rand(args.n_random, 6, generator=gen, dtype=torch.float64) * (hi - lo)
             jobs = [Job(env_id, o, tuple(p.tolist()), seed=job_seed(args.seed, 100 + h, i), env_module=args.env_module) for i, p in enumerate(psi)]
             random_psi[o] = psi
-            random_cost[o] = torch.tensor([r.cost for r in runner.run(jobs)], dtype=torch.float64)
+            random_cost[o] = valid_costs(runner.run(jobs))
 
         def on_random(fitted: CostModel, names: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
             """A model's predictions at the finite random controls of ``names``, and their costs."""
@@ -219,7 +258,7 @@ def main() -> None:
         retest = {}
         for h, o in enumerate(held_out):
             jobs = [Job(env_id, o, tuple(p.tolist()), seed=job_seed(args.seed, 300 + h, i), env_module=args.env_module) for i, p in enumerate(random_psi[o])]
-            again = torch.tensor([r.cost for r in runner.run(jobs)], dtype=torch.float64)
+            again = valid_costs(runner.run(jobs))
             ok = torch.isfinite(random_cost[o]) & torch.isfinite(again)
             retest[o] = spearman(random_cost[o][ok], again[ok])
         # a ceiling: one object's GP fitted on half of its random controls, scored on the
@@ -259,8 +298,9 @@ def main() -> None:
                 psi_bounds=task.object_psi_bounds[o], theta_bounds=tb,
                 runner=runner, config=dataclasses.replace(config, iterations=args.budget, initial=0),
             )
-            demo_costs = [c for c, s in zip(ucb_data.cost.tolist(), ucb_data.source) if s == "demo"]
-            ucb_costs = [c for c, s in zip(ucb_data.cost.tolist(), ucb_data.source) if s == "ucb"]
+            costs = ucb_data.model_cost.tolist()  # NaN where failed or anomalous
+            demo_costs = [c for c, s in zip(costs, ucb_data.source) if s == "demo"]
+            ucb_costs = [c for c, s in zip(costs, ucb_data.source) if s == "ucb"]
             rand = random_cost[o][: args.budget].tolist()
             # best of the new executions only: the demonstrations are shared by both
             ucb_best[o] = min((x for x in ucb_costs if x == x), default=float("nan"))

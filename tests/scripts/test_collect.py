@@ -50,8 +50,11 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
     task = read_task("sst_test/ToyPour-v0", env_module="sst_toy_env", seed=0)  # collect.py's default seed
     for name, theta in zip(data.objects, data.theta):
         torch.testing.assert_close(space.encode(task.clouds[name].to(space.canonical.dtype)).double(), theta)
+    space_written = (tmp_path / "data_shape_space.pt").stat().st_mtime_ns
     again = run(*common, "--batch", "2", "--resume")
     assert again["executed"] == 0 and again["rows"] == 10  # nothing left, nothing re-run
+    # the resume loaded the saved shape space instead of fitting (and saving) it again
+    assert (tmp_path / "data_shape_space.pt").stat().st_mtime_ns == space_written
     # an existing dataset is not replaced by a run that forgot --resume, and a refused
     # resume (other settings) leaves the dataset and its shape space as they were
     files = {p: p.read_bytes() for p in (output, tmp_path / "data_shape_space.pt")}
@@ -63,6 +66,12 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
         proc = run(*common, *argv, check=False)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert all(p.read_bytes() == b for p, b in files.items())
+    # --initial beyond --iterations is refused (only --quick caps it), before any work
+    other = tmp_path / "other.pt"
+    proc = run("--env-id", "sst_test/ToyPour-v0", "--env-module", "sst_toy_env", "--output", str(other),
+               "--iterations", "2", "--initial", "3", check=False)
+    assert proc.returncode != 0 and "initial=3 must be an integer in [0, iterations=2]" in proc.stderr
+    assert not other.exists()
     replaced = run(*common, "--overwrite", "--iterations", "1")
     assert replaced["rows"] == len(Dataset.load(output)) == 2 * 2 + 2 * 1
 

@@ -76,8 +76,42 @@ def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path) -> None:
         (["--n-random", "1"], "--n-random must be at least 4 (half to fit, half to rank); got 1"),
         (["--budget", "0"], "--budget must be between 1 and --n-random (20); got 0"),
         (["--kernel", "foo"], "kernel='foo' is unknown"),
+        (["--iterations", "0"], "--iterations must be at least 1"),
+        (["--json", str(tmp_path)], "is a folder; give a file path"),
+        (["--objects", a], "needs at least 2 policy objects"),
+        (["--objects", ",".join(OBJECTS)], "No held-out object is left"),
     ]
     for argv, message in cases:
         proc = subprocess.run(base + argv, capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").iterdir())  # nothing simulated
+
+
+def test_default_policy_objects_leave_out_the_named_held_out_ones(script_module) -> None:
+    evaluate = script_module("evaluate_cost_model")
+    order = ["o3", "o1", "o5", "o0", "o2", "o4"]
+    # --held-out names the first object of the seeded order: the defaults skip it
+    objects, held_out = evaluate.choose_objects(evaluate.Args(held_out="o3"), order, None)
+    assert objects == ["o1", "o5", "o0", "o2"] and held_out == ["o3"]
+    objects, held_out = evaluate.choose_objects(evaluate.Args(), order, None)
+    assert objects == ["o3", "o1", "o5", "o0"] and held_out == ["o2", "o4"]
+    objects, held_out = evaluate.choose_objects(evaluate.Args(), order, ["o4", "o2"])  # a dataset's
+    assert objects == ["o4", "o2"] and held_out == ["o3", "o1"]
+    with pytest.raises(SystemExit, match="--dataset holds"):
+        evaluate.choose_objects(evaluate.Args(objects="o0,o1"), order, ["o4", "o2"])
+
+
+def test_anomalous_executions_are_left_out_of_every_fit_and_best(script_module) -> None:
+    import math
+
+    from sst_torch.runner import JobResult
+
+    evaluate = script_module("evaluate_cost_model")
+    results = [
+        JobResult("a", 0.25, {"anomaly": False}),
+        JobResult("b", 0.0, {"anomaly": True}),  # a simulator failure that looks like a perfect pour
+        JobResult("c", math.nan, {}, error="worker died"),
+        JobResult("d", 0.5, {}),  # no flag recorded: valid
+    ]
+    costs = evaluate.valid_costs(results).tolist()
+    assert costs[0] == 0.25 and math.isnan(costs[1]) and math.isnan(costs[2]) and costs[3] == 0.5
