@@ -135,8 +135,8 @@ class PourEnv(SkillEnv):
     ## Version History
 
     - v1: particles still in the cup no longer count as landed. In v0, a cup set upright
-      into the receptacle, without pouring, cost 0 (about 10 % of uniformly random
-      controls on `cup_tumbler` did this).
+      into the receptacle, without pouring, cost 0 (5 of 40 uniformly random controls
+      on `cup_tumbler` did this).
     - v0: the first version.
 
     ## Starting State
@@ -165,10 +165,6 @@ class PourEnv(SkillEnv):
     - ``camera``: a :class:`~envs.sim.camera.DepthCamera` for ``"partial"``.
     - ``render_mode``: ``None``, ``"rgb_array"`` (`H x W x 3` uint8) or ``"human"``
       (the PyBullet GUI).
-
-    ## Version History
-
-    - v0: first version.
     """
 
     family = "cup"

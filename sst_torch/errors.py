@@ -1,15 +1,17 @@
 """Exceptions and warnings raised by :mod:`sst_torch`.
 
-Use these classes to catch SST's own errors. Each also inherits the builtin that
-describes the problem (``ValueError`` for bad values, ``TypeError`` for bad types), so
-callers that already catch the builtin keep working.
+Use these classes to catch SST's own errors. An error about a value derives from
+:class:`SSTError` and from ``ValueError``, so callers that already catch
+``ValueError`` keep working. An argument of the wrong type raises the builtin
+``TypeError``, which is not an :class:`SSTError`.
 """
 
 from __future__ import annotations
 
 
 class SSTError(Exception):
-    """Base class of every error raised by :mod:`sst_torch`."""
+    """Base class of :mod:`sst_torch`'s own errors (not of the builtin ``TypeError`` it
+    raises for an argument of the wrong type)."""
 
 
 class InputDataError(SSTError, ValueError):
