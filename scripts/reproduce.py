@@ -188,13 +188,17 @@ _NOT_SETTINGS = ("out", "json", "from_csv", "backend", "ray_address", "workers",
 
 def check_same_settings(args: Args, out: Path) -> None:
     """Refuse to rerun into ``out`` with other settings than its run's (``out/settings.json``),
-    which would mix two runs' executions under one table, unless ``--overwrite``; then
-    record this run's settings there."""
+    which would replace its table with another run's, unless ``--overwrite``; then record
+    this run's settings there. ``--iterations`` may grow: the collections then continue."""
     settings = {k: v for k, v in asdict(args).items() if k not in _NOT_SETTINGS}
     path = out / "settings.json"
     if path.is_file() and not args.overwrite:
         old = json.loads(path.read_text())
-        changed = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        changed = sorted(
+            k for k in set(old) | set(settings)
+            if old.get(k) != settings.get(k)
+            and not (k == "iterations" and isinstance(old.get(k), int) and settings[k] > old[k])
+        )
         if changed:
             diff = ", ".join(f"--{k.replace('_', '-')} {old.get(k)!r} -> {settings.get(k)!r}" for k in changed)
             raise SystemExit(
@@ -305,7 +309,6 @@ def main() -> None:
     apply_quick(args)
     out = Path(args.out or f"runs/reproduce_{args.task}{'_quick' if args.quick else ''}")
     check_output_paths(files={"json": args.json}, folders={"out": str(out)})
-    check_same_settings(args, out)
 
     # seeding: one block; every random choice below derives from args.seed
     torch.manual_seed(args.seed)
@@ -335,6 +338,7 @@ def main() -> None:
         progress=not args.no_progress,
         ray_address=args.ray_address,
     )
+    check_same_settings(args, out)  # (once the settings above are known to be valid)
     commit = _commit()  # the code this run starts with
     start = time.monotonic()
     with Runner(runner_config) as runner:

@@ -184,6 +184,7 @@ def test_reproduce_names_a_bad_count_even_with_quick(tmp_path):
         (["--repetitions", "0"], "--repetitions must be at least 1; got 0"),
         (["--quick", "--json", str(tmp_path)], "is a folder; give a file path"),
         (["--quick", "--out", str(tmp_path / "taken")], "is a file; give a folder"),
+        (["--quick", "--kernel", "foo"], "kernel='foo' is unknown"),  # no settings.json left to block a rerun
     ]:
         proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
@@ -223,3 +224,17 @@ def test_quick_caps_the_counts_and_keeps_smaller_ones(script_module):
     full = reproduce.Args()
     reproduce.apply_quick(full)
     assert (full.repetitions, full.iterations, full.executions) == (5, 50, 20)
+
+
+def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_module):
+    reproduce = script_module("reproduce")
+    out = tmp_path / "run"
+    reproduce.check_same_settings(reproduce.Args(kappa=0.25), out)  # first run: recorded
+    reproduce.check_same_settings(reproduce.Args(kappa=0.25, workers=1, json="x.json"), out)  # how it runs: free
+    reproduce.check_same_settings(reproduce.Args(kappa=0.25, iterations=60), out)  # more iterations: continues
+    with pytest.raises(SystemExit, match=r"other settings \(--kappa 0.25 -> 0.5\).*--overwrite"):
+        reproduce.check_same_settings(reproduce.Args(kappa=0.5, iterations=60), out)
+    with pytest.raises(SystemExit, match=r"--iterations 60 -> 50"):
+        reproduce.check_same_settings(reproduce.Args(kappa=0.25), out)
+    reproduce.check_same_settings(reproduce.Args(kappa=0.5, overwrite=True), out)
+    assert json.loads((out / "settings.json").read_text())["kappa"] == 0.5
