@@ -139,6 +139,12 @@ def main() -> None:
     resumed_space = args.resume and not args.shape_space and space_path.is_file() and output.exists()
     if args.shape_space or resumed_space:
         space = ShapeSpace.load(space_path)
+        wanted = min(args.n_components, len(task.clouds) - 1)
+        if resumed_space and space.training_latents.shape[1] != wanted:
+            raise SystemExit(
+                f"--resume: the dataset's shape space {space_path} has {space.training_latents.shape[1]} components, "
+                f"not --n-components {args.n_components} ({wanted} here); resume with its setting, or --overwrite."
+            )
     else:
         clouds = list(task.clouds.values())
         space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))

@@ -124,6 +124,10 @@ def choose_objects(args: Args, order: list[str], recorded: list[str] | None) -> 
     given_held_out = args.held_out.split(",") if args.held_out else []
     objects = args.objects.split(",") if args.objects else recorded or [o for o in order if o not in given_held_out][:4]
     held_out = given_held_out or [o for o in order if o not in objects][:2]
+    for flag, names in (("--objects", objects), ("--held-out", held_out)):
+        twice = [o for o in dict.fromkeys(names) if names.count(o) > 1]
+        if twice:
+            raise SystemExit(f"{flag} lists {twice[0]!r} twice ({names}); name each object once.")
     unknown = [o for o in objects + held_out if o not in catalogue]
     if unknown:
         raise SystemExit(f"--objects/--held-out: {unknown} are not in the catalogue {catalogue}.")

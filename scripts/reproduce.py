@@ -184,28 +184,64 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
 #: Flags that do not change a run's results (where it writes, how it runs), left out of
 #: the settings a rerun into the same --out must repeat.
 _NOT_SETTINGS = ("out", "json", "from_csv", "backend", "ray_address", "workers", "no_progress", "overwrite")
+#: Settings of the test phase only: --overwrite may change them, since the collections
+#: (rep*_dataset.pt) are reused as they are. Every other setting changes the collections.
+_TEST_PHASE = ("kappa", "data_candidates", "executions", "repetitions")
+
+
+def _settings(args: Args) -> dict[str, object]:
+    return {k: v for k, v in asdict(args).items() if k not in _NOT_SETTINGS}
 
 
 def check_same_settings(args: Args, out: Path) -> None:
-    """Refuse to rerun into ``out`` with other settings than its run's (``out/settings.json``),
-    which would replace its table with another run's, unless ``--overwrite``; then record
-    this run's settings there. ``--iterations`` may grow: the collections then continue."""
-    settings = {k: v for k, v in asdict(args).items() if k not in _NOT_SETTINGS}
-    path = out / "settings.json"
-    if path.is_file() and not args.overwrite:
-        old = json.loads(path.read_text())
-        changed = sorted(
-            k for k in set(old) | set(settings)
-            if old.get(k) != settings.get(k)
-            and not (k == "iterations" and isinstance(old.get(k), int) and settings[k] > old[k])
+    """Refuse to rerun into ``out`` with other settings than the run it holds, recorded
+    in ``out/settings.json`` (or, for runs made before that file, in ``results.json``'s
+    ``args``).
+
+    The same settings resume, and ``--iterations`` may grow (the collections continue).
+    Other test-phase settings (``--kappa``, ``--data-candidates``, ``--executions``,
+    ``--repetitions``) replace the run's table only with ``--overwrite``; the rest
+    change the collections, which are resumed from ``out``, so they need another --out.
+    """
+    old = _recorded_settings(out)
+    if old is None:
+        return
+    new = _settings(args)
+    changed = sorted(
+        k for k in set(old) & set(new)  # (a flag newer than the recorded run is not compared)
+        if old[k] != new[k] and not (k == "iterations" and isinstance(old[k], int) and new[k] > old[k])
+    )
+    if not changed:
+        return
+    diff = ", ".join(f"--{k.replace('_', '-')} {old[k]!r} -> {new[k]!r}" for k in changed)
+    collection = [k for k in changed if k not in _TEST_PHASE]
+    if collection:
+        raise SystemExit(
+            f"--out {out} holds a run with other settings ({diff}); "
+            f"{', '.join('--' + k.replace('_', '-') for k in collection)} change the collections it would resume, "
+            "so rerun with its settings to resume it, or choose another --out."
         )
-        if changed:
-            diff = ", ".join(f"--{k.replace('_', '-')} {old.get(k)!r} -> {settings.get(k)!r}" for k in changed)
-            raise SystemExit(
-                f"--out {out} holds a run with other settings ({diff}); rerun with its settings to resume it, "
-                "choose another --out, or pass --overwrite to replace it."
-            )
-    atomic_json_dump(settings, path)
+    if not args.overwrite:
+        raise SystemExit(
+            f"--out {out} holds a run with other settings ({diff}); rerun with its settings to resume it, "
+            "choose another --out, or pass --overwrite to replace its table (its collections are reused)."
+        )
+
+
+def _recorded_settings(out: Path) -> dict[str, object] | None:
+    for name, key in (("settings.json", None), ("results.json", "args")):
+        path = out / name
+        if path.is_file():
+            data = json.loads(path.read_text())
+            data = data.get(key) if key else data
+            if isinstance(data, dict):
+                return {k: v for k, v in data.items() if k not in _NOT_SETTINGS}
+    return None
+
+
+def record_settings(args: Args, out: Path) -> None:
+    """Record the settings of the run just finished in ``out/settings.json``."""
+    atomic_json_dump(_settings(args), out / "settings.json")
 
 
 #: The object family of each task's catalogue (its objects are named ``<family>_...``).
@@ -338,12 +374,14 @@ def main() -> None:
         progress=not args.no_progress,
         ray_address=args.ray_address,
     )
-    check_same_settings(args, out)  # (once the settings above are known to be valid)
+    check_same_settings(args, out)
     commit = _commit()  # the code this run starts with
     start = time.monotonic()
     with Runner(runner_config) as runner:
         data = read_task_data(config)
         result = run_protocol(config, runner=runner, out_dir=out, data=data)
+        # the executions first: the rest can be re-made from them with --from-csv
+        write_csv(result.executions, out / "executions.csv")
         grid = warp_grid(data, config=config, runner=runner)
     wall = time.monotonic() - start
 
@@ -358,8 +396,6 @@ def main() -> None:
     # executions the env flagged as anomalous (simulator failures: kept in the CSV, left
     # out of the table, counted in summary["including_anomalous"])
     summary["anomalous_executions"] = result.anomalous_executions
-    # the executions first: the rest can be re-made from them with --from-csv
-    write_csv(result.executions, out / "executions.csv")
     table = markdown_table(args.task, result)
     atomic_write_bytes((table + "\n").encode(), out / "table.md")
     atomic_json_dump(summary, out / "results.json")
@@ -368,6 +404,7 @@ def main() -> None:
     plot_bars(args.task, result, out / "bars.png")
     atomic_json_dump(grid, out / "warp_grid.json")
     plot_grid(args.task, grid, out / "warp_grid.png")
+    record_settings(args, out)  # (last: a run that failed leaves the earlier run's)
     print(table)
     print(f"wall time {wall:.0f} s; outputs in {out}")
 

@@ -150,12 +150,13 @@ def propose_controls(
 def derive_seed(*parts: int) -> int:
     """A reproducible, well-mixed 31-bit seed from integers (e.g. a run's seed and indices), each >= 0.
 
-    Beware: numpy's ``SeedSequence`` pads its entropy with zeros, so trailing zeros do
-    not count (``derive_seed(s, i) == derive_seed(s, i, 0)``), and an integer of
-    ``2**32`` or more is split into 32-bit words (``derive_seed(2**32) ==
-    derive_seed(0, 1)``). Give each use of it its own tag that is not 0 (the protocol's
-    are 3, 5, 7, 11) rather than a shorter tuple. The scheme is kept as it is because
-    every cached simulation and committed result is keyed by these seeds.
+    Beware: numpy's ``SeedSequence`` pads entropy shorter than 4 words with zeros, so
+    up to 4 parts trailing zeros do not count (``derive_seed(s, i) == derive_seed(s, i,
+    0)``), and an integer of ``2**32`` or more is split into 32-bit words
+    (``derive_seed(2**32) == derive_seed(0, 1)``). For a new use, append a tag of its
+    own that is not 0 (the protocol tags with 3, 5, 7 and 11; its collection seed,
+    ``derive_seed(seed, rep)``, has none). The scheme is kept as it is because every
+    cached simulation and committed result is keyed by these seeds.
     """
     if any(int(p) < 0 for p in parts):
         raise ConfigError(f"derive_seed takes integers >= 0 (a seed and indices); got {list(parts)}.")

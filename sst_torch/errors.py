@@ -1,17 +1,18 @@
 """Exceptions and warnings raised by :mod:`sst_torch`.
 
-Use these classes to catch SST's own errors. An error about a value derives from
-:class:`SSTError` and from ``ValueError``, so callers that already catch
-``ValueError`` keep working. An argument of the wrong type raises the builtin
-``TypeError``, which is not an :class:`SSTError`.
+Use these classes to catch SST's own errors. Each derives from :class:`SSTError` and
+from ``ValueError``, so callers that already catch ``ValueError`` keep working. Most
+arguments of the wrong type get one of them too (a :class:`ConfigError` for a setting,
+an :class:`InputDataError` for data); a few checks, in the runner and the acquisition
+settings, raise the builtin ``TypeError``, which is not an :class:`SSTError`.
 """
 
 from __future__ import annotations
 
 
 class SSTError(Exception):
-    """Base class of :mod:`sst_torch`'s own errors (not of the builtin ``TypeError`` it
-    raises for an argument of the wrong type)."""
+    """Base class of :mod:`sst_torch`'s own errors (not of the builtin ``TypeError`` a few
+    of its type checks raise)."""
 
 
 class InputDataError(SSTError, ValueError):

@@ -418,8 +418,9 @@ class ProtocolResult:
 
         A (repetition, object) where every WARP execution failed or was flagged
         anomalous has nothing to pair the other methods with; their executions there are
-        left out of the tables and counted in :attr:`unpaired_executions`, so that one
-        such object does not lose a whole run's summary.
+        left out of the tables and counted in :attr:`unpaired_executions` (which counts
+        for :attr:`table`; :attr:`table_including_anomalous` pairs with WARP's anomalous
+        executions too), so that one such object does not lose a whole run's summary.
         """
         return cls(executions, _against_warp(executions), repetitions or [])
 
@@ -477,7 +478,11 @@ class ProtocolResult:
 
 
 def _against_warp(executions: list[Execution], **kwargs: Any) -> dict[str, tuple[float, float, int]]:
-    """:func:`relative_to_baseline` against WARP, skipping what has no WARP execution to pair with."""
+    """:func:`relative_to_baseline` against WARP, skipping what has no WARP execution to
+    pair with (all of it, an empty table, where WARP has no valid execution at all)."""
+    include = kwargs.get("include_anomalous", False)
+    if not any(e.method == "WARP" and math.isfinite(e.cost) and (include or not e.anomaly) for e in executions):
+        return {}
     return relative_to_baseline(executions, baseline="WARP", missing_baseline="skip", **kwargs)
 
 

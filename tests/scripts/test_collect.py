@@ -62,6 +62,7 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
         ((), "exists; pass --resume to continue it, --overwrite to replace it"),
         (("--resume", "--overwrite"), "pass one"),
         (("--resume", "--seed", "3"), "resume: "),
+        (("--resume", "--n-components", "1"), "has 2 components, not --n-components 1"),
     ]:
         proc = run(*common, *argv, check=False)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]

@@ -97,11 +97,15 @@ def test_default_policy_objects_leave_out_the_named_held_out_ones(script_module)
     assert objects == ["o3", "o1", "o5", "o0"] and held_out == ["o2", "o4"]
     objects, held_out = evaluate.choose_objects(evaluate.Args(), order, ["o4", "o2"])  # a dataset's
     assert objects == ["o4", "o2"] and held_out == ["o3", "o1"]
+    for args, message in [(evaluate.Args(objects="o0,o0,o1"), "--objects lists 'o0' twice"),
+                          (evaluate.Args(held_out="o2,o2"), "--held-out lists 'o2' twice")]:
+        with pytest.raises(SystemExit, match=message):
+            evaluate.choose_objects(args, order, None)
     with pytest.raises(SystemExit, match="--dataset holds"):
         evaluate.choose_objects(evaluate.Args(objects="o0,o1"), order, ["o4", "o2"])
 
 
-def test_anomalous_executions_are_left_out_of_every_fit_and_best(script_module) -> None:
+def test_valid_costs_mask_anomalous_and_failed_results(script_module) -> None:
     import math
 
     from sst_torch.runner import JobResult

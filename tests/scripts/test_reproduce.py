@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import re
@@ -229,12 +230,23 @@ def test_quick_caps_the_counts_and_keeps_smaller_ones(script_module):
 def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_module):
     reproduce = script_module("reproduce")
     out = tmp_path / "run"
-    reproduce.check_same_settings(reproduce.Args(kappa=0.25), out)  # first run: recorded
+    reproduce.check_same_settings(reproduce.Args(kappa=0.5), out)  # nothing recorded: anything goes
+    reproduce.record_settings(reproduce.Args(kappa=0.25), out)  # a finished run
     reproduce.check_same_settings(reproduce.Args(kappa=0.25, workers=1, json="x.json"), out)  # how it runs: free
     reproduce.check_same_settings(reproduce.Args(kappa=0.25, iterations=60), out)  # more iterations: continues
-    with pytest.raises(SystemExit, match=r"other settings \(--kappa 0.25 -> 0.5\).*--overwrite"):
-        reproduce.check_same_settings(reproduce.Args(kappa=0.5, iterations=60), out)
-    with pytest.raises(SystemExit, match=r"--iterations 60 -> 50"):
-        reproduce.check_same_settings(reproduce.Args(kappa=0.25), out)
-    reproduce.check_same_settings(reproduce.Args(kappa=0.5, overwrite=True), out)
-    assert json.loads((out / "settings.json").read_text())["kappa"] == 0.5
+    with pytest.raises(SystemExit, match=r"other settings \(--kappa 0.25 -> 0.5\).*--overwrite to replace its table"):
+        reproduce.check_same_settings(reproduce.Args(kappa=0.5), out)
+    reproduce.check_same_settings(reproduce.Args(kappa=0.5, overwrite=True), out)  # a test-phase setting
+    # settings that change the collections it would resume need another --out, even with --overwrite
+    for args, flag in [(reproduce.Args(kappa=0.25, iterations=40), "--iterations"),
+                       (reproduce.Args(kappa=0.25, beta=1.0, overwrite=True), "--beta")]:
+        with pytest.raises(SystemExit, match=f"{flag} change the collections it would resume.*another --out"):
+            reproduce.check_same_settings(args, out)
+    assert json.loads((out / "settings.json").read_text())["kappa"] == 0.25  # only a finished run records
+    # a run made before settings.json existed is checked against its results.json's args
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    (legacy / "results.json").write_text(json.dumps({"args": {**dataclasses.asdict(reproduce.Args()), "out": "x"}}))
+    with pytest.raises(SystemExit, match=r"--data-candidates 0 -> 64"):
+        reproduce.check_same_settings(reproduce.Args(data_candidates=64), legacy)
+    reproduce.check_same_settings(reproduce.Args(out="elsewhere"), legacy)

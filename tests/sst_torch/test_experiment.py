@@ -258,3 +258,17 @@ def test_protocol_refuses_cross_demonstrations_beyond_the_iterations_before_any_
     # 2 policy objects with 2 demonstrations each: 2 cross executions, beyond 1 iteration
     with pytest.raises(ConfigError, match="gives an object 2 executions .* exceed iterations=1"):
         run_protocol(config, runner=runner, data=data, log=lambda s: None)
+
+
+def test_a_result_without_any_valid_warp_execution_has_an_empty_table():
+    from sst_torch.evaluation import Execution
+    from sst_torch.experiment import ProtocolResult
+
+    ex = [Execution(0, "a", "WARP", 1, math.nan), Execution(0, "a", "SST", 1, 0.2),
+          Execution(0, "b", "WARP", 2, 0.1, anomaly=True), Execution(0, "b", "SST", 2, 0.3)]
+    result = ProtocolResult.from_executions(ex)  # (raised InputDataError before)
+    assert result.table == {} and result.table_per_object == {}
+    assert result.unpaired_executions == {"SST": 2}
+    # counted with the anomalous ones, WARP's anomalous 0.1 on b pairs SST's 0.3 there
+    assert result.table_including_anomalous["SST"][0] == pytest.approx(0.2)
+    assert result.to_json()["unpaired"] == {"SST": 2}
