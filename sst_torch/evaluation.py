@@ -196,7 +196,8 @@ def relative_to_baseline(
         missing_baseline: What to do with a method's executions on a (repetition,
             object) where the baseline has no valid execution, so there is nothing to
             pair them with: ``"raise"`` (default) or ``"skip"`` them (count them with
-            :func:`unpaired_executions`).
+            :func:`unpaired_executions`); with ``"skip"``, a baseline without any valid
+            execution leaves every execution unpaired and gives ``{}``.
 
     Returns:
         ``{method: (mean, half_width, n)}`` for every method other than the baseline
@@ -204,8 +205,8 @@ def relative_to_baseline(
         pairs, as ``unit`` says.
 
     Raises:
-        InputDataError: If the baseline has no valid execution at all, or (with
-            ``missing_baseline="raise"``) some (repetition, object) of a method has none.
+        InputDataError: With ``missing_baseline="raise"``, if the baseline has no valid
+            execution at all, or some (repetition, object) of a method has none.
     """
     if unit not in ("execution", "object"):
         raise ConfigError(f"unit={unit!r} is unknown; use 'execution' or 'object'")
@@ -214,6 +215,8 @@ def relative_to_baseline(
     executions = [e for e in executions if include_anomalous or not e.anomaly]
     base = _baseline_costs(executions, baseline)
     if not base:
+        if missing_baseline == "skip":
+            return {}
         raise InputDataError(f"no finite executions of the baseline {baseline!r}")
     diffs: dict[str, dict[tuple[int, str], list[float]]] = {}
     for e in executions:

@@ -389,7 +389,7 @@ def run_repetition(
     executions = []
     for (name, method, seed, pred), job in zip(labels, jobs):
         r = next(ran) if job is not None else None
-        cost, anomaly = (math.nan, False) if r is None else (float(r.cost), bool(r.info.get("anomaly", False)))
+        cost, anomaly = (math.nan, False) if r is None else (float(r.cost), r.anomaly)
         executions.append(Execution(rep, name, method, seed, cost, anomaly, pred))
     failed = sum(not math.isfinite(e.cost) for e in executions)
     log(
@@ -480,9 +480,6 @@ class ProtocolResult:
 def _against_warp(executions: list[Execution], **kwargs: Any) -> dict[str, tuple[float, float, int]]:
     """:func:`relative_to_baseline` against WARP, skipping what has no WARP execution to
     pair with (all of it, an empty table, where WARP has no valid execution at all)."""
-    include = kwargs.get("include_anomalous", False)
-    if not any(e.method == "WARP" and math.isfinite(e.cost) and (include or not e.anomaly) for e in executions):
-        return {}
     return relative_to_baseline(executions, baseline="WARP", missing_baseline="skip", **kwargs)
 
 

@@ -126,6 +126,12 @@ def test_missing_baseline_can_be_skipped_and_counted():
     # counted with the anomalous ones, WARP's 0.0 on B pairs them all
     assert unpaired_executions(ex, include_anomalous=True) == {}
     assert relative_to_baseline(ex, include_anomalous=True)["SST"][0] == pytest.approx((-0.4 + 0.2 + 0.3) / 3)
+    # no valid baseline execution at all: an error by default, nothing paired when skipping
+    no_warp = [e for e in ex if e.method != "WARP"]
+    with pytest.raises(InputDataError, match="no finite executions of the baseline"):
+        relative_to_baseline(no_warp)
+    assert relative_to_baseline(no_warp, missing_baseline="skip") == {}
+    assert unpaired_executions(no_warp) == {"SST": 3}
     with pytest.raises(ConfigError, match="missing_baseline='drop'"):
         relative_to_baseline(ex, missing_baseline="drop")
 
