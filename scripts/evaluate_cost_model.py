@@ -58,7 +58,7 @@ from sst_torch.cost_model import (
     latent_bounds,
     spearman,
 )
-from sst_torch.runner import Job, Runner, RunnerConfig
+from sst_torch.runner import Job, JobResult, Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 
 
@@ -107,12 +107,12 @@ class Args(CostModelArgs):
     """Hide the progress bars."""
 
 
-def valid_costs(results: list) -> torch.Tensor:
+def valid_costs(results: list[JobResult]) -> torch.Tensor:
     """The costs of runner results, with NaN where the simulation failed or the env
     flagged it anomalous (as :attr:`~sst_torch.acquisition.Dataset.model_cost` masks the
     collected ones): every fit and every best cost below leaves those out."""
     return torch.tensor(
-        [math.nan if r.info.get("anomaly", False) else r.cost for r in results], dtype=torch.float64
+        [math.nan if r.anomaly else r.cost for r in results], dtype=torch.float64
     )
 
 

@@ -239,7 +239,7 @@ class Dataset:
         self.source += [source] * len(results)
         self.rounds += [round_index] * len(results)
         self.errors += [r.error for r in results]
-        self.anomaly += [bool(r.info.get("anomaly", False)) for r in results]
+        self.anomaly += [r.anomaly for r in results]
 
     def count(self, name: str, *, source: str | None = None) -> int:
         """Rows of object ``name`` (optionally of one source)."""

@@ -156,6 +156,12 @@ class JobResult:
         """Whether the job ran to the end of its step."""
         return self.error is None
 
+    @property
+    def anomaly(self) -> bool:
+        """Whether the env flagged the step as anomalous (``info["anomaly"]``: a simulator
+        failure, such as a body pushed through the table); False where not recorded."""
+        return bool(self.info.get("anomaly", False))
+
 
 def _env_key(job: Job) -> str:
     return json.dumps([job.env_module, job.env_id, job.env_kwargs], sort_keys=True)
