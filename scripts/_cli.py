@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
 if TYPE_CHECKING:
+    from sst_torch.acquisition import AcquisitionConfig
     from sst_torch.cost_model import CostModelConfig
 
 T = TypeVar("T")
@@ -63,6 +64,25 @@ class CostModelArgs:
             prior_mean=self.prior_mean,
             warm_start=self.warm_start,
         )
+
+
+@dataclass
+class AcquisitionArgs:
+    """The UCB flags (:class:`~sst_torch.acquisition.AcquisitionConfig`), shared by the
+    scripts that collect: a script's ``Args`` subclasses this, and
+    :meth:`acquisition_config` builds the configuration from them."""
+
+    beta: float = 2.0
+    """UCB exploration weight (bound: mu - sqrt(beta) * sigma); with --beta-schedule gp-ucb, the schedule's scale."""
+    beta_schedule: str = "constant"
+    """"constant" (beta in every round, as in the committed results) or "gp-ucb" (Srinivas et al.'s beta_t, growing
+    with each object's executions; --beta 2 is the theorem's, 0.4 their experiments')."""
+
+    def acquisition_config(self, **settings: Any) -> AcquisitionConfig:
+        """The :class:`AcquisitionConfig` of these flags and ``settings`` (e.g. ``batch``)."""
+        from sst_torch.acquisition import AcquisitionConfig  # (botorch is slow to import)
+
+        return AcquisitionConfig(beta=self.beta, beta_schedule=self.beta_schedule, **settings)
 
 
 def field_docs(cls: type) -> dict[str, str]:

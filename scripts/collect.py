@@ -22,10 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import CostModelArgs, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import AcquisitionArgs, CostModelArgs, check_output_paths, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
-    AcquisitionConfig,
     CollectionConfig,
     collect,
     model_checkpoint_path,
@@ -38,7 +37,7 @@ from sst_torch.trust_region import TrustRegionConfig
 
 
 @dataclass
-class Args(CostModelArgs):
+class Args(AcquisitionArgs, CostModelArgs):
     task: str = "pour"
     """The skill: "pour" or "scoop"."""
     env_id: str | None = None
@@ -59,8 +58,6 @@ class Args(CostModelArgs):
     """Execute the other objects' demonstrations on each object first, counted in --iterations (off, as in the paper)."""
     trust_region: bool = False
     """UCB searches a TuRBO-style box around each object's best control so far (TrustRegionConfig defaults; off: the whole box, as in the paper)."""
-    beta: float = 2.0
-    """UCB exploration weight (bound: mu - sqrt(beta) * sigma)."""
     batch: int = 1
     """q: simulations proposed per object and round (qUCB when > 1)."""
     seed: int = 0
@@ -95,9 +92,9 @@ def main() -> None:
         args.n_components = min(args.n_components, 2)
 
     # every setting is checked before the catalogue is read and the shape space fitted
-    acq = AcquisitionConfig(beta=args.beta, batch=args.batch)
+    acq = args.acquisition_config(batch=args.batch)
     if args.quick:
-        acq = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64, mc_samples=64)
+        acq = args.acquisition_config(batch=args.batch, num_restarts=2, raw_samples=64, mc_samples=64)
     config = CollectionConfig(
         env_id=env_id,
         iterations=args.iterations,

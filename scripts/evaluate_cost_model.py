@@ -40,10 +40,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import CostModelArgs, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import AcquisitionArgs, CostModelArgs, check_output_paths, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
-    AcquisitionConfig,
     CollectionConfig,
     Dataset,
     collect,
@@ -63,7 +62,7 @@ from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 
 
 @dataclass
-class Args(CostModelArgs):
+class Args(AcquisitionArgs, CostModelArgs):
     task: str = "pour"
     """The skill: "pour" or "scoop"."""
     env_id: str | None = None
@@ -91,8 +90,6 @@ class Args(CostModelArgs):
     """Random controls executed on each held-out object."""
     budget: int = 20
     """Executions per held-out object for the UCB-versus-random comparison."""
-    beta: float = 2.0
-    """UCB exploration weight."""
     seed: int = 0
     """Seed of every random choice."""
     workers: int | None = None
@@ -175,7 +172,7 @@ def main() -> None:
     fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
     config = CollectionConfig(
         env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
-        acquisition=AcquisitionConfig(beta=args.beta, **fast), cost_model=args.cost_model_config(),
+        acquisition=args.acquisition_config(**fast), cost_model=args.cost_model_config(),
     )
     runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
 

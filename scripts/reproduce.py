@@ -31,9 +31,8 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from _cli import CostModelArgs, check_at_least, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import AcquisitionArgs, CostModelArgs, check_at_least, check_output_paths, parse_dataclass_args, task_env_id
 
-from sst_torch.acquisition import AcquisitionConfig
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
 from sst_torch.evaluation import Execution, format_mean_ci
 from sst_torch.experiment import (
@@ -50,7 +49,7 @@ from sst_torch.trust_region import TrustRegionConfig
 
 
 @dataclass
-class Args(CostModelArgs):
+class Args(AcquisitionArgs, CostModelArgs):
     task: str = "pour"
     """The skill: "pour" or "scoop"."""
     out: str | None = None
@@ -71,8 +70,6 @@ class Args(CostModelArgs):
     """Executions of each method on each test object."""
     n_components: int = 5
     """Latent dimension of the shape space."""
-    beta: float = 2.0
-    """UCB exploration weight."""
     batch: int = 1
     """q: UCB proposals per object and round (qUCB when > 1)."""
     seed: int = 0
@@ -349,10 +346,10 @@ def main() -> None:
     # seeding: one block; every random choice below derives from args.seed
     torch.manual_seed(args.seed)
 
-    acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch)
+    acquisition = args.acquisition_config(batch=args.batch)
     policy = SSTPolicyConfig(kappa=args.kappa, data_candidates=args.data_candidates)
     if args.quick:
-        acquisition = AcquisitionConfig(beta=args.beta, batch=args.batch, num_restarts=2, raw_samples=64)
+        acquisition = args.acquisition_config(batch=args.batch, num_restarts=2, raw_samples=64)
         policy = replace(policy, n_samples=1024, latent_fit=LatentFitConfig(n_restarts=2, n_steps=60))
     config = ProtocolConfig(
         env_id=env_id,

@@ -52,6 +52,8 @@ __all__ = [
 ]
 
 DTYPE = torch.float64
+#: The exploration schedules of :class:`AcquisitionConfig` (``beta_schedule``).
+BETA_SCHEDULES = ("constant", "gp-ucb")
 _FORMAT = "sst_torch.Dataset/1"
 
 
@@ -60,7 +62,18 @@ class AcquisitionConfig:
     """Settings of :func:`propose_controls`.
 
     Attributes:
-        beta: UCB trade-off; the bound is ``mu - sqrt(beta) * sigma`` on the cost.
+        beta: UCB trade-off; the bound is ``mu - sqrt(beta_t) * sigma`` on the cost.
+            With ``beta_schedule="constant"``, ``beta_t = beta`` in every round; with
+            ``"gp-ucb"``, ``beta`` scales the schedule (see :meth:`beta_at`).
+        beta_schedule: ``"constant"`` (default; the committed results use it) or
+            ``"gp-ucb"``: the exploration weight of Srinivas et al. (2010), the GP-UCB
+            paper the SST paper cites, in the form for a continuous box of ``d`` searched
+            dims (Theorem 2 with its constants dropped, as in Brochu et al., 2010):
+            ``beta_t = (beta / 2) * 2 log(t^(d/2 + 2) pi^2 / (3 delta))``, where ``t`` is
+            the index of the object's next execution after its demonstrations (1, 2, ...)
+            and ``d = 6`` (theta is fixed). ``beta = 2`` gives the theorem's schedule;
+            Srinivas et al. ran their experiments with it scaled down by 5 (``beta = 0.4``).
+        delta: The schedule's confidence parameter, in (0, 1) (``"gp-ucb"`` only).
         batch: ``q``, the controls proposed at once (``q > 1`` uses qUCB).
         num_restarts: Restarts of the acquisition optimiser.
         raw_samples: Raw samples for the optimiser's initial conditions.
@@ -68,6 +81,8 @@ class AcquisitionConfig:
     """
 
     beta: float = 2.0
+    beta_schedule: str = "constant"
+    delta: float = 0.1
     batch: int = 1
     num_restarts: int = 8
     raw_samples: int = 256
@@ -77,6 +92,10 @@ class AcquisitionConfig:
         normalise_numbers(self)
         if not (isinstance(self.beta, (int, float)) and math.isfinite(self.beta) and self.beta >= 0):
             raise ConfigError(f"beta={self.beta} must be a finite number >= 0 (e.g. 2.0).")
+        if self.beta_schedule not in BETA_SCHEDULES:
+            raise ConfigError(f"beta_schedule={self.beta_schedule!r} is unknown; use one of {list(BETA_SCHEDULES)}.")
+        if not (isinstance(self.delta, (int, float)) and 0 < self.delta < 1):
+            raise ConfigError(f"delta={self.delta!r} must be a number in (0, 1) (e.g. 0.1), the schedule's confidence.")
         for name in ("batch", "num_restarts", "raw_samples", "mc_samples"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -87,6 +106,15 @@ class AcquisitionConfig:
                 "starts its restarts from the best raw samples."
             )
 
+    def beta_at(self, step: int) -> float:
+        """``beta_t`` for the object's ``step``-th execution after its demonstrations (``step >= 1``)."""
+        if not isinstance(step, int) or step < 1:
+            raise ConfigError(f"step={step!r} must be an integer >= 1 (1: the first execution after the demonstrations).")
+        if self.beta_schedule == "constant":
+            return float(self.beta)
+        d = PSI_DIM
+        return float(self.beta) * math.log(step ** (d / 2 + 2) * math.pi**2 / (3 * self.delta))
+
 
 def propose_controls(
     model: CostModel,
@@ -95,6 +123,7 @@ def propose_controls(
     config: AcquisitionConfig | None = None,
     psi_bounds: Tensor | None = None,
     seed: int = 0,
+    step: int = 1,
 ) -> Tensor:
     r"""The next control(s) to try on an object of latent shape ``theta``, by UCB.
 
@@ -105,6 +134,8 @@ def propose_controls(
         psi_bounds: A `2 x 6` tensor of this object's control bounds (inside the
             model's); None uses the model's psi bounds.
         seed: Seed of the optimiser's random initial conditions and qUCB's samples.
+        step: The index of the object's next execution after its demonstrations (1,
+            2, ...), which sets ``beta_t`` under ``config.beta_schedule="gp-ucb"``.
 
     Returns:
         A `q x 6` float64 tensor of metric controls inside the model's psi bounds.
@@ -117,12 +148,13 @@ def propose_controls(
     if theta.shape[0] != k or not torch.isfinite(theta).all():
         raise InputDataError(f"theta must be a finite `k` tensor with k={k}; got {theta.tolist()}.")
     q = config.batch
+    beta = config.beta_at(step)
     if q == 1:
-        acq = UpperConfidenceBound(model.model, beta=config.beta, maximize=False)
+        acq = UpperConfidenceBound(model.model, beta=beta, maximize=False)
     else:
         acq = qUpperConfidenceBound(
             model.model,
-            beta=config.beta,
+            beta=beta,
             sampler=SobolQMCNormalSampler(torch.Size([config.mc_samples]), seed=seed),
             objective=LinearMCObjective(weights=-torch.ones(1, dtype=DTYPE)),
         )
@@ -604,7 +636,8 @@ def collect(
     while True:
         batch = []
         for i, name in enumerate(objects):
-            left = config.iterations - sum(data.count(name, source=s) for s in ("ucb", "sobol", "cross_demo"))
+            done = sum(data.count(name, source=s) for s in ("ucb", "sobol", "cross_demo"))
+            left = config.iterations - done
             if left <= 0:
                 continue
             q = min(config.acquisition.batch, left)
@@ -615,7 +648,8 @@ def collect(
             ob = None if object_psi_bounds is None else object_psi_bounds.get(name)
             if config.trust_region is not None:
                 ob = _trust_region(data, model, name, _object_bounds(name, psi_bounds, object_psi_bounds), config)
-            batch += [(i, p) for p in propose_controls(model, thetas[i], config=acq, psi_bounds=ob, seed=seed)]
+            proposed = propose_controls(model, thetas[i], config=acq, psi_bounds=ob, seed=seed, step=done + 1)
+            batch += [(i, p) for p in proposed]
         if not batch:
             break
         run_round(batch, "ucb", round_index)

@@ -127,6 +127,30 @@ def test_ucb_proposals_fix_theta_stay_in_bounds_and_exploit() -> None:
     assert model.predict(theta, explore)[1] > model.predict(theta, psi)[1]
 
 
+def test_gp_ucb_schedule_grows_as_srinivas_et_al_and_is_validated() -> None:
+    constant = AcquisitionConfig(beta=3.0)
+    assert constant.beta_at(1) == constant.beta_at(50) == 3.0
+    theorem = AcquisitionConfig(beta_schedule="gp-ucb")  # beta 2: 2 log(t^(d/2+2) pi^2 / (3 delta)), d = 6
+    assert theorem.beta_at(1) == pytest.approx(2 * np.log(np.pi**2 / 0.3))  # 6.98
+    assert theorem.beta_at(50) == pytest.approx(2 * np.log(50.0**5 * np.pi**2 / 0.3))  # 46.1
+    values = [theorem.beta_at(t) for t in range(1, 60)]
+    assert all(b > a for a, b in zip(values, values[1:]))
+    scaled = AcquisitionConfig(beta=0.4, beta_schedule="gp-ucb", delta=0.05)  # Srinivas et al.'s experiments: / 5
+    assert scaled.beta_at(10) == pytest.approx(0.4 * np.log(10.0**5 * np.pi**2 / 0.15))
+    with pytest.raises(ConfigError, match=r"beta_schedule='srinivas' is unknown; use one of \['constant', 'gp-ucb'\]"):
+        AcquisitionConfig(beta_schedule="srinivas")
+    for delta in (0.0, 1.0, float("nan")):
+        with pytest.raises(ConfigError, match=r"delta=.* must be a number in \(0, 1\)"):
+            AcquisitionConfig(beta_schedule="gp-ucb", delta=delta)
+    with pytest.raises(ConfigError, match="step=0 must be an integer >= 1"):
+        theorem.beta_at(0)
+    # propose_controls takes beta_t at the step: at step 1 the schedule's, here larger than 2
+    model = fitted_model()
+    explore = propose_controls(model, THETA["cup_b"], config=replace(FAST, beta_schedule="gp-ucb"), seed=1, step=40)
+    same = propose_controls(model, THETA["cup_b"], config=replace(FAST, beta=theorem.beta_at(40)), seed=1)
+    torch.testing.assert_close(explore, same)
+
+
 def test_ucb_proposals_refuse_a_box_beyond_the_models() -> None:
     model = fitted_model()
     wide = PSI_BOUNDS + torch.tensor([[-0.5], [0.5]], dtype=D)
@@ -197,6 +221,34 @@ def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
         fresh, _ = collect(runner=runner, config=cfg(1), overwrite=True, **kw)
         assert len(fresh) == len(Dataset.load(out)) == 4 + 2 * 1
         assert torch.equal(fresh.psi[:4], data.psi[:4]) and fresh.source == ["demo"] * 4 + ["ucb"] * 2
+
+
+def test_collect_takes_beta_t_at_each_objects_execution_index(tmp_path: Path) -> None:
+    names = ["cup_a", "cup_c"]
+    env = ToyPourEnv()
+    kw = dict(
+        objects=names, thetas=torch.stack([THETA[n] for n in names]),
+        demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names},
+        psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(torch.stack(list(THETA.values()))),
+    )
+    # scaled so that beta_1 = 2: the first UCB round matches constant beta 2, later ones explore more
+    schedule = replace(FAST, beta=2.0 / np.log(np.pi**2 / 0.3), beta_schedule="gp-ucb")
+    assert schedule.beta_at(1) == pytest.approx(2.0) and schedule.beta_at(2) > 3.9
+    runs = {}
+    with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(tmp_path / "cache"))) as runner:
+        for name, acq in (("constant", replace(FAST, beta=2.0)), ("gp-ucb", schedule)):
+            config = CollectionConfig(env_id=ENV_ID, iterations=2, seed=4, acquisition=acq, env_module="sst_toy_env")
+            runs[name], _ = collect(runner=runner, config=config, output=tmp_path / f"{name}.pt", **kw)
+        first, second = [r for r in range(len(runs["constant"])) if runs["constant"].rounds[r] == 1], \
+            [r for r in range(len(runs["constant"])) if runs["constant"].rounds[r] == 2]
+        torch.testing.assert_close(runs["gp-ucb"].psi[first], runs["constant"].psi[first])
+        assert not torch.allclose(runs["gp-ucb"].psi[second], runs["constant"].psi[second], atol=1e-4)
+        assert Dataset.load(tmp_path / "gp-ucb.pt").config["collection"]["acquisition"]["beta_schedule"] == "gp-ucb"
+        # the schedule is a collection setting: resuming with the other one is refused
+        with pytest.raises(ConfigError, match="acquisition.beta_schedule: 'gp-ucb' in the dataset, 'constant' given"):
+            collect(runner=runner, config=CollectionConfig(env_id=ENV_ID, iterations=3, seed=4, acquisition=replace(
+                schedule, beta_schedule="constant"), env_module="sst_toy_env"), output=tmp_path / "gp-ucb.pt",
+                resume=True, **kw)
 
 
 class _Interrupt(Exception):
