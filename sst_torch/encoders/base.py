@@ -73,8 +73,8 @@ class ShapeEncoder(abc.ABC):
         centred = warps - mean
         scale = centred.pow(2).mean().sqrt()
         scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+        self._fit(centred / scale)  # (a fit that raises leaves the encoder as it was)
         self.mean, self.scale = mean, scale
-        self._fit(centred / scale)
         return self
 
     def encode(self, warps: Tensor) -> Tensor:

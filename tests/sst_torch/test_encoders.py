@@ -203,3 +203,13 @@ class TestAutoencoderEncoder(ShapeEncoderTestMixin):
             with pytest.raises(ConfigError, match=rf"training diverged: loss .* after 20 epochs at lr={re.escape(str(lr))}; lower"):
                 enc.fit(warps)
             assert all(torch.equal(enc.params[k], v) for k, v in before.items())
+        # refitted on other data, the failed fit keeps the old normalisation with the old weights
+        latent = enc.encode(warps)
+        with pytest.raises(ConfigError, match="training diverged"):
+            enc.fit(warps * 100 + 5)
+        torch.testing.assert_close(enc.encode(warps), latent, rtol=0, atol=0)
+        # and a first fit that fails leaves the encoder unfitted, not half fitted
+        fresh = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=20, lr=50.0))
+        with pytest.raises(ConfigError, match="training diverged"):
+            fresh.fit(warps)
+        assert not fresh.is_fitted
