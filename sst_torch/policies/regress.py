@@ -114,7 +114,7 @@ class RegressPolicy(Policy):
 
     def act_latent(self, theta: Tensor) -> Tensor:
         r"""The predicted control for a `k` latent: a `6` float64 tensor."""
-        theta = _as_latent(theta, k=self.theta.shape[1]).reshape(1, -1)
+        theta = _as_latent(theta, k=self.theta.shape[1]).reshape(1, -1).to(self.theta.device)
         with torch.no_grad():
             return self.model.posterior(theta).mean.reshape(PSI_DIM)
 

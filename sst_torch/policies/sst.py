@@ -136,7 +136,8 @@ class SSTPolicy(Policy):
             raise InputDataError(f"cloud must be one `n x 3` cloud; got shape {tuple(cloud.shape)}.")
         cloud = cloud.to(self.shape_space.canonical.dtype)
         theta = self.shape_space.encode(cloud, partial=partial, fit=self.config.latent_fit)
-        return theta.to(DTYPE).reshape(-1)
+        # (on the cloud's device; the cost model's GP lives on its training data's)
+        return theta.to(device=self.cost_model.psi_bounds.device, dtype=DTYPE).reshape(-1)
 
     def score(self, theta: Tensor, psi: Tensor) -> Tensor:
         r"""The upper bound ``mu + kappa * sigma`` of the cost.

@@ -102,7 +102,7 @@ class WarpPolicy(Policy):
         else:
             result = space.register(cloud.to(space.canonical.dtype))
             shift = result.displacement_at(points.to(space.canonical.dtype))
-        warped = points + shift.to(DTYPE).reshape(points.shape)
+        warped = points + shift.to(device=points.device, dtype=DTYPE).reshape(points.shape)
         return warped.reshape(-1, PSI_DIM)
 
     def act(self, cloud: Tensor, *, partial: bool = False) -> Tensor:

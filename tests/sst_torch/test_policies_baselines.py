@@ -230,3 +230,16 @@ def test_regress_fit_retries_are_seeded_and_leave_the_global_rng_alone(space, mo
         states.append(policy.model.state_dict())
     for name, value in states[0].items():
         assert torch.equal(value, states[1][name]), name
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_warp_and_regress_take_a_cuda_cloud(space):
+    # the shape space registers a CUDA cloud on the GPU; the controls come back as on the CPU
+    demo = torch.tensor([[0.03, 0.0, 0.0, 0.03, 0.0, 0.02]], dtype=DTYPE)
+    stretched = space.canonical * torch.tensor([1.5, 1.0, 1.0], dtype=DTYPE)
+    warp = WarpPolicy(shape_space=space, demonstrations=demo)
+    torch.testing.assert_close(warp.act(stretched.cuda()), warp.act(stretched), atol=1e-6, rtol=1e-6)
+    theta = space.training_latents[:4]
+    regress = RegressPolicy(shape_space=space, theta=theta, psi=0.01 * torch.randn(4, 6, dtype=DTYPE,
+                            generator=torch.Generator().manual_seed(0)))
+    torch.testing.assert_close(regress.act(stretched.cuda()), regress.act(stretched), atol=1e-6, rtol=1e-6)

@@ -74,6 +74,16 @@ def test_act_transfers_to_a_held_out_cup(trained: tuple[ShapeSpace, CostModel]) 
         assert refined.score(theta, better) <= policy.score(theta, psi) + 1e-9
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_act_takes_a_cuda_cloud(trained: tuple[ShapeSpace, CostModel]) -> None:
+    space, model = trained  # (the GP on the CPU; the cloud's registration on the GPU)
+    policy = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=2048, seed=1))
+    obs = cloud(HELD_OUT, seed=5)
+    psi = policy.act(obs.cuda())
+    assert psi.device.type == "cpu" and psi.shape == (6,)
+    torch.testing.assert_close(psi, policy.act(obs), atol=1e-4, rtol=1e-4)
+
+
 def test_propose_returns_distinct_modes(trained: tuple[ShapeSpace, CostModel]) -> None:
     space, model = trained
     policy = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=2048, min_separation=0.3, refine_steps=40, refine_top=16))
