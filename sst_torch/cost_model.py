@@ -755,7 +755,13 @@ def compare_kernels(
         gen = torch.Generator().manual_seed(seed)
         folds = torch.randperm(n, generator=gen) % n_folds
     else:
-        folds = torch.unique(torch.as_tensor(group), return_inverse=True)[1]
+        group = torch.as_tensor(group)
+        if group.shape != (n,) or group.is_floating_point() or group.is_complex():
+            raise InputDataError(
+                f"group must be a `n` integer tensor (n={n}, one group index per row of X, e.g. the object's index); "
+                f"got {group.dtype} of shape {tuple(group.shape)}."
+            )
+        folds = torch.unique(group, return_inverse=True)[1]
         if int(folds.max()) < 1:
             raise ConfigError("group must hold at least 2 distinct groups (each is held out once); got 1.")
     if configs is None:

@@ -8,6 +8,7 @@ a partial cloud, :meth:`ShapeSpace.decode` to turn a latent back into a cloud, a
 
 from __future__ import annotations
 
+import math
 import numbers
 import operator
 import os
@@ -72,6 +73,13 @@ class ShapeSpaceConfig:
             raise ConfigError(
                 f"ShapeSpaceConfig.batch_size must be an integer >= 1; got {self.batch_size!r}."
             )
+        for name, kind in (("cpd", CPDConfig), ("autoencoder", AutoencoderConfig)):
+            value = getattr(self, name)
+            if not isinstance(value, kind):
+                raise ConfigError(
+                    f"ShapeSpaceConfig.{name} must be a {kind.__name__}; got {value!r} "
+                    f"(e.g. {name}={kind.__name__}(**{value!r}) for a dict of its settings)."
+                )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -105,11 +113,11 @@ class LatentFitConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"LatentFitConfig.{name} must be an integer >= 1; got {value!r}.")
-        if not (isinstance(self.lr, (int, float)) and self.lr > 0):
-            raise ConfigError(f"LatentFitConfig.lr must be positive; got {self.lr!r}.")
-        if not (isinstance(self.prior_weight, (int, float)) and self.prior_weight >= 0):
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError(f"LatentFitConfig.lr must be a finite number > 0 (e.g. 0.05); got {self.lr!r}.")
+        if not (isinstance(self.prior_weight, (int, float)) and math.isfinite(self.prior_weight) and self.prior_weight >= 0):
             raise ConfigError(
-                f"LatentFitConfig.prior_weight must be >= 0; got {self.prior_weight!r}."
+                f"LatentFitConfig.prior_weight must be a finite number >= 0 (e.g. 1.0); got {self.prior_weight!r}."
             )
 
 

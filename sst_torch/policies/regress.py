@@ -42,7 +42,13 @@ def pick_demonstrations(demos: list[Tensor], *, seed: int) -> Tensor:
     gen = torch.Generator().manual_seed(seed)
     rows = []
     for i, d in enumerate(demos):
-        d = torch.as_tensor(d, dtype=DTYPE).reshape(-1, PSI_DIM)
+        d = torch.as_tensor(d, dtype=DTYPE)
+        d = d.reshape(1, -1) if d.dim() == 1 else d
+        if d.dim() != 2 or d.shape[-1] != PSI_DIM:
+            raise InputDataError(
+                f"the demonstrations of object {i} must be a `d_i x 6` tensor (or one `6` control); got shape "
+                f"{tuple(d.shape)}. Stack each object's controls as rows."
+            )
         if d.shape[0] == 0:
             raise InputDataError(f"object {i} has no demonstrations")
         rows.append(d[torch.randint(d.shape[0], (1,), generator=gen).item()])

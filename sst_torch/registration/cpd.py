@@ -115,8 +115,11 @@ class CPDConfig:
             )
         for name in ("tol", "tol_abs"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0):
-                raise ConfigError(f"CPDConfig.{name} must be a number >= 0; got {value!r}.")
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
+                raise ConfigError(
+                    f"CPDConfig.{name} must be a finite number >= 0; got {value!r} (an infinite one stops EM after "
+                    "its first iteration; 0 never stops before max_iter)."
+                )
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise ConfigError(f"CPDConfig.max_iter must be an integer >= 1; got {self.max_iter!r}.")
         if self.low_rank is not None and not (

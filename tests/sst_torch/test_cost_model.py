@@ -258,7 +258,11 @@ def test_compare_kernels_and_spearman() -> None:
         with pytest.raises(ConfigError, match=r"n_folds must be an integer in \[2, n=60\]"):
             compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, n_folds=n_folds)
     with pytest.raises(ConfigError, match="at least 2 distinct groups"):
-        compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=torch.zeros(60))
+        compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=torch.zeros(60, dtype=torch.long))
+    # a group per row, of integers (a wrong length was a bare IndexError from the mask)
+    for bad_group in (torch.arange(3), group.double(), group.reshape(20, 3)):
+        with pytest.raises(InputDataError, match=r"group must be a `n` integer tensor \(n=60"):
+            compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=bad_group)
 
 
 def test_direction_features_see_only_p1_and_the_unit_direction(tmp_path: Path) -> None:

@@ -236,6 +236,8 @@ def test_bad_masks_raise():
         {"tol": -1.0},
         {"tol_abs": -1e-3},
         {"tol_abs": True},
+        {"tol": float("inf")},
+        {"tol_abs": float("inf")},
         {"max_iter": 0},
         {"sigma2_min": 0.0},
         {"low_rank": 0},

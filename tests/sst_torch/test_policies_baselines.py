@@ -122,6 +122,10 @@ def test_pick_demonstrations_is_seeded():
     assert {a[i, 0].item() for i in range(20)} == {1.0, -1.0}
     with pytest.raises(InputDataError, match="no demonstrations"):
         pick_demonstrations([torch.zeros(0, 6)], seed=0)
+    # a transposed `6 x 2` used to be reshaped into rows that mix coordinates
+    with pytest.raises(InputDataError, match=r"object 1 must be a `d_i x 6` tensor .* got shape \(6, 2\)"):
+        pick_demonstrations([torch.zeros(2, 6), torch.arange(12.0).reshape(6, 2)], seed=0)
+    assert pick_demonstrations([torch.arange(6.0)], seed=0).shape == (1, 6)  # one control, unstacked
 
 
 @pytest.fixture(scope="module")

@@ -307,6 +307,10 @@ def test_bad_input_raises(space):
         (LatentFitConfig, {"n_restarts": 0}),
         (LatentFitConfig, {"lr": -1.0}),
         (LatentFitConfig, {"prior_weight": -1.0}),
+        (LatentFitConfig, {"lr": float("inf")}),
+        (LatentFitConfig, {"prior_weight": float("inf")}),
+        (ShapeSpaceConfig, {"cpd": {"beta": 1.0}}),
+        (ShapeSpaceConfig, {"autoencoder": {"lr": 1e-3}}),
     ],
 )
 def test_bad_config_raises(cls, kwargs):
