@@ -6,6 +6,7 @@ Use :func:`load_demos` to read ``envs/data/<task>_demos.json`` (written by
 
 from __future__ import annotations
 
+import copy
 import itertools
 import json
 from collections.abc import Iterator
@@ -24,6 +25,19 @@ TASKS = ("pour", "scoop")
 BOUNDS = {"pour": 0.1, "scoop": 0.05}
 
 
+def _check_seeds(**named) -> None:
+    """Raise naming the first of ``named`` (``{argument: seeds}``) that is not a non-empty
+    sequence of integer reset seeds >= 0."""
+    for arg, seeds in named.items():
+        ok = isinstance(seeds, (list, tuple, range, np.ndarray)) and len(seeds) > 0 and all(
+            isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x >= 0 for x in seeds
+        )
+        if not ok:
+            raise InvalidArgumentError(
+                f"{arg} must be a non-empty sequence of integer reset seeds >= 0, e.g. (0, 1); got {seeds!r}"
+            )
+
+
 @lru_cache(maxsize=None)
 def _read(task: str) -> dict[str, list[dict[str, Any]]]:
     if task not in TASKS:
@@ -37,7 +51,7 @@ def _read(task: str) -> dict[str, list[dict[str, Any]]]:
 
 def load_demos(task: str) -> dict[str, list[dict[str, Any]]]:
     """The stored demonstrations of ``task`` (``"pour"`` or ``"scoop"``), by object name."""
-    return {k: [dict(d) for d in v] for k, v in _read(task).items()}
+    return copy.deepcopy(_read(task))  # (a caller's edit must not reach the cached records)
 
 
 # ---------------------------------------------------------------------- the experts
@@ -91,6 +105,7 @@ def find_pour_demo(env, name: str, side: str, *, seeds=(0, 1), bound: float = BO
     Raises:
         ValueError: If no candidate passes.
     """
+    _check_seeds(seeds=seeds)
     obj = env.get_object(name)
     tried = []
     for tilt in POUR_TILTS_DEG:
@@ -196,6 +211,7 @@ def verify_scoop(env, name: str, psi, seeds=SCOOP_VERIFY_SEEDS, bound: float = B
     """Execute ``psi`` once per reset seed and summarise: ``cost`` (the lower median),
     ``mean_cost``, ``worst_cost``, ``success_rate`` (share within ``bound``) and the seeds.
     The lower median is within ``bound`` exactly when at least half the runs succeed."""
+    _check_seeds(seeds=seeds)
     costs = costs_on_seeds(env, name, psi, seeds)
     ordered = sorted(costs)
     return {
@@ -256,6 +272,7 @@ def find_scoop_demo(
     Raises:
         ValueError: If the chosen candidate succeeds on fewer than half of ``verify_seeds``.
     """
+    _check_seeds(seeds=seeds, rescore_seeds=rescore_seeds, verify_seeds=verify_seeds)
     psis = _grid_psis()
     scored = _top_candidates(env, name, psis, seeds, SCOOP_RESCORE_TOP)
     return _choose_and_verify(
@@ -322,6 +339,12 @@ def search_scoop_demo(
     Raises:
         ValueError: If the chosen candidate succeeds on fewer than half of ``verify_seeds``.
     """
+    _check_seeds(seeds=seeds, rescore_seeds=rescore_seeds, verify_seeds=verify_seeds)
+    for arg, value, low in (("iterations", iterations, 1), ("population", population, 2), ("elites", elites, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise InvalidArgumentError(f"{arg} must be an integer >= {low}; got {value!r}")
+    if elites > population:
+        raise InvalidArgumentError(f"elites={elites} must be at most population={population} (the draws of one iteration)")
     lo, hi = env.psi_bounds(name)
     t = SCOOP_SEARCH_TILT_DEG
     u_lo = np.array([lo[0], lo[1], max(lo[2], SCOOP_SEARCH_Z[0]), -t, -t])
@@ -354,5 +377,5 @@ def best_effort(find, *args, **kwargs) -> dict[str, Any]:
     marked ``"meets_bound": False`` (so a failure is recorded, not hidden)."""
     try:
         return dict(find(*args, **kwargs), meets_bound=True)
-    except ValueError as err:
+    except DemoSearchError as err:  # (any other error is a bug or a bad argument: it propagates)
         return {"label": "none", "psi": None, "cost": None, "meets_bound": False, "error": str(err)}

@@ -328,7 +328,12 @@ class SkillEnv(gym.Env, EzPickle):
             raise ResetNeededError(
                 "the episode has ended (or never started); call reset() before executing psi"
             )
-        p = np.asarray(psi, dtype=np.float64)
+        p = np.asarray(psi)
+        if not (np.issubdtype(p.dtype, np.floating) or np.issubdtype(p.dtype, np.integer)):
+            raise InvalidActionError(
+                f"psi must be real numbers in metres; got dtype {p.dtype} ({np.asarray(psi).tolist()!r})"
+            )
+        p = p.astype(np.float64)
         if p.shape != (6,) or not np.all(np.isfinite(p)):
             raise InvalidActionError(f"psi must be 6 finite numbers in metres; got {p.tolist()}")
         if isinstance(frame_every, bool) or not isinstance(frame_every, (int, np.integer)) or frame_every < 0:

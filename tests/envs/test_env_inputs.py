@@ -184,6 +184,11 @@ def test_a_bad_frame_every_is_refused_and_keeps_the_episode():
     env.reset(seed=0, options={"object": "cup_tumbler"})
     with pytest.raises(InvalidArgumentError, match="frame_every must be a whole number of control steps >= 0"):
         env.execute_psi(env.demonstrations("cup_tumbler")[0], frame_every="2")
+    # psi that numpy would cast (complex: the imaginary part dropped; bool; text) is refused, as step() refuses it
+    demo = env.demonstrations("cup_tumbler")[0]
+    for bad, dtype in ((demo + 0j, "complex128"), (np.ones(6, dtype=bool), "bool"), ([str(x) for x in demo], "<U")):
+        with pytest.raises(InvalidActionError, match=f"psi must be real numbers in metres; got dtype {dtype}"):
+            env.execute_psi(bad)
     info = env.execute_psi(env.demonstrations("cup_tumbler")[0])  # the episode was not used up
     assert info["cost"] <= 0.1
     env.close()

@@ -1,0 +1,46 @@
+"""Tests of :mod:`envs.demos`: the stored demonstrations and the experts' arguments (real envs)."""
+
+from __future__ import annotations
+
+import pytest
+
+from envs.demos import best_effort, find_pour_demo, load_demos, search_scoop_demo, verify_scoop
+from envs.errors import InvalidArgumentError
+from envs.pour import PourEnv
+from envs.scoop import ScoopEnv
+
+
+def test_load_demos_returns_a_copy_the_caller_may_edit():
+    first = load_demos("pour")
+    name = next(iter(first))
+    stored = list(first[name][0]["psi"])
+    first[name][0]["psi"][0] = 99.0  # (used to change the cached records for the whole process)
+    assert load_demos("pour")[name][0]["psi"] == stored
+    env = PourEnv(num_points=16)
+    assert env.demonstrations(name)[0].tolist() == stored
+    env.close()
+
+
+def test_bad_expert_arguments_are_named_not_recorded_as_failed_searches():
+    pour, scoop = PourEnv(num_points=16), ScoopEnv(num_points=16)
+    try:
+        with pytest.raises(InvalidArgumentError, match=r"seeds must be a non-empty sequence of integer reset seeds >= 0, e.g. \(0, 1\); got \(\)"):
+            find_pour_demo(pour, "cup_tumbler", "left", seeds=())
+        with pytest.raises(InvalidArgumentError, match=r"seeds must be .*; got \[0.5\]"):
+            verify_scoop(scoop, "spatula_pancake", [0.0] * 6, seeds=[0.5])
+        with pytest.raises(InvalidArgumentError, match=r"verify_seeds must be .*; got \(-1,\)"):
+            search_scoop_demo(scoop, "spatula_pancake", verify_seeds=(-1,))
+        for kwargs, message in (
+            ({"elites": 0}, "elites must be an integer >= 1; got 0"),
+            ({"population": 1}, "population must be an integer >= 2; got 1"),
+            ({"iterations": 0}, "iterations must be an integer >= 1; got 0"),
+            ({"population": 4, "elites": 5}, "elites=5 must be at most population=4"),
+        ):
+            with pytest.raises(InvalidArgumentError, match=message):
+                search_scoop_demo(scoop, "spatula_pancake", **kwargs)
+        # best_effort records a search that found nothing, not a bad argument (it used to catch any ValueError)
+        with pytest.raises(InvalidArgumentError, match="side must be 'left' or 'right'; got 'up'"):
+            best_effort(find_pour_demo, pour, "cup_tumbler", "up")
+    finally:
+        pour.close()
+        scoop.close()
