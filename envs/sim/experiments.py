@@ -134,26 +134,46 @@ def bench_episodes(task: str, episodes: int, *, seed: int = 0, warmup: bool = Tr
 
 
 def _worker(task: str, episodes: int, seed: int, barrier, queue) -> None:
-    env = make_env(task)
-    plan = _episode_plan(env, episodes, seed)
-    for name, action, s in _episode_plan(env, 12, seed):
-        env.reset(seed=s, options={"object": name})
-        env.step(action)
-    barrier.wait()
-    t0 = time.perf_counter()
-    for name, action, s in plan:
-        env.reset(seed=s, options={"object": name})
-        env.step(action)
-    queue.put(time.perf_counter() - t0)
-    env.close()
+    """One :func:`bench_parallel` worker: puts ``("ok", seconds)`` or ``("error", message)``."""
+    env = None
+    try:
+        env = make_env(task)
+        plan = _episode_plan(env, episodes, seed)
+        for name, action, s in _episode_plan(env, 12, seed):
+            env.reset(seed=s, options={"object": name})
+            env.step(action)
+        barrier.wait()
+        t0 = time.perf_counter()
+        for name, action, s in plan:
+            env.reset(seed=s, options={"object": name})
+            env.step(action)
+        queue.put(("ok", time.perf_counter() - t0))
+    except BaseException as exc:  # (reported to the parent, which would otherwise wait for ever)
+        queue.put(("error", f"{type(exc).__name__}: {exc}"))  # (first: before the others' BrokenBarrierError)
+        barrier.abort()  # (the other workers stop waiting at the barrier)
+    finally:
+        if env is not None:
+            env.close()
 
 
-def bench_parallel(task: str, episodes_per_worker: int, workers: int, *, seed: int = 0) -> float:
+def bench_parallel(
+    task: str, episodes_per_worker: int, workers: int, *, seed: int = 0, timeout_s: float = 1800.0
+) -> float:
     """Episodes per second of ``workers`` spawned processes running together.
 
     Each worker warms up, waits at a barrier, then times ``episodes_per_worker``
     episodes; the throughput is all episodes over the slowest worker's time.
+
+    Raises:
+        InvalidArgumentError: For an unknown ``task`` or a count below 1.
+        RuntimeError: If a worker fails (its error is named) or gives no result within
+            ``timeout_s``; the workers left are terminated.
     """
+    if task not in ENV_OF_TASK:
+        raise InvalidArgumentError(f"unknown task {task!r}; use one of {sorted(ENV_OF_TASK)}")
+    for arg, value in (("episodes_per_worker", episodes_per_worker), ("workers", workers)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise InvalidArgumentError(f"{arg} must be an integer >= 1; got {value!r}")
     ctx = mp.get_context("spawn")
     barrier = ctx.Barrier(workers)
     queue = ctx.Queue()
@@ -163,9 +183,23 @@ def bench_parallel(task: str, episodes_per_worker: int, workers: int, *, seed: i
     ]
     for p in procs:
         p.start()
-    elapsed = [queue.get() for _ in procs]
-    for p in procs:
-        p.join()
+    try:
+        deadline = time.monotonic() + timeout_s
+        results = []
+        for _ in procs:
+            try:
+                results.append(queue.get(timeout=max(deadline - time.monotonic(), 0.0)))
+            except Exception as exc:  # (queue.Empty)
+                raise RuntimeError(f"bench_parallel: no result from a worker within {timeout_s} s") from exc
+            if results[-1][0] == "error":
+                raise RuntimeError(f"bench_parallel: a worker failed: {results[-1][1]}")
+    finally:
+        for p in procs:
+            p.join(timeout=5.0)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+    elapsed = [t for _, t in results]
     return workers * episodes_per_worker / max(elapsed)
 
 

@@ -129,3 +129,16 @@ def test_world_looks_bodies_up_by_name():
         world.body("nothing")
     world.close()
     world.close()
+
+
+def test_bench_parallel_reports_a_failed_worker_instead_of_waiting_for_ever():
+    from envs.errors import InvalidArgumentError
+    from envs.sim.experiments import bench_parallel
+
+    with pytest.raises(InvalidArgumentError, match=r"unknown task 'poor'; use one of \['pour', 'scoop'\]"):
+        bench_parallel("poor", 1, 1)  # (checked before any worker starts; it used to hang)
+    with pytest.raises(InvalidArgumentError, match="workers must be an integer >= 1; got 0"):
+        bench_parallel("pour", 1, 0)
+    # a worker whose reset fails (a negative seed) names its error; the other one, at the barrier, is released
+    with pytest.raises(RuntimeError, match=r"a worker failed: .*(Seed|seed)"):
+        bench_parallel("pour", 1, 2, seed=-1000, timeout_s=300)
