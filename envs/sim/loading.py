@@ -58,8 +58,14 @@ def mesh_file(mesh) -> str:
     """
     v = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
     f = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
-    digest = hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:20]
-    return _cached_obj(f"mesh_{digest}.obj", v, f)
+    return _cached_obj(f"mesh_{mesh_digest(mesh)}.obj", v, f)
+
+
+def mesh_digest(mesh) -> str:
+    """A short hash of a trimesh's vertices and faces: the same geometry, the same key."""
+    v = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
+    f = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
+    return hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:20]
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import pybullet
 from trimesh.proximity import ProximityQuery
 
 from envs.errors import SceneError
-from envs.sim.loading import Material, apply_material
+from envs.sim.loading import Material, apply_material, mesh_digest
 from envs.sim.world import World
 
 _CACHE: dict[tuple, np.ndarray] = {}
@@ -44,9 +44,10 @@ def cavity_points(obj, radius: float, count: int, *, gap: float = 0.0015) -> np.
     Raises:
         ValueError: If the cavity holds fewer than ``count`` positions.
     """
-    key = (obj.name, id(obj.mesh), float(radius), int(count), float(gap))
+    # keyed by the geometry: an id() could be reused by a later mesh of the same name
+    key = (mesh_digest(obj.mesh), float(radius), int(count), float(gap))
     if key in _CACHE:
-        return _CACHE[key]
+        return _CACHE[key].copy()
     mesh = obj.mesh
     lo, hi = np.asarray(mesh.bounds, float)
     top = hi[2]
@@ -87,7 +88,7 @@ def cavity_points(obj, radius: float, count: int, *, gap: float = 0.0015) -> np.
     order = np.lexsort((np.hypot(pts[:, 0], pts[:, 1]), pts[:, 2]))
     out = pts[order][:count]
     _CACHE[key] = out
-    return out
+    return out.copy()
 
 
 def add_spheres(

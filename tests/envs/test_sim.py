@@ -122,6 +122,23 @@ def test_cavity_points_fit_inside_without_overlap():
     assert not obj.mesh.contains(np.minimum(pts, [1, 1, obj.bounds[1, 2] - 0.005])).any()
 
 
+def test_cavity_points_are_cached_by_geometry_not_by_name():
+    import dataclasses
+
+    obj = get_object("cup_shot")
+    first = cavity_points(obj, 0.004, 40)
+    first[:] = 0.0  # (a caller's edit must not reach the cache)
+    again = cavity_points(obj, 0.004, 40)
+    assert np.abs(again).max() > 0
+    # another mesh under the same name gets its own lattice (the key held id(mesh), which can be reused)
+    wide = obj.mesh.copy()
+    wide.apply_scale([1.5, 1.5, 1.0])
+    other = dataclasses.replace(obj, mesh=wide)
+    assert np.abs(cavity_points(other, 0.004, 40)).max() > 0
+    assert not np.allclose(cavity_points(other, 0.004, 40), again)
+    np.testing.assert_array_equal(cavity_points(dataclasses.replace(obj, mesh=obj.mesh.copy()), 0.004, 40), again)
+
+
 def test_world_looks_bodies_up_by_name():
     world = World()
     assert world.body("table") >= 0
