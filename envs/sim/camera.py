@@ -58,6 +58,11 @@ class DepthCamera:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
                 raise InvalidArgumentError(f"DepthCamera.{name} must be a finite number; got {value!r}")
+        if not -90 < self.elevation_deg < 90:
+            raise InvalidArgumentError(
+                f"DepthCamera.elevation_deg must lie in (-90, 90) degrees above the object's horizontal (at +-90 the "
+                f"view is along the up axis and has no orientation); got {self.elevation_deg!r}"
+            )
         if not 0 < self.fov_deg < 180:
             raise InvalidArgumentError(f"DepthCamera.fov_deg must lie in (0, 180) degrees; got {self.fov_deg!r}")
         if not 0 < self.near < self.distance < self.far:
@@ -111,7 +116,10 @@ class DepthCamera:
         vs, us = np.nonzero(seg == body)
         if len(us) == 0:
             raise SceneError(
-                "the depth camera sees no pixel of the object; widen fov_deg or increase distance"
+                f"the depth camera sees no pixel of the object (elevation_deg={self.elevation_deg}, "
+                f"distance={self.distance}, fov_deg={self.fov_deg}); widen fov_deg or increase distance"
+                + ("; from below the horizontal (elevation_deg <= 0) the table may hide it, so raise elevation_deg"
+                   if self.elevation_deg <= 0 else "")
             )
         x = 2.0 * (us + 0.5) / self.width - 1.0
         y = 1.0 - 2.0 * (vs + 0.5) / self.height

@@ -10,6 +10,7 @@ sets ``family`` and ``task`` and implements :meth:`SkillEnv._build_scene` and
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -88,6 +89,13 @@ class SkillEnv(gym.Env, EzPickle):
             raise InvalidArgumentTypeError(
                 f"camera must be an envs.sim.camera.DepthCamera or None (the default camera); got {camera!r} "
                 f"(type {type(camera).__name__}), e.g. camera=DepthCamera(azimuth_deg=30.0)"
+            )
+        if camera is not None and observation_mode == "full":
+            warnings.warn(
+                "camera is used only with observation_mode='partial'; with 'full' the cloud is sampled from the "
+                "object's volume and the camera is ignored",
+                UserWarning,
+                stacklevel=3,
             )
         self.observation_mode = observation_mode
         self.num_points = int(num_points)

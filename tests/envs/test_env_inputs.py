@@ -170,6 +170,8 @@ def test_an_object_chosen_by_a_numpy_index_or_a_wrong_type():
         ({"fov_deg": 200}, "DepthCamera.fov_deg must lie in (0, 180) degrees; got 200"),
         ({"distance": 5.0}, "DepthCamera needs 0 < near < distance < far (m)"),
         ({"near": float("nan")}, "DepthCamera.near must be a finite number; got nan"),
+        ({"elevation_deg": 90}, "DepthCamera.elevation_deg must lie in (-90, 90) degrees"),
+        ({"elevation_deg": -120.0}, "DepthCamera.elevation_deg must lie in (-90, 90) degrees"),
     ],
 )
 def test_bad_camera_settings_are_named(kwargs, message):
@@ -177,6 +179,18 @@ def test_bad_camera_settings_are_named(kwargs, message):
 
     with pytest.raises(InvalidArgumentError, match=re.escape(message)):
         DepthCamera(**kwargs)
+
+
+def test_a_camera_below_the_table_or_unused_is_told_so():
+    from envs.errors import SceneError
+    from envs.sim.camera import DepthCamera
+
+    env = ScoopEnv(observation_mode="partial", num_points=32, camera=DepthCamera(elevation_deg=-60.0))
+    with pytest.raises(SceneError, match=r"elevation_deg=-60.0.*the table may hide it, so raise elevation_deg"):
+        env.reset(seed=0, options={"object": 0})
+    env.close()
+    with pytest.warns(UserWarning, match="camera is used only with observation_mode='partial'"):
+        PourEnv(num_points=32, camera=DepthCamera()).close()
 
 
 def test_a_bad_frame_every_is_refused_and_keeps_the_episode():
