@@ -50,6 +50,7 @@ def sample_volume(
         MeshError: If the mesh is not watertight (its volume is undefined).
     """
     n = _check_count(n)
+    max_rounds = _check_count(max_rounds, "rounds (max_rounds)")
     if not mesh.is_watertight:
         raise MeshError(
             "volume sampling needs a watertight mesh, but this mesh has "

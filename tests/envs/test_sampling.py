@@ -116,6 +116,9 @@ def test_volume_sampling_rejects_open_meshes():
 def test_bad_counts(n):
     with pytest.raises(ParameterError, match="positive integer"):
         get_object("cup_mug").sample_volume(n)
+    # max_rounds too: 0 used to say "found only 0 of 10 points ... the mesh may be inside-out"
+    with pytest.raises(ParameterError, match=r"the number of rounds \(max_rounds\) must be a positive integer; got"):
+        sample_volume(trimesh.creation.box(), 10, max_rounds=n)
 
 
 def test_surface_samples():
