@@ -42,8 +42,9 @@ class ScoopPhysics:
             pointing right (``+y``, towards the patty).
         start_yaw_deg: The spatula's initial heading: its x axis along world ``+y``.
         carrier_force: Largest force of the carrier's constraint, N.
-        target_offset: ``f``'s origin relative to the patty's centre on the table: 0 in
-            x, 25 cm forwards (``+y``), 40 cm up.
+        target_offset: ``f``'s origin in the world frame, whose origin is the patty's
+            nominal start (reset shifts the patty by up to 2 mm; ``f`` does not move
+            with it): 0 in x, 25 cm along ``+y``, 40 cm up.
         target_tilt_deg: ``f``'s z axis is the world's ``+z`` tilted back by this angle
             about world ``x`` (a psi frame whose x axis points ``+y`` ends with that
             axis rising, the tip up, so a lifted patty rests against the head).

@@ -42,12 +42,15 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         label: Which demonstration of each source object.
 
     Returns:
-        ``{"task", "objects", "targets", "cost"}`` (``cost[i][j]``: source ``objects[i]``'s
-        demo on ``targets[j]``), ``"diagonal_mean"``, ``"off_diagonal_mean"``,
-        ``"off_diagonal_std"``, ``"off_diagonal_min"``, ``"off_diagonal_max"`` (over
-        pairs of different objects); for scooping also ``"leave_on_table_cost"`` (mean
-        over runs of the cost the patty would have had had it stayed where it started)
-        and its half, ``"target"``.
+        ``{"task", "label", "seed", "objects", "targets", "cost"}`` (``cost[i][j]``:
+        source ``objects[i]``'s demo on ``targets[j]``), ``"diagonal_mean"``,
+        ``"off_diagonal_mean"``, ``"off_diagonal_std"``, ``"off_diagonal_min"``,
+        ``"off_diagonal_max"`` (over pairs of different objects), ``"target"`` and
+        ``"meets_target"`` (whether the off-diagonal mean is at least the target: a
+        transfer task, where an unchanged demonstration fails on other shapes). The
+        pouring target is 0.3; for scooping it is half of ``"leave_on_table_cost"``
+        (the mean over runs of the cost the patty would have had, had it stayed where it
+        started), also returned.
     """
     env = make_env(task, **({"objects": list(names)} if names else {}))
     try:

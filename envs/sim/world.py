@@ -2,8 +2,9 @@
 
 Use :class:`World` to open one client per environment (never a global
 ``p.connect``), add bodies under names, and look them up by name. The table's top is
-the plane ``z = 0``; the world's x axis points right, y forwards (away from the
-robot) and z up.
+the plane ``z = 0`` and z points up; where the robot stands in x and y is each env's
+own description (pouring: x to its right, y away from it; scooping: it stands at
+``+x`` facing ``-x``, so y points to its right).
 """
 
 from __future__ import annotations
