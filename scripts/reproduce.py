@@ -204,8 +204,10 @@ def check_same_settings(args: Args, out: Path) -> None:
     if old is None:
         return
     new = _settings(args)
+    # a flag newer than the recorded run is compared with its default, which that run had
+    old = {**_settings(Args()), **old}
     changed = sorted(
-        k for k in set(old) & set(new)  # (a flag newer than the recorded run is not compared)
+        k for k in set(old) & set(new)
         if old[k] != new[k] and not (k == "iterations" and isinstance(old[k], int) and new[k] > old[k])
     )
     if not changed:

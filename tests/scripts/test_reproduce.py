@@ -250,3 +250,11 @@ def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_mod
     with pytest.raises(SystemExit, match=r"--data-candidates 0 -> 64"):
         reproduce.check_same_settings(reproduce.Args(data_candidates=64), legacy)
     reproduce.check_same_settings(reproduce.Args(out="elsewhere"), legacy)
+    # a flag newer than the recorded run counts as its default there (it used to pass unchecked)
+    older = tmp_path / "older"
+    older.mkdir()
+    recorded = {k: v for k, v in dataclasses.asdict(reproduce.Args()).items() if k != "beta_schedule"}
+    (older / "settings.json").write_text(json.dumps(recorded))
+    reproduce.check_same_settings(reproduce.Args(), older)
+    with pytest.raises(SystemExit, match=r"--beta-schedule 'constant' -> 'gp-ucb'.*change the collections"):
+        reproduce.check_same_settings(reproduce.Args(beta_schedule="gp-ucb"), older)
