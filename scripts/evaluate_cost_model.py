@@ -349,7 +349,8 @@ def main() -> None:
         "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,
         "iterations": args.iterations, "initial": args.initial, "kernel": args.kernel, "control_nu": args.control_nu,
         "psi_features": args.psi_features,
-        "prior_mean": args.prior_mean, "seed": args.seed, "executed": executed,
+        "prior_mean": args.prior_mean, "beta": args.beta, "beta_schedule": args.beta_schedule,
+        "seed": args.seed, "executed": executed,
         "wall_s": round(time.monotonic() - start, 1),
     }
     report["targets_met"] = {

@@ -56,7 +56,7 @@ class Args:
 def parse_args() -> Args:
     """The arguments, checked before anything runs (a scoop search takes minutes)."""
     args = parse_dataclass_args(Args, __doc__)
-    check_at_least(args, {"num_seeds": 1, "cem_iterations": 1, "cem_population": 1}, seed="seed")
+    check_at_least(args, {"num_seeds": 1, "cem_iterations": 1, "cem_population": 2}, seed="seed")
     return args
 
 

@@ -107,9 +107,11 @@ class AcquisitionConfig:
             )
 
     def beta_at(self, step: int) -> float:
-        """``beta_t`` for the object's ``step``-th execution after its demonstrations (``step >= 1``)."""
-        if not isinstance(step, int) or step < 1:
-            raise ConfigError(f"step={step!r} must be an integer >= 1 (1: the first execution after the demonstrations).")
+        """``beta_t`` for the object's ``step``-th execution after its demonstrations
+        (``step >= 1``). A batch of ``q`` controls takes the ``beta_t`` of its first."""
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+            raise InputDataError(f"step={step!r} must be an integer >= 1 (1: the first execution after the demonstrations).")
+        step = int(step)
         if self.beta_schedule == "constant":
             return float(self.beta)
         d = PSI_DIM
@@ -135,7 +137,8 @@ def propose_controls(
             model's); None uses the model's psi bounds.
         seed: Seed of the optimiser's random initial conditions and qUCB's samples.
         step: The index of the object's next execution after its demonstrations (1,
-            2, ...), which sets ``beta_t`` under ``config.beta_schedule="gp-ucb"``.
+            2, ...), which sets ``beta_t`` under ``config.beta_schedule="gp-ucb"``; a
+            batch of ``q`` takes the ``beta_t`` of its first execution.
 
     Returns:
         A `q x 6` float64 tensor of metric controls inside the model's psi bounds.

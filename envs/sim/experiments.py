@@ -9,6 +9,7 @@ wrappers around these functions.
 from __future__ import annotations
 
 import multiprocessing as mp
+import threading
 import time
 from typing import Any
 
@@ -137,7 +138,8 @@ def bench_episodes(task: str, episodes: int, *, seed: int = 0, warmup: bool = Tr
 
 
 def _worker(task: str, episodes: int, seed: int, barrier, queue) -> None:
-    """One :func:`bench_parallel` worker: puts ``("ok", seconds)`` or ``("error", message)``."""
+    """One :func:`bench_parallel` worker: puts ``("ok", seconds)``, ``("error", message)``,
+    or ``("aborted", message)`` when another worker's failure broke the barrier."""
     env = None
     try:
         env = make_env(task)
@@ -151,8 +153,10 @@ def _worker(task: str, episodes: int, seed: int, barrier, queue) -> None:
             env.reset(seed=s, options={"object": name})
             env.step(action)
         queue.put(("ok", time.perf_counter() - t0))
+    except threading.BrokenBarrierError:
+        queue.put(("aborted", "another worker failed before the timed episodes"))
     except BaseException as exc:  # (reported to the parent, which would otherwise wait for ever)
-        queue.put(("error", f"{type(exc).__name__}: {exc}"))  # (first: before the others' BrokenBarrierError)
+        queue.put(("error", f"{type(exc).__name__}: {exc}"))
         barrier.abort()  # (the other workers stop waiting at the barrier)
     finally:
         if env is not None:
@@ -194,7 +198,7 @@ def bench_parallel(
                 results.append(queue.get(timeout=max(deadline - time.monotonic(), 0.0)))
             except Exception as exc:  # (queue.Empty)
                 raise RuntimeError(f"bench_parallel: no result from a worker within {timeout_s} s") from exc
-            if results[-1][0] == "error":
+            if results[-1][0] == "error":  # (the cause; the workers it released report "aborted")
                 raise RuntimeError(f"bench_parallel: a worker failed: {results[-1][1]}")
     finally:
         for p in procs:
@@ -202,6 +206,8 @@ def bench_parallel(
             if p.is_alive():
                 p.terminate()
                 p.join()
+    if any(kind != "ok" for kind, _ in results):  # (only "aborted" left: its cause gave no message)
+        raise RuntimeError(f"bench_parallel: the workers were aborted: {[m for k, m in results if k != 'ok']}")
     elapsed = [t for _, t in results]
     return workers * episodes_per_worker / max(elapsed)
 

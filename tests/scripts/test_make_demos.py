@@ -76,7 +76,7 @@ def test_make_demos_refuses_counts_below_one_before_anything_runs(tmp_path: Path
     cases = [
         (["--num-seeds", "0"], "--num-seeds must be at least 1; got 0"),
         (["--cem-iterations", "0"], "--cem-iterations must be at least 1; got 0"),
-        (["--cem-population", "-1"], "--cem-population must be at least 1; got -1"),
+        (["--cem-population", "-1"], "--cem-population must be at least 2; got -1"),
         (["--seed", "-1"], "--seed must be at least 0 and below 2**32 (numpy's seed range); got -1"),
     ]
     for argv, message in cases:

@@ -142,8 +142,10 @@ def test_gp_ucb_schedule_grows_as_srinivas_et_al_and_is_validated() -> None:
     for delta in (0.0, 1.0, float("nan")):
         with pytest.raises(ConfigError, match=r"delta=.* must be a number in \(0, 1\)"):
             AcquisitionConfig(beta_schedule="gp-ucb", delta=delta)
-    with pytest.raises(ConfigError, match="step=0 must be an integer >= 1"):
-        theorem.beta_at(0)
+    for bad in (0, True, 2.0):
+        with pytest.raises(InputDataError, match=rf"step={bad!r} must be an integer >= 1"):
+            theorem.beta_at(bad)
+    assert theorem.beta_at(np.int64(3)) == theorem.beta_at(3)
     # propose_controls takes beta_t at the step: at step 1 the schedule's, here larger than 2
     model = fitted_model()
     explore = propose_controls(model, THETA["cup_b"], config=replace(FAST, beta_schedule="gp-ucb"), seed=1, step=40)
@@ -231,13 +233,15 @@ def test_collect_takes_beta_t_at_each_objects_execution_index(tmp_path: Path) ->
         demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names},
         psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(torch.stack(list(THETA.values()))),
     )
-    # scaled so that beta_1 = 2: the first UCB round matches constant beta 2, later ones explore more
-    schedule = replace(FAST, beta=2.0 / np.log(np.pi**2 / 0.3), beta_schedule="gp-ucb")
-    assert schedule.beta_at(1) == pytest.approx(2.0) and schedule.beta_at(2) > 3.9
+    # one space-filling control first, so the first UCB execution is each object's 2nd (t = 2, not round 1);
+    # scaled so that beta_2 = 2: that round matches constant beta 2, the next one explores more
+    schedule = replace(FAST, beta=2.0 / np.log(2.0**5 * np.pi**2 / 0.3), beta_schedule="gp-ucb")
+    assert schedule.beta_at(2) == pytest.approx(2.0) and schedule.beta_at(3) > 2.5 and schedule.beta_at(1) < 1.5
     runs = {}
     with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(tmp_path / "cache"))) as runner:
         for name, acq in (("constant", replace(FAST, beta=2.0)), ("gp-ucb", schedule)):
-            config = CollectionConfig(env_id=ENV_ID, iterations=2, seed=4, acquisition=acq, env_module="sst_toy_env")
+            config = CollectionConfig(env_id=ENV_ID, iterations=3, initial=1, seed=4, acquisition=acq,
+                                      env_module="sst_toy_env")
             runs[name], _ = collect(runner=runner, config=config, output=tmp_path / f"{name}.pt", **kw)
         first, second = [r for r in range(len(runs["constant"])) if runs["constant"].rounds[r] == 1], \
             [r for r in range(len(runs["constant"])) if runs["constant"].rounds[r] == 2]
@@ -246,9 +250,9 @@ def test_collect_takes_beta_t_at_each_objects_execution_index(tmp_path: Path) ->
         assert Dataset.load(tmp_path / "gp-ucb.pt").config["collection"]["acquisition"]["beta_schedule"] == "gp-ucb"
         # the schedule is a collection setting: resuming with the other one is refused
         with pytest.raises(ConfigError, match="acquisition.beta_schedule: 'gp-ucb' in the dataset, 'constant' given"):
-            collect(runner=runner, config=CollectionConfig(env_id=ENV_ID, iterations=3, seed=4, acquisition=replace(
-                schedule, beta_schedule="constant"), env_module="sst_toy_env"), output=tmp_path / "gp-ucb.pt",
-                resume=True, **kw)
+            collect(runner=runner, config=CollectionConfig(env_id=ENV_ID, iterations=3, initial=1, seed=4,
+                    acquisition=replace(schedule, beta_schedule="constant"), env_module="sst_toy_env"),
+                    output=tmp_path / "gp-ucb.pt", resume=True, **kw)
 
 
 class _Interrupt(Exception):
