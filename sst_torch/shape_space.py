@@ -560,12 +560,23 @@ class ShapeSpace:
             low_rank = LowRankG(
                 q=lr["q"], lam=lr["lam"], extend=lr["extend"], source=state["canonical"], beta=float(lr["beta"])
             )
+        encoder = encoder_from_state(state["encoder"])
+        canonical, latents = state["canonical"], state["training_latents"]
+        if not (
+            canonical.dim() == 2 and canonical.shape[1] == 3 and encoder.dim == 3 * canonical.shape[0]
+            and latents.dim() == 2 and latents.shape[1] == encoder.n_components
+        ):
+            raise InputDataError(
+                f"the saved shape space is inconsistent: canonical {tuple(canonical.shape)} (`M x 3`), an encoder of "
+                f"warps of dim {encoder.dim} (must be 3M) and {encoder.n_components} components, training_latents "
+                f"{tuple(latents.shape)} (must be `n x {encoder.n_components}`); save it again with ShapeSpace.save."
+            )
         return cls(
-            canonical=state["canonical"],
-            encoder=encoder_from_state(state["encoder"]),
+            canonical=canonical,
+            encoder=encoder,
             cpd=CPDConfig(**cpd),
             low_rank=low_rank,
-            training_latents=state["training_latents"],
+            training_latents=latents,
             canonical_index=int(state["canonical_index"]),
         )
 

@@ -201,6 +201,14 @@ def test_load_reads_a_file_saved_before_the_format_tag(tmp_path, space):
     assert torch.load(tmp_path / "new_space.pt", weights_only=True)["format"] == "sst_torch.ShapeSpace/1"
 
 
+def test_load_refuses_an_inconsistent_shape_space(tmp_path, space):
+    # a hand-edited or mixed-up file loaded fine and failed later with an unrelated message
+    for key, value in (("canonical", space.canonical[:-3]), ("training_latents", space.training_latents[:, :1])):
+        torch.save({**space.state_dict(), key: value, "format": "sst_torch.ShapeSpace/1"}, tmp_path / f"{key}.pt")
+        with pytest.raises(InputDataError, match=r"the saved shape space is inconsistent: canonical .*save it again"):
+            ShapeSpace.load(tmp_path / f"{key}.pt")
+
+
 def test_load_refuses_a_file_that_is_not_a_shape_space(tmp_path):
     theta = torch.rand(8, 2, dtype=torch.float64)
     psi = torch.rand(8, 6, dtype=torch.float64)
