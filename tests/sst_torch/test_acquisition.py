@@ -225,14 +225,19 @@ def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
         assert torch.equal(fresh.psi[:4], data.psi[:4]) and fresh.source == ["demo"] * 4 + ["ucb"] * 2
 
 
-def test_collect_takes_beta_t_at_each_objects_execution_index(tmp_path: Path) -> None:
+def two_cups() -> dict:
+    """``collect``'s inputs for the toy cups ``cup_a`` and ``cup_c`` (objects, latents, demos, boxes)."""
     names = ["cup_a", "cup_c"]
     env = ToyPourEnv()
-    kw = dict(
+    return dict(
         objects=names, thetas=torch.stack([THETA[n] for n in names]),
         demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names},
         psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(torch.stack(list(THETA.values()))),
     )
+
+
+def test_collect_takes_beta_t_at_each_objects_execution_index(tmp_path: Path) -> None:
+    kw = two_cups()
     # one space-filling control first, so the first UCB execution is each object's 2nd (t = 2, not round 1);
     # scaled so that beta_2 = 2: that round matches constant beta 2, the next one explores more
     schedule = replace(FAST, beta=2.0 / np.log(2.0**5 * np.pi**2 / 0.3), beta_schedule="gp-ucb")
@@ -267,12 +272,8 @@ def test_warm_started_collection_resumes_exactly(tmp_path: Path) -> None:
     from sst_torch.acquisition import model_checkpoint_path
     from sst_torch.cost_model import CostModelConfig
 
-    names = ["cup_a", "cup_c"]
-    env = ToyPourEnv()
     kw = dict(
-        objects=names, thetas=torch.stack([THETA[n] for n in names]),
-        demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names},
-        psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(torch.stack(list(THETA.values()))),
+        two_cups(),
         config=CollectionConfig(env_id=ENV_ID, iterations=4, seed=5, acquisition=FAST, env_module="sst_toy_env",
                                 cost_model=CostModelConfig(warm_start=True)),
     )
