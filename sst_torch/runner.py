@@ -35,7 +35,7 @@ import os
 import signal
 import time
 import traceback
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
@@ -167,8 +167,12 @@ def _env_key(job: Job) -> str:
     return json.dumps([job.env_module, job.env_id, job.env_kwargs], sort_keys=True)
 
 
-def execute_job(job: Job, envs: dict[str, Any]) -> dict[str, Any]:
+def execute_job(job: Job, envs: dict[str, Any], on_ready: Callable[[], None] | None = None) -> dict[str, Any]:
     """Run one job in this process, reusing (and filling) the env cache ``envs``.
+
+    ``on_ready`` is called once the env exists, before its reset: the local pool's
+    ``job_timeout_s`` counts from there, so a worker's start-up (imports, the first
+    ``gymnasium.make``) does not count against a job.
 
     Returns:
         ``{"cost", "info", "error"}``; an exception in the env becomes an error (and the
@@ -184,6 +188,8 @@ def execute_job(job: Job, envs: dict[str, Any]) -> dict[str, Any]:
             importlib.import_module(job.env_module)
             env = gymnasium.make(job.env_id, **job.env_kwargs)
             envs[ekey] = env
+        if on_ready is not None:
+            on_ready()
         _, reset_info = env.reset(seed=job.seed, options={"object": job.object})
         mapping = getattr(env.unwrapped, ACTION_MAPPING, None)
         if mapping is None:
@@ -223,7 +229,7 @@ def _worker_main(conn: Connection) -> None:
                 break
             if job is None:
                 break
-            conn.send(execute_job(job, envs))
+            conn.send(execute_job(job, envs, on_ready=lambda: conn.send(_STARTED)))
     finally:
         for env in envs.values():
             try:
@@ -231,6 +237,12 @@ def _worker_main(conn: Connection) -> None:
             except Exception:  # noqa: BLE001
                 pass
 
+
+#: What a local worker sends once its env is ready and the job's simulation starts.
+_STARTED = "started"
+#: The longest a local worker may take from receiving a job to :data:`_STARTED` (its
+#: imports and first ``gymnasium.make``) when ``job_timeout_s`` is set.
+STARTUP_LIMIT_S = 300.0
 
 # Ray workers keep their envs here between tasks (one per worker process).
 _RAY_ENVS: dict[str, Any] = {}
@@ -255,8 +267,11 @@ class RunnerConfig:
             convention, e.g. ``-v0`` to ``-v1``) or use a new folder, or cached costs
             of the old env are reused.
         progress: Show a tqdm progress bar.
-        job_timeout_s: A local job running longer than this is killed and gets an
-            error result; None means no limit. Ignored by ``backend="ray"``.
+        job_timeout_s: A local job whose simulation runs longer than this is killed
+            and gets an error result; None means no limit. It counts from the moment the
+            worker's env is ready, so a fresh worker's start-up (imports, building the
+            env) does not count; that may take up to :data:`STARTUP_LIMIT_S` more.
+            Ignored by ``backend="ray"``.
         ray_address: Address for ``ray.init``; None starts (or joins) a local instance.
             Only with ``backend="ray"``.
     """
@@ -290,7 +305,8 @@ class _Worker:
         self.proc.start()
         child.close()
         self.job: Job | None = None
-        self.started = 0.0
+        self.sent = 0.0  # when it was sent its job
+        self.started: float | None = None  # when that job's env was ready (None: not yet)
         self.used = False  # whether it was ever sent a job
 
     def exit_status(self) -> str:
@@ -424,9 +440,9 @@ class Runner:
         try:
             self._drain(queue, busy, idle, finish)
         except BaseException:
-            # Interrupted (Ctrl-C, a failing cache write): a busy worker still owes the
-            # result of its job, which the next batch would read as its own. Drop them.
-            for w in busy:
+            # Interrupted (Ctrl-C, a failing cache write): a worker with a job still owes
+            # its result, which the next batch would read as its own. Drop them.
+            for w in [w for w in self._workers if w.job is not None]:
                 w.stop(kill=True)
                 self._workers.remove(w)
             raise
@@ -437,18 +453,21 @@ class Runner:
             while queue and idle:
                 w = idle.pop()
                 job = queue.pop()
+                was_used = w.used
+                # (the job is set before it is sent: an interrupt right after the send
+                # finds the worker owing a result, and the handler drops it)
+                w.job, w.sent, w.started, w.used = job, time.monotonic(), None, True
                 sent = w.proc.is_alive()
                 if sent:
                     try:
                         w.conn.send(job)
                     except OSError:  # BrokenPipeError, ConnectionResetError: it died just now
                         sent = False
-                if not sent and w.used:  # it died while idle (killed, OOM): a fresh one takes the job
+                if not sent and was_used:  # it died while idle (killed, OOM): a fresh one takes the job
                     idle.append(self._replace(w))
                     queue.append(job)
                     continue
                 # Not sent to a fresh worker: it died at start, and the job gets a WorkerCrash below.
-                w.job, w.started, w.used = job, time.monotonic(), True
                 busy.append(w)
             wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=1.0)
             for w in list(busy):
@@ -457,16 +476,24 @@ class Runner:
                 crashed: str | None = None
                 raw = None
                 try:
-                    if w.conn.poll():
+                    while raw is None and w.conn.poll():
                         raw = w.conn.recv()
+                        if raw == _STARTED:  # its env is ready: the job's own time starts
+                            w.started, raw = time.monotonic(), None
                 except (EOFError, OSError):
                     w.proc.join(timeout=5)  # the pipe closes as it dies: wait for its exit code
                     crashed = f"the worker process closed its pipe ({w.exit_status()})"
                 if raw is None and crashed is None:
+                    now = time.monotonic()
                     if not w.proc.is_alive():
                         crashed = f"the worker process died ({w.exit_status()})"
-                    elif timeout is not None and time.monotonic() - w.started > timeout:
+                    elif timeout is not None and w.started is not None and now - w.started > timeout:
                         crashed = f"the job ran past job_timeout_s={timeout} and was killed"
+                    elif timeout is not None and w.started is None and now - w.sent > STARTUP_LIMIT_S:
+                        crashed = (
+                            f"the worker's env was not ready within STARTUP_LIMIT_S={STARTUP_LIMIT_S} s "
+                            "(its imports and gymnasium.make) and it was killed"
+                        )
                     else:
                         continue
                 busy.remove(w)

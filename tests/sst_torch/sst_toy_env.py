@@ -56,7 +56,10 @@ class ToyPourEnv(gymnasium.Env):
         log_path: str | None = None,
         crash_above_x: float | None = None,
         raise_above_x: float | None = None,
+        build_s: float = 0.0,
     ) -> None:
+        if build_s:
+            time.sleep(build_s)  # (a slow env to build, as PyBullet's are)
         self.n_points = n_points
         self.sleep_s = sleep_s
         self.log_path = log_path

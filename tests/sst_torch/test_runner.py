@@ -96,9 +96,14 @@ def test_worker_killed_while_idle_is_replaced_and_no_job_lost(tmp_path: Path) ->
 def test_env_exception_and_timeout_become_error_results(tmp_path: Path) -> None:
     jobs = make_jobs(4, raise_above_x=0.0)
     slow = make_jobs(1, sleep_s=30.0)
-    with Runner(RunnerConfig(n_workers=2, progress=False, job_timeout_s=8.0)) as runner:
+    # 2 s is less than a fresh worker's start-up (spawn, imports, gymnasium.make): the
+    # limit counts from when its env is ready, so the fast jobs of fresh workers pass
+    with Runner(RunnerConfig(n_workers=2, progress=False, job_timeout_s=2.0)) as runner:
         results = runner.run(jobs)
         timed_out = runner.run(slow)
+        again = runner.run(make_jobs(2))  # the killed worker's fresh replacement, and the other
+        slow_to_build = runner.run(make_jobs(2, build_s=3.0))  # building the env is not the job's time
+    assert all(r.ok for r in again + slow_to_build), [r.error for r in again + slow_to_build]
     for job, res in zip(jobs, results):
         if job.psi[0] > 0:
             assert "simulated failure" in res.error
