@@ -106,9 +106,11 @@ def load_torch_file(path: str | os.PathLike[str], *, what: str, writer: str) -> 
         raise InputDataError(f"{path} is a folder, not {what}; give the file written by {writer}.")
     try:
         return torch.load(path, weights_only=True, map_location="cpu")
-    except FileNotFoundError:
+    except (FileNotFoundError, PermissionError, IsADirectoryError):
         raise
-    except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, ValueError, AttributeError, IndexError) as exc:
+    # (a truncated zip can also raise OSError(EINVAL) from a seek past its end)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, ValueError, AttributeError, IndexError,
+            OSError) as exc:
         detail = (str(exc).strip().splitlines() or [""])[0][:200]
         raise InputDataError(
             f"{path} is not {what}: torch.load could not read it ({type(exc).__name__}: {detail}). "

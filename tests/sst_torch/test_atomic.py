@@ -49,6 +49,15 @@ def test_load_torch_file_names_the_file_it_cannot_read(tmp_path) -> None:
     for name, kind in [("text.txt", "KeyError"), ("empty.pt", "EOFError"), ("cut.pt", "RuntimeError")]:
         with pytest.raises(InputDataError, match=rf"{name} is not a saved thing: torch.load could not read it \({kind}"):
             load_torch_file(tmp_path / name, what="a saved thing", writer="Thing.save")
+    # every cut length is named: cuts inside a larger tensor's record used to raise a bare
+    # OSError(EINVAL) from a seek past the end
+    big = tmp_path / "big.pt"
+    atomic_torch_save({"x": torch.arange(3.0), "y": torch.zeros(2000, dtype=torch.float64)}, big)
+    blob = big.read_bytes()
+    for n in range(1, len(blob), len(blob) // 40):
+        (tmp_path / "cut_n.pt").write_bytes(blob[:n])
+        with pytest.raises(InputDataError, match=r"cut_n.pt is not a saved thing: torch.load could not read it"):
+            load_torch_file(tmp_path / "cut_n.pt", what="a saved thing", writer="Thing.save")
     with pytest.raises(InputDataError, match="is a folder, not a saved thing; give the file written by Thing.save"):
         load_torch_file(tmp_path, what="a saved thing", writer="Thing.save")
     with pytest.raises(FileNotFoundError):
