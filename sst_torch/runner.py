@@ -31,6 +31,7 @@ import importlib
 import json
 import math
 import multiprocessing as mp
+import numbers
 import os
 import signal
 import time
@@ -94,16 +95,28 @@ class Job:
     env_module: str = "envs"
 
     def __post_init__(self) -> None:
+        if isinstance(self.psi, (str, bytes)):
+            raise InputDataError(f"psi must be 6 numbers, not text; got {self.psi!r}.")
         try:
             psi = tuple(float(v) for v in self.psi)
-        except TypeError as exc:
-            raise InputDataError(f"psi must be 6 numbers; got {self.psi!r}.") from exc
+        except (TypeError, ValueError) as exc:
+            raise InputDataError(
+                f"psi must be 6 numbers (a flat sequence, e.g. tuple(tensor.tolist())); got {self.psi!r}."
+            ) from exc
         if len(psi) != 6:
             raise InputDataError(f"psi must have 6 values (x1, y1, z1, x2, y2, z2); got {len(psi)}.")
         if not all(math.isfinite(v) for v in psi):
             raise InputDataError(f"psi must be finite; got {psi}.")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral):
             raise TypeError(f"seed must be an int; got {type(self.seed).__name__}.")
+        if self.seed < 0:
+            raise InputDataError(f"seed={self.seed} must be >= 0 (Gymnasium's reset takes no negative seed).")
+        if isinstance(self.object, bool) or not isinstance(self.object, (str, numbers.Integral)):
+            raise InputDataError(f"object must be a catalogue name (str) or an index (int); got {self.object!r}.")
+        # (numpy integers, e.g. from np.argmin, become ints: the key is JSON)
+        object.__setattr__(self, "seed", int(self.seed))
+        if not isinstance(self.object, str):
+            object.__setattr__(self, "object", int(self.object))
         object.__setattr__(self, "psi", psi)
         object.__setattr__(self, "env_kwargs", dict(self.env_kwargs))
         try:

@@ -10,7 +10,9 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
@@ -264,3 +266,15 @@ def test_bad_jobs_and_settings_raise() -> None:
     assert RunnerConfig(backend="ray", ray_address="10.0.0.1:6379").ray_address == "10.0.0.1:6379"
     a = Job(ENV_ID, "cup_a", (0.0,) * 6, seed=0)
     assert a.key == Job(ENV_ID, "cup_a", [0] * 6, seed=0).key != Job(ENV_ID, "cup_a", (0.0,) * 6, seed=1).key
+    # numpy integers (np.argmin, an index array) are taken as ints; their key is JSON
+    b = Job(ENV_ID, np.int64(1), np.zeros(6), seed=np.int64(3))
+    assert b.key == Job(ENV_ID, 1, (0.0,) * 6, seed=3).key and type(b.object) is int and type(b.seed) is int
+    for kwargs, message in (
+        ({"psi": "123456"}, "psi must be 6 numbers, not text"),  # (was read as the digits 1..6)
+        ({"psi": torch.zeros(2, 6)}, r"psi must be 6 numbers \(a flat sequence"),  # (a bare ValueError)
+        ({"seed": -1}, r"seed=-1 must be >= 0"),  # (every run failed, and was never cached)
+        ({"object": 1.5}, r"object must be a catalogue name \(str\) or an index \(int\); got 1.5"),
+        ({"object": True}, "object must be a catalogue name"),
+    ):
+        with pytest.raises(InputDataError, match=message):
+            Job(**{"env_id": ENV_ID, "object": "cup_a", "psi": (0.0,) * 6, "seed": 0, **kwargs})
