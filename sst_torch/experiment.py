@@ -494,6 +494,12 @@ def run_protocol(
     """Run every repetition and summarise each method against WARP (executions the env
     flagged anomalous are left out of the summary; see :func:`relative_to_baseline`)."""
     data = data if data is not None else read_task_data(config)
+    missing = [o for o in data.objects if o not in data.partial_clouds] if "SSTpartial" in config.methods else []
+    if missing:  # (checked before any work: it used to be a KeyError after the first collection)
+        raise InputDataError(
+            f"the task data hold no partial cloud of {missing[:5]}, which SSTpartial needs; pass "
+            "data=read_task_data(config) with this config, or leave 'SSTpartial' out of config.methods."
+        )
     splits = protocol_splits(
         data.spec.catalogue,
         n_repetitions=config.n_repetitions,

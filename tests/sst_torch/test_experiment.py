@@ -17,7 +17,7 @@ if str(HERE) not in sys.path:
 from sst_toy_env import ENV_ID  # noqa: E402
 
 from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed  # noqa: E402
-from sst_torch.errors import ConfigError  # noqa: E402
+from sst_torch.errors import ConfigError, InputDataError  # noqa: E402
 from sst_torch.experiment import (  # noqa: E402
     METHODS,
     ProtocolConfig,
@@ -196,6 +196,11 @@ def test_bad_protocol_settings():
         _config(n_policy=0)
     with pytest.raises(ConfigError, match=r"n_components=4 is too large for PCA on a shape set of n_shape=4 .* <= 3"):
         _config(n_components=4)
+    # task data read without partial clouds, given to a protocol with SSTpartial (was a KeyError after the collection)
+    without = read_task_data(_config(methods=("WARP",)))
+    assert without.partial_clouds == {}
+    with pytest.raises(InputDataError, match=r"no partial cloud of \[.*\], which SSTpartial needs; pass data=read_task_data"):
+        run_protocol(_config(), runner=Runner(RunnerConfig(progress=False)), data=without, log=lambda s: None)
 
 
 def test_protocol_records_a_non_finite_control_as_failed_and_unpredicted(tmp_path, monkeypatch):
