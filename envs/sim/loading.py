@@ -56,15 +56,23 @@ def mesh_file(mesh) -> str:
     Visual shapes are made from files because PyBullet 3.2.7 does not free visual shapes
     made from vertex lists when a client disconnects (about 1 MB per create/close).
     """
-    v = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
-    f = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
-    return _cached_obj(f"mesh_{mesh_digest(mesh)}.obj", v, f)
+    v, f = _mesh_arrays(mesh)
+    return _cached_obj(f"mesh_{_digest(v, f)}.obj", v, f)
 
 
 def mesh_digest(mesh) -> str:
     """A short hash of a trimesh's vertices and faces: the same geometry, the same key."""
+    return _digest(*_mesh_arrays(mesh))
+
+
+def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """A trimesh's vertices (float64) and faces (int64), contiguous."""
     v = np.ascontiguousarray(np.asarray(mesh.vertices, dtype=np.float64))
     f = np.ascontiguousarray(np.asarray(mesh.faces, dtype=np.int64))
+    return v, f
+
+
+def _digest(v: np.ndarray, f: np.ndarray) -> str:
     return hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:20]
 
 
