@@ -134,17 +134,16 @@ def main() -> None:
     # a resume continues in the shape space the dataset's latents live in: the given one,
     # or the one saved beside the dataset (not a refit, which repeats the CPD of every object)
     resumed_space = args.resume and not args.shape_space and space_path.is_file() and output.exists()
+    wanted = min(args.n_components, len(task.clouds) - 1)  # (PCA on the catalogue keeps at most n - 1)
     if args.shape_space or resumed_space:
         space = ShapeSpace.load(space_path)
-        wanted = min(args.n_components, len(task.clouds) - 1)
         if resumed_space and space.training_latents.shape[1] != wanted:
             raise SystemExit(
                 f"--resume: the dataset's shape space {space_path} has {space.training_latents.shape[1]} components, "
                 f"not --n-components {args.n_components} ({wanted} here); resume with its setting, or --overwrite."
             )
     else:
-        clouds = list(task.clouds.values())
-        space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))
+        space = ShapeSpace.fit(list(task.clouds.values()), config=ShapeSpaceConfig(n_components=wanted))
     thetas = torch.stack([space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects])
 
     saved = bool(args.shape_space) or resumed_space  # a given or resumed shape-space file is not rewritten
