@@ -207,7 +207,7 @@ def check_same_settings(args: Args, out: Path) -> None:
     # a flag newer than the recorded run is compared with its default, which that run had
     old = {**_settings(Args()), **old}
     changed = sorted(
-        k for k in set(old) & set(new)
+        k for k in new  # (every one is in old now)
         if old[k] != new[k] and not (k == "iterations" and isinstance(old[k], int) and new[k] > old[k])
     )
     if not changed:
