@@ -7,7 +7,8 @@ over psi from the grid's best (:func:`envs.demos.search_scoop_demo`, seed ``--se
 objects that still fail are listed under ``"failed"`` in the JSON; when every requested
 object fails, nothing is written (the script exits non-zero and the file stays as it was).
 ``--update`` checks the existing file (a demo file of the same ``--task``) before any
-search starts. Example::
+search starts, and keeps an object's old demonstration where its new search fails (see
+:func:`merge_update`). Every entry records the seeds it was verified on. Example::
 
     python scripts/make_demos.py --task pour
 
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from _cli import check_at_least, parse_dataclass_args, task_env_id
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, task_env_id
 
 import envs
 import envs.registration  # noqa: F401  (registers the ids)
@@ -57,6 +58,7 @@ def parse_args() -> Args:
     """The arguments, checked before anything runs (a scoop search takes minutes)."""
     args = parse_dataclass_args(Args, __doc__)
     check_at_least(args, {"num_seeds": 1, "cem_iterations": 1, "cem_population": 2}, seed="seed")
+    check_output_paths(files={"out": args.out or None})
     return args
 
 
@@ -83,6 +85,37 @@ def read_existing(path: Path, task: str) -> dict:
             "pick the matching --task, or write to --out PATH."
         )
     return old
+
+
+def merge_update(
+    old: dict, result: dict[str, list], failures: dict[str, list[str]], names: list[str]
+) -> tuple[dict[str, list], dict[str, list[str]]]:
+    """``--update``: this run's demonstrations and failures merged into the ``old`` file's.
+
+    The other objects keep their entries. A remade object's new demonstrations replace
+    its old ones of the same label; an old demonstration whose new search failed is
+    kept (printed), and the failure is still listed under ``"failed"``, so a failed
+    search never deletes a verified demonstration. Old pour entries without seeds of
+    their own get the old file's ``verification_seeds``, which this run's replace.
+    """
+    old_seeds = old.get("verification_seeds")
+
+    def with_seeds(entry: dict) -> dict:
+        if old_seeds is not None and "verify_seeds" not in entry:
+            return {**entry, "verify_seeds": list(old_seeds)}
+        return entry
+
+    merged = {k: [with_seeds(d) for d in v] for k, v in old["demos"].items() if k not in names}
+    for name in names:
+        new = result.get(name, [])
+        labels = {d["label"] for d in new}
+        kept = [with_seeds(d) for d in old["demos"].get(name, []) if d.get("label") not in labels]
+        for d in kept:
+            print(f"{name}: kept the old {d.get('label')} demonstration (its new search failed)", flush=True)
+        if new or kept:
+            merged[name] = new + kept
+    failed = {**{k: v for k, v in old.get("failed", {}).items() if k not in names}, **failures}
+    return merged, failed
 
 
 def main() -> None:
@@ -117,6 +150,9 @@ def main() -> None:
     for name in names:
         if args.task == "pour":
             found = [demos.best_effort(demos.find_pour_demo, env, name, s, seeds=seeds) for s in ("left", "right")]
+            for d in found:  # each entry says how it was verified (--update mixes runs)
+                if d["meets_bound"]:
+                    d["verify_seeds"] = list(seeds)
         else:
             found = [demos.best_effort(demos.find_scoop_demo, env, name)]
             if not found[0]["meets_bound"]:
@@ -145,8 +181,7 @@ def main() -> None:
             f"nothing was written, {out} is unchanged."
         )
     if old:
-        result = {**{k: v for k, v in old["demos"].items() if k not in names}, **result}
-        failures = {**{k: v for k, v in old.get("failed", {}).items() if k not in names}, **failures}
+        result, failures = merge_update(old, result, failures, names)
     payload = {
         "task": args.task,
         "frame": "object frame, metres; psi = (x1, y1, z1, x2, y2, z2)",

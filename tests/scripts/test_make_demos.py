@@ -135,3 +135,24 @@ def test_make_demos_update_checks_the_existing_file_before_searching(tmp_path: P
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
         assert "spatula_wide" not in proc.stdout  # no object was searched
         assert path.read_bytes() == content
+
+
+def test_make_demos_update_keeps_a_verified_demo_whose_new_search_fails(script_module, capsys) -> None:
+    make_demos = script_module("make_demos")
+    left = {"label": "left", "psi": [1.0] * 6, "cost": 0.0}
+    right = {"label": "right", "psi": [2.0] * 6, "cost": 0.05}
+    old = {
+        "task": "pour", "verification_seeds": [0, 1],
+        "demos": {"cup_jar": [left, right], "cup_mug": [left]}, "failed": {"cup_old": ["x"]},
+    }
+    new_left = {"label": "left", "psi": [3.0] * 6, "cost": 0.0, "verify_seeds": [5, 6]}
+    # cup_jar: left found anew, right failed; cup_tulip: both failed, nothing old
+    result = {"cup_jar": [new_left]}
+    failures = {"cup_jar": ["no right pour"], "cup_tulip": ["no left pour", "no right pour"]}
+    merged, failed = make_demos.merge_update(old, result, failures, ["cup_jar", "cup_tulip"])
+    # the verified right pour survives the failed search, with the seeds it was verified on
+    assert merged["cup_jar"] == [new_left, {**right, "verify_seeds": [0, 1]}]
+    assert merged["cup_mug"] == [{**left, "verify_seeds": [0, 1]}]  # untouched object, provenance kept
+    assert "cup_tulip" not in merged
+    assert failed == {"cup_old": ["x"], **failures}
+    assert "cup_jar: kept the old right demonstration (its new search failed)" in capsys.readouterr().out
