@@ -39,14 +39,29 @@ def _check_seeds(**named) -> None:
 
 
 @lru_cache(maxsize=None)
-def _read(task: str) -> dict[str, list[dict[str, Any]]]:
+def _read_file(task: str) -> dict[str, Any]:
     if task not in TASKS:
         raise InvalidArgumentError(f"unknown task {task!r}; use one of {TASKS}")
     path = resources.files("envs") / "data" / f"{task}_demos.json"
     if not path.is_file():
-        return {}
+        return {"demos": {}}
     with path.open("r") as f:
-        return json.load(f)["demos"]
+        return json.load(f)
+
+
+def _read(task: str) -> dict[str, list[dict[str, Any]]]:
+    return _read_file(task)["demos"]
+
+
+def search_seeds(task: str, record: dict[str, Any] | None = None) -> set[int]:
+    """Every reset seed on which the stored demonstrations of ``task`` were chosen or
+    verified: the file's ``verification_seeds`` (pour), ``selection_seeds``,
+    ``rescore_seeds`` and ``verify_seeds`` (scoop), and ``record``'s own
+    ``verify_seeds``. A robustness check on these seeds is not one on new resets."""
+    meta = _read_file(task)
+    keys = ("verification_seeds", "selection_seeds", "rescore_seeds", "verify_seeds")
+    seeds = {int(x) for k in keys for x in meta.get(k, [])}
+    return seeds | {int(x) for x in (record or {}).get("verify_seeds", [])}
 
 
 def load_demos(task: str) -> dict[str, list[dict[str, Any]]]:

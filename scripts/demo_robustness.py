@@ -18,9 +18,10 @@ import sys
 from dataclasses import dataclass
 
 import numpy as np
-from _cli import parse_dataclass_args, task_env_id
+from _cli import check_output_paths, parse_dataclass_args, task_env_id
 
 import envs.registration  # noqa: F401  (registers the ids)
+from envs import demos
 from envs.demos import BOUNDS, costs_on_seeds
 from sst_torch.atomic import atomic_json_dump
 
@@ -45,6 +46,7 @@ class Args:
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
     env_id = task_env_id(args.task)
+    check_output_paths(files={"json": args.json or None})
     if args.num_seeds < 1:
         raise SystemExit(f"--num-seeds must be >= 1; got {args.num_seeds}")
     if args.quick:
@@ -63,9 +65,9 @@ def main() -> None:
     rows = {}
     for name in names:
         for record in env.demonstration_records(name):
-            reused = sorted(set(seeds) & set(record.get("verify_seeds", [])))
+            reused = sorted(set(seeds) & demos.search_seeds(args.task, record))
             if reused:
-                print(f"warning: {name}/{record['label']} was verified on seeds {reused} measured here; "
+                print(f"warning: {name}/{record['label']} was chosen or verified on seeds {reused} measured here; "
                       "pick --first-seed outside them to measure it on new resets", file=sys.stderr)
             costs = costs_on_seeds(env, name, record["psi"], seeds)
             c = np.asarray(costs)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from envs.demos import best_effort, find_pour_demo, load_demos, search_scoop_demo, verify_scoop
+from envs.demos import best_effort, find_pour_demo, load_demos, search_scoop_demo, search_seeds, verify_scoop
 from envs.errors import InvalidArgumentError
 from envs.pour import PourEnv
 from envs.scoop import ScoopEnv
@@ -44,3 +44,11 @@ def test_bad_expert_arguments_are_named_not_recorded_as_failed_searches():
     finally:
         pour.close()
         scoop.close()
+
+
+def test_search_seeds_name_every_seed_a_stored_demo_was_chosen_or_verified_on() -> None:
+    # pour entries were verified on the file's two seeds; demo_robustness.py warns on them
+    assert search_seeds("pour") == {0, 1}
+    assert search_seeds("pour", {"verify_seeds": [7]}) == {0, 1, 7}
+    # scoops were chosen on 0-9, re-scored on 10-29 and verified on 1000-1019
+    assert search_seeds("scoop") == set(range(30)) | set(range(1000, 1020))

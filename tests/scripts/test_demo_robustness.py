@@ -26,7 +26,7 @@ def test_demo_robustness_quick_on_scoop(tmp_path: Path, first_seed: int | None) 
     # by default, seeds the scoop demonstrations were not chosen or verified on; on their
     # verification seeds (1000-1019) a warning says so
     assert result["seeds"] == ([2000, 2001] if first_seed is None else [1000, 1001]) and len(result["demos"]) == 2
-    assert ("was verified on seeds [1000, 1001]" in proc.stderr) == (first_seed == 1000)
+    assert ("was chosen or verified on seeds [1000, 1001]" in proc.stderr) == (first_seed == 1000)
     for key, row in result["demos"].items():
         assert key in proc.stdout and len(row["costs"]) == 2
         assert min(row["costs"]) <= row["mean_cost"] <= row["worst_cost"] == max(row["costs"])
