@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 
 import torch
-from _cli import check_at_least, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args
 
 from sst_torch.atomic import atomic_json_dump
 from sst_torch.cost_model import CostModel, CostModelConfig
@@ -50,6 +50,7 @@ def parse_args() -> Args:
     """The arguments, checked before any fit."""
     args = parse_dataclass_args(Args, __doc__)
     check_at_least(args, {"start": 1, "add": 1, "rounds": 1})
+    check_output_paths(files={"json": args.json})
     return args
 
 

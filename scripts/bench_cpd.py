@@ -36,7 +36,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
-from _cli import parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args
 
 import envs
 from sst_torch.atomic import atomic_json_dump
@@ -71,7 +71,11 @@ def _cloud(name: str, n: int, seed: int) -> torch.Tensor:
 
 
 def parse_args() -> Args:
-    return parse_dataclass_args(Args, __doc__)
+    """The arguments, checked before the first registration."""
+    args = parse_dataclass_args(Args, __doc__)
+    check_at_least(args, {"n_points": 2, "max_iter": 1, "rank": 0, "repeats": 1, "threads": 1}, seed="seed")
+    check_output_paths(files={"json": args.json or None})
+    return args
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per process, spawned workers too
 
 import numpy as np  # noqa: E402
-from _cli import check_at_least, parse_dataclass_args, task_env_id
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, task_env_id
 
 from envs.demos import write_json_atomic  # noqa: E402
 from envs.sim.experiments import (  # noqa: E402
@@ -47,6 +47,7 @@ def parse_args() -> Args:
     args = parse_dataclass_args(Args, __doc__)
     task_env_id(args.task)  # an exit naming the tasks there are
     check_at_least(args, {"episodes": 1, "parallel_episodes": 1, "rss_cycles": 0}, seed="seed")
+    check_output_paths(files={"json": args.json or None})
     return args
 
 

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from _cli import check_at_least, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args
 
 from envs import demos
 from envs.objects.spatulas import make_spatula, random_spatula_params
@@ -50,7 +50,8 @@ class Args:
 
 def parse_args() -> Args:
     args = parse_dataclass_args(Args, __doc__)
-    check_at_least(args, {"count": 1, "max_draws": 1})
+    check_at_least(args, {"count": 1, "max_draws": 1}, seed="seed")
+    check_output_paths(files={"json": args.json})
     if args.resume and args.overwrite:
         raise SystemExit("--resume continues --json and --overwrite replaces it; give one of them, not both.")
     if Path(args.json).exists() and not (args.resume or args.overwrite):

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from _cli import check_at_least, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args
 
 from envs.objects import generate_spatulas
 from sst_torch.atomic import atomic_json_dump
@@ -66,6 +66,7 @@ class Args:
 def parse_args() -> Args:
     """The arguments, checked before the CPD warps (minutes at the default sizes)."""
     args = parse_dataclass_args(Args, __doc__)
+    check_output_paths(files={"json": args.json or None})
     check_at_least(
         args,
         {"n_novel": 1, "n_points": 2, "n_components": 1, "restarts": 1, "fit_steps": 1, "fit_points": 2,

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from _cli import parse_dataclass_args
+from _cli import check_output_paths, parse_dataclass_args, task_env_id
 
 from envs.sim.experiments import make_env
 from sst_torch.atomic import atomic_write_bytes
@@ -34,6 +34,8 @@ class Args:
 
 def parse_args() -> Args:
     args = parse_dataclass_args(Args, __doc__)
+    task_env_id(args.task)  # an exit naming the tasks there are
+    check_output_paths(files={"out": args.out})
     if not 0 <= args.fraction <= 1:
         raise SystemExit(f"--fraction must be in [0, 1]; got {args.fraction}")
     if not 0 <= args.seed < 2**32:  # np.random.seed's range

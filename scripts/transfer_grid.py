@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-from _cli import parse_dataclass_args
+from _cli import check_output_paths, parse_dataclass_args, task_env_id
 
 from envs.demos import write_json_atomic
 from envs.sim.experiments import transfer_grid
@@ -33,7 +33,11 @@ class Args:
 
 
 def parse_args() -> Args:
-    return parse_dataclass_args(Args, __doc__)
+    """The arguments, checked before the grid's simulations start."""
+    args = parse_dataclass_args(Args, __doc__)
+    task_env_id(args.task)  # an exit naming the tasks there are
+    check_output_paths(files={"json": args.json or None})
+    return args
 
 
 def main() -> None:

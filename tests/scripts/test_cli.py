@@ -46,3 +46,36 @@ def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, 
         with pytest.raises(SystemExit, match=message):
             cli.check_output_paths(**kwargs)
     assert a_file.read_text() == "{}"
+
+
+@pytest.mark.parametrize(
+    ("script", "flag"),
+    [
+        ("reconstruction_table", "--json"), ("transfer_grid", "--json"), ("make_demos", "--out"),
+        ("draw_spatulas", "--json"), ("bench_cpd", "--json"), ("bench_cost_model", "--json"),
+        ("bench_sim", "--json"), ("render_frame", "--out"),
+    ],
+)
+def test_every_script_refuses_an_output_folder_before_any_work(script_module, monkeypatch, tmp_path, script, flag) -> None:
+    # each used to run its registrations, simulations or fits first and fail at the write
+    module = script_module(script)
+    monkeypatch.setattr("sys.argv", [script, flag, str(tmp_path)])
+    with pytest.raises(SystemExit, match=f"{flag} .* is a folder; give a file path"):
+        module.parse_args()
+
+
+@pytest.mark.parametrize("script", ["transfer_grid", "render_frame"])
+def test_scripts_name_the_tasks_for_an_unknown_task(script_module, monkeypatch, script) -> None:
+    module = script_module(script)
+    monkeypatch.setattr("sys.argv", [script, "--task", "stir"])
+    with pytest.raises(SystemExit, match="--task 'stir' is unknown"):
+        module.parse_args()
+
+
+def test_bench_cpd_refuses_counts_below_one(script_module, monkeypatch) -> None:
+    module = script_module("bench_cpd")
+    for argv, message in [(["--repeats", "0"], "--repeats must be at least 1; got 0"),
+                          (["--threads", "0"], "--threads must be at least 1; got 0")]:
+        monkeypatch.setattr("sys.argv", ["bench_cpd", *argv])
+        with pytest.raises(SystemExit, match=message):
+            module.parse_args()
