@@ -87,8 +87,9 @@ class Args(AcquisitionArgs, CostModelArgs):
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
     overwrite: bool = False
-    """Rerun into an --out that holds a run with other settings, replacing its outputs (without it that is refused;
-    the same settings resume)."""
+    """Rerun into an --out that holds a run with other test-phase settings (--kappa, --data-candidates, --executions,
+    --repetitions), replacing its table and reusing its collections (without it that is refused; the same settings
+    resume, and a setting that changes the collections is refused even with it: choose another --out)."""
     no_progress: bool = False
     """Hide the progress bars."""
 
