@@ -551,6 +551,9 @@ def collect(
     else:
         data = Dataset(config=record)
     data.config = record
+    model_path = None if out_path is None else model_checkpoint_path(out_path)
+    # with overwrite, the old dataset's model goes when the new dataset first replaces it
+    stale_model = overwrite and model_path is not None and model_path.exists()
 
     def job(i: int, psi: Tensor, execution: int) -> Job:
         return Job(
@@ -578,10 +581,13 @@ def collect(
             source=source,
             round_index=round_index,
         )
+        nonlocal stale_model
         if out_path is not None:
             data.save(out_path)
+            if stale_model:
+                model_path.unlink(missing_ok=True)
+                stale_model = False
 
-    model_path = None if out_path is None else model_checkpoint_path(out_path)
     restored = None
     if resume and model_path is not None and model_path.exists() and len(data):
         restored = _restore_model(model_path, data, psi_bounds, theta_bounds, config.cost_model)
@@ -589,7 +595,9 @@ def collect(
         psi_bounds=psi_bounds, theta_bounds=theta_bounds, config=config.cost_model
     )
 
-    warned = 0  # executions left out of the model that a warning has named so far
+    # executions left out of the model that a warning has named so far (a resumed
+    # run's earlier session named those of the dataset it saved)
+    warned = int((~torch.isfinite(data.model_cost)).sum())
 
     def refit() -> None:
         # CostModel.fit warns about every left-out point on every refit; here each is
@@ -666,11 +674,14 @@ def collect(
 def model_checkpoint_path(output: str | PathLike[str]) -> Path:
     """Where :func:`collect` saves the cost model of a dataset saved at ``output``.
 
-    ``runs/pour_data.pt`` gives ``runs/pour_data_cost_model.pt``; load it with
-    :meth:`CostModel.load <sst_torch.cost_model.CostModel.load>`.
+    ``runs/pour_data.pt`` gives ``runs/pour_data_cost_model.pt``, and ``runs/pour_data``
+    (no suffix) ``runs/pour_data.cost_model.pt``, so that the two never share a file; load
+    it with :meth:`CostModel.load <sst_torch.cost_model.CostModel.load>`.
     """
     output = Path(output)
-    return output.with_name(f"{output.stem}_cost_model{output.suffix or '.pt'}")
+    if not output.suffix:
+        return output.with_name(f"{output.name}.cost_model.pt")
+    return output.with_name(f"{output.stem}_cost_model{output.suffix}")
 
 
 def _restore_model(

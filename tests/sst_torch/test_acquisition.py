@@ -280,6 +280,7 @@ def test_warm_started_collection_resumes_exactly(tmp_path: Path) -> None:
     with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(tmp_path / "cache"))) as runner:
         whole, whole_model = collect(runner=runner, output=tmp_path / "whole.pt", **kw)
         assert model_checkpoint_path(tmp_path / "whole.pt") == tmp_path / "whole_cost_model.pt"
+        assert model_checkpoint_path(tmp_path / "whole") == tmp_path / "whole.cost_model.pt"  # not whole.pt's
         torch.testing.assert_close(CostModel.load(tmp_path / "whole_cost_model.pt").predict(THETA["cup_c"], whole.psi)[0],
                                    whole_model.predict(THETA["cup_c"], whole.psi)[0])
         for lag in (0, 1):  # 1: killed after a round's data was saved but before its model was
@@ -395,15 +396,20 @@ def test_collect_names_each_failed_execution_once(tmp_path: Path) -> None:
     names = ["cup_a", "cup_c"]
     env = ToyPourEnv()
     # simulations with x1 > 0 raise: a NaN cost, kept in the dataset, left out of the model
-    cfg = CollectionConfig(env_id=ENV_ID, iterations=4, seed=1, acquisition=FAST, env_module="sst_toy_env",
-                           env_kwargs={"raise_above_x": 0.0})
+    cfg = lambda it: CollectionConfig(  # noqa: E731
+        env_id=ENV_ID, iterations=it, seed=1, acquisition=FAST, env_module="sst_toy_env", env_kwargs={"raise_above_x": 0.0}
+    )
+    kw = dict(
+        objects=names, thetas=torch.stack([THETA[n] for n in names]),
+        demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names}, psi_bounds=PSI_BOUNDS,
+        theta_bounds=latent_bounds(torch.stack(list(THETA.values()))), output=tmp_path / "data.pt",
+    )
     with Runner(RunnerConfig(n_workers=1, progress=False)) as runner, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        data, model = collect(
-            objects=names, thetas=torch.stack([THETA[n] for n in names]),
-            demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names}, psi_bounds=PSI_BOUNDS,
-            theta_bounds=latent_bounds(torch.stack(list(THETA.values()))), runner=runner, config=cfg,
-        )
+        collect(runner=runner, config=cfg(2), **kw)
+        # a resumed run names only its own rounds' failures (it used to name the first
+        # session's again)
+        data, model = collect(runner=runner, config=cfg(4), resume=True, **kw)
     failed = (~torch.isfinite(data.cost)).nonzero().flatten().tolist()
     assert failed and len(data) == 4 + 2 * 4 and model.num_data == len(data) - len(failed)
     messages = [str(w.message) for w in caught if issubclass(w.category, DroppedDataWarning)]
@@ -449,3 +455,21 @@ def test_anomalous_executions_are_recorded_but_left_out_of_the_model(tmp_path: P
     torch.testing.assert_close(old.model_cost, old.cost)
     old.append(objects=["cup_a"], theta=data.theta[:1], psi=data.psi[:1], results=results[1:2], seeds=[5], source="ucb", round_index=2)
     assert old.anomaly == [False, False, True]
+
+
+def test_overwrite_removes_the_old_datasets_model_when_it_replaces_the_dataset(tmp_path: Path) -> None:
+    from sst_torch.acquisition import model_checkpoint_path
+
+    kw = dict(**two_cups(), output=tmp_path / "data.pt")
+    cfg = lambda **env_kwargs: CollectionConfig(  # noqa: E731
+        env_id=ENV_ID, iterations=1, seed=1, acquisition=FAST, env_module="sst_toy_env", env_kwargs=env_kwargs
+    )
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner:
+        collect(runner=runner, config=cfg(), **kw)
+        assert model_checkpoint_path(kw["output"]).exists()
+        # every simulation of the new run fails, so no new model is fitted: the old
+        # one must not stay beside the new dataset
+        with pytest.raises(InputDataError, match="All 4 executions so far failed"):
+            collect(runner=runner, config=cfg(raise_above_x=-1e9), overwrite=True, **kw)
+    assert len(Dataset.load(kw["output"])) == 4
+    assert not model_checkpoint_path(kw["output"]).exists()
