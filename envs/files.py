@@ -37,8 +37,10 @@ def _umask() -> int:
 
 
 def default_cache_dir() -> Path:
-    """``$SST_CACHE_DIR`` or ``~/.cache/sst``: where decompositions and convex pieces are kept."""
-    return Path(os.environ.get("SST_CACHE_DIR", Path.home() / ".cache" / "sst"))
+    """``$SST_CACHE_DIR`` (``~`` expanded; empty counts as unset) or ``~/.cache/sst``: where
+    decompositions and convex pieces are kept."""
+    value = os.environ.get("SST_CACHE_DIR", "").strip()
+    return Path(value).expanduser() if value else Path.home() / ".cache" / "sst"
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[Any]], object], *, binary: bool = False) -> None:

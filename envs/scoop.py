@@ -176,6 +176,8 @@ class ScoopEnv(SkillEnv):
     - v0: first version.
     """
 
+    # one rendered frame per control step: 20 Hz here (pouring's 30 Hz is the base's)
+    metadata = {**SkillEnv.metadata, "render_fps": 20}
     family = "spatula"
     task = "scoop"
     carried_name = "spatula"

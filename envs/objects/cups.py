@@ -98,6 +98,13 @@ class CupParams:
             raise ParameterError(
                 f"widest_height={self.widest_height} must lie in (0, height={self.height}]"
             )
+        if self.widest_height >= self.height and abs(self.lip_diameter - self.max_diameter) > 1e-12:
+            # (the profile then ends at its widest point: the lip is max_diameter wide)
+            raise ParameterError(
+                f"a cup whose widest point is the rim (widest_height={self.widest_height} = height) "
+                f"has lip_diameter = max_diameter; got lip_diameter={self.lip_diameter}, "
+                f"max_diameter={self.max_diameter}: set them equal, or lower widest_height"
+            )
         if self.widest_height < self.height and self.lip_diameter >= self.max_diameter:
             raise ParameterError(
                 "a cup whose widest point is below the rim needs lip_diameter < "

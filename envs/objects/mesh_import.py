@@ -124,6 +124,14 @@ def _repair(mesh: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
             "boundaries remain after merging vertices and filling holes); close it in a "
             "mesh editor, e.g. with a 'make manifold' or 'fill holes' tool"
         )
+    if not mesh.is_winding_consistent:  # (a watertight mesh can still have flipped faces)
+        trimesh.repair.fix_winding(mesh)
+        trimesh.repair.fix_normals(mesh)
+    if not mesh.is_winding_consistent:
+        raise MeshError(
+            f"mesh {str(path)!r} has faces wound against their neighbours that could not be "
+            "made consistent; recompute its normals in a mesh editor (e.g. 'recalculate normals')"
+        )
     if mesh.volume < 0:
         mesh.invert()
     return mesh

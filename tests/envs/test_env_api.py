@@ -140,6 +140,10 @@ def test_rgb_array_render(env_id):
     # A rendered scene, not a blank frame: at least the background, the table and one
     # more body (the carried object or the task's props) show as distinct colours.
     assert frame.std() > 0 and len(np.unique(frame.reshape(-1, 3), axis=0)) >= 3
+    # execute_psi's frames come one per control step, so they play back at the control rate
+    u = env.unwrapped
+    control_hz = 240 / u.physics.control_substeps
+    assert env.metadata["render_fps"] == control_hz == {"pour": 30, "scoop": 20}[u.task]
     env.close()
 
 

@@ -47,3 +47,14 @@ def test_atomic_write_gives_the_umask_mode_not_mkstemps_0600(tmp_path, monkeypat
         os.umask(old)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
     assert path.read_text() == "{}"
+
+
+def test_cache_dir_expands_home_and_treats_an_empty_value_as_unset(monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.setenv("SST_CACHE_DIR", "")  # used to mean the current folder
+    assert files.default_cache_dir() == Path.home() / ".cache" / "sst"
+    monkeypatch.setenv("SST_CACHE_DIR", "~/sst_cache")  # used to create a folder named "~"
+    assert files.default_cache_dir() == Path.home() / "sst_cache"
+    monkeypatch.delenv("SST_CACHE_DIR")
+    assert files.default_cache_dir() == Path.home() / ".cache" / "sst"

@@ -66,6 +66,19 @@ def test_hole_is_repaired(tmp_path):
     assert load_mesh_object(path, cache_dir=tmp_path).mesh.is_watertight
 
 
+def test_flipped_faces_of_a_watertight_mesh_are_rewound(tmp_path):
+    box = trimesh.creation.box(extents=[0.05, 0.05, 0.05])
+    faces = box.faces.copy()
+    faces[:2] = faces[:2, ::-1]  # two triangles wound the wrong way: still watertight
+    flipped = trimesh.Trimesh(box.vertices, faces, process=False)
+    assert flipped.is_watertight and not flipped.is_winding_consistent
+    path = tmp_path / "flipped.stl"
+    flipped.export(path)
+    mesh = load_mesh_object(path, cache_dir=tmp_path).mesh
+    # (the volume was half the cube's, and the renderer dropped the flipped faces)
+    assert mesh.is_winding_consistent and mesh.volume == pytest.approx(0.05**3, rel=1e-6)
+
+
 def test_unrepairable_mesh(tmp_path):
     sheet = trimesh.Trimesh(
         [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.2, 0.0, 0.05]],

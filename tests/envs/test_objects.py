@@ -149,6 +149,8 @@ def test_unknown_object_lists_valid_names():
         ({"lip_diameter": 0.09, "max_diameter": 0.08}, "lip_diameter"),
         ({"wall": 0.03}, "wall"),
         ({"widest_height": 0.2}, "widest_height"),
+        # a rim at the widest point is max_diameter wide: a narrower lip was silently ignored
+        ({"lip_diameter": 0.05}, r"widest point is the rim .* got lip_diameter=0.05, max_diameter=0.08"),
         ({"height": float("nan")}, "height"),
         ({"height": 10.0}, r"height=10.0 is outside its range \[0.05, 0.16\] m$"),  # (a cup given in cm)
         ({"height": "0.1"}, r"height must be a number \(in m\); got '0.1'"),
