@@ -67,6 +67,7 @@ __all__ = [
     "ProtocolConfig",
     "ProtocolResult",
     "TaskData",
+    "read_features",
     "read_task_data",
     "run_protocol",
     "run_repetition",
@@ -135,6 +136,16 @@ class ProtocolConfig:
 
     def __post_init__(self) -> None:
         normalise_numbers(self)
+        for name in ("env_kwargs", "partial_env_kwargs"):  # None means none, as in CollectionConfig
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, {})
+            elif not isinstance(getattr(self, name), Mapping):
+                raise ConfigError(f"{name}={getattr(self, name)!r} must be a mapping of gymnasium.make keyword arguments")
+        for name, cls in (("shape_space", ShapeSpaceConfig), ("acquisition", AcquisitionConfig),
+                          ("cost_model", CostModelConfig), ("policy", SSTPolicyConfig)):
+            value = getattr(self, name)
+            if not isinstance(value, cls):  # (a dict used to fail late, after a collection)
+                raise ConfigError(f"{name}={value!r} must be a {cls.__name__}, e.g. {cls.__name__}(...)")
         if self.seed < 0:
             raise ConfigError(f"seed={self.seed} must be >= 0 (numpy's seed sequences take no negative seed)")
         unknown = [m for m in self.methods if m not in METHODS]
@@ -192,13 +203,22 @@ class TaskData:
         return tuple(next(iter(self.features.values())))
 
 
-def _read_features(config: ProtocolConfig, names: Sequence[str]) -> dict[str, dict[str, float]]:
-    importlib.import_module(config.env_module)
-    env = gymnasium.make(config.env_id, **dict(config.env_kwargs))
+def read_features(
+    env_id: str,
+    names: Sequence[str],
+    *,
+    env_module: str = "envs",
+    env_kwargs: Mapping[str, Any] | None = None,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """Each named object's hand-picked features (FSST's ``theta``), as the env reports
+    them in ``info["features"]`` after ``reset(seed=seed, options={"object": name})``."""
+    importlib.import_module(env_module)
+    env = gymnasium.make(env_id, **dict(env_kwargs or {}))
     try:
         out = {}
         for name in names:
-            _, info = env.reset(seed=config.seed, options={"object": name})
+            _, info = env.reset(seed=seed, options={"object": name})
             out[name] = {k: float(v) for k, v in dict(info["features"]).items()}
         return out
     finally:
@@ -231,7 +251,12 @@ def read_task_data(config: ProtocolConfig) -> TaskData:
         partial = read_task(
             config.env_id, env_module=config.env_module, env_kwargs=kwargs, seed=config.seed
         ).clouds
-    return TaskData(spec, partial, _read_features(config, spec.catalogue))
+    features = {}  # only FSST uses them (an env without features serves the other methods)
+    if "FSST" in config.methods:
+        features = read_features(
+            config.env_id, spec.catalogue, env_module=config.env_module, env_kwargs=config.env_kwargs, seed=config.seed
+        )
+    return TaskData(spec, partial, features)
 
 
 @dataclass
@@ -296,23 +321,25 @@ def run_repetition(
     log(f"[rep {rep}] collected {len(dataset)} executions on {list(split.policy_set)}")
 
     # FSST: the same executions, with standardised features in place of theta.
-    features = FeatureEncoder(data.feature_names, [data.features[n] for n in split.policy_set])
-    feature_theta = torch.stack([features.encode(data.features[n]) for n in dataset.objects])
-    fsst_model = CostModel(
-        config=config.cost_model,
-        psi_bounds=spec.psi_bounds,
-        theta_bounds=latent_bounds(
-            torch.stack([features.encode(data.features[n]) for n in split.policy_set]),
-            margin=config.cost_model.theta_margin,
-        ),
-    ).fit(feature_theta, dataset.psi, dataset.model_cost)
-    regress = RegressPolicy(
-        shape_space=space,
-        theta=policy_theta,
-        psi=pick_demonstrations(
-            [spec.demonstrations[n] for n in split.policy_set], seed=derive_seed(config.seed, rep, 7)
-        ),
-    )
+    if "FSST" in config.methods:
+        features = FeatureEncoder(data.feature_names, [data.features[n] for n in split.policy_set])
+        feature_theta = torch.stack([features.encode(data.features[n]) for n in dataset.objects])
+        fsst_model = CostModel(
+            config=config.cost_model,
+            psi_bounds=spec.psi_bounds,
+            theta_bounds=latent_bounds(
+                torch.stack([features.encode(data.features[n]) for n in split.policy_set]),
+                margin=config.cost_model.theta_margin,
+            ),
+        ).fit(feature_theta, dataset.psi, dataset.model_cost)
+    if "R" in config.methods:
+        regress = RegressPolicy(
+            shape_space=space,
+            theta=policy_theta,
+            psi=pick_demonstrations(
+                [spec.demonstrations[n] for n in split.policy_set], seed=derive_seed(config.seed, rep, 7)
+            ),
+        )
     warp = WarpPolicy(shape_space=space, demonstrations=spec.demonstrations[canonical])
 
     jobs: list[Job | None] = []  # None: a non-finite control, not run
@@ -494,14 +521,19 @@ def run_protocol(
     """Run every repetition and summarise each method against WARP (executions the env
     flagged anomalous are left out of the summary; see :func:`relative_to_baseline`)."""
     data = data if data is not None else read_task_data(config)
-    missing = [o for o in data.objects if o not in data.partial_clouds] if "SSTpartial" in config.methods else []
-    if missing:  # (checked before any work: it used to be a KeyError after the first collection)
-        raise InputDataError(
-            f"the task data hold no partial cloud of {missing[:5]}, which SSTpartial needs; pass "
-            "data=read_task_data(config) with this config, or leave 'SSTpartial' out of config.methods."
-        )
+    # (checked before any work: each used to be a KeyError after the first collection)
+    needed = [("partial cloud", data.partial_clouds, "SSTpartial"), ("features", data.features, "FSST")]
+    for what, table, method in needed:
+        missing = [o for o in data.objects if o not in table] if method in config.methods else []
+        if missing:
+            raise InputDataError(
+                f"the task data hold no {what} of {missing[:5]}, which {method} needs; pass "
+                f"data=read_task_data(config) with this config, or leave {method!r} out of config.methods."
+            )
+    # the splits are drawn from the objects read (the whole catalogue, unless the
+    # task data were read for fewer: then a split must not draw an object not read)
     splits = protocol_splits(
-        data.spec.catalogue,
+        data.objects,
         n_repetitions=config.n_repetitions,
         n_shape=config.n_shape,
         n_policy=config.n_policy,

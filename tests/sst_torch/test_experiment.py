@@ -201,6 +201,35 @@ def test_bad_protocol_settings():
     assert without.partial_clouds == {}
     with pytest.raises(InputDataError, match=r"no partial cloud of \[.*\], which SSTpartial needs; pass data=read_task_data"):
         run_protocol(_config(), runner=Runner(RunnerConfig(progress=False)), data=without, log=lambda s: None)
+    # nor features (only FSST reads them), for a protocol with FSST
+    assert without.features == {}
+    with pytest.raises(InputDataError, match=r"no features of \[.*\], which FSST needs"):
+        run_protocol(_config(methods=("WARP", "FSST")), runner=Runner(RunnerConfig(progress=False)), data=without,
+                     log=lambda s: None)
+    # settings groups given as dicts, and env kwargs of None (which mean none)
+    for name in ("shape_space", "acquisition", "cost_model", "policy"):
+        with pytest.raises(ConfigError, match=rf"{name}=\{{'seed': 1\}} must be a \w+Config"):
+            _config(**{name: {"seed": 1}})
+    assert _config(env_kwargs=None).env_kwargs == {} and _config(partial_env_kwargs=None).partial_env_kwargs == {}
+    with pytest.raises(ConfigError, match="env_kwargs=3 must be a mapping"):
+        _config(env_kwargs=3)
+
+
+def test_protocol_draws_its_splits_from_the_objects_read(tmp_path):
+    from sst_torch.acquisition import read_task
+    from sst_torch.experiment import TaskData
+
+    config = _config(methods=("WARP",))
+    spec = read_task(ENV_ID, env_module="sst_toy_env", seed=config.seed)
+    read = list(spec.catalogue)[:5]  # task data for 5 of the catalogue's objects
+    sub = replace(spec, clouds={n: spec.clouds[n] for n in read},
+                  demonstrations={n: spec.demonstrations[n] for n in read},
+                  object_psi_bounds={n: spec.object_psi_bounds[n] for n in read})
+    assert len(spec.catalogue) > 5
+    result = run_protocol(config, runner=Runner(RunnerConfig(n_workers=1, progress=False)), out_dir=tmp_path,
+                          data=TaskData(sub, {}, {}), log=lambda s: None)  # (was a KeyError on an object not read)
+    split = result.repetitions[0].split
+    assert set(split.shape_set) | set(split.test_set) <= set(read)
 
 
 def test_protocol_records_a_non_finite_control_as_failed_and_unpredicted(tmp_path, monkeypatch):
