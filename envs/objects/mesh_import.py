@@ -113,25 +113,40 @@ def _unit_hint(raw_extent: float) -> str:
     return f"pass {options}"
 
 
+def _close(mesh: trimesh.Trimesh) -> None:
+    mesh.merge_vertices()
+    trimesh.repair.fill_holes(mesh)
+    trimesh.repair.fix_normals(mesh)
+
+
+def _rewind(mesh: trimesh.Trimesh) -> None:
+    trimesh.repair.fix_winding(mesh)
+    trimesh.repair.fix_normals(mesh)
+
+
+#: What :func:`_repair` checks, in order: the property, its repair, and the problem left
+#: when the repair fails (a watertight mesh can still have flipped faces).
+_REPAIRS = (
+    (
+        "is_watertight", _close,
+        "is not watertight and could not be repaired (open boundaries remain after merging "
+        "vertices and filling holes); close it in a mesh editor, e.g. with a 'make manifold' "
+        "or 'fill holes' tool",
+    ),
+    (
+        "is_winding_consistent", _rewind,
+        "has faces wound against their neighbours that could not be made consistent; "
+        "recompute its normals in a mesh editor (e.g. 'recalculate normals')",
+    ),
+)
+
+
 def _repair(mesh: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
-    if not mesh.is_watertight:
-        mesh.merge_vertices()
-        trimesh.repair.fill_holes(mesh)
-        trimesh.repair.fix_normals(mesh)
-    if not mesh.is_watertight:
-        raise MeshError(
-            f"mesh {str(path)!r} is not watertight and could not be repaired (open "
-            "boundaries remain after merging vertices and filling holes); close it in a "
-            "mesh editor, e.g. with a 'make manifold' or 'fill holes' tool"
-        )
-    if not mesh.is_winding_consistent:  # (a watertight mesh can still have flipped faces)
-        trimesh.repair.fix_winding(mesh)
-        trimesh.repair.fix_normals(mesh)
-    if not mesh.is_winding_consistent:
-        raise MeshError(
-            f"mesh {str(path)!r} has faces wound against their neighbours that could not be "
-            "made consistent; recompute its normals in a mesh editor (e.g. 'recalculate normals')"
-        )
+    for prop, repair, problem in _REPAIRS:
+        if not getattr(mesh, prop):
+            repair(mesh)
+        if not getattr(mesh, prop):
+            raise MeshError(f"mesh {str(path)!r} {problem}")
     if mesh.volume < 0:
         mesh.invert()
     return mesh
