@@ -21,7 +21,11 @@ and scores the other half (no shape transfer). ``spearman_random_trained`` fits 
 on the policy objects' random controls (drawn like the held-out ones) instead of the
 collected data, keyed by how many per object: ``--iterations`` of them (the
 collection's budget) and all ``--n-random``; ``spearman_random_and_collected`` fits it
-on all of them and the collected data. Neither needs a new simulation. ``--initial N`` makes N of each policy
+on all of them and the collected data. ``features`` repeats the main figure, the policy
+objects' one and the random-trained one at the collection's budget with FSST's
+``theta`` (the objects' hand-picked features, standardised on the policy objects) in
+place of the learned latent: whether the shape representation limits the transfer.
+None of these needs a new simulation. ``--initial N`` makes N of each policy
 object's executions space-filling (Sobol) instead of UCB.
 
 Executions the env flagged anomalous (simulator failures) are left out of every fit and
@@ -57,6 +61,8 @@ from sst_torch.cost_model import (
     latent_bounds,
     spearman,
 )
+from sst_torch.experiment import read_features
+from sst_torch.policies.fsst import FeatureEncoder
 from sst_torch.runner import Job, JobResult, Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 
@@ -220,22 +226,27 @@ def main() -> None:
             random_psi[o] = psi
             random_cost[o] = valid_costs(runner.run(jobs))
 
-        def on_random(fitted: CostModel, names: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        def on_random(
+            fitted: CostModel, names: list[str], encoding: dict[str, torch.Tensor] = theta
+        ) -> tuple[torch.Tensor, torch.Tensor]:
             """A model's predictions at the finite random controls of ``names``, and their costs."""
-            return pool({o: predict_random(fitted, o) for o in names})
+            return pool({o: predict_random(fitted, o, encoding) for o in names})
 
-        def predict_random(fitted: CostModel, o: str) -> tuple[torch.Tensor, torch.Tensor]:
+        def predict_random(
+            fitted: CostModel, o: str, encoding: dict[str, torch.Tensor] = theta
+        ) -> tuple[torch.Tensor, torch.Tensor]:
             ok = torch.isfinite(random_cost[o])
             with torch.no_grad():
-                return fitted.predict(theta[o], random_psi[o][ok])[0], random_cost[o][ok]
+                return fitted.predict(encoding[o], random_psi[o][ok])[0], random_cost[o][ok]
 
         def pool(per: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
             return torch.cat([p for p, _ in per.values()]), torch.cat([c for _, c in per.values()])
 
         def fitted_on(
-            theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor, model_config: CostModelConfig | None = None
+            theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor,
+            model_config: CostModelConfig | None = None, theta_bounds: torch.Tensor = tb,
         ) -> CostModel:
-            fitted = CostModel(psi_bounds=task.psi_bounds, theta_bounds=tb, config=model_config or config.cost_model)
+            fitted = CostModel(psi_bounds=task.psi_bounds, theta_bounds=theta_bounds, config=model_config or config.cost_model)
             return fitted.fit(theta_rows, psi_rows, cost_rows)
 
         per = {o: predict_random(model, o) for o in held_out + objects}
@@ -279,9 +290,9 @@ def main() -> None:
         def fit_score(theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor) -> float:
             return spearman(*on_random(fitted_on(theta_rows, psi_rows, cost_rows), held_out))
 
-        def random_rows(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        def random_rows(n: int, encoding: dict[str, torch.Tensor] = theta) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             return (
-                torch.cat([theta[o].expand(n, -1) for o in objects]),
+                torch.cat([encoding[o].expand(n, -1) for o in objects]),
                 torch.cat([random_psi[o][:n] for o in objects]),
                 torch.cat([random_cost[o][:n] for o in objects]),
             )
@@ -291,6 +302,26 @@ def main() -> None:
         random_and_collected = fit_score(
             torch.cat([rows[0], data.theta]), torch.cat([rows[1], data.psi]), torch.cat([rows[2], data.model_cost])
         )
+        # the representation's share: the same data with FSST's theta, the objects'
+        # hand-picked features standardised on the policy objects (no new simulation)
+        features = read_features(env_id, objects + held_out, env_module=args.env_module, seed=args.seed)
+        feature_names = tuple(next(iter(features.values())))
+        encoder = FeatureEncoder(feature_names, [features[o] for o in objects])
+        feature_theta = {o: encoder.encode(features[o]) for o in objects + held_out}
+        ftb = latent_bounds(torch.stack(list(feature_theta.values())), margin=config.cost_model.theta_margin)
+
+        def feature_score(theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor, names: list[str]) -> float:
+            fitted = fitted_on(theta_rows, psi_rows, cost_rows, theta_bounds=ftb)
+            return spearman(*on_random(fitted, names, feature_theta))
+
+        collected_rows = (torch.stack([feature_theta[o] for o in data.objects]), data.psi, data.model_cost)
+        n_budget = min(args.iterations, args.n_random)
+        feature_diagnostics = {
+            "names": list(feature_names),
+            "spearman": feature_score(*collected_rows, held_out),
+            "spearman_policy_objects": feature_score(*collected_rows, objects),
+            "spearman_random_trained": {str(n_budget): feature_score(*random_rows(n_budget, feature_theta), held_out)},
+        }
         # 3. GP-UCB against random sampling, same budget, from the same demonstrations
         ucb_best, random_best, demo_best = {}, {}, {}
         for o in held_out:
@@ -344,6 +375,7 @@ def main() -> None:
         "ucb_best": ucb_best, "random_best": random_best, "demo_best": demo_best,
         "ucb_best_mean": sum(ucb_best.values()) / len(ucb_best),
         "random_best_mean": sum(random_best.values()) / len(random_best),
+        "features": feature_diagnostics,
         "kernels_leave_one_object_out": kernels,
         "kernels_on_random_controls": kernels_on_random,
         "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,

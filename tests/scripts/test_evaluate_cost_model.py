@@ -60,6 +60,13 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert trained["20"] > 0.5 and trained["20"] > trained["5"]
     assert report["spearman_random_and_collected"] > report["spearman"] + 0.2
     assert report["targets_met"]["ucb_best<=random_best"] == (report["ucb_best_mean"] <= report["random_best_mean"])
+    # the same data with FSST's theta: the toy's cost is set by exactly these two
+    # features, so they transfer the ranking to the held-out objects (measured 0.63
+    # against the latent's 0.45; 0.67 on the policy objects)
+    features = report["features"]
+    assert features["names"] == ["radius", "height"]
+    assert features["spearman"] > 0.3 and features["spearman_policy_objects"] > 0.4
+    assert set(features["spearman_random_trained"]) == {"5"}
 
 
 def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path) -> None:
