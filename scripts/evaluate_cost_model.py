@@ -31,6 +31,11 @@ object's executions space-filling (Sobol) instead of UCB.
 Executions the env flagged anomalous (simulator failures) are left out of every fit and
 every best cost, as they are from the collected data (``Dataset.model_cost``).
 
+``collection`` records the settings of the collection the model was fitted on (with
+``--dataset``, the dataset's; ``iterations`` and ``initial`` are its too); ``beta``,
+``beta_schedule`` and the cost-model flags are this run's, which its held-out UCB
+comparison used.
+
     python scripts/evaluate_cost_model.py --task pour --json runs/eval_pour.json
 """
 
@@ -102,6 +107,8 @@ class Args(AcquisitionArgs, CostModelArgs):
     """Local worker processes; default: the CPU count."""
     backend: str = "local"
     """Runner backend: "local" or "ray"."""
+    ray_address: str | None = None
+    """With --backend ray: the cluster's address (default: a local Ray instance)."""
     cache_dir: str = "runs/eval_cache"
     """The runner's result cache (reruns skip finished simulations)."""
     quick: bool = False
@@ -151,6 +158,13 @@ def choose_objects(args: Args, order: list[str], recorded: list[str] | None) -> 
     return objects, held_out
 
 
+def apply_quick(args: Args) -> None:
+    """``--quick``'s limits: 5 iterations (``--initial`` at most as many, as collect.py
+    does), 20 random controls, budget 5."""
+    args.iterations, args.n_random, args.budget = min(args.iterations, 5), min(args.n_random, 20), min(args.budget, 5)
+    args.initial = min(args.initial, args.iterations)
+
+
 def parse_args() -> Args:
     return parse_dataclass_args(Args, __doc__)
 
@@ -159,7 +173,7 @@ def main() -> None:
     args = parse_args()
     env_id = args.env_id or task_env_id(args.task)
     if args.quick:
-        args.iterations, args.n_random, args.budget = min(args.iterations, 5), min(args.n_random, 20), min(args.budget, 5)
+        apply_quick(args)
     # the counts are checked before any work (the own-half ceiling fits half the random
     # controls and ranks the other half; random sampling's best takes the first --budget)
     if args.n_random < 4:
@@ -180,7 +194,10 @@ def main() -> None:
         env_id=env_id, iterations=args.iterations, initial=args.initial, seed=args.seed, env_module=args.env_module,
         acquisition=args.acquisition_config(**fast), cost_model=args.cost_model_config(),
     )
-    runner_config = RunnerConfig(backend=args.backend, n_workers=args.workers, cache_dir=args.cache_dir, progress=not args.no_progress)
+    runner_config = RunnerConfig(
+        backend=args.backend, n_workers=args.workers, ray_address=args.ray_address, cache_dir=args.cache_dir,
+        progress=not args.no_progress,
+    )
 
     # seeding: one block; every random choice below derives from args.seed
     gen = torch.Generator().manual_seed(args.seed)
@@ -191,6 +208,10 @@ def main() -> None:
     order = [task.catalogue[i] for i in torch.randperm(len(task.catalogue), generator=gen).tolist()]
     data = Dataset.load(args.dataset) if args.dataset else None
     recorded = None if data is None else list(dict.fromkeys(data.objects))
+    # the collection the report describes: the dataset's (its executions per object set
+    # the random-trained budget), else this run's
+    collection = config.to_dict() if data is None else dict(data.config.get("collection", {}))
+    budget_per_object = int(collection.get("iterations", args.iterations))
     objects, held_out = choose_objects(args, order, recorded)
     if args.shape_space:
         space = ShapeSpace.load(args.shape_space)
@@ -297,7 +318,7 @@ def main() -> None:
                 torch.cat([random_cost[o][:n] for o in objects]),
             )
 
-        random_trained = {str(n): fit_score(*random_rows(n)) for n in sorted({min(args.iterations, args.n_random), args.n_random})}
+        random_trained = {str(n): fit_score(*random_rows(n)) for n in sorted({min(budget_per_object, args.n_random), args.n_random})}
         rows = random_rows(args.n_random)
         random_and_collected = fit_score(
             torch.cat([rows[0], data.theta]), torch.cat([rows[1], data.psi]), torch.cat([rows[2], data.model_cost])
@@ -315,7 +336,7 @@ def main() -> None:
             return spearman(*on_random(fitted, names, feature_theta))
 
         collected_rows = (torch.stack([feature_theta[o] for o in data.objects]), data.psi, data.model_cost)
-        n_budget = min(args.iterations, args.n_random)
+        n_budget = min(budget_per_object, args.n_random)
         feature_diagnostics = {
             "names": list(feature_names),
             "spearman": feature_score(*collected_rows, held_out),
@@ -379,7 +400,9 @@ def main() -> None:
         "kernels_leave_one_object_out": kernels,
         "kernels_on_random_controls": kernels_on_random,
         "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,
-        "iterations": args.iterations, "initial": args.initial, "kernel": args.kernel, "control_nu": args.control_nu,
+        "iterations": budget_per_object, "initial": collection.get("initial", args.initial),
+        "collection": collection, "dataset": args.dataset,
+        "kernel": args.kernel, "control_nu": args.control_nu,
         "psi_features": args.psi_features,
         "prior_mean": args.prior_mean, "beta": args.beta, "beta_schedule": args.beta_schedule,
         "seed": args.seed, "executed": executed,

@@ -126,3 +126,45 @@ def test_valid_costs_mask_anomalous_and_failed_results(script_module) -> None:
     ]
     costs = evaluate.valid_costs(results).tolist()
     assert costs[0] == 0.25 and math.isnan(costs[1]) and math.isnan(costs[2]) and costs[3] == 0.5
+
+
+def test_quick_keeps_initial_within_its_iterations(script_module) -> None:
+    evaluate = script_module("evaluate_cost_model")
+    args = evaluate.Args(quick=True, initial=10)  # was a ConfigError naming iterations=5, never given
+    evaluate.apply_quick(args)
+    assert (args.iterations, args.initial, args.n_random, args.budget) == (5, 5, 20, 5)
+
+
+def test_a_given_dataset_sets_the_reported_collection(tmp_path: Path) -> None:
+    sys.path.insert(0, str(TOY))
+    import numpy as np
+    import torch
+    from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv
+
+    from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, collect
+    from sst_torch.runner import Runner, RunnerConfig
+
+    names = list(OBJECTS)[:4]
+    env = ToyPourEnv()
+    config = CollectionConfig(env_id=ENV_ID, iterations=2, seed=0, env_module="sst_toy_env",
+                              acquisition=AcquisitionConfig(num_restarts=2, raw_samples=32, mc_samples=32))
+    with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(tmp_path / "cache"))) as runner:
+        collect(objects=names, thetas=torch.eye(4, 2, dtype=torch.float64),  # (the script re-encodes the rows)
+                demonstrations={n: torch.tensor(env.demonstrations(n)) for n in names},
+                psi_bounds=torch.tensor(np.stack([PSI_LOW, PSI_HIGH])), runner=runner, config=config,
+                theta_bounds=torch.tensor([[-1.0, -1.0], [2.0, 2.0]], dtype=torch.float64), output=tmp_path / "data.pt")
+    out = tmp_path / "eval.json"
+    argv = [
+        sys.executable, str(ROOT / "scripts" / "evaluate_cost_model.py"), "--env-id", ENV_ID, "--env-module",
+        "sst_toy_env", "--quick", "--n-components", "2", "--workers", "1", "--dataset", str(tmp_path / "data.pt"),
+        "--cache-dir", str(tmp_path / "cache"), "--json", str(out), "--no-progress",
+    ]
+    env_vars = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOY), str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env_vars, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(out.read_text())
+    # the dataset's 2 executions per object, not the flags' (--quick's 5) (were reported as the flags')
+    assert report["iterations"] == 2 and report["collection"]["iterations"] == 2
+    assert report["dataset"] == str(tmp_path / "data.pt") and report["objects"] == names
+    assert set(report["spearman_random_trained"]) == {"2", "20"}
+    assert set(report["features"]["spearman_random_trained"]) == {"2"}
