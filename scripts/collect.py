@@ -147,11 +147,18 @@ def main() -> None:
     thetas = torch.stack([space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects])
 
     saved = bool(args.shape_space) or resumed_space  # a given or resumed shape-space file is not rewritten
+    # an overwritten dataset collected in a given shape space: the old dataset's saved
+    # space beside it goes (a later --resume without --shape-space would load it)
+    beside = output.with_name(f"{output.stem}_shape_space.pt")
+    stale = bool(args.overwrite and args.shape_space and beside.is_file() and beside.resolve() != space_path.resolve())
 
     def save_space(*_: object) -> None:
         # the space the dataset's latents live in, for evaluating or transferring later;
         # saved once collect has accepted the output, so a refused resume changes nothing
-        nonlocal saved
+        nonlocal saved, stale
+        if stale:
+            beside.unlink(missing_ok=True)
+            stale = False
         if not saved:
             space.save(space_path)
             saved = True

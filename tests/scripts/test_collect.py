@@ -75,6 +75,11 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
     assert not other.exists()
     replaced = run(*common, "--overwrite", "--iterations", "1")
     assert replaced["rows"] == len(Dataset.load(output)) == 2 * 2 + 2 * 1
+    # overwritten in a given shape space, the old run's space beside the dataset goes
+    given = tmp_path / "given_space.pt"
+    given.write_bytes((tmp_path / "data_shape_space.pt").read_bytes())
+    in_given = run(*common, "--overwrite", "--iterations", "1", "--shape-space", str(given))
+    assert in_given["shape_space"] == str(given) and not (tmp_path / "data_shape_space.pt").exists()
 
 
 def test_collect_quick_on_pour(tmp_path: Path) -> None:
