@@ -73,11 +73,14 @@ def parse_args() -> Args:
          "ae_epochs": 1, "rank": 1, "threads": 1},
         seed="seed",
     )
+    if args.quick:  # (before the checks below, which then hold for the quick sizes too)
+        args.train_sizes, args.n_novel, args.n_points = "6,8", 2, 200
+        args.fit_steps, args.fit_points, args.ae_epochs = 20, 100, 50
     try:
         sizes = [int(s) for s in args.train_sizes.split(",")]
     except ValueError:
         raise SystemExit(f"--train-sizes must be comma-separated integers, e.g. 6,50; got {args.train_sizes!r}") from None
-    if not args.quick and min(sizes) <= args.n_components:
+    if min(sizes) <= args.n_components:
         raise SystemExit(
             f"--train-sizes {args.train_sizes}: PCA with --n-components {args.n_components} needs more training "
             f"spatulas than that in every set; use sizes above {args.n_components} or a smaller --n-components."
@@ -87,9 +90,6 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
-    if args.quick:
-        args.train_sizes, args.n_novel, args.n_points = "6,8", 2, 200
-        args.fit_steps, args.fit_points, args.ae_epochs = 20, 100, 50
     sizes = sorted(int(s) for s in args.train_sizes.split(","))
     torch.set_num_threads(args.threads)
 

@@ -79,3 +79,12 @@ def test_bench_cpd_refuses_counts_below_one(script_module, monkeypatch) -> None:
         monkeypatch.setattr("sys.argv", ["bench_cpd", *argv])
         with pytest.raises(SystemExit, match=message):
             module.parse_args()
+
+
+def test_reconstruction_table_checks_the_quick_sizes_against_the_components(script_module, monkeypatch) -> None:
+    module = script_module("reconstruction_table")
+    monkeypatch.setattr("sys.argv", ["reconstruction_table", "--quick", "--n-components", "6"])
+    with pytest.raises(SystemExit, match="--train-sizes 6,8: PCA with --n-components 6 needs more"):
+        module.parse_args()  # (--quick skipped the check, and PCA failed after the CPD warps)
+    monkeypatch.setattr("sys.argv", ["reconstruction_table", "--quick"])
+    assert module.parse_args().train_sizes == "6,8"
