@@ -69,7 +69,12 @@ def main() -> None:
     path = Path(args.json)
     draws: list[dict] = []
     if args.resume and path.exists():
-        recorded = json.loads(path.read_text())
+        try:
+            recorded = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise SystemExit(f"--resume: cannot read {path} as JSON ({exc}); fix it, or write to another --json.") from None
+        if not isinstance(recorded, dict) or not isinstance(recorded.get("draws"), list):
+            raise SystemExit(f'--resume: {path} holds no "draws" list; it is not a file of this script. Use another --json.')
         if recorded.get("seed") != args.seed:
             raise SystemExit(f"{path} holds draws of seed {recorded.get('seed')}, not --seed {args.seed}")
         draws = recorded["draws"]
