@@ -12,6 +12,9 @@ RAY_STAMP := $(VENV)/.sst-ray-installed
 # The torch requirement the venv was built with; rewritten only when TORCH_SPEC changes,
 # so that a new TORCH_SPEC reinstalls and an unchanged one does nothing.
 SPEC_FILE := $(VENV)/.torch-spec
+# Every other package at the version the suite and the results were run with; the torch
+# spec is passed as a constraint too, so that no later install replaces the CPU build.
+CONSTRAINTS := -c $(SPEC_FILE) -c constraints.txt
 
 .PHONY: install test demo clean FORCE
 
@@ -19,15 +22,15 @@ $(SPEC_FILE): FORCE
 	@mkdir -p $(VENV)
 	@echo '$(TORCH_SPEC)' | cmp -s - $@ || echo '$(TORCH_SPEC)' > $@
 
-$(STAMP): pyproject.toml Makefile $(SPEC_FILE)
+$(STAMP): pyproject.toml Makefile constraints.txt $(SPEC_FILE)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
-	$(PY) -m pip install --quiet -e ".[test]"
+	$(PY) -m pip install --quiet $(CONSTRAINTS) -e ".[test]"
 	touch $(STAMP)
 
 $(RAY_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet -e ".[test,ray]"
+	$(PY) -m pip install --quiet $(CONSTRAINTS) -e ".[test,ray]"
 	touch $(RAY_STAMP)
 
 install: $(STAMP)
