@@ -115,7 +115,7 @@ def test_unknown_object_lists_valid_names(env_id):
     with pytest.raises(UnknownObjectError) as err:
         env.reset(seed=0, options={"object": "no_such_thing"})
     assert all(n in str(err.value) for n in names)
-    with pytest.raises(KeyError):
+    with pytest.raises(KeyError, match=rf"object index {len(names)} is out of range; use 0..{len(names) - 1} or a name"):
         env.reset(seed=0, options={"object": len(names)})
     env.close()
 

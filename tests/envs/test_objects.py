@@ -36,12 +36,17 @@ def test_convex_pieces_are_convex_and_within_bounds(name):
     obj = get_object(name)
     lo, hi = obj.bounds
     tol = 1e-6  # the boolean union rounds vertices to float32
+    volume = 0.0
     for piece in obj.convex_pieces:
         hull = ConvexHull(piece)
-        # Every vertex of the piece lies on or inside its own hull: the piece is convex.
-        assert (piece @ hull.equations[:, :3].T + hull.equations[:, 3] <= 1e-9).all()
         assert hull.volume > 0
         assert (piece >= lo - tol).all() and (piece <= hi + tol).all()
+        volume += hull.volume
+    # PyBullet collides with each piece's hull: a non-convex piece would be filled in (a
+    # hulled cavity or bend adds volume), so the hulls must add up to the mesh's volume
+    # (measured 0.98-1.04 over the catalogue; a point set always lies in its own hull, the
+    # check this replaced)
+    assert 0.95 < volume / obj.mesh.volume < 1.06
 
 
 @pytest.mark.parametrize("name", envs.CUPS)
@@ -193,11 +198,25 @@ def test_objects_are_picklable():
     assert isinstance(back.mesh, trimesh.Trimesh)
 
 
-def test_a_random_spatula_draw_with_too_long_a_bevel_is_drawn_again():
+def test_a_random_spatula_draw_with_too_long_a_bevel_is_drawn_again(monkeypatch):
     # seed 35's 20 draws hold one whose bevel is longer than half its head, which
     # SpatulaParams refuses; generate_spatulas(20, seed=35) raised ParameterError
-    from envs.objects.spatulas import random_spatula_params
+    from envs.objects import spatulas
 
+    refused, accepted = [], []
+    real = spatulas.SpatulaParams
+
+    def counting(**values):
+        try:
+            out = real(**values)
+        except ParameterError:
+            refused.append(values)
+            raise
+        accepted.append(out)
+        return out
+
+    monkeypatch.setattr(spatulas, "SpatulaParams", counting)
     rng = np.random.default_rng(35)
-    params = [random_spatula_params(rng) for _ in range(20)]
-    assert len(params) == 20 and all(p.tip_angle >= 10.0 for p in params)
+    params = [spatulas.random_spatula_params(rng) for _ in range(20)]
+    # exactly the one refused draw was drawn again, and every draw returned is a valid one
+    assert len(refused) == 1 and params == accepted and len(params) == 20

@@ -83,6 +83,9 @@ def test_cup_sampler_rejection_work_is_bounded(name):
         np.testing.assert_array_equal(pts, obj.sample_volume(n, seed=seed))
         assert len(rng.sizes) % 3 == 0  # z, r and phi per round, all the same size
         candidates = rng.sizes[::3]
+        # (the counter sees the sampler's draws: at least the n points kept, so the
+        # bounds below cannot hold vacuously)
+        assert candidates and sum(candidates) >= n
         assert rng.sizes[1::3] == candidates == rng.sizes[2::3]
         assert sum(candidates) <= 1.3 * n / p
         rounds.append(len(candidates))

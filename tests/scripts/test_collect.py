@@ -106,11 +106,14 @@ def test_collect_passes_the_cost_model_flags(tmp_path: Path) -> None:
     bad = run(*common, "--control-nu", "3", check=False)
     assert bad.returncode != 0 and "control_nu=3.0 is not a Matern smoothness" in bad.stderr, bad.stderr[-2000:]
     assert not output.exists()  # checked before anything ran
-    run(*common, "--warm-start", "--control-nu", "1.5", "--kernel", "product")
+    # every flag at a value other than its default, so that a flag the script dropped fails
+    run(*common, "--warm-start", "--control-nu", "1.5", "--prior-mean", "worst", "--psi-features", "direction")
     stored = Dataset.load(output).config["collection"]["cost_model"]
     assert stored["warm_start"] is True and stored["control_nu"] == 1.5
+    assert stored["prior_mean"] == "worst" and stored["psi_features"] == "direction"
     model = CostModel.load(tmp_path / "data_cost_model.pt")
     assert model.config.warm_start and model.config.control_nu == 1.5
+    assert model.config.prior_mean == "worst" and model.config.psi_features == "direction"
     # a resume with other cost-model flags is refused: its fits would not continue these
     proc = run(*common, "--resume", check=False)
     assert proc.returncode != 0 and "resume: " in proc.stderr and "warm_start" in proc.stderr, proc.stderr[-2000:]

@@ -39,4 +39,5 @@ def test_demo_robustness_rejects_unknown_task() -> None:
         [sys.executable, str(ROOT / "scripts" / "demo_robustness.py"), "--task", "stir"],
         check=False, capture_output=True, text=True, timeout=120, cwd=ROOT,
     )
-    assert proc.returncode != 0 and "stir" in proc.stderr
+    assert proc.returncode != 0 and "--task 'stir' is unknown; use one of ['pour', 'scoop']" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -79,14 +79,32 @@ def test_worst_prior_mean_predicts_the_highest_cost_far_from_data(warm_start: bo
     assert learned.predict(torch.tensor([1.0, 1.0], dtype=D), far_psi)[0] < far - 0.05
 
 
-def test_warm_started_refit_matches_a_cold_fit() -> None:
+def test_warm_started_refit_matches_a_cold_fit(monkeypatch) -> None:
+    import sst_torch.cost_model as cm
+
+    starts = []  # the hyperparameters each fit starts from (the real BoTorch fit still runs)
+    real_fit = cm.fit_gpytorch_mll
+
+    def recording_fit(mll, **kwargs):
+        starts.append({k: v.clone() for k, v in mll.model.state_dict().items() if "raw_" in k})
+        return real_fit(mll, **kwargs)
+
+    monkeypatch.setattr(cm, "fit_gpytorch_mll", recording_fit)
     theta, psi, cost = data(120, seed=3)
     warm = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(warm_start=True))
     warm.fit(theta[:60], psi[:60], cost[:60])
+    first_fit = {k: v.clone() for k, v in warm.model.state_dict().items() if "raw_" in k}
     before = warm.model.covar_module.state_dict()
     warm.fit(theta[:100], psi[:100], cost[:100])
     cold = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(warm_start=False))
+    cold.fit(theta[:60], psi[:60], cost[:60])
     cold.fit(theta[:100], psi[:100], cost[:100])
+    # The warm refit starts from the first fit's hyperparameters; a cold refit starts from
+    # the defaults, as the very first fit did (a warm start that did nothing passed before)
+    assert len(starts) == 4
+    assert all(torch.equal(starts[1][k], first_fit[k]) for k in first_fit)
+    assert any(not torch.equal(starts[1][k], starts[0][k]) for k in first_fit)
+    assert all(torch.equal(starts[3][k], starts[2][k]) for k in starts[2])
     # The refit optimised the hyperparameters (they moved from the previous fit's) ...
     after = warm.model.covar_module.state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)

@@ -138,8 +138,11 @@ def test_protocol_runs_every_method_and_resumes_from_the_cache(tmp_path):
     # The collection: 2 policy objects x (2 demonstrations + 2 UCB executions).
     assert (tmp_path / "rep0_dataset.pt").is_file()
     assert rep.cost_model.num_data == 8
-    # A second run with the same settings gives the same numbers, from the cache.
+    # A second run with the same settings gives the same numbers, from the cache: it
+    # runs no simulation (the toy cost is deterministic, so equal costs alone do not say so)
+    executed = runner.n_executed
     again = run_protocol(config, runner=runner, out_dir=tmp_path, data=data, log=lambda s: None)
+    assert runner.n_executed == executed
     assert [e.cost for e in again.executions] == [e.cost for e in result.executions]
     assert [e.seed for e in again.executions] == [e.seed for e in result.executions]
     # Fig. 3: the first object's demonstration warped onto every object.

@@ -66,12 +66,16 @@ def test_act_transfers_to_a_held_out_cup(trained: tuple[ShapeSpace, CostModel]) 
     # far better than a random control (whose cost is ~1)
     assert toy_cost(HELD_OUT, psi.numpy()) < 0.5
     torch.testing.assert_close(policy.act(obs), psi)  # seeded
-    # gradient refinement never makes the chosen score worse
-    refined = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=2048, seed=1, refine_steps=30))
+    # gradient refinement improves on the best of few samples (act keeps the unrefined
+    # best among its candidates, so "never worse" alone could not fail)
+    coarse = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=64, seed=1))
+    refined = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=64, seed=1, refine_steps=30))
     theta = policy.latent(obs)
-    better = refined.act_latent(theta)
+    start, better = coarse.act_latent(theta), refined.act_latent(theta)
     with torch.no_grad():
-        assert refined.score(theta, better) <= policy.score(theta, psi) + 1e-9
+        gain = coarse.score(theta, start) - refined.score(theta, better)
+    assert gain > 0.05  # (measured 0.59 on this model)
+    assert not torch.equal(better, start)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

@@ -290,8 +290,7 @@ def test_encode_refuses_clouds_in_millimetres_or_in_another_frame(space):
 
 
 def test_bad_input_raises(space):
-    with pytest.raises(InputDataError, match="n_components=7"):
-        ShapeSpace.fit(CLOUDS[:4], config=ShapeSpaceConfig(n_components=7), canonical=0)
+    # (too many components: test_too_many_components_is_refused_before_any_registration)
     with pytest.raises(InputDataError, match="index"):
         ShapeSpace.fit(CLOUDS[:4], canonical=9)
     with pytest.raises(InputDataError):
