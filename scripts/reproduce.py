@@ -95,11 +95,15 @@ class Args(AcquisitionArgs, CostModelArgs):
 
 
 def write_csv(executions: list[Execution], path: Path) -> None:
+    """Every execution, one row each, the floats at full precision (``repr``), so that
+    ``--from-csv`` reproduces the run's summary exactly. (Runs before 2026-12-18 kept 6
+    significant digits, which could reorder close predictions: their re-summarised
+    Spearman figures differ in the fifth decimal.)"""
     buf = io.StringIO()
     writer = csv.writer(buf)
     writer.writerow(["repetition", "object", "method", "seed", "cost", "anomaly", "predicted"])
     for e in executions:
-        writer.writerow([e.repetition, e.object, e.method, e.seed, f"{e.cost:.6g}", int(e.anomaly), f"{e.predicted:.6g}"])
+        writer.writerow([e.repetition, e.object, e.method, e.seed, repr(float(e.cost)), int(e.anomaly), repr(float(e.predicted))])
     atomic_write_bytes(buf.getvalue().encode(), path)
 
 

@@ -67,11 +67,13 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     )
     again = json.loads(resummed.read_text())
     for key in ("SST-W", "FSST-W", "R-W", "SSTpartial-W"):
-        assert again[key] == pytest.approx(summary[key], abs=1e-5)  # costs in the CSV: 6 digits
-        assert again["per_object"][key][:2] == pytest.approx(summary["per_object"][key][:2], abs=1e-5)
+        # the CSV keeps every float exactly (it kept 6 digits, and a rounding tie moved a
+        # Spearman figure by 1.4e-5)
+        assert again[key] == pytest.approx(summary[key], abs=1e-12)
+        assert again["per_object"][key][:2] == pytest.approx(summary["per_object"][key][:2], abs=1e-12)
         assert summary["per_object"][key][2] == 5  # 5 test objects in the one repetition
-    for method, figures in check.items():  # the CSV keeps 6 significant digits
-        assert again["cost_model_on_test_objects"][method] == pytest.approx(figures, abs=1e-5, nan_ok=True)
+    for method, figures in check.items():
+        assert again["cost_model_on_test_objects"][method] == pytest.approx(figures, abs=1e-12, nan_ok=True)
     # A second run resumes: every simulation comes from the cache. The collections are
     # warm-started, so this holds only because each resumes from its saved cost model.
     cached = len(list((out / "cache").glob("*.json")))
