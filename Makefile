@@ -1,7 +1,8 @@
 # Two entry points: `make demo` (the main job) and `make test` (the suite).
 # Each creates .venv and installs the project into it on a fresh machine.
 # TORCH_SPEC is pinned because an unpinned torch pulls a multi-GB CUDA build;
-# override it, e.g. `make test TORCH_SPEC="torch==2.5.1"`.
+# override it, e.g. `make test TORCH_SPEC="torch==2.5.1" CONSTRAINTS_FILE=` (another torch
+# needs its own dependencies, so leave the other pins out with an empty CONSTRAINTS_FILE).
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -14,7 +15,8 @@ RAY_STAMP := $(VENV)/.sst-ray-installed
 SPEC_FILE := $(VENV)/.torch-spec
 # Every other package at the version the suite and the results were run with; the torch
 # spec is passed as a constraint too, so that no later install replaces the CPU build.
-CONSTRAINTS := -c $(SPEC_FILE) -c constraints.txt
+CONSTRAINTS_FILE ?= constraints.txt
+CONSTRAINTS := -c $(SPEC_FILE) $(if $(CONSTRAINTS_FILE),-c $(CONSTRAINTS_FILE))
 
 .PHONY: install test demo clean FORCE
 

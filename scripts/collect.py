@@ -63,7 +63,8 @@ class Args(AcquisitionArgs, CostModelArgs):
     seed: int = 0
     """Seed of every random choice."""
     output: str | None = None
-    """Dataset file; default runs/collect_<task>.pt. The cost model goes to <stem>_cost_model.pt after every batch."""
+    """Dataset file; default runs/collect_<task>.pt. The cost model goes to <stem>_cost_model.pt after every batch
+    (<name>.cost_model.pt for a file name without a suffix), the shape space to <stem>_shape_space.pt."""
     backend: str = "local"
     """Runner backend: "local" (process pool) or "ray"."""
     ray_address: str | None = None
@@ -82,6 +83,15 @@ class Args(AcquisitionArgs, CostModelArgs):
 
 def parse_args() -> Args:
     return parse_dataclass_args(Args, __doc__)
+
+
+def shape_space_path(output: Path) -> Path:
+    """Where the shape space of a dataset at ``output`` is saved (named as its cost model
+    is, :func:`~sst_torch.acquisition.model_checkpoint_path`: ``data.pt`` and ``data`` do
+    not share one)."""
+    if not output.suffix:
+        return output.with_name(f"{output.name}.shape_space.pt")
+    return output.with_name(f"{output.stem}_shape_space{output.suffix}")
 
 
 def main() -> None:
@@ -112,7 +122,7 @@ def main() -> None:
         raise SystemExit(f"--output {output} exists; pass --resume to continue it, --overwrite to replace it, or another --output.")
     if args.resume and args.overwrite:
         raise SystemExit("--resume continues the dataset at --output and --overwrite replaces it; pass one.")
-    space_path = Path(args.shape_space) if args.shape_space else output.with_name(f"{output.stem}_shape_space.pt")
+    space_path = Path(args.shape_space) if args.shape_space else shape_space_path(output)
     runner_config = RunnerConfig(
         backend=args.backend,
         n_workers=args.workers,
@@ -149,7 +159,7 @@ def main() -> None:
     saved = bool(args.shape_space) or resumed_space  # a given or resumed shape-space file is not rewritten
     # an overwritten dataset collected in a given shape space: the old dataset's saved
     # space beside it goes (a later --resume without --shape-space would load it)
-    beside = output.with_name(f"{output.stem}_shape_space.pt")
+    beside = shape_space_path(output)
     stale = bool(args.overwrite and args.shape_space and beside.is_file() and beside.resolve() != space_path.resolve())
 
     def save_space(*_: object) -> None:

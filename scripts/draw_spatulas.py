@@ -50,7 +50,7 @@ class Args:
 
 def parse_args() -> Args:
     args = parse_dataclass_args(Args, __doc__)
-    check_at_least(args, {"count": 1, "max_draws": 1}, seed="seed")
+    check_at_least(args, {"count": 1, "max_draws": 1, "seed": 0})  # (default_rng takes any seed >= 0)
     check_output_paths(files={"json": args.json})
     if args.resume and args.overwrite:
         raise SystemExit("--resume continues --json and --overwrite replaces it; give one of them, not both.")

@@ -213,6 +213,10 @@ def main() -> None:
     collection = config.to_dict() if data is None else dict(data.config.get("collection", {}))
     budget_per_object = int(collection.get("iterations", args.iterations))
     objects, held_out = choose_objects(args, order, recorded)
+    try:  # read before any simulation: FSST's features, for the features diagnostic
+        features = read_features(env_id, objects + held_out, env_module=args.env_module, seed=args.seed)
+    except KeyError:  # (the env reports no info["features"]: the diagnostic is left out)
+        features = None
     if args.shape_space:
         space = ShapeSpace.load(args.shape_space)
     else:
@@ -325,24 +329,25 @@ def main() -> None:
         )
         # the representation's share: the same data with FSST's theta, the objects'
         # hand-picked features standardised on the policy objects (no new simulation)
-        features = read_features(env_id, objects + held_out, env_module=args.env_module, seed=args.seed)
-        feature_names = tuple(next(iter(features.values())))
-        encoder = FeatureEncoder(feature_names, [features[o] for o in objects])
-        feature_theta = {o: encoder.encode(features[o]) for o in objects + held_out}
-        ftb = latent_bounds(torch.stack(list(feature_theta.values())), margin=config.cost_model.theta_margin)
+        feature_diagnostics = None  # (an env without features: no such diagnostic)
+        if features is not None:
+            feature_names = tuple(next(iter(features.values())))
+            encoder = FeatureEncoder(feature_names, [features[o] for o in objects])
+            feature_theta = {o: encoder.encode(features[o]) for o in objects + held_out}
+            ftb = latent_bounds(torch.stack(list(feature_theta.values())), margin=config.cost_model.theta_margin)
 
-        def feature_score(theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor, names: list[str]) -> float:
-            fitted = fitted_on(theta_rows, psi_rows, cost_rows, theta_bounds=ftb)
-            return spearman(*on_random(fitted, names, feature_theta))
+            def feature_score(theta_rows: torch.Tensor, psi_rows: torch.Tensor, cost_rows: torch.Tensor, names: list[str]) -> float:
+                fitted = fitted_on(theta_rows, psi_rows, cost_rows, theta_bounds=ftb)
+                return spearman(*on_random(fitted, names, feature_theta))
 
-        collected_rows = (torch.stack([feature_theta[o] for o in data.objects]), data.psi, data.model_cost)
-        n_budget = min(budget_per_object, args.n_random)
-        feature_diagnostics = {
-            "names": list(feature_names),
-            "spearman": feature_score(*collected_rows, held_out),
-            "spearman_policy_objects": feature_score(*collected_rows, objects),
-            "spearman_random_trained": {str(n_budget): feature_score(*random_rows(n_budget, feature_theta), held_out)},
-        }
+            collected_rows = (torch.stack([feature_theta[o] for o in data.objects]), data.psi, data.model_cost)
+            n_budget = min(budget_per_object, args.n_random)
+            feature_diagnostics = {
+                "names": list(feature_names),
+                "spearman": feature_score(*collected_rows, held_out),
+                "spearman_policy_objects": feature_score(*collected_rows, objects),
+                "spearman_random_trained": {str(n_budget): feature_score(*random_rows(n_budget, feature_theta), held_out)},
+            }
         # 3. GP-UCB against random sampling, same budget, from the same demonstrations
         ucb_best, random_best, demo_best = {}, {}, {}
         for o in held_out:

@@ -596,7 +596,8 @@ def collect(
     )
 
     # executions left out of the model that a warning has named so far (a resumed
-    # run's earlier session named those of the dataset it saved)
+    # run's earlier session named those of the dataset it saved; rows it saved but did
+    # not refit on before it stopped are counted as named too, and are not named again)
     warned = int((~torch.isfinite(data.model_cost)).sum())
 
     def refit() -> None:

@@ -58,6 +58,7 @@ def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, 
 )
 def test_every_script_refuses_an_output_folder_before_any_work(script_module, monkeypatch, tmp_path, script, flag) -> None:
     # each used to run its registrations, simulations or fits first and fail at the write
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # (bench_sim sets it on import: undone after)
     module = script_module(script)
     monkeypatch.setattr("sys.argv", [script, flag, str(tmp_path)])
     with pytest.raises(SystemExit, match=f"{flag} .* is a folder; give a file path"):

@@ -48,7 +48,7 @@ def test_bad_input_is_refused(tmp_path):
     zero = _run("--count", "0", "--json", str(path))
     assert zero.returncode != 0 and "--count must be at least 1" in zero.stderr
     negative = _run("--seed", "-1", "--json", str(tmp_path / "new.json"))
-    assert negative.returncode != 0 and "--seed must be at least 0" in negative.stderr
+    assert negative.returncode != 0 and "--seed must be at least 0; got -1" in negative.stderr
     # a file of another script, or not JSON, is named (they were a KeyError / a traceback)
     for content, message in [({"seed": 1}, 'holds no "draws" list'), ("{not json", "cannot read")]:
         path.write_text(content if isinstance(content, str) else json.dumps(content))

@@ -135,8 +135,8 @@ def test_quick_keeps_initial_within_its_iterations(script_module) -> None:
     assert (args.iterations, args.initial, args.n_random, args.budget) == (5, 5, 20, 5)
 
 
-def test_a_given_dataset_sets_the_reported_collection(tmp_path: Path) -> None:
-    sys.path.insert(0, str(TOY))
+def test_a_given_dataset_sets_the_reported_collection(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.syspath_prepend(str(TOY))
     import numpy as np
     import torch
     from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv
