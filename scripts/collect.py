@@ -27,6 +27,7 @@ from _cli import AcquisitionArgs, CostModelArgs, check_output_paths, parse_datac
 from sst_torch.acquisition import (
     CollectionConfig,
     collect,
+    companion_path,
     model_checkpoint_path,
     read_task,
 )
@@ -85,15 +86,6 @@ def parse_args() -> Args:
     return parse_dataclass_args(Args, __doc__)
 
 
-def shape_space_path(output: Path) -> Path:
-    """Where the shape space of a dataset at ``output`` is saved (named as its cost model
-    is, :func:`~sst_torch.acquisition.model_checkpoint_path`: ``data.pt`` and ``data`` do
-    not share one)."""
-    if not output.suffix:
-        return output.with_name(f"{output.name}.shape_space.pt")
-    return output.with_name(f"{output.stem}_shape_space{output.suffix}")
-
-
 def main() -> None:
     args = parse_args()
     env_id = args.env_id or task_env_id(args.task)
@@ -122,7 +114,7 @@ def main() -> None:
         raise SystemExit(f"--output {output} exists; pass --resume to continue it, --overwrite to replace it, or another --output.")
     if args.resume and args.overwrite:
         raise SystemExit("--resume continues the dataset at --output and --overwrite replaces it; pass one.")
-    space_path = Path(args.shape_space) if args.shape_space else shape_space_path(output)
+    space_path = Path(args.shape_space) if args.shape_space else companion_path(output, "shape_space")
     runner_config = RunnerConfig(
         backend=args.backend,
         n_workers=args.workers,
@@ -159,7 +151,7 @@ def main() -> None:
     saved = bool(args.shape_space) or resumed_space  # a given or resumed shape-space file is not rewritten
     # an overwritten dataset collected in a given shape space: the old dataset's saved
     # space beside it goes (a later --resume without --shape-space would load it)
-    beside = shape_space_path(output)
+    beside = companion_path(output, "shape_space")
     stale = bool(args.overwrite and args.shape_space and beside.is_file() and beside.resolve() != space_path.resolve())
 
     def save_space(*_: object) -> None:

@@ -21,8 +21,7 @@ import numpy as np
 from _cli import check_output_paths, parse_dataclass_args, task_env_id
 
 import envs.registration  # noqa: F401  (registers the ids)
-from envs import demos
-from envs.demos import BOUNDS, costs_on_seeds
+from envs.demos import BOUNDS, costs_on_seeds, search_seeds
 from sst_torch.atomic import atomic_json_dump
 
 
@@ -65,7 +64,7 @@ def main() -> None:
     rows = {}
     for name in names:
         for record in env.demonstration_records(name):
-            reused = sorted(set(seeds) & demos.search_seeds(args.task, record))
+            reused = sorted(set(seeds) & search_seeds(args.task, record))
             if reused:
                 print(f"warning: {name}/{record['label']} was chosen or verified on seeds {reused} measured here; "
                       "pick --first-seed outside them to measure it on new resets", file=sys.stderr)

@@ -44,6 +44,7 @@ __all__ = [
     "Dataset",
     "check_cross_demonstrations",
     "collect",
+    "companion_path",
     "model_checkpoint_path",
     "TaskSpec",
     "job_seed",
@@ -679,10 +680,17 @@ def model_checkpoint_path(output: str | PathLike[str]) -> Path:
     (no suffix) ``runs/pour_data.cost_model.pt``, so that the two never share a file; load
     it with :meth:`CostModel.load <sst_torch.cost_model.CostModel.load>`.
     """
+    return companion_path(output, "cost_model")
+
+
+def companion_path(output: str | PathLike[str], label: str) -> Path:
+    """A file saved beside the dataset at ``output``: ``data.pt`` gives
+    ``data_<label>.pt``, and ``data`` (no suffix) ``data.<label>.pt``, so that two
+    datasets never share one (see :func:`model_checkpoint_path`)."""
     output = Path(output)
     if not output.suffix:
-        return output.with_name(f"{output.name}.cost_model.pt")
-    return output.with_name(f"{output.stem}_cost_model{output.suffix}")
+        return output.with_name(f"{output.name}.{label}.pt")
+    return output.with_name(f"{output.stem}_{label}{output.suffix}")
 
 
 def _restore_model(

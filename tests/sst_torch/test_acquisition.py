@@ -281,6 +281,10 @@ def test_warm_started_collection_resumes_exactly(tmp_path: Path) -> None:
         whole, whole_model = collect(runner=runner, output=tmp_path / "whole.pt", **kw)
         assert model_checkpoint_path(tmp_path / "whole.pt") == tmp_path / "whole_cost_model.pt"
         assert model_checkpoint_path(tmp_path / "whole") == tmp_path / "whole.cost_model.pt"  # not whole.pt's
+        from sst_torch.acquisition import companion_path  # (collect.py names the shape space so)
+
+        assert companion_path(tmp_path / "whole", "shape_space") == tmp_path / "whole.shape_space.pt"
+        assert companion_path(tmp_path / "whole.pt", "shape_space") == tmp_path / "whole_shape_space.pt"
         torch.testing.assert_close(CostModel.load(tmp_path / "whole_cost_model.pt").predict(THETA["cup_c"], whole.psi)[0],
                                    whole_model.predict(THETA["cup_c"], whole.psi)[0])
         for lag in (0, 1):  # 1: killed after a round's data was saved but before its model was
