@@ -12,6 +12,7 @@ from __future__ import annotations
 import warnings
 
 import torch
+from botorch.exceptions.warnings import InputDataWarning
 from botorch.fit import fit_gpytorch_mll
 from botorch.models import SingleTaskGP
 from botorch.models.transforms import Normalize, Standardize
@@ -94,12 +95,17 @@ class RegressPolicy(Policy):
         self.latent_fit = latent_fit if latent_fit is not None else LatentFitConfig()
         self.theta, self.psi = theta, psi
         bounds = latent_bounds(theta)
-        self.model = SingleTaskGP(
-            theta,
-            psi,
-            input_transform=Normalize(d=theta.shape[1], bounds=bounds),
-            outcome_transform=Standardize(m=PSI_DIM),
-        )
+        with warnings.catch_warnings():
+            # A control coordinate that every demonstration shares (a scoop's y on the
+            # spatula's mid-plane) standardises to a constant column, which BoTorch's
+            # check reports as "not standardized"; the GP then predicts that constant.
+            warnings.simplefilter("ignore", category=InputDataWarning)
+            self.model = SingleTaskGP(
+                theta,
+                psi,
+                input_transform=Normalize(d=theta.shape[1], bounds=bounds),
+                outcome_transform=Standardize(m=PSI_DIM),
+            )
         mll = ExactMarginalLogLikelihood(self.model.likelihood, self.model)
         try:
             with warnings.catch_warnings(), torch.random.fork_rng():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
@@ -81,6 +82,21 @@ def test_regress_interpolates_one_mode(space):
     assert pred.shape == (6,)
     assert pred[0].item() == pytest.approx(psi[1, 0].item(), abs=4e-3)
     assert policy.act(space.canonical).shape == (6,)
+
+
+def test_regress_predicts_a_shared_coordinate_without_warning(space):
+    # every demonstration with the same y (a spatula's mid-plane): BoTorch's
+    # "not standardized" InputDataWarning reached the user on every scoop repetition
+    theta = space.training_latents[:4]
+    psi = 0.01 * torch.randn(4, 6, generator=torch.Generator().manual_seed(0), dtype=DTYPE)
+    psi[:, 1] = 0.0
+    psi[:, 4] = 0.02
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
+    pred = policy.act_latent(space.training_latents[5])
+    assert pred[1].item() == pytest.approx(0.0, abs=1e-9)
+    assert pred[4].item() == pytest.approx(0.02, abs=1e-9)
 
 
 def test_regress_averages_two_modes(space):
