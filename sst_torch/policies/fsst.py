@@ -12,6 +12,8 @@ from collections.abc import Mapping, Sequence
 from os import PathLike
 
 import torch
+from gpytorch.kernels import Kernel
+from gpytorch.likelihoods import Likelihood
 from torch import Tensor
 
 from sst_torch.cost_model import CostModel
@@ -146,9 +148,16 @@ class FSSTPolicy(SSTPolicy):
         _write_policy(self, path, _FORMAT, features=self.features.state_dict())
 
     @classmethod
-    def load(cls, path: str | PathLike[str]) -> FSSTPolicy:
-        """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``)."""
-        state, parts = _read_policy(path, _FORMAT, "FSSTPolicy")
+    def load(
+        cls,
+        path: str | PathLike[str],
+        *,
+        covar_module: Kernel | None = None,
+        likelihood: Likelihood | None = None,
+    ) -> FSSTPolicy:
+        """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``);
+        ``covar_module`` and ``likelihood`` as in :meth:`SSTPolicy.load`."""
+        state, parts = _read_policy(path, _FORMAT, "FSSTPolicy", covar_module=covar_module, likelihood=likelihood)
         return cls(features=FeatureEncoder.from_state_dict(state["features"]), **parts)
 
 

@@ -18,6 +18,8 @@ from os import PathLike
 from pathlib import Path
 
 import torch
+from gpytorch.kernels import Kernel
+from gpytorch.likelihoods import Likelihood
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save, load_torch_file
@@ -214,12 +216,13 @@ class SSTPolicy(Policy):
     def propose_latent(self, theta: Tensor, k: int) -> Tensor:
         r"""``k`` low-score controls at least ``min_separation`` apart, best first.
 
-        Seeds are picked greedily from the ranked samples, each at least half of
-        ``min_separation`` from the others (``max(k, refine_top)`` of them); they are
-        refined by gradient steps when ``refine_steps > 0``, so each descends into its own
-        basin of the cost; then the best are kept greedily, ``min_separation`` apart, so
-        the candidates are distinct modes (e.g. a left and a right pour). If fewer than
-        ``k`` are far enough apart, the best remaining ones fill the list.
+        The best are kept greedily from the ranked samples, ``min_separation`` apart, so
+        the candidates are distinct modes (e.g. a left and a right pour). With
+        ``refine_steps > 0``, seeds are first picked greedily, each at least half of
+        ``min_separation`` from the others (``max(k, refine_top)`` of them), and refined
+        by gradient steps, so each descends into its own basin of the cost; the
+        candidates are then kept among the refined seeds. If fewer than ``k`` are far
+        enough apart, the best remaining ones fill the list.
 
         Returns:
             A `k x 6` float64 tensor.
@@ -230,15 +233,18 @@ class SSTPolicy(Policy):
             raise ConfigError(f"k={k} exceeds n_samples={self.config.n_samples}; raise n_samples.")
         theta = _as_latent(theta, k=self.cost_model.dim_theta)
         psi, scores = self._scored(theta)
+        if not self.config.refine_steps:  # nothing moves: spread over every ranked sample
+            return self._spread_filled(psi, k)
         seeds = self._spread(psi, self.config.min_separation / 2, max(k, self.config.refine_top))
         if len(seeds) < k:  # too few samples that far apart: the best of the others fill up
             chosen = set(seeds)
             seeds += [i for i in range(psi.shape[0]) if i not in chosen][: k - len(seeds)]
-        psi, scores = psi[seeds], scores[seeds]
-        if self.config.refine_steps:
-            psi, scores = self._refine(theta, psi)
-            order = scores.argsort()
-            psi, scores = psi[order], scores[order]
+        psi, scores = self._refine(theta, psi[seeds])
+        return self._spread_filled(psi[scores.argsort()], k)
+
+    def _spread_filled(self, psi: Tensor, k: int) -> Tensor:
+        """``k`` rows of the ranked ``psi``: greedily ``min_separation`` apart, then the
+        best remaining ones where too few are."""
         keep = self._spread(psi, self.config.min_separation, k)
         rest = [i for i in range(psi.shape[0]) if i not in keep][: k - len(keep)]
         return psi[keep + rest].clone()
@@ -265,9 +271,22 @@ class SSTPolicy(Policy):
         _write_policy(self, path, _FORMAT, shape_space=self.shape_space.state_dict())
 
     @classmethod
-    def load(cls, path: str | PathLike[str]) -> SSTPolicy:
-        """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``)."""
-        state, parts = _read_policy(path, _FORMAT, "SSTPolicy")
+    def load(
+        cls,
+        path: str | PathLike[str],
+        *,
+        covar_module: Kernel | None = None,
+        likelihood: Likelihood | None = None,
+    ) -> SSTPolicy:
+        """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``).
+
+        Args:
+            path: The saved file.
+            covar_module: The cost model's kernel, when it was built with a custom one
+                (a fresh instance of the same structure; its values are loaded).
+            likelihood: Likewise for a custom likelihood.
+        """
+        state, parts = _read_policy(path, _FORMAT, "SSTPolicy", covar_module=covar_module, likelihood=likelihood)
         return cls(shape_space=ShapeSpace.from_state_dict(state["shape_space"]), **parts)
 
 
@@ -307,13 +326,25 @@ def _write_policy(policy: SSTPolicy, path: str | PathLike[str], fmt: str, **spac
     )
 
 
-def _read_policy(path: str | PathLike[str], fmt: str, kind: str) -> tuple[dict, dict[str, object]]:
-    """The saved state at ``path``, and the constructor arguments every policy shares."""
+def _read_policy(
+    path: str | PathLike[str],
+    fmt: str,
+    kind: str,
+    *,
+    covar_module: Kernel | None = None,
+    likelihood: Likelihood | None = None,
+) -> tuple[dict, dict[str, object]]:
+    """The saved state at ``path``, and the constructor arguments every policy shares
+    (the cost model rebuilt with ``covar_module`` and ``likelihood`` where it had custom ones)."""
     state = load_torch_file(path, what=f"a saved {kind}", writer=f"{kind}.save")
     if not isinstance(state, dict) or state.get("format") != fmt:
         raise InputDataError(f"{path} is not a saved {kind} (format {fmt!r}).")
+    try:
+        model = CostModel.from_state(state["cost_model"], covar_module=covar_module, likelihood=likelihood)
+    except InputDataError as exc:
+        raise InputDataError(f"{path}: {exc} ({kind}.load takes covar_module= and likelihood=)") from None
     parts = {
-        "cost_model": CostModel.from_state(state["cost_model"]),
+        "cost_model": model,
         "psi_bounds": state["psi_bounds"],
         "config": _config_from_dict(state["config"]),
     }

@@ -101,6 +101,15 @@ def test_propose_returns_distinct_modes(trained: tuple[ShapeSpace, CostModel]) -
         assert toy_cost(HELD_OUT, c.numpy()) < 0.5
     with pytest.raises(ConfigError, match="k=0"):
         policy.propose(cloud(HELD_OUT), 0)
+    # without refinement the candidates come from every ranked sample: they were kept
+    # among max(k, refine_top) seeds only half min_separation apart, so 2 came back closer
+    for s in range(4):
+        config = SSTPolicyConfig(n_samples=2048, min_separation=0.3, refine_top=1, seed=s)
+        plain = SSTPolicy(shape_space=space, cost_model=model, config=config)
+        two = plain.propose(cloud(HELD_OUT, seed=5), 2)
+        unit = (two - PSI_BOUNDS[0]) / (PSI_BOUNDS[1] - PSI_BOUNDS[0])
+        assert (unit[0] - unit[1]).norm() >= 0.3
+        torch.testing.assert_close(two[0], plain.act(cloud(HELD_OUT, seed=5)))  # the best comes first
     # so far apart that hardly two samples qualify: the best others fill the k places
     # (it returned 2 and then 1 row of the 4 asked for)
     for separation in (3.0, 4.0):
@@ -118,6 +127,24 @@ def test_save_load_one_file(trained: tuple[ShapeSpace, CostModel], tmp_path: Pat
     loaded = SSTPolicy.load(path)
     assert loaded.config == policy.config
     torch.testing.assert_close(loaded.psi_bounds, policy.psi_bounds)
+    obs = cloud(HELD_OUT, seed=3)
+    torch.testing.assert_close(loaded.act(obs), policy.act(obs))
+
+
+def test_save_load_with_a_custom_kernel(trained: tuple[ShapeSpace, CostModel], tmp_path: Path) -> None:
+    # the file saved, but SSTPolicy.load had no way to pass the kernel: it always failed
+    from gpytorch.kernels import RBFKernel, ScaleKernel
+
+    space, model = trained
+    custom = CostModel(
+        psi_bounds=PSI_BOUNDS, theta_bounds=model.theta_bounds, covar_module=ScaleKernel(RBFKernel(ard_num_dims=8))
+    ).fit(model.train_X[:, :2], model.train_X[:, 2:], model.train_Y)
+    policy = SSTPolicy(shape_space=space, cost_model=custom, config=SSTPolicyConfig(n_samples=256, seed=4))
+    path = tmp_path / "custom.pt"
+    policy.save(path)
+    with pytest.raises(InputDataError, match=r"custom kernel.*SSTPolicy.load takes covar_module="):
+        SSTPolicy.load(path)
+    loaded = SSTPolicy.load(path, covar_module=ScaleKernel(RBFKernel(ard_num_dims=8)))
     obs = cloud(HELD_OUT, seed=3)
     torch.testing.assert_close(loaded.act(obs), policy.act(obs))
 
