@@ -28,6 +28,7 @@ __all__ = [
     "protocol_splits",
     "relative_to_baseline",
     "summarise",
+    "unpaired_executions",
 ]
 
 
@@ -217,7 +218,11 @@ def relative_to_baseline(
     if not base:
         if missing_baseline == "skip":
             return {}
-        raise InputDataError(f"no finite executions of the baseline {baseline!r}")
+        raise InputDataError(
+            f"no valid executions of the baseline {baseline!r} (none ran, or all had a non-finite "
+            "cost or were flagged anomalous); run the baseline, pass include_anomalous=True to count "
+            "flagged ones, or missing_baseline='skip'"
+        )
     diffs: dict[str, dict[tuple[int, str], list[float]]] = {}
     for e in executions:
         if e.method == baseline or not math.isfinite(e.cost):

@@ -27,6 +27,7 @@ leaves it off by default.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -86,9 +87,15 @@ class TrustRegionConfig:
 
     def failures_allowed(self, q: int) -> int:
         """The failure tolerance for ``q`` proposals per round."""
+        _check_q(q)
         if self.failure_tolerance is not None:
             return self.failure_tolerance
         return math.ceil(max(4.0 / q, 6.0 / q))
+
+
+def _check_q(q: int) -> None:
+    if isinstance(q, bool) or not isinstance(q, numbers.Integral) or q < 1:
+        raise ConfigError(f"q={q!r} must be an integer >= 1 (the proposals per round).")
 
 
 def region_length(start_best: float, rounds: Sequence[Tensor], *, config: TrustRegionConfig, q: int) -> float:

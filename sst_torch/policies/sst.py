@@ -13,6 +13,7 @@ and a right pour) for a planner to choose among.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -227,8 +228,9 @@ class SSTPolicy(Policy):
         Returns:
             A `k x 6` float64 tensor.
         """
-        if not isinstance(k, int) or k < 1:
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ConfigError(f"k={k!r} must be an integer >= 1.")
+        k = int(k)
         if k > self.config.n_samples:
             raise ConfigError(f"k={k} exceeds n_samples={self.config.n_samples}; raise n_samples.")
         theta = _as_latent(theta, k=self.cost_model.dim_theta)

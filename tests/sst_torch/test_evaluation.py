@@ -128,8 +128,12 @@ def test_missing_baseline_can_be_skipped_and_counted():
     assert relative_to_baseline(ex, include_anomalous=True)["SST"][0] == pytest.approx((-0.4 + 0.2 + 0.3) / 3)
     # no valid baseline execution at all: an error by default, nothing paired when skipping
     no_warp = [e for e in ex if e.method != "WARP"]
-    with pytest.raises(InputDataError, match="no finite executions of the baseline"):
+    with pytest.raises(InputDataError, match="no valid executions of the baseline 'WARP'"):
         relative_to_baseline(no_warp)
+    # every WARP execution finite but flagged: the message said "no finite executions"
+    flagged = no_warp + [Execution(0, "A", "WARP", 7, 0.5, True)]
+    with pytest.raises(InputDataError, match="flagged anomalous.*include_anomalous=True"):
+        relative_to_baseline(flagged)
     assert relative_to_baseline(no_warp, missing_baseline="skip") == {}
     assert unpaired_executions(no_warp) == {"SST": 3}
     with pytest.raises(ConfigError, match="missing_baseline='drop'"):

@@ -101,6 +101,9 @@ def test_propose_returns_distinct_modes(trained: tuple[ShapeSpace, CostModel]) -
         assert toy_cost(HELD_OUT, c.numpy()) < 0.5
     with pytest.raises(ConfigError, match="k=0"):
         policy.propose(cloud(HELD_OUT), 0)
+    with pytest.raises(ConfigError, match="k=True"):
+        policy.propose(cloud(HELD_OUT), True)
+    assert policy.propose(cloud(HELD_OUT), np.int64(2)).shape == (2, 6)  # was refused
     # without refinement the candidates come from every ranked sample: they were kept
     # among max(k, refine_top) seeds only half min_separation apart, so 2 came back closer
     for s in range(4):

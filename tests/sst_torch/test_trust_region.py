@@ -72,6 +72,11 @@ def test_region_length_follows_turbo_rules() -> None:
     assert region_length(1.0, [torch.tensor([0.9 - 0.1 * i]) for i in range(6)], config=wide, q=1) == 3.2
     with pytest.raises(InputDataError, match="start_best is NaN"):
         region_length(math.nan, [], config=cfg, q=1)
+    # q=0 was a bare ZeroDivisionError; numpy integers are integers
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ConfigError, match=rf"q={bad!r} must be an integer >= 1"):
+            region_length(1.0, [], config=cfg, q=bad)
+    assert cfg.failures_allowed(np.int64(2)) == 3
 
 
 def test_region_box_is_centred_scaled_and_clipped() -> None:
