@@ -388,8 +388,10 @@ def search_scoop_demo(
 
 
 def best_effort(find, *args, **kwargs) -> dict[str, Any]:
-    """``find(*args, **kwargs)``; when no candidate meets the bound, the best one found,
-    marked ``"meets_bound": False`` (so a failure is recorded, not hidden)."""
+    """``find(*args, **kwargs)`` marked ``"meets_bound": True``; when no candidate meets
+    the bound, a record of the failure instead (``"label": "none"``, ``"psi"`` and
+    ``"cost"`` None, ``"meets_bound": False`` and the search's ``"error"``), so a failure
+    is recorded, not hidden."""
     try:
         return dict(find(*args, **kwargs), meets_bound=True)
     except DemoSearchError as err:  # (any other error is a bug or a bad argument: it propagates)

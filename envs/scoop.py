@@ -15,6 +15,7 @@ import pybullet
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from envs.errors import InvalidArgumentError
 from envs.sim.carrier import Carrier
 from envs.sim.loading import Material, apply_material, load_object, mesh_file
 from envs.sim.poses import lerp_positions, psi_frame, slerp, to_world
@@ -184,6 +185,21 @@ class ScoopEnv(SkillEnv):
     view = View(eye=(0.55, 0.0, 0.35), target=(0.0, 0.05, 0.12))
 
     physics: ScoopPhysics = SCOOP_PHYSICS
+
+    def _resolve_objects(self, objects):
+        out = super()._resolve_objects(objects)
+        lift = self.physics.start_position[2]
+        for obj in out.values():
+            low = float(obj.bounds[0, 2])
+            if low + lift < 0.0:
+                # the spatula would start inside the table, and the carrier would drag it through
+                raise InvalidArgumentError(
+                    f"spatula {obj.name!r} reaches {-low * 1000:.1f} mm below its frame's origin, so it would start "
+                    f"inside the table (the frame's z = 0 starts {lift * 1000:.0f} mm above it); a spatula's frame "
+                    "has its origin at the centre of the head's bottom face, x towards the tip and z the head's "
+                    "normal: move the mesh so that its head's bottom face lies at z = 0"
+                )
+        return out
 
     def _build_scene(self, world: World, obj) -> None:
         ph = self.physics

@@ -53,7 +53,9 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         (the mean over runs of the cost the patty would have had, had it stayed where it
         started), also returned.
     """
-    env = make_env(task, **({"objects": list(names)} if names else {}))
+    if isinstance(names, str):
+        raise InvalidArgumentError(f"names must be a list of object names; got the string {names!r} (use [{names!r}])")
+    env = make_env(task, **({"objects": list(names)} if names is not None else {}))
     try:
         targets = list(env.object_names)
         demos = {}
@@ -173,7 +175,8 @@ def bench_parallel(
 
     Raises:
         InvalidArgumentError: For an unknown ``task`` or a count below 1.
-        RuntimeError: If a worker fails (its error is named) or gives no result within
+        RuntimeError: If a worker fails (its error is named), dies without a result
+            (its exit code is named, within about a second), or gives no result within
             ``timeout_s``; the workers left are terminated.
     """
     if task not in ENV_OF_TASK:
@@ -193,11 +196,20 @@ def bench_parallel(
     try:
         deadline = time.monotonic() + timeout_s
         results = []
-        for _ in procs:
+        while len(results) < len(procs):
             try:
-                results.append(queue.get(timeout=max(deadline - time.monotonic(), 0.0)))
+                results.append(queue.get(timeout=min(1.0, max(deadline - time.monotonic(), 0.0))))
             except Exception as exc:  # (queue.Empty)
-                raise RuntimeError(f"bench_parallel: no result from a worker within {timeout_s} s") from exc
+                # a worker killed (a segfault, the OOM killer) reports nothing: the others
+                # would wait at the barrier, and this loop, until the timeout
+                dead = [(w, p.exitcode) for w, p in enumerate(procs) if p.exitcode not in (None, 0)]
+                if dead:
+                    raise RuntimeError(
+                        f"bench_parallel: worker {dead[0][0]} died without a result (exit code {dead[0][1]})"
+                    ) from exc
+                if time.monotonic() >= deadline:
+                    raise RuntimeError(f"bench_parallel: no result from a worker within {timeout_s} s") from exc
+                continue
             if results[-1][0] == "error":  # (the cause; the workers it released report "aborted")
                 raise RuntimeError(f"bench_parallel: a worker failed: {results[-1][1]}")
     finally:

@@ -62,6 +62,11 @@ class SkillEnv(gym.Env, EzPickle):
         camera: DepthCamera | None = None,
         render_mode: str | None = None,
     ) -> None:
+        if objects is not None and not isinstance(objects, (str, list, tuple)):
+            try:  # a generator or iterator: recorded for pickling, it would come back used up
+                objects = list(objects)
+            except TypeError:
+                pass  # (refused with its type below)
         EzPickle.__init__(
             self,
             observation_mode=observation_mode,
@@ -402,10 +407,12 @@ def _check_display() -> None:
     import os
     import sys
 
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    # PyBullet's GUI is X11 only: under Wayland it needs XWayland, which sets DISPLAY
+    if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
         raise InvalidArgumentError(
-            'render_mode="human" needs a display (DISPLAY is not set) and PyBullet\'s GUI would end '
-            'the process; use render_mode="rgb_array" for frames on a headless machine'
+            'render_mode="human" needs an X display (DISPLAY is not set; PyBullet\'s GUI is X11 only, so '
+            "under Wayland it needs XWayland) and PyBullet's GUI would end the process; use "
+            'render_mode="rgb_array" for frames on a headless machine'
         )
 
 

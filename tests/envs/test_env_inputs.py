@@ -78,6 +78,44 @@ def test_an_object_outside_the_observation_space_is_refused():
         ScoopEnv(objects=[big])
 
 
+def test_a_spatula_below_its_frame_is_refused():
+    # centred on its centroid (a common mesh frame), the head started 12 mm inside the
+    # table, the carrier dragged it through, and the cost came back as if nothing was wrong
+    from envs.objects import get_object
+
+    turner = get_object("spatula_turner")
+    mesh = turner.mesh.copy()
+    mesh.apply_translation(-mesh.centroid)
+    centred = SSTObject("centred_turner", "mesh", mesh, (np.asarray(mesh.vertices),))
+    depth = -mesh.bounds[0, 2] * 1000
+    with pytest.raises(InvalidArgumentError, match=rf"'centred_turner' reaches {depth:.1f} mm below .* bottom face lies at z = 0"):
+        ScoopEnv(objects=[centred])
+    ScoopEnv(objects=[turner]).close()  # the catalogue's frame: the head's bottom face at z = 0
+
+
+def test_actions_and_psi_of_the_wrong_shape_are_refused():
+    # numpy broadcasting made a (1,) action a (6,) psi and a (6, 1) one a (6, 6)
+    env = ScoopEnv(objects=["spatula_turner"])
+    for bad in (np.zeros(1), np.zeros((6, 1)), np.float64(0.0)):
+        with pytest.raises(InvalidActionError, match=r"6 entries along its last axis"):
+            env.action_to_psi(bad, "spatula_turner")
+        with pytest.raises(InvalidActionError, match=r"psi must have 6 entries"):
+            env.psi_to_action(bad, "spatula_turner")
+    assert env.action_to_psi(np.zeros((3, 6)), "spatula_turner").shape == (3, 6)
+    env.close()
+
+
+def test_an_env_made_from_a_generator_of_objects_pickles():
+    import copy
+    import pickle
+
+    env = ScoopEnv(objects=(n for n in ["spatula_turner", "spatula_long"]))
+    for again in (pickle.loads(pickle.dumps(env)), copy.deepcopy(env)):
+        assert again.object_names == ("spatula_turner", "spatula_long")
+        again.close()
+    env.close()
+
+
 def test_a_complex_action_is_refused():
     env = ScoopEnv()
     env.reset(seed=0, options={"object": 0})
@@ -105,6 +143,12 @@ def test_human_render_without_a_display_raises_instead_of_ending_the_process(mon
     with pytest.raises(InvalidArgumentError, match='use render_mode="rgb_array"') as caught:
         env.reset(seed=0)
     assert isinstance(caught.value, EnvError) and isinstance(caught.value, ValueError)  # as README says
+    env.close()
+    # PyBullet's GUI is X11 only: a Wayland session without XWayland ended the process
+    monkeypatch.setenv("WAYLAND_DISPLAY", "wayland-0")
+    env = ScoopEnv(render_mode="human")
+    with pytest.raises(InvalidArgumentError, match="needs XWayland"):
+        env.reset(seed=0)
     env.close()
 
 

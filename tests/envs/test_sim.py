@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -159,3 +161,44 @@ def test_bench_parallel_reports_a_failed_worker_instead_of_waiting_for_ever():
     # a worker whose reset fails (a negative seed) names its error; the other one, at the barrier, is released
     with pytest.raises(RuntimeError, match=r"a worker failed: .*(Seed|seed)"):
         bench_parallel("pour", 1, 2, seed=-1000, timeout_s=300)
+
+
+def test_transfer_grid_names_a_string_or_empty_list_of_objects():
+    from envs.errors import InvalidArgumentError
+    from envs.sim.experiments import transfer_grid
+
+    # a string was split into letters ("unknown object 'c'"); [] ran the whole catalogue
+    with pytest.raises(InvalidArgumentError, match=r"got the string 'cup_mug' \(use \['cup_mug'\]\)"):
+        transfer_grid("pour", names="cup_mug")
+    with pytest.raises(InvalidArgumentError, match="objects must name at least one object"):
+        transfer_grid("pour", names=[])
+
+
+def test_bench_parallel_names_a_worker_killed_without_a_result():
+    # a worker killed by a signal reported nothing, and the benchmark waited the whole
+    # timeout (30 min by default) while the other worker waited at the barrier
+    import multiprocessing as mp
+    import os
+    import signal
+    import threading
+    import time
+
+    from envs.sim.experiments import bench_parallel
+
+    caught = []
+
+    def run():
+        try:
+            bench_parallel("scoop", 100000, 2, timeout_s=600)
+        except RuntimeError as exc:
+            caught.append(exc)
+
+    thread = threading.Thread(target=run, daemon=True)
+    start = time.monotonic()
+    thread.start()
+    while len(mp.active_children()) < 2 and time.monotonic() - start < 60:
+        time.sleep(0.05)
+    os.kill(mp.active_children()[0].pid, signal.SIGKILL)
+    thread.join(timeout=60)
+    assert not thread.is_alive() and time.monotonic() - start < 90
+    assert caught and re.search(r"worker \d died without a result \(exit code -9\)", str(caught[0]))
