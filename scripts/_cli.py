@@ -144,6 +144,25 @@ def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = No
         raise SystemExit(f"--{seed.replace('_', '-')} must be at least 0 and below 2**32 (numpy's seed range); got {value}")
 
 
+def git_commit() -> str:
+    """The checked-out commit of these scripts, with ``+dirty`` when tracked files have changed."""
+    import subprocess
+    from pathlib import Path
+
+    try:
+        repo = Path(__file__).resolve().parent  # this checkout, wherever the script is run from
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True, cwd=repo
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, check=True, cwd=repo,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
 def check_output_paths(
     *, files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None
 ) -> None:

@@ -25,13 +25,20 @@ from __future__ import annotations
 import csv
 import io
 import json
-import subprocess
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
-from _cli import AcquisitionArgs, CostModelArgs, check_at_least, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import (
+    AcquisitionArgs,
+    CostModelArgs,
+    check_at_least,
+    check_output_paths,
+    git_commit,
+    parse_dataclass_args,
+    task_env_id,
+)
 
 from sst_torch.atomic import atomic_json_dump, atomic_write_bytes
 from sst_torch.evaluation import Execution, format_mean_ci
@@ -306,22 +313,6 @@ def plot_grid(task: str, grid: dict[str, float], path: Path) -> None:
     plt.close(fig)
 
 
-def _commit() -> str:
-    """The checked-out commit, with ``+dirty`` when tracked files have changed."""
-    try:
-        repo = Path(__file__).resolve().parent  # this script's checkout, wherever it is run from
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True, cwd=repo
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, check=True, cwd=repo,
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + ("+dirty" if dirty else "")
-
-
 def apply_quick(args: Args) -> None:
     """With ``--quick``, cap the counts at 1 repetition, 3 iterations and 2 executions (a
     smaller value given with it is kept)."""
@@ -344,7 +335,7 @@ def main() -> None:
         print(markdown_table(args.task, result))
         if args.json:
             atomic_json_dump({**result.to_json(), "task": args.task, "from_csv": args.from_csv,
-                              "commit": _commit()}, args.json)
+                              "commit": git_commit()}, args.json)
         return
     apply_quick(args)
     out = Path(args.out or f"runs/reproduce_{args.task}{'_quick' if args.quick else ''}")
@@ -379,7 +370,7 @@ def main() -> None:
         ray_address=args.ray_address,
     )
     check_same_settings(args, out)
-    commit = _commit()  # the code this run starts with
+    commit = git_commit()  # the code this run starts with
     start = time.monotonic()
     with Runner(runner_config) as runner:
         data = read_task_data(config)

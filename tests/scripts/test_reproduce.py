@@ -74,6 +74,28 @@ def test_reproduce_quick_writes_every_output(tmp_path):
         assert summary["per_object"][key][2] == 5  # 5 test objects in the one repetition
     for method, figures in check.items():
         assert again["cost_model_on_test_objects"][method] == pytest.approx(figures, abs=1e-12, nan_ok=True)
+    # SST's settings chosen on the run's policy spatulas alone (leave one out), from
+    # its collection; its simulations go to their own cache, not the run's
+    chosen = tmp_path / "select.json"
+    run_cache = sorted(p.name for p in (out / "cache").iterdir())
+    subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "select_sst.py"), "--run", str(out), "--quick", "--no-progress",
+         "--workers", "2", "--success-below", "0.05", "--json", str(chosen)],
+        check=True, cwd=ROOT, timeout=600,
+    )
+    selection = json.loads(chosen.read_text())
+    names = ["data_candidates=0,kappa=0.25", "data_candidates=1024,kappa=0.25"]
+    assert list(selection["summary"]) == names and selection["best"] in names
+    policy = {r["object"] for r in rows}.isdisjoint({f["object"] for f in selection["folds"]})  # no test object
+    assert policy and len(selection["folds"]) == 2 * len({f["object"] for f in selection["folds"]}) >= 4
+    for fold in selection["folds"]:
+        assert len(fold["costs"]) == 2 and fold["repetition"] == 0
+    for name in names:
+        valid = [c for f in selection["folds"] if f["setting"] == name for c, a in zip(f["costs"], f["anomaly"]) if not a]
+        assert selection["summary"][name]["mean_cost"] == pytest.approx(sum(valid) / len(valid))
+    assert sorted(p.name for p in (out / "cache").iterdir()) == run_cache
+    # (two settings that chose the same control share its simulation)
+    assert 0 < len(list((out / "select_cache").glob("*.json"))) <= 2 * len(selection["folds"])
     # A second run resumes: every simulation comes from the cache. The collections are
     # warm-started, so this holds only because each resumes from its saved cost model.
     cached = len(list((out / "cache").glob("*.json")))

@@ -1,0 +1,36 @@
+"""Argument checks of ``scripts/select_sst.py`` (its run is tested with reproduce.py's
+quick run, in test_reproduce.py)."""
+
+from __future__ import annotations
+
+import pytest
+
+
+def test_bad_arguments_are_named_before_any_work(tmp_path, script_module):
+    select = script_module("select_sst")
+    with pytest.raises(SystemExit, match="--run is required"):
+        select.parse_args([])
+    with pytest.raises(SystemExit, match="does not exist"):
+        select.parse_args(["--run", str(tmp_path / "nowhere")])
+    with pytest.raises(SystemExit, match="holds no rep<i>_dataset.pt"):
+        select.parse_args(["--run", str(tmp_path)])
+    for name in ("rep0_dataset.pt", "rep2_dataset.pt", "rep0_dataset_cost_model.pt"):
+        (tmp_path / name).write_bytes(b"")
+    assert list(select.datasets_of(str(tmp_path), "")) == [0, 2]  # not the model beside it
+    assert list(select.datasets_of(str(tmp_path), "2")) == [2]
+    with pytest.raises(SystemExit, match=r"--repetitions \[1\] are not in"):
+        select.parse_args(["--run", str(tmp_path), "--repetitions", "0,1"])
+    with pytest.raises(SystemExit, match="--data-candidates 'a,b' must be comma-separated ints"):
+        select.parse_args(["--run", str(tmp_path), "--data-candidates", "a,b"])
+    with pytest.raises(SystemExit, match="--kappa is empty"):
+        select.parse_args(["--run", str(tmp_path), "--kappa", ","])
+    with pytest.raises(SystemExit, match="--executions must be at least 1"):
+        select.parse_args(["--run", str(tmp_path), "--executions", "0"])
+    with pytest.raises(SystemExit, match="--repetitions selects among"):
+        select.parse_args(["--run", str(tmp_path / "rep0_dataset.pt"), "--repetitions", "0"])
+    with pytest.raises(SystemExit, match="is a folder"):
+        select.parse_args(["--run", str(tmp_path), "--json", str(tmp_path)])
+    assert select.parse_args(["--run", str(tmp_path)]).data_candidates == "0,1024"
+    # an invalid setting is named (a negative data_candidates)
+    with pytest.raises(SystemExit, match="data_candidates=-1"):
+        select.main(["--run", str(tmp_path / "rep0_dataset.pt"), "--data-candidates", "-1"])
