@@ -15,6 +15,7 @@ interrupted run resumes. Example::
 
 from __future__ import annotations
 
+import math
 import re
 import time
 from dataclasses import asdict, dataclass
@@ -58,12 +59,15 @@ class Args:
 
 
 def _numbers(text: str, flag: str, kind: type) -> list:
+    example = {int: "0,1024", float: "0.25,0"}[kind]
     try:
         values = [kind(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise SystemExit(f"--{flag} {text!r} must be comma-separated {kind.__name__}s, e.g. 0,1024.") from None
+        raise SystemExit(f"--{flag} {text!r} must be comma-separated {kind.__name__}s, e.g. {example}.") from None
     if not values:
-        raise SystemExit(f"--{flag} is empty; give at least one value.")
+        raise SystemExit(f"--{flag} is empty; give at least one value, e.g. {example}.")
+    if len(set(values)) < len(values):
+        raise SystemExit(f"--{flag} {text!r} repeats a value; give each once.")
     return values
 
 
@@ -128,27 +132,27 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"a setting is invalid: {exc}") from None
     run = Path(args.run)
     cache = args.cache_dir or str(run / "select_cache" if run.is_dir() else run.with_name(run.stem + "_select_cache"))
-    runner = Runner(RunnerConfig(
+    folds, results = [], []
+    with Runner(RunnerConfig(
         backend=args.backend, n_workers=args.workers, cache_dir=cache,
         progress=not args.no_progress, ray_address=args.ray_address,
-    ))
-    folds, results = [], []
-    for rep, path in datasets.items():
-        out = leave_one_object_out(
-            Dataset.load(path), settings, runner=runner, executions=args.executions, seed=derive_seed(args.seed, rep, 19)
-        )
-        results += out
-        folds += [{"repetition": rep, **asdict(r)} for r in out]
-        print(f"[rep {rep}] " + ", ".join(
-            f"{r.object} {r.setting}: {sum(r.valid_costs) / max(len(r.valid_costs), 1):.3f}" for r in out
-        ), flush=True)
+    )) as runner:
+        for rep, path in datasets.items():
+            out = leave_one_object_out(
+                Dataset.load(path), settings, runner=runner, executions=args.executions,
+                seed=derive_seed(args.seed, rep, 19),
+            )
+            results += out
+            folds += [{"repetition": rep, "dataset": str(path), **asdict(r)} for r in out]
+            print(f"[rep {rep}] " + ", ".join(f"{r.object} {r.setting}: {_mean(r.valid_costs)}" for r in out), flush=True)
     summary = summarise_folds(results, success_below=args.success_below)
-    best = min(summary, key=lambda s: summary[s]["mean_cost"])
+    # (a setting without any valid execution has no mean: it ranks last)
+    best = min(summary, key=lambda s: summary[s]["mean_cost"] if math.isfinite(summary[s]["mean_cost"]) else math.inf)
     for name, s in summary.items():
         d, ci, n = s["minus_reference"]
         share = f", below {args.success_below:g}: {s['success_share']:.3f}" if args.success_below is not None else ""
-        print(f"{name}: mean cost {s['mean_cost']:.3f} (n={s['n']}{share}); minus the first {d:+.3f} ± {ci:.3f} "
-              f"over {n} folds")
+        print(f"{name}: mean cost {s['mean_cost']:.3f} (n={s['n']}{share}; left out: {s['anomalous']} anomalous, "
+              f"{s['failed']} failed); minus the first {d:+.3f} ± {ci:.3f} over {n} folds")
     print(f"lowest mean cost: {best}")
     result = {
         "run": args.run, "repetitions": list(datasets), "commit": git_commit(), "args": asdict(args),
@@ -158,6 +162,10 @@ def main(argv: list[str] | None = None) -> dict:
     if args.json:
         write_json_atomic(args.json, result)
     return result
+
+
+def _mean(costs: list[float]) -> str:
+    return f"{sum(costs) / len(costs):.3f}" if costs else "n/a (no valid execution)"
 
 
 if __name__ == "__main__":

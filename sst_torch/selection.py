@@ -6,9 +6,15 @@ collected :class:`~sst_torch.acquisition.Dataset` is left out in turn: the cost 
 (the collection's own settings, fitted cold) is fitted on the other objects' rows, and
 each candidate :class:`~sst_torch.policies.sst.SSTPolicyConfig` chooses controls for
 the left-out object from its latent, which are executed with fresh reset seeds. The
-left-out object is then a new shape to the model, as a test object is, and its own
-collected data play no part. The candidates share each fold's model, its controls' seeds
-and its reset seeds, so their costs are paired per fold.
+left-out object is then a new shape to the cost model, as a test object is, and its
+own collected data play no part. The candidates share each fold's model, its controls'
+seeds and its reset seeds, so their costs are paired per fold.
+
+Two differences from the test phase remain: the left-out object's latent is its own
+training latent (a test object's comes from registering its cloud, with that error),
+and the latent bounds include it. Folds of one collection share its other objects'
+data, and an object may be a policy object in several collections, so intervals that
+treat folds as independent are optimistic.
 
 Settings that change the collection itself (the kernel, ``psi_features``, the
 acquisition) are not compared here: each needs its own collection; compare them with
@@ -20,7 +26,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
@@ -50,6 +56,8 @@ class FoldResult:
         psi: The executed controls, ``executions x 6`` (clipped to the object's box).
         costs: Their simulated costs (NaN: a failed simulation).
         anomaly: Whether the env flagged each simulation as anomalous.
+        seeds: The reset seed of each simulation (the same for every setting).
+        policy_seeds: The policy's seed for each control (the same for every setting).
     """
 
     object: str
@@ -57,6 +65,8 @@ class FoldResult:
     psi: list[list[float]]
     costs: list[float]
     anomaly: list[bool]
+    seeds: list[int] = field(default_factory=list)
+    policy_seeds: list[int] = field(default_factory=list)
 
     @property
     def valid_costs(self) -> list[float]:
@@ -139,31 +149,35 @@ def leave_one_object_out(
         theta = dataset.theta[rows[0]]
         box = torch.tensor(boxes[name], dtype=DTYPE) if name in boxes else psi_bounds
         space = _FeatureSpace(theta.shape[0])  # the latent is known: only act_latent is used
-        labels, jobs = [], []
+        policy_seeds = [derive_seed(seed, i, e, _POLICY_TAG) for e in range(executions)]
+        resets = [derive_seed(seed, i, e, _RESET_TAG) for e in range(executions)]  # the same for every setting
+        chosen: dict[str, list[list[float]]] = {}
+        jobs = []
         for setting, config in settings.items():
+            chosen[setting] = []
             for e in range(executions):
                 policy = SSTPolicy(
                     shape_space=space,  # type: ignore[arg-type]
                     cost_model=model,
                     psi_bounds=box,
-                    config=replace(config, seed=derive_seed(seed, i, e, _POLICY_TAG)),
+                    config=replace(config, seed=policy_seeds[e]),
                 )
                 psi = torch.clamp(policy.act_latent(theta), box[0], box[1])
-                labels.append((setting, psi.tolist()))
+                chosen[setting].append(psi.tolist())
                 jobs.append(
                     Job(
-                        collection["env_id"], name, tuple(psi.tolist()),
-                        seed=derive_seed(seed, i, e, _RESET_TAG),  # the same resets for every setting
+                        collection["env_id"], name, tuple(psi.tolist()), seed=resets[e],
                         env_kwargs=dict(collection.get("env_kwargs", {})),
                         env_module=collection.get("env_module", "envs"),
                     )
                 )
-        ran = runner.run(jobs)
+        ran = iter(runner.run(jobs))
         for setting in settings:
-            mine = [(p, r) for (s, p), r in zip(labels, ran) if s == setting]
+            mine = [next(ran) for _ in range(executions)]
             results.append(
                 FoldResult(
-                    name, setting, [p for p, _ in mine], [float(r.cost) for _, r in mine], [bool(r.anomaly) for _, r in mine]
+                    name, setting, chosen[setting], [float(r.cost) for r in mine], [bool(r.anomaly) for r in mine],
+                    seeds=resets, policy_seeds=policy_seeds,
                 )
             )
     return results
@@ -181,10 +195,13 @@ def summarise_folds(
         success_below: Also report the share of executions with a cost below this.
 
     Returns:
-        For each setting: ``mean_cost`` and ``n`` (valid executions), ``fold_means``,
+        For each setting: ``mean_cost`` and ``n`` over its valid executions (finite, not
+        flagged anomalous), ``anomalous`` and ``failed`` (non-finite) counts, which those
+        figures leave out, ``fold_means`` (None for a fold without a valid execution),
         ``minus_reference`` (mean and 95 % half-width over the folds where both have a
         valid execution, and that count of folds) and, with ``success_below``,
-        ``success_share``.
+        ``success_share`` (of the valid executions) and ``success_share_all`` (of every
+        execution, an anomalous or failed one counting as no success).
     """
     settings = list(dict.fromkeys(r.setting for r in results))
     if not settings:
@@ -200,13 +217,17 @@ def summarise_folds(
     for s in settings:
         costs = [c for r in results if r.setting == s for c in r.valid_costs]
         pairs = [a - b for a, b in zip(means[s], means[reference]) if a is not None and b is not None]
+        mine = [r for r in results if r.setting == s]
         entry: dict[str, Any] = {
             "mean_cost": sum(costs) / len(costs) if costs else math.nan,
             "n": len(costs),
+            "anomalous": sum(a for r in mine for a in r.anomaly),
+            "failed": sum(not math.isfinite(c) for r in mine for c in r.costs),
             "fold_means": means[s],
             "minus_reference": [*mean_ci(pairs), len(pairs)] if pairs else [math.nan, math.nan, 0],
         }
         if success_below is not None:
             entry["success_share"] = sum(c < success_below for c in costs) / len(costs) if costs else math.nan
+            entry["success_share_all"] = sum(c < success_below for c in costs) / sum(len(r.costs) for r in mine)
         out[s] = entry
     return out

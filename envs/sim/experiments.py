@@ -139,9 +139,10 @@ def bench_episodes(task: str, episodes: int, *, seed: int = 0, warmup: bool = Tr
     return times
 
 
-def _worker(task: str, episodes: int, seed: int, barrier, queue) -> None:
-    """One :func:`bench_parallel` worker: puts ``("ok", seconds)``, ``("error", message)``,
-    or ``("aborted", message)`` when another worker's failure broke the barrier."""
+def _worker(task: str, episodes: int, seed: int, barrier, queue, index: int = 0) -> None:
+    """One :func:`bench_parallel` worker: puts ``(index, "ok", seconds)``, ``(index,
+    "error", message)``, or ``(index, "aborted", message)`` when another worker's failure
+    broke the barrier."""
     env = None
     try:
         env = make_env(task)
@@ -154,11 +155,11 @@ def _worker(task: str, episodes: int, seed: int, barrier, queue) -> None:
         for name, action, s in plan:
             env.reset(seed=s, options={"object": name})
             env.step(action)
-        queue.put(("ok", time.perf_counter() - t0))
+        queue.put((index, "ok", time.perf_counter() - t0))
     except threading.BrokenBarrierError:
-        queue.put(("aborted", "another worker failed before the timed episodes"))
+        queue.put((index, "aborted", "another worker failed before the timed episodes"))
     except BaseException as exc:  # (reported to the parent, which would otherwise wait for ever)
-        queue.put(("error", f"{type(exc).__name__}: {exc}"))
+        queue.put((index, "error", f"{type(exc).__name__}: {exc}"))
         barrier.abort()  # (the other workers stop waiting at the barrier)
     finally:
         if env is not None:
@@ -188,21 +189,26 @@ def bench_parallel(
     barrier = ctx.Barrier(workers)
     queue = ctx.Queue()
     procs = [
-        ctx.Process(target=_worker, args=(task, episodes_per_worker, seed + 1000 * w, barrier, queue))
+        ctx.Process(target=_worker, args=(task, episodes_per_worker, seed + 1000 * w, barrier, queue, w))
         for w in range(workers)
     ]
     for p in procs:
         p.start()
     try:
         deadline = time.monotonic() + timeout_s
-        results = []
+        results, reported = [], set()
         while len(results) < len(procs):
             try:
-                results.append(queue.get(timeout=min(1.0, max(deadline - time.monotonic(), 0.0))))
+                w, kind, value = queue.get(timeout=min(1.0, max(deadline - time.monotonic(), 0.0)))
+                results.append((kind, value))
+                reported.add(w)
             except Exception as exc:  # (queue.Empty)
                 # a worker killed (a segfault, the OOM killer) reports nothing: the others
-                # would wait at the barrier, and this loop, until the timeout
-                dead = [(w, p.exitcode) for w, p in enumerate(procs) if p.exitcode not in (None, 0)]
+                # would wait at the barrier, and this loop, until the timeout (one that
+                # reported and then crashed on exit is not blamed)
+                dead = [
+                    (w, p.exitcode) for w, p in enumerate(procs) if w not in reported and p.exitcode not in (None, 0)
+                ]
                 if dead:
                     raise RuntimeError(
                         f"bench_parallel: worker {dead[0][0]} died without a result (exit code {dead[0][1]})"

@@ -189,16 +189,20 @@ def test_bench_parallel_names_a_worker_killed_without_a_result():
 
     def run():
         try:
-            bench_parallel("scoop", 100000, 2, timeout_s=600)
+            bench_parallel("scoop", 100000, 2, timeout_s=120)
         except RuntimeError as exc:
             caught.append(exc)
 
+    before = {p.pid for p in mp.active_children()}  # (another test's children are not the bench's)
     thread = threading.Thread(target=run, daemon=True)
     start = time.monotonic()
     thread.start()
-    while len(mp.active_children()) < 2 and time.monotonic() - start < 60:
+    workers = []
+    while len(workers) < 2 and time.monotonic() - start < 60:
         time.sleep(0.05)
-    os.kill(mp.active_children()[0].pid, signal.SIGKILL)
+        workers = [p for p in mp.active_children() if p.pid not in before]
+    assert len(workers) == 2
+    os.kill(workers[0].pid, signal.SIGKILL)
     thread.join(timeout=60)
     assert not thread.is_alive() and time.monotonic() - start < 90
     assert caught and re.search(r"worker \d died without a result \(exit code -9\)", str(caught[0]))

@@ -85,11 +85,13 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     )
     selection = json.loads(chosen.read_text())
     names = ["data_candidates=0,kappa=0.25", "data_candidates=1024,kappa=0.25"]
-    assert list(selection["summary"]) == names and selection["best"] in names
+    assert list(selection["summary"]) == names
+    assert selection["best"] == min(names, key=lambda n: selection["summary"][n]["mean_cost"])
     policy = {r["object"] for r in rows}.isdisjoint({f["object"] for f in selection["folds"]})  # no test object
     assert policy and len(selection["folds"]) == 2 * len({f["object"] for f in selection["folds"]}) >= 4
     for fold in selection["folds"]:
-        assert len(fold["costs"]) == 2 and fold["repetition"] == 0
+        assert len(fold["costs"]) == 2 and fold["repetition"] == 0 and fold["dataset"].endswith("rep0_dataset.pt")
+        assert len(set(fold["seeds"])) == 2  # replayable: each execution's reset seed
     for name in names:
         valid = [c for f in selection["folds"] if f["setting"] == name for c, a in zip(f["costs"], f["anomaly"]) if not a]
         assert selection["summary"][name]["mean_cost"] == pytest.approx(sum(valid) / len(valid))

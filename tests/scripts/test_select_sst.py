@@ -22,6 +22,8 @@ def test_bad_arguments_are_named_before_any_work(tmp_path, script_module):
         select.parse_args(["--run", str(tmp_path), "--repetitions", "0,1"])
     with pytest.raises(SystemExit, match="--data-candidates 'a,b' must be comma-separated ints"):
         select.parse_args(["--run", str(tmp_path), "--data-candidates", "a,b"])
+    with pytest.raises(SystemExit, match="--kappa '0.25,0.250' repeats a value"):
+        select.parse_args(["--run", str(tmp_path), "--kappa", "0.25,0.250"])
     with pytest.raises(SystemExit, match="--kappa is empty"):
         select.parse_args(["--run", str(tmp_path), "--kappa", ","])
     with pytest.raises(SystemExit, match="--executions must be at least 1"):

@@ -73,6 +73,22 @@ def test_each_setting_runs_on_each_left_out_object(collection: Dataset, baseline
     # the seed is honoured: the same controls again
     again = _run(collection)
     assert [r.psi for r in again] == [r.psi for r in results]
+    # the settings are paired: the same reset and policy seeds, so two identical
+    # settings under two names execute the same controls at the same costs
+    assert all(r.seeds == results[0].seeds and len(set(r.seeds)) == 3 for r in results if r.object == "cup_a")
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner:
+        twins = leave_one_object_out(
+            collection, {"one": SETTINGS["uniform"], "two": SETTINGS["uniform"]}, runner=runner, executions=3,
+            seed=5, objects=["cup_b"],
+        )
+    assert twins[0].psi == twins[1].psi and twins[0].costs == twins[1].costs
+    assert twins[0].psi == next(r.psi for r in results if r.object == "cup_b" and r.setting == "uniform")
+    # another seed, other controls
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner:
+        other = leave_one_object_out(
+            collection, SETTINGS, runner=runner, executions=3, seed=6, objects=["cup_b"]
+        )
+    assert other[0].psi != twins[0].psi and other[0].seeds != twins[0].seeds
 
 
 def test_the_left_out_objects_own_data_play_no_part(collection: Dataset, baseline: list[FoldResult]) -> None:
@@ -98,6 +114,8 @@ def test_summary_pairs_folds_and_leaves_invalid_executions_out() -> None:
         FoldResult("b", "y", [[0.0] * 6] * 2, [0.0, 0.2], [False, False]),
     ]
     s = summarise_folds(results, success_below=0.15)
+    assert (s["x"]["anomalous"], s["x"]["failed"], s["y"]["anomalous"], s["y"]["failed"]) == (0, 1, 1, 0)
+    assert s["y"]["success_share_all"] == pytest.approx(2 / 5)  # the anomalous one is no success
     assert s["x"]["n"] == 4 and s["x"]["mean_cost"] == pytest.approx(0.5)
     assert s["y"]["n"] == 4 and s["y"]["mean_cost"] == pytest.approx(0.15)
     assert s["y"]["fold_means"] == pytest.approx([0.2, 0.1])
