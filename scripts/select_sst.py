@@ -96,6 +96,21 @@ def datasets_of(run: str, repetitions: str) -> dict[int, Path]:
     return dict(sorted(found.items()))
 
 
+def settings_of(data_candidates: str, kappa: str) -> dict:
+    """Every combination of the flags' values, as named :class:`SSTPolicyConfig`."""
+    from sst_torch.errors import ConfigError
+    from sst_torch.policies.sst import SSTPolicyConfig
+
+    try:
+        return {
+            f"data_candidates={d},kappa={k!r}": SSTPolicyConfig(data_candidates=d, kappa=k)
+            for d in _numbers(data_candidates, "data-candidates", int)
+            for k in _numbers(kappa, "kappa", float)
+        }
+    except ConfigError as exc:
+        raise SystemExit(f"a setting is invalid: {exc}") from None
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     """The arguments, checked before any fit or simulation."""
     args = parse_dataclass_args(Args, __doc__, argv)
@@ -112,24 +127,15 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     from sst_torch.acquisition import Dataset, derive_seed
-    from sst_torch.errors import ConfigError
-    from sst_torch.policies.sst import SSTPolicyConfig
     from sst_torch.runner import Runner, RunnerConfig
     from sst_torch.selection import leave_one_object_out, summarise_folds
 
-    start = time.time()
+    start, commit = time.time(), git_commit()  # (the code this run starts with)
     datasets = datasets_of(args.run, args.repetitions)
     if args.quick:
         datasets = dict(list(datasets.items())[:1])
         args.executions = min(args.executions, 2)
-    try:
-        settings = {
-            f"data_candidates={d},kappa={k:g}": SSTPolicyConfig(data_candidates=d, kappa=k)
-            for d in _numbers(args.data_candidates, "data-candidates", int)
-            for k in _numbers(args.kappa, "kappa", float)
-        }
-    except ConfigError as exc:
-        raise SystemExit(f"a setting is invalid: {exc}") from None
+    settings = settings_of(args.data_candidates, args.kappa)
     run = Path(args.run)
     cache = args.cache_dir or str(run / "select_cache" if run.is_dir() else run.with_name(run.stem + "_select_cache"))
     folds, results = [], []
@@ -155,7 +161,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"{s['failed']} failed); minus the first {d:+.3f} ± {ci:.3f} over {n} folds")
     print(f"lowest mean cost: {best}")
     result = {
-        "run": args.run, "repetitions": list(datasets), "commit": git_commit(), "args": asdict(args),
+        "run": args.run, "repetitions": list(datasets), "commit": commit, "args": asdict(args),
         "settings": {n: asdict(c) for n, c in settings.items()}, "summary": summary, "best": best,
         "folds": folds, "wall_s": round(time.time() - start, 1),
     }

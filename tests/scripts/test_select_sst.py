@@ -33,6 +33,10 @@ def test_bad_arguments_are_named_before_any_work(tmp_path, script_module):
     with pytest.raises(SystemExit, match="is a folder"):
         select.parse_args(["--run", str(tmp_path), "--json", str(tmp_path)])
     assert select.parse_args(["--run", str(tmp_path)]).data_candidates == "0,1024"
+    # kappas that print alike at 6 digits are still two settings (their names were both 'kappa=0.25')
+    names = list(select.settings_of("0,1024", "0.25,0.2500001"))
+    assert names == ["data_candidates=0,kappa=0.25", "data_candidates=0,kappa=0.2500001",
+                     "data_candidates=1024,kappa=0.25", "data_candidates=1024,kappa=0.2500001"]
     # an invalid setting is named (a negative data_candidates)
     with pytest.raises(SystemExit, match="data_candidates=-1"):
         select.main(["--run", str(tmp_path / "rep0_dataset.pt"), "--data-candidates", "-1"])
