@@ -117,8 +117,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if not args.run:
         raise SystemExit("--run is required: a reproduce.py --out folder or a collect.py dataset.")
     check_at_least(args, {"executions": 1, "seed": 0})
-    _numbers(args.data_candidates, "data-candidates", int)
-    _numbers(args.kappa, "kappa", float)
+    settings_of(args.data_candidates, args.kappa)  # (each value, and each setting, checked)
     datasets_of(args.run, args.repetitions)
     check_output_paths(files={"json": args.json or None}, folders={"cache-dir": args.cache_dir or None})
     return args

@@ -215,9 +215,9 @@ def summarise_folds(
         means[r.setting].append(sum(valid) / len(valid) if valid else None)
     out: dict[str, dict[str, Any]] = {}
     for s in settings:
-        costs = [c for r in results if r.setting == s for c in r.valid_costs]
-        pairs = [a - b for a, b in zip(means[s], means[reference]) if a is not None and b is not None]
         mine = [r for r in results if r.setting == s]
+        costs = [c for r in mine for c in r.valid_costs]
+        pairs = [a - b for a, b in zip(means[s], means[reference]) if a is not None and b is not None]
         entry: dict[str, Any] = {
             "mean_cost": sum(costs) / len(costs) if costs else math.nan,
             "n": len(costs),
