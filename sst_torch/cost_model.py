@@ -737,7 +737,10 @@ def compare_kernels(
 
     Returns:
         For each kernel (or each name of ``configs``): ``rmse``, ``nlpd`` (mean negative log predictive density, with
-        the fitted noise) and ``spearman`` of the held-out predictions.
+        the fitted noise) and ``spearman`` of the held-out predictions, and ``failed_folds``, the number of folds
+        whose hyperparameter fit failed. Such a fold is scored with the initial hyperparameters (what
+        :meth:`CostModel.fit` keeps on a first fit), and a :class:`~sst_torch.errors.ModelFitWarning` names the
+        setting and the count.
     """
     X = _inputs(theta, psi)
     cost = torch.as_tensor(cost, dtype=DTYPE).reshape(-1)
@@ -768,7 +771,7 @@ def compare_kernels(
         configs = {name: CostModelConfig(kernel=name, psi_features=psi_features) for name in kernels}
     out: dict[str, dict[str, float]] = {}
     for name, config in configs.items():
-        mus, sds, noises, ys = [], [], [], []
+        mus, sds, noises, ys, failed = [], [], [], [], 0
         tb = latent_bounds(X[:, :k], margin=config.theta_margin)  # (one box per config, shared by its folds)
         for f in folds.unique():
             test = folds == f
@@ -776,6 +779,7 @@ def compare_kernels(
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ModelFitWarning)
                 m.fit(X[~test, :k], X[~test, k:], cost[~test])
+            failed += not m.last_fit_ok
             with torch.no_grad():
                 mu, sd = m.predict(X[test, :k], X[test, k:])
                 noise = m.model.likelihood.noise.reshape(()) * m.model.outcome_transform.stdvs.reshape(()) ** 2
@@ -790,7 +794,16 @@ def compare_kernels(
             "rmse": float(((y - mu) ** 2).mean().sqrt()),
             "nlpd": float(nlpd.mean()),
             "spearman": spearman(mu, y),
+            "failed_folds": failed,
         }
+        if failed:
+            warnings.warn(
+                f"compare_kernels: the hyperparameter fit of {name!r} failed on {failed} of "
+                f"{len(mus)} folds; those folds are scored with the initial hyperparameters, "
+                "so its figures understate what the setting can do.",
+                ModelFitWarning,
+                stacklevel=2,
+            )
     return out
 
 

@@ -34,6 +34,7 @@ import multiprocessing as mp
 import numbers
 import os
 import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
@@ -261,8 +262,21 @@ STARTUP_LIMIT_S = 300.0
 _RAY_ENVS: dict[str, Any] = {}
 
 
-def _ray_execute(job: Job) -> dict[str, Any]:
-    return execute_job(job, _RAY_ENVS)
+#: Exit status of a Ray worker whose job ran past ``job_timeout_s``.
+_RAY_TIMEOUT_EXIT = 124
+
+
+def _ray_execute(job: Job, timeout_s: float | None = None) -> dict[str, Any]:
+    if timeout_s is None:
+        return execute_job(job, _RAY_ENVS)
+    # A simulation stuck in PyBullet's C code cannot be interrupted from Python: as in
+    # the local pool, the job's process ends, and Ray replaces the worker.
+    watchdog = threading.Timer(timeout_s, os._exit, args=(_RAY_TIMEOUT_EXIT,))
+    watchdog.daemon = True
+    try:
+        return execute_job(job, _RAY_ENVS, on_ready=watchdog.start)
+    finally:
+        watchdog.cancel()
 
 
 @dataclass(frozen=True)
@@ -284,7 +298,9 @@ class RunnerConfig:
             and gets an error result; None means no limit. It counts from the moment the
             worker's env is ready, so a fresh worker's start-up (imports, building the
             env) does not count; that may take up to :data:`STARTUP_LIMIT_S` more.
-            Ignored by ``backend="ray"``.
+            With ``backend="ray"`` the task ends its own worker process when the limit
+            passes (Ray starts another), and the job's error names the limit; there the
+            start-up has no limit.
         ray_address: Address for ``ray.init``; None starts (or joins) a local instance.
             Only with ``backend="ray"``.
     """
@@ -535,7 +551,8 @@ class Runner:
         if not ray.is_initialized():
             ray.init(address=self.config.ray_address, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(max_retries=0)(_ray_execute)
-        refs = {remote.remote(job): job for job in jobs}
+        timeout = self.config.job_timeout_s
+        refs = {remote.remote(job, timeout): job for job in jobs}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:
@@ -543,5 +560,11 @@ class Runner:
                 try:
                     raw = ray.get(ref)
                 except Exception as exc:  # noqa: BLE001 - a dead Ray worker or task
-                    raw = {"cost": float("nan"), "info": {}, "error": f"{type(exc).__name__}: {exc}"}
+                    error = f"{type(exc).__name__}: {exc}"
+                    if timeout is not None:
+                        error = (
+                            f"the Ray worker running the job died: it crashed, or the job ran past "
+                            f"job_timeout_s={timeout} and was ended. Ray says: {error}"
+                        )
+                    raw = {"cost": float("nan"), "info": {}, "error": error}
                 finish(job, raw)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 from pathlib import Path
 
@@ -281,6 +282,28 @@ def test_compare_kernels_and_spearman() -> None:
     for bad_group in (torch.arange(3), group.double(), group.reshape(20, 3)):
         with pytest.raises(InputDataError, match=r"group must be a `n` integer tensor \(n=60"):
             compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=bad_group)
+
+
+def test_compare_kernels_counts_the_folds_whose_fit_failed(monkeypatch: pytest.MonkeyPatch) -> None:
+    from botorch.exceptions import ModelFittingError
+
+    import sst_torch.cost_model as cm
+
+    theta, psi, cost = data(30)
+    group = torch.arange(30) % 3
+    real, calls = cm.fit_gpytorch_mll, []
+
+    def fails_first(mll, **kw):  # the first fold's fit fails, as a non-PSD kernel would make it
+        calls.append(1)
+        if len(calls) == 1:
+            raise ModelFittingError("injected")
+        return real(mll, **kw)
+
+    monkeypatch.setattr(cm, "fit_gpytorch_mll", fails_first)
+    with pytest.warns(ModelFitWarning, match=r"'product' failed on 1 of 3 folds"):
+        res = compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=group)
+    assert res["product"]["failed_folds"] == 1 and res["rbf"]["failed_folds"] == 0
+    assert all(map(math.isfinite, (res["product"]["rmse"], res["product"]["nlpd"])))
 
 
 def test_direction_features_see_only_p1_and_the_unit_direction(tmp_path: Path) -> None:

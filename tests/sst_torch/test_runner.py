@@ -243,11 +243,19 @@ def test_ray_backend_runs_the_same_jobs(tmp_path: Path) -> None:
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
         runner = Runner(RunnerConfig(backend="ray", progress=False))
         results = runner.run(jobs + make_jobs(2, crash_above_x=0.0)[1:2])
+        # job_timeout_s holds under Ray too (it was ignored): the slow job's worker ends,
+        # the others finish, and the batch does not wait out the 30 s simulation
+        limited = Runner(RunnerConfig(backend="ray", progress=False, job_timeout_s=3.0))
+        start = time.monotonic()
+        timed = limited.run(make_jobs(1, sleep_s=30.0) + jobs[:2])
+        elapsed = time.monotonic() - start
     finally:
         ray.shutdown()
     for job, res in zip(jobs, results):
         assert res.ok and res.cost == pytest.approx(toy_cost(job.object, job.psi), abs=1e-5)
     assert not results[-1].ok
+    assert not timed[0].ok and "job_timeout_s=3.0" in timed[0].error and elapsed < 25
+    assert [r.cost for r in timed[1:]] == [r.cost for r in results[:2]]
 
 
 def test_bad_jobs_and_settings_raise() -> None:
