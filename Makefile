@@ -6,6 +6,10 @@
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
+# pip, and the build back end of the editable install, are pinned too, so that a fresh
+# machine builds the same environment later; an empty BUILD_CONSTRAINTS_FILE drops the latter.
+PIP_SPEC ?= pip==26.3.1
+BUILD_CONSTRAINTS_FILE ?= build-constraints.txt
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.sst-installed
 # The suite also installs the ray extra, so that the runner's Ray backend is tested.
@@ -16,7 +20,8 @@ SPEC_FILE := $(VENV)/.torch-spec
 # Every other package at the version the suite and the results were run with; the torch
 # spec is passed as a constraint too, so that no later install replaces the CPU build.
 CONSTRAINTS_FILE ?= constraints.txt
-CONSTRAINTS := -c $(SPEC_FILE) $(if $(CONSTRAINTS_FILE),-c $(CONSTRAINTS_FILE))
+CONSTRAINTS := -c $(SPEC_FILE) $(if $(CONSTRAINTS_FILE),-c $(CONSTRAINTS_FILE)) \
+	$(if $(BUILD_CONSTRAINTS_FILE),--build-constraint $(BUILD_CONSTRAINTS_FILE))
 
 .PHONY: install test demo clean FORCE
 
@@ -24,9 +29,9 @@ $(SPEC_FILE): FORCE
 	@mkdir -p $(VENV)
 	@echo '$(TORCH_SPEC)' | cmp -s - $@ || echo '$(TORCH_SPEC)' > $@
 
-$(STAMP): pyproject.toml Makefile constraints.txt $(SPEC_FILE)
+$(STAMP): pyproject.toml Makefile constraints.txt build-constraints.txt $(SPEC_FILE)
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet "$(PIP_SPEC)"
 	$(PY) -m pip install --quiet "$(TORCH_SPEC)"
 	$(PY) -m pip install --quiet $(CONSTRAINTS) -e ".[test]"
 	touch $(STAMP)
