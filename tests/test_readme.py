@@ -137,3 +137,18 @@ def test_readme_commands_use_existing_scripts_and_options() -> None:
         offered = set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", proc.stdout))
         missing = sorted(options - offered)
         assert not missing, f"the README passes {missing} to scripts/{name}.py, which offers {sorted(offered)}"
+
+
+def test_readme_and_results_links_point_at_files() -> None:
+    """Every relative Markdown link of the README and of ``results/*.md`` names a file that exists."""
+    root = README.parent
+    docs = [README, *sorted((root / "results").glob("*.md"))]
+    links = 0
+    for doc in docs:
+        for target in re.findall(r"\]\(([^)\s]+)\)", doc.read_text()):
+            if re.match(r"[a-z]+:", target) or target.startswith("#"):
+                continue  # a URL or an anchor
+            links += 1
+            path = (doc.parent / target.split("#")[0]).resolve()
+            assert path.exists(), f"{doc.relative_to(root)} links to {target}, which does not exist"
+    assert links >= 2  # (the README links results/cost_model.md)
