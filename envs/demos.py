@@ -139,10 +139,12 @@ def find_pour_demo(env, name: str, side: str, *, seeds=(0, 1), bound: float = BO
 
 
 def write_json_atomic(path, payload: Any) -> None:
-    """Write ``payload`` as JSON to ``path`` atomically (temp file, fsync, ``os.replace``)."""
+    """Write ``payload`` as standard JSON to ``path`` atomically (temp file, fsync,
+    ``os.replace``). A NaN or infinite float raises ``ValueError`` and leaves the file as
+    it was: bare ``NaN`` is not JSON, and other readers refuse it."""
 
     def write(f) -> None:
-        json.dump(payload, f, indent=1, sort_keys=True)
+        json.dump(payload, f, indent=1, sort_keys=True, allow_nan=False)
         f.write("\n")
 
     atomic_write(path, write)

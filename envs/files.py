@@ -65,3 +65,13 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[Any]], object
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    try:  # make the rename itself durable
+        dfd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dfd)
+    except OSError:
+        pass
+    finally:
+        os.close(dfd)

@@ -127,6 +127,46 @@ def parse_dataclass_args(cls: type[T], description: str | None, argv: list[str] 
     return cls(**vars(parser.parse_args(argv)))
 
 
+def load_dataset(path: str, flag: str, *, env_id: str | None = None) -> Any:
+    """The :class:`~sst_torch.acquisition.Dataset` saved at ``path``, or an exit naming ``--flag``.
+
+    Refused: a missing file or a folder, a file that is not a saved dataset, a dataset
+    collected on an env id that is not registered (such as an env version since
+    replaced, whose costs can no longer be simulated), and, with ``env_id``, one
+    collected on another env.
+    """
+    import importlib
+
+    import gymnasium
+
+    from sst_torch.acquisition import Dataset
+    from sst_torch.errors import InputDataError
+
+    try:
+        data = Dataset.load(path)
+    except (OSError, InputDataError) as exc:
+        raise SystemExit(f"--{flag} {path!r}: {exc}") from None
+    collection = data.config.get("collection", {})
+    recorded = collection.get("env_id")
+    if recorded is None:
+        return data
+    if env_id is not None and recorded != env_id:
+        raise SystemExit(
+            f"--{flag} {path} was collected on {recorded}, but this run simulates {env_id}: its costs are another "
+            f"env's. Give a dataset collected on {env_id} (scripts/collect.py), or choose the run's env to match."
+        )
+    try:
+        importlib.import_module(collection.get("env_module") or "envs")
+    except ImportError as exc:
+        raise SystemExit(f"--{flag} {path} was collected on {recorded}, whose module cannot be imported: {exc}") from None
+    if recorded not in gymnasium.envs.registry:
+        raise SystemExit(
+            f"--{flag} {path} was collected on {recorded}, which is not registered (an env version since replaced, "
+            "whose physics or objects changed): its costs cannot be simulated again. Collect a new dataset."
+        )
+    return data
+
+
 def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = None) -> None:
     """Exit naming the first option of ``args`` below its minimum.
 

@@ -32,6 +32,7 @@ from sst_torch.acquisition import (
     read_task,
 )
 from sst_torch.cost_model import latent_bounds
+from sst_torch.errors import InputDataError
 from sst_torch.runner import Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 from sst_torch.trust_region import TrustRegionConfig
@@ -115,6 +116,12 @@ def main() -> None:
     if args.resume and args.overwrite:
         raise SystemExit("--resume continues the dataset at --output and --overwrite replaces it; pass one.")
     space_path = Path(args.shape_space) if args.shape_space else companion_path(output, "shape_space")
+    given_space = None
+    if args.shape_space:  # (a missing or wrong file was found only after the catalogue was read)
+        try:
+            given_space = ShapeSpace.load(space_path)
+        except (OSError, InputDataError) as exc:
+            raise SystemExit(f"--shape-space {args.shape_space!r}: {exc}") from None
     runner_config = RunnerConfig(
         backend=args.backend,
         n_workers=args.workers,
@@ -138,7 +145,7 @@ def main() -> None:
     resumed_space = args.resume and not args.shape_space and space_path.is_file() and output.exists()
     wanted = min(args.n_components, len(task.clouds) - 1)  # (PCA on the catalogue keeps at most n - 1)
     if args.shape_space or resumed_space:
-        space = ShapeSpace.load(space_path)
+        space = given_space if given_space is not None else ShapeSpace.load(space_path)
         if resumed_space and space.training_latents.shape[1] != wanted:
             raise SystemExit(
                 f"--resume: the dataset's shape space {space_path} has {space.training_latents.shape[1]} components, "

@@ -20,7 +20,8 @@ shape, while ``nn`` gets worse; the landmark error alone cannot choose. The rule
 therefore: keep Myronenko & Song's published defaults (``beta=2``, ``lambda=3``, in the
 same unit-RMS normalisation as ours) if their ``self_max_w`` is below 1 mm on every
 shape, and otherwise take the pair with the lowest mean ``landmark_err`` among those
-that pass. It prints a Markdown table and the chosen pair, and writes JSON with
+that pass (if none passes, the lowest ``landmark_err`` of all, with ``identity_met``
+false in the JSON). It prints a Markdown table and the chosen pair, and writes JSON with
 ``--json PATH``.
 
     python scripts/cpd_settings.py --json results/cpd_settings.json
@@ -30,12 +31,13 @@ that pass. It prints a Markdown table and the chosen pair, and writes JSON with
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-from _cli import parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args
 
 from envs.objects.cups import generate_cups
 from envs.objects.spatulas import HANDLE_THICKNESS, NECK_LENGTH, generate_spatulas
@@ -100,8 +102,27 @@ def cup_landmarks(params: dict) -> np.ndarray:
     return np.array(rim + widest + [[0.0, 0.0, 0.0], [0.0, 0.0, params["bottom"]]])
 
 
-def _floats(text: str) -> list[float]:
-    return [float(v) for v in text.split(",") if v.strip()]
+def _floats(text: str, flag: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"--{flag} {text!r} must be comma-separated numbers, e.g. 0.3,2.0") from None
+    if not values or not all(math.isfinite(v) and v > 0 for v in values):
+        raise SystemExit(f"--{flag} {text!r} must list at least one finite number above 0, e.g. 0.3,2.0")
+    return values
+
+
+def parse_args() -> Args:
+    """The arguments, checked before the grid's registrations start (minutes at the defaults)."""
+    args = parse_dataclass_args(Args, __doc__)
+    if args.quick:
+        args.betas, args.lambdas, args.n_shapes, args.n_points = "0.3,2.0", "2.0,3.0", 3, 300
+    _floats(args.betas, "betas")
+    _floats(args.lambdas, "lambdas")
+    # (2 shapes: one source and one target; a rank of 0 is the exact solve)
+    check_at_least(args, {"n_shapes": 2, "n_points": 2, "threads": 1, "rank": 0}, seed="seed")
+    check_output_paths(files={"json": args.json or None})
+    return args
 
 
 def evaluate(shapes: list, landmarks, config: CPDConfig, n_points: int, seed: int) -> dict:
@@ -131,9 +152,7 @@ def evaluate(shapes: list, landmarks, config: CPDConfig, n_points: int, seed: in
 
 
 def main() -> None:
-    args = parse_dataclass_args(Args, __doc__)
-    if args.quick:
-        args.betas, args.lambdas, args.n_shapes, args.n_points = "0.3,2.0", "2.0,3.0", 3, 300
+    args = parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     families = {
@@ -141,7 +160,7 @@ def main() -> None:
         "spatula": (generate_spatulas(args.n_shapes, seed=args.seed), spatula_landmarks),
     }
     rows = []
-    for beta, lam in itertools.product(_floats(args.betas), _floats(args.lambdas)):
+    for beta, lam in itertools.product(_floats(args.betas, "betas"), _floats(args.lambdas, "lambdas")):
         config = CPDConfig(beta=beta, lambda_=lam, low_rank=args.rank or None, dtype=torch.float32, seed=args.seed)
         start = time.perf_counter()
         row = {"beta": beta, "lambda": lam}

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _cli import check_at_least, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -78,6 +78,7 @@ def parse_args() -> Args:
     """The arguments, checked before anything runs (the demo takes minutes)."""
     args = parse_dataclass_args(Args, __doc__)
     check_at_least(args, {"policy_objects": 1, "iterations": 0, "executions": 1, "frames": 1}, seed="seed")
+    check_output_paths(folders={"out": args.out})  # (a file there failed at the first cache write)
     return args
 
 

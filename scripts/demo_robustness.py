@@ -48,6 +48,11 @@ def main() -> None:
     check_output_paths(files={"json": args.json or None})
     if args.num_seeds < 1:
         raise SystemExit(f"--num-seeds must be >= 1; got {args.num_seeds}")
+    if args.first_seed is not None and not 0 <= args.first_seed <= 2**32 - 1 - args.num_seeds:
+        raise SystemExit(
+            f"--first-seed must be at least 0, and its --num-seeds seeds below 2**32 (Gymnasium's reset seeds); "
+            f"got {args.first_seed}"
+        )
     if args.quick:
         args.num_seeds = 2
     if args.bound is None:

@@ -49,11 +49,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import AcquisitionArgs, CostModelArgs, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import AcquisitionArgs, CostModelArgs, check_output_paths, load_dataset, parse_dataclass_args, task_env_id
 
 from sst_torch.acquisition import (
     CollectionConfig,
-    Dataset,
     collect,
     job_seed,
     read_task,
@@ -188,6 +187,7 @@ def main() -> None:
             f"object of spearman_random_trained); got {args.iterations}."
         )
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
+    data = load_dataset(args.dataset, "dataset", env_id=env_id) if args.dataset else None
 
     fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
     config = CollectionConfig(
@@ -206,7 +206,6 @@ def main() -> None:
     start = time.monotonic()
     task = read_task(env_id, env_module=args.env_module, seed=args.seed)
     order = [task.catalogue[i] for i in torch.randperm(len(task.catalogue), generator=gen).tolist()]
-    data = Dataset.load(args.dataset) if args.dataset else None
     recorded = None if data is None else list(dict.fromkeys(data.objects))
     # the collection the report describes: the dataset's (its executions per object set
     # the random-trained budget), else this run's

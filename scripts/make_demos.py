@@ -32,6 +32,7 @@ from _cli import check_at_least, check_output_paths, parse_dataclass_args, task_
 import envs
 import envs.registration  # noqa: F401  (registers the ids)
 from envs import demos
+from envs.errors import EnvError
 
 
 @dataclass
@@ -43,7 +44,8 @@ class Args:
     out: str = ""
     """Output JSON path; empty for the package's envs/data/<task>_demos.json."""
     seed: int = 0
-    """Seed of the first verification run (the next ones use seed + 1, ...)."""
+    """Pour: the first verification run's reset seed (the next ones use seed + 1, ...). Scoop: the cross-entropy
+    search's seed (its reset seeds are the fixed envs.demos.SCOOP_*_SEEDS)."""
     num_seeds: int = 2
     """Pour only: verification runs per demonstration (scoop: see envs.demos.SCOOP_*_SEEDS)."""
     cem_iterations: int = 8
@@ -142,7 +144,10 @@ def main() -> None:
         )
     old = read_existing(out, args.task) if args.update else {}
     # objects outside the catalogue (e.g. retired spatulas) are still built by name
-    env = gym.make(env_id, **({"objects": names} if names else {})).unwrapped
+    try:
+        env = gym.make(env_id, **({"objects": names} if names else {})).unwrapped
+    except EnvError as exc:  # e.g. a spatula for the pouring env
+        raise SystemExit(f"--objects {args.objects!r} for --task {args.task}: {exc}") from None
     names = names or list(env.object_names)
     result: dict[str, list] = {}
     failures: dict[str, list[str]] = {}

@@ -55,6 +55,9 @@ def main() -> None:
         raise SystemExit(f"--out {args.out}: cannot create its folder ({exc})") from None
     env = make_env(args.task, render_mode="rgb_array")
     name = args.object or env.object_names[0]
+    if name not in env.object_names:
+        env.close()
+        raise SystemExit(f"--object {name!r} is not one of the {args.task} env's objects: {list(env.object_names)}")
     env.reset(seed=args.seed, options={"object": name})
     info = env.execute_psi(env.demonstrations(name)[0], frame_every=1)
     frames = info["frames"]

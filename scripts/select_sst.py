@@ -21,9 +21,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from _cli import check_at_least, check_output_paths, git_commit, parse_dataclass_args
-
-from envs.demos import write_json_atomic
+from _cli import check_at_least, check_output_paths, git_commit, load_dataset, parse_dataclass_args
 
 
 @dataclass
@@ -118,7 +116,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
         raise SystemExit("--run is required: a reproduce.py --out folder or a collect.py dataset.")
     check_at_least(args, {"executions": 1, "seed": 0})
     settings_of(args.data_candidates, args.kappa)  # (each value, and each setting, checked)
-    datasets_of(args.run, args.repetitions)
+    for path in datasets_of(args.run, args.repetitions).values():
+        load_dataset(str(path), "run")  # (a saved dataset, of an env that is registered)
     check_output_paths(files={"json": args.json or None}, folders={"cache-dir": args.cache_dir or None})
     return args
 
@@ -126,6 +125,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     from sst_torch.acquisition import Dataset, derive_seed
+    from sst_torch.atomic import atomic_json_dump
     from sst_torch.runner import Runner, RunnerConfig
     from sst_torch.selection import leave_one_object_out, summarise_folds
 
@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> dict:
         "folds": folds, "wall_s": round(time.time() - start, 1),
     }
     if args.json:
-        write_json_atomic(args.json, result)
+        atomic_json_dump(result, args.json, indent=1)
     return result
 
 

@@ -12,9 +12,10 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-from _cli import check_output_paths, parse_dataclass_args, task_env_id
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, task_env_id
 
 from envs.demos import write_json_atomic
+from envs.errors import EnvError
 from envs.sim.experiments import transfer_grid
 
 
@@ -36,6 +37,7 @@ def parse_args() -> Args:
     """The arguments, checked before the grid's simulations start."""
     args = parse_dataclass_args(Args, __doc__)
     task_env_id(args.task)  # an exit naming the tasks there are
+    check_at_least(args, {}, seed="seed")
     check_output_paths(files={"json": args.json or None})
     return args
 
@@ -44,7 +46,10 @@ def main() -> None:
     args = parse_args()
     np.random.seed(args.seed)  # seeding: every execution resets with args.seed
     names = [n for n in args.objects.split(",") if n] or None
-    result = transfer_grid(args.task, names=names, seed=args.seed, label=args.label)
+    try:  # (the objects and the label are checked before the first simulation)
+        result = transfer_grid(args.task, names=names, seed=args.seed, label=args.label)
+    except EnvError as exc:
+        raise SystemExit(f"--objects {args.objects!r} / --label {args.label!r}: {exc}") from None
     width = max(len(n) for n in result["targets"])
     print(" " * width + " " + " ".join(f"{n[-6:]:>6}" for n in result["targets"]))
     for name, row in zip(result["objects"], result["cost"]):

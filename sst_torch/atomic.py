@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import pickle
 import tempfile
@@ -18,7 +19,7 @@ import torch
 
 from .errors import InputDataError
 
-__all__ = ["atomic_json_dump", "atomic_torch_save", "atomic_write_bytes", "load_torch_file"]
+__all__ = ["atomic_json_dump", "atomic_torch_save", "atomic_write_bytes", "finite_or_null", "load_torch_file"]
 
 
 def _umask() -> int:
@@ -73,9 +74,37 @@ def atomic_write_bytes(data: bytes, path: str | os.PathLike[str]) -> None:
         os.close(dfd)
 
 
-def atomic_json_dump(obj: object, path: str | os.PathLike[str]) -> None:
-    """Atomically write ``obj`` as JSON (``allow_nan=True``, so NaN costs survive)."""
-    atomic_write_bytes(json.dumps(obj, sort_keys=True).encode(), path)
+def finite_or_null(obj: object) -> object:
+    """``obj`` with every NaN or infinite float (Python or numpy) in its dicts, lists and
+    tuples replaced by ``None``, so that it writes as standard JSON."""
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_null(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if hasattr(obj, "dtype") and getattr(obj, "shape", None) == () and obj.dtype.kind == "f":
+        return float(obj) if math.isfinite(float(obj)) else None
+    return obj
+
+
+def atomic_json_dump(
+    obj: object, path: str | os.PathLike[str], *, strict: bool = True, indent: int | None = None
+) -> None:
+    """Atomically write ``obj`` as JSON, with sorted keys.
+
+    Args:
+        obj: What to write.
+        path: The file.
+        strict: Write standard JSON (RFC 8259), which every reader parses: NaN and
+            infinities become ``null`` (:func:`finite_or_null`). With ``False`` they are
+            written as Python's bare ``NaN`` and ``Infinity`` tokens, which Python's
+            ``json`` reads back as floats (the runner's cache, read only by the runner).
+        indent: ``json.dumps``'s indent; None writes one line.
+    """
+    if strict:
+        obj = finite_or_null(obj)
+    atomic_write_bytes(json.dumps(obj, sort_keys=True, indent=indent, allow_nan=not strict).encode(), path)
 
 
 def atomic_torch_save(obj: object, path: str | os.PathLike[str]) -> None:

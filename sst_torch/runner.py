@@ -416,8 +416,8 @@ class Runner:
         path = self._cache_path(job.key)
         if path is not None and result.ok:
             atomic_json_dump(
-                {"job": job.to_dict(), "cost": result.cost, "info": result.info}, path
-            )
+                {"job": job.to_dict(), "cost": result.cost, "info": result.info}, path, strict=False
+            )  # (NaN in an info reads back as NaN)
 
     # ------------------------------------------------------------------ run
     def run(self, jobs: Sequence[Job]) -> list[JobResult]:

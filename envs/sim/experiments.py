@@ -58,6 +58,10 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
     env = make_env(task, **({"objects": list(names)} if names is not None else {}))
     try:
         targets = list(env.object_names)
+        if len(targets) < 2:
+            raise InvalidArgumentError(
+                f"a transfer grid needs at least 2 objects (it measures other objects' demonstrations); got {targets}"
+            )
         demos = {}
         for n in targets:
             matches = [d for d in env.demonstration_records(n) if d["label"] == label]
@@ -87,10 +91,10 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         "targets": targets,
         "cost": cost.round(4).tolist(),
         "diagonal_mean": float(cost[same].mean()),
-        "off_diagonal_mean": float(off.mean()) if off.size else float("nan"),
-        "off_diagonal_std": float(off.std()) if off.size else float("nan"),
-        "off_diagonal_min": float(off.min()) if off.size else float("nan"),
-        "off_diagonal_max": float(off.max()) if off.size else float("nan"),
+        "off_diagonal_mean": float(off.mean()),
+        "off_diagonal_std": float(off.std()),
+        "off_diagonal_min": float(off.min()),
+        "off_diagonal_max": float(off.max()),
     }
     if task == "pour":
         out["target"] = 0.3

@@ -53,7 +53,7 @@ def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, 
     [
         ("reconstruction_table", "--json"), ("transfer_grid", "--json"), ("make_demos", "--out"),
         ("draw_spatulas", "--json"), ("bench_cpd", "--json"), ("bench_cost_model", "--json"),
-        ("bench_sim", "--json"), ("render_frame", "--out"),
+        ("bench_sim", "--json"), ("render_frame", "--out"), ("cpd_settings", "--json"),
     ],
 )
 def test_every_script_refuses_an_output_folder_before_any_work(script_module, monkeypatch, tmp_path, script, flag) -> None:
@@ -89,3 +89,27 @@ def test_reconstruction_table_checks_the_quick_sizes_against_the_components(scri
         module.parse_args()  # (--quick skipped the check, and PCA failed after the CPD warps)
     monkeypatch.setattr("sys.argv", ["reconstruction_table", "--quick"])
     assert module.parse_args().train_sizes == "6,8"
+
+
+def test_cpd_settings_checks_its_grid_before_any_registration(script_module, monkeypatch) -> None:
+    module = script_module("cpd_settings")
+    cases = [
+        (["--n-shapes", "1"], "--n-shapes must be at least 2; got 1"),
+        (["--betas", ""], "--betas '' must list at least one finite number above 0"),
+        (["--lambdas", "abc"], "--lambdas 'abc' must be comma-separated numbers"),
+        (["--betas", "0.3,-1"], "--betas '0.3,-1' must list at least one finite number above 0"),
+        (["--threads", "0"], "--threads must be at least 1; got 0"),
+    ]
+    for argv, message in cases:
+        monkeypatch.setattr("sys.argv", ["cpd_settings", *argv])
+        with pytest.raises(SystemExit, match=message):
+            module.parse_args()
+
+
+def test_demo_refuses_an_out_that_is_a_file(script_module, monkeypatch, tmp_path) -> None:
+    module = script_module("demo")
+    taken = tmp_path / "taken"
+    taken.write_text("x")
+    monkeypatch.setattr("sys.argv", ["demo", "--out", str(taken)])
+    with pytest.raises(SystemExit, match="--out"):  # (it failed at the first cache write, minutes in)
+        module.parse_args()

@@ -106,6 +106,10 @@ def test_collect_passes_the_cost_model_flags(tmp_path: Path) -> None:
     bad = run(*common, "--control-nu", "3", check=False)
     assert bad.returncode != 0 and "control_nu=3.0 is not a Matern smoothness" in bad.stderr, bad.stderr[-2000:]
     assert not output.exists()  # checked before anything ran
+    (tmp_path / "notes.txt").write_text("not a shape space")
+    for space, message in ((tmp_path / "none.pt", "--shape-space"), (tmp_path / "notes.txt", "--shape-space")):
+        bad = run(*common, "--shape-space", str(space), check=False)  # (a traceback after the catalogue was read)
+        assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-2000:]
     # every flag at a value other than its default, so that a flag the script dropped fails
     run(*common, "--warm-start", "--control-nu", "1.5", "--prior-mean", "worst", "--psi-features", "direction")
     stored = Dataset.load(output).config["collection"]["cost_model"]

@@ -41,3 +41,11 @@ def test_demo_robustness_rejects_unknown_task() -> None:
     )
     assert proc.returncode != 0 and "--task 'stir' is unknown; use one of ['pour', 'scoop']" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_demo_robustness_rejects_a_negative_first_seed() -> None:
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "demo_robustness.py"), "--task", "pour", "--quick", "--first-seed", "-3"],
+        check=False, capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )
+    assert proc.returncode != 0 and "--first-seed must be at least 0" in proc.stderr and "Traceback" not in proc.stderr

@@ -35,6 +35,8 @@ def test_make_demos_checks_names_and_protects_the_stored_file() -> None:
         (["--task", "scoop", "--objects", "spatula_wide"], "--objects without --update would rewrite"),
         (["--task", "scoop", "--objects", "spatula_wid", "--update"], "unknown object 'spatula_wid'"),
         (["--task", "scop"], "--task 'scop' is unknown"),
+        # a name of the other family (it was a traceback from gym.make)
+        (["--task", "pour", "--objects", "spatula_turner", "--update"], "--objects 'spatula_turner' for --task pour:"),
     ]
     for argv, message in cases:  # each stops before the first simulation
         proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)

@@ -14,8 +14,10 @@ def test_bad_arguments_are_named_before_any_work(tmp_path, script_module):
         select.parse_args(["--run", str(tmp_path / "nowhere")])
     with pytest.raises(SystemExit, match="holds no rep<i>_dataset.pt"):
         select.parse_args(["--run", str(tmp_path)])
+    from sst_torch.acquisition import Dataset
+
     for name in ("rep0_dataset.pt", "rep2_dataset.pt", "rep0_dataset_cost_model.pt"):
-        (tmp_path / name).write_bytes(b"")
+        Dataset(config={"collection": {"env_id": "sst/Pour-v1", "env_module": "envs"}}).save(tmp_path / name)
     assert list(select.datasets_of(str(tmp_path), "")) == [0, 2]  # not the model beside it
     assert list(select.datasets_of(str(tmp_path), "2")) == [2]
     with pytest.raises(SystemExit, match=r"--repetitions \[1\] are not in"):
@@ -40,3 +42,18 @@ def test_bad_arguments_are_named_before_any_work(tmp_path, script_module):
     # an invalid setting is named (a negative data_candidates)
     with pytest.raises(SystemExit, match="data_candidates=-1"):
         select.main(["--run", str(tmp_path / "rep0_dataset.pt"), "--data-candidates", "-1"])
+
+
+def test_a_run_that_is_not_a_registered_envs_dataset_is_refused(tmp_path, script_module):
+    from sst_torch.acquisition import Dataset
+
+    select = script_module("select_sst")
+    (tmp_path / "a.json").write_text("{}")
+    with pytest.raises(SystemExit, match=r"--run .*a\.json'.*not a saved"):
+        select.parse_args(["--run", str(tmp_path / "a.json")])
+    # a collection of an env version since replaced cannot be re-simulated: named up
+    # front (every execution of the selection failed, one by one)
+    old = tmp_path / "old.pt"
+    Dataset(config={"collection": {"env_id": "sst/Stir-v0", "env_module": "envs"}}).save(old)
+    with pytest.raises(SystemExit, match=r"collected on sst/Stir-v0, which is not registered"):
+        select.parse_args(["--run", str(old)])

@@ -43,3 +43,24 @@ def test_transfer_grid_writes_json(tmp_path):
     # unchanged to another object costs more on average.
     assert result["diagonal_mean"] <= 0.05
     assert result["diagonal_mean"] < result["off_diagonal_mean"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        # one object has no off-diagonal pair (its JSON held a bare NaN and a "false" verdict)
+        (["--objects", "cup_jar"], "--objects 'cup_jar' / --label 'left': a transfer grid needs at least 2 objects"),
+        (["--objects", "cup_jar,spatula_turner"], "--objects 'cup_jar,spatula_turner' / --label 'left':"),
+        (["--objects", "cup_jar,cup_nope"], "cup_nope"),
+        (["--objects", "cup_jar,cup_bowl", "--label", "bogus"], "--label 'bogus'"),
+        (["--seed", "-1"], "--seed must be at least 0"),
+    ],
+)
+def test_bad_arguments_exit_naming_the_flag(tmp_path, argv, message):
+    out = tmp_path / "grid.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "transfer_grid.py"), "--task", "pour", "--json", str(out), *argv],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    )
+    assert proc.returncode != 0 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert not out.exists()

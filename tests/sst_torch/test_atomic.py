@@ -81,3 +81,20 @@ def test_load_torch_file_maps_tensors_saved_on_a_gpu_to_the_cpu(tmp_path, monkey
             torch.load(path, weights_only=True)
     loaded = load_torch_file(path, what="a saved thing", writer="Thing.save")
     assert loaded["x"].device.type == "cpu" and torch.equal(loaded["x"], torch.arange(3.0))
+
+
+def test_json_reports_are_standard_json(tmp_path) -> None:
+    import json
+
+    import numpy as np
+
+    from sst_torch.atomic import atomic_json_dump
+
+    report = {"spearman": float("nan"), "best": [0.5, float("inf")], "n": np.float64("nan"), "ok": np.float32(0.25)}
+    atomic_json_dump(report, tmp_path / "r.json")
+    text = (tmp_path / "r.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text  # (bare NaN is not JSON: jq and browsers refuse it)
+    assert json.loads(text) == {"spearman": None, "best": [0.5, None], "n": None, "ok": 0.25}
+    # the runner's own cache keeps NaN, which only Python's json reads back
+    atomic_json_dump({"info": {"x": float("nan")}}, tmp_path / "c.json", strict=False)
+    assert np.isnan(json.loads((tmp_path / "c.json").read_text())["info"]["x"])
