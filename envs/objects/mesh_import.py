@@ -12,6 +12,7 @@ import hashlib
 import math
 import numbers
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,8 @@ def load_mesh_object(
             f"cannot read {str(path)!r}: the suffix {path.suffix!r} is not one of "
             f"{', '.join(MESH_SUFFIXES)}; convert the file first"
         )
+    if path.is_dir():
+        raise MeshError(f"{str(path)!r} is a folder, not a mesh file; give the path of the mesh file inside it")
     if not path.is_file():
         raise MeshError(f"mesh file {str(path)!r} does not exist")
     if isinstance(scale, bool) or not isinstance(scale, numbers.Real) or not (math.isfinite(scale) and scale > 0):
@@ -162,8 +165,13 @@ def _decompose_cached(
     folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     file = folder / "decompositions" / f"{digest.hexdigest()[:32]}.npz"
     if file.is_file():
-        with np.load(file) as data:
-            return tuple(data[f"piece_{i}"] for i in range(int(data["count"])))
+        try:
+            with np.load(file) as data:
+                cached = tuple(data[f"piece_{i}"] for i in range(int(data["count"])))
+            if cached and all(p.ndim == 2 and p.shape[1] == 3 and len(p) >= 4 for p in cached):
+                return cached
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            pass  # an unreadable entry (a disk error, an edit) is a miss: decomposed again, and replaced
     pieces = decompose(mesh, threshold=threshold)
     atomic_write(
         file, lambda handle: np.savez(handle, count=len(pieces), **{f"piece_{i}": p for i, p in enumerate(pieces)}),

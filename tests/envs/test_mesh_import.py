@@ -26,6 +26,13 @@ def test_import_roundtrip_and_cached_decomposition(tmp_path, suffix):
     again = load_mesh_object(path, cache_dir=tmp_path / "cache")
     for a, b in zip(obj.convex_pieces, again.convex_pieces):
         np.testing.assert_array_equal(a, b)
+    # a damaged cache entry is a miss, decomposed again and replaced (it was a bare
+    # numpy ValueError on every later load)
+    cached[0].write_bytes(b"not a zip")
+    repaired = load_mesh_object(path, cache_dir=tmp_path / "cache")
+    for a, b in zip(obj.convex_pieces, repaired.convex_pieces):
+        np.testing.assert_array_equal(a, b)
+    assert cached[0].read_bytes()[:2] == b"PK"  # (rewritten as an npz)
     pts = obj.sample_volume(200, seed=0)
     assert pts.shape == (200, 3) and (np.abs(pts) <= [0.04, 0.03, 0.02]).all()
 
@@ -99,3 +106,6 @@ def test_unreadable_files(tmp_path):
         load_mesh_object(tmp_path / "missing.obj", cache_dir=tmp_path)
     with pytest.raises(MeshError, match="suffix"):
         load_mesh_object(tmp_path / "model.fbx", cache_dir=tmp_path)
+    (tmp_path / "folder.obj").mkdir()
+    with pytest.raises(MeshError, match="is a folder, not a mesh file"):
+        load_mesh_object(tmp_path / "folder.obj", cache_dir=tmp_path)
