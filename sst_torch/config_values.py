@@ -18,11 +18,12 @@ Range checks stay with each dataclass, which knows them.
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 
 from sst_torch.errors import ConfigError
 
-__all__ = ["normalise_numbers"]
+__all__ = ["as_count", "as_positive", "normalise_numbers"]
 
 
 def _kinds(annotation: object) -> tuple[set[str], bool]:
@@ -64,3 +65,19 @@ def normalise_numbers(config: object) -> None:
             raise ConfigError(f"{owner}.{field.name} must be {expected}{none}; got {value!r}{hint}.")
         if type(value) not in (int, float):
             object.__setattr__(config, field.name, convert(value))
+
+
+def as_count(value: object, name: str, *, minimum: int = 1) -> int:
+    """``value`` as a Python ``int`` of at least ``minimum`` (numpy integers taken), or a
+    :class:`~sst_torch.errors.ConfigError` naming ``name`` (a bool, a float, a string)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ConfigError(f"{name} must be an integer >= {minimum}; got {value!r}.")
+    return int(value)
+
+
+def as_positive(value: object, name: str) -> float:
+    """``value`` as a finite Python ``float`` above 0 (numpy scalars taken), or a
+    :class:`~sst_torch.errors.ConfigError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} must be a finite number > 0; got {value!r}.")
+    return float(value)

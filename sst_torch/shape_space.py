@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save, load_torch_file
-from sst_torch.config_values import normalise_numbers
+from sst_torch.config_values import as_count, normalise_numbers
 from sst_torch.encoders import (
     AutoencoderConfig,
     AutoencoderEncoder,
@@ -634,6 +634,7 @@ def register_all(
     """
     if len(clouds) == 0:
         raise InputDataError("register_all needs at least one cloud to register onto; got none.")
+    batch_size = as_count(batch_size, "batch_size (targets per batched CPD call)")
     if cpd.low_rank is not None and low_rank is None:
         low_rank = LowRankG.build(
             source, beta=cpd.beta, k=cpd.low_rank, seed=cpd.seed, dtype=cpd.dtype or source.dtype

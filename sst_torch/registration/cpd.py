@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from sst_torch.config_values import normalise_numbers
+from sst_torch.config_values import as_count, as_positive, normalise_numbers
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.geometry import as_cloud, masked_cloud
 
@@ -146,6 +146,7 @@ def gaussian_kernel(a: Tensor, b: Tensor, beta: float) -> Tensor:
     Returns:
         A `batch_shape x P x M` tensor.
     """
+    beta = as_positive(beta, "beta (the kernel width)")
     sq_a, sq_b = a.pow(2).sum(-1, keepdim=True), b.pow(2).sum(-1).unsqueeze(-2)
     if torch.is_grad_enabled() and (a.requires_grad or b.requires_grad):
         d2 = (sq_a - 2.0 * a @ b.transpose(-1, -2) + sq_b).clamp_min(0.0)
@@ -233,10 +234,8 @@ class LowRankG:
         source = as_cloud(source, name="source", min_points=2)
         if source.dim() != 2:
             raise InputDataError(f"source must have shape `M x 3`; got {tuple(source.shape)}.")
-        if not (isinstance(k, int) and k >= 1):
-            raise ConfigError(f"k (the rank) must be an integer >= 1; got {k!r}.")
-        if not (isinstance(beta, (int, float)) and beta > 0):
-            raise ConfigError(f"beta must be positive; got {beta!r}.")
+        k = as_count(k, "k (the rank)")
+        beta = as_positive(beta, "beta")
         dtype = dtype or source.dtype
         f64 = torch.float64
         y, _, _ = _normalise(source.to(f64))

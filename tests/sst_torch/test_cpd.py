@@ -356,3 +356,24 @@ def test_refined_registration_of_a_shape_onto_itself_is_the_identity(name):
     res = register(cloud, cloud, config=CPDConfig(low_rank=150, dtype=torch.float32, refine_beta=0.46, refine_lambda=37.0))
     assert torch.isfinite(res.displacements).all()
     assert res.displacements.norm(dim=-1).max() < 1e-3
+
+
+def test_kernel_helpers_name_a_bad_width_rank_or_batch():
+    import numpy as np
+
+    from sst_torch.errors import ConfigError
+    from sst_torch.registration import LowRankG, gaussian_kernel
+    from sst_torch.shape_space import register_all
+
+    cloud = torch.rand(30, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    with pytest.raises(ConfigError, match=r"beta \(the kernel width\) must be a finite number > 0; got 0.0"):
+        gaussian_kernel(cloud, cloud, 0.0)  # (a ZeroDivisionError)
+    with pytest.raises(ConfigError, match="beta must be a finite number > 0; got inf"):
+        LowRankG.build(cloud, beta=float("inf"), k=5)  # (a rank-1 all-ones kernel)
+    # numpy integers are ranks, as in the settings dataclasses; bools are not
+    assert LowRankG.build(cloud, beta=1.0, k=np.int64(5)).q.shape[1] <= 5
+    with pytest.raises(ConfigError, match="k \\(the rank\\) must be an integer >= 1; got True"):
+        LowRankG.build(cloud, beta=1.0, k=True)
+    for bad in (0, True, 2.0):  # (a bare range() error, silently 1, and a TypeError)
+        with pytest.raises(ConfigError, match=rf"batch_size \(targets per batched CPD call\) must be an integer >= 1; got {bad!r}"):
+            register_all(cloud, [cloud], cpd=CPDConfig(), batch_size=bad)
