@@ -551,7 +551,16 @@ class ShapeSpace:
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> ShapeSpace:
-        """Rebuild a shape space from :meth:`state_dict`."""
+        """Rebuild a shape space from :meth:`state_dict`.
+
+        Raises:
+            InputDataError: If a key is missing, or the parts do not fit together.
+        """
+        missing = sorted(_KEYS - state.keys())
+        if missing:
+            raise InputDataError(
+                f"the saved shape space misses the keys {missing}; save it again with ShapeSpace.save."
+            )
         cpd = dict(state["cpd"])
         cpd["dtype"] = None if cpd["dtype"] is None else getattr(torch, cpd["dtype"])
         low_rank = None
@@ -565,11 +574,14 @@ class ShapeSpace:
         if not (
             canonical.dim() == 2 and canonical.shape[1] == 3 and encoder.dim == 3 * canonical.shape[0]
             and latents.dim() == 2 and latents.shape[1] == encoder.n_components
+            and (low_rank is None or (low_rank.q.dim() == 2 and low_rank.q.shape[0] == canonical.shape[0]))
         ):
             raise InputDataError(
                 f"the saved shape space is inconsistent: canonical {tuple(canonical.shape)} (`M x 3`), an encoder of "
                 f"warps of dim {encoder.dim} (must be 3M) and {encoder.n_components} components, training_latents "
-                f"{tuple(latents.shape)} (must be `n x {encoder.n_components}`); save it again with ShapeSpace.save."
+                f"{tuple(latents.shape)} (must be `n x {encoder.n_components}`)"
+                + ("" if low_rank is None else f", low-rank q {tuple(low_rank.q.shape)} (must be `M x K`)")
+                + "; save it again with ShapeSpace.save."
             )
         return cls(
             canonical=canonical,

@@ -128,15 +128,40 @@ class ShapeEncoder(abc.ABC):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> ShapeEncoder:
-        """Restore a fitted encoder from :meth:`state_dict`; returns ``self``."""
+        """Restore a fitted encoder from :meth:`state_dict`; returns ``self``.
+
+        Raises:
+            InputDataError: If ``state`` is another encoder's, misses a key, or holds
+                tensors whose shapes do not make an encoder of ``n_components`` latents
+                (checked by encoding and decoding the mean warp). The encoder is then
+                left as it was.
+        """
         if state.get("type") != type(self).__name__:
             raise InputDataError(
                 f"this state dict is for a {state.get('type')!r}, not a {type(self).__name__}; "
                 "load it into an encoder of that type."
             )
-        self.n_components = int(state["n_components"])
-        self.mean, self.scale = state["mean"], state["scale"]
-        self._load_state(state)
+        before = dict(self.__dict__)
+        try:
+            self.n_components = int(state["n_components"])
+            self.mean, self.scale = state["mean"], state["scale"]
+            self._load_state(state)
+            dim = self.mean.numel()
+            with torch.no_grad():
+                latent = self._encode(torch.zeros(1, dim, dtype=self.mean.dtype))
+                back = self._decode(latent)
+            if self.mean.shape != (dim,) or latent.shape != (1, self.n_components) or back.shape != (1, dim):
+                raise ValueError(
+                    f"mean {tuple(self.mean.shape)} encodes to {tuple(latent.shape)} and decodes to "
+                    f"{tuple(back.shape)}, not (1, {self.n_components}) and (1, {dim})"
+                )
+        except (KeyError, AttributeError, TypeError, ValueError, RuntimeError) as exc:
+            self.__dict__.clear()
+            self.__dict__.update(before)
+            missing = f"misses the key {exc.args[0]!r}" if isinstance(exc, KeyError) else f"does not fit together ({exc})"
+            raise InputDataError(
+                f"this {type(self).__name__} state dict {missing}; save the encoder again with state_dict()."
+            ) from None
         return self
 
     # ------------------------------------------------------------- variant hooks

@@ -125,6 +125,23 @@ class ShapeEncoderTestMixin:
         with pytest.raises(InputDataError, match="state dict"):
             other.load_state_dict(enc.state_dict())
 
+    def test_a_damaged_state_is_refused_and_leaves_the_encoder_as_it_was(self):
+        warps = low_dim_warps(10)
+        enc = self.make(2).fit(warps)
+        state = enc.state_dict()
+        variant_key = next(k for k in state if k not in ("type", "n_components", "mean", "scale"))
+        fresh = self.make(2)
+        # a missing key left a half-loaded encoder that failed in encode with an AttributeError
+        with pytest.raises(InputDataError, match=rf"misses the key '{variant_key}'"):
+            fresh.load_state_dict({k: v for k, v in state.items() if k != variant_key})
+        with pytest.raises(NotFittedError):
+            fresh.encode(warps)
+        # tensors of the wrong shapes gave latents of the wrong size, without a word
+        wrong = {**state, "n_components": 3}
+        with pytest.raises(InputDataError, match="does not fit together"):
+            fresh.load_state_dict(wrong)
+        assert torch.equal(fresh.load_state_dict(state).encode(warps), enc.encode(warps))
+
 
 class TestPCAEncoder(ShapeEncoderTestMixin):
     rel_tol = 0.02

@@ -209,6 +209,13 @@ def test_load_refuses_an_inconsistent_shape_space(tmp_path, space):
             ShapeSpace.load(tmp_path / f"{key}.pt")
 
 
+def test_load_refuses_a_tagged_file_that_misses_keys(tmp_path, space):
+    state = {k: v for k, v in space.state_dict().items() if k != "cpd"}
+    torch.save({**state, "format": "sst_torch.ShapeSpace/1"}, tmp_path / "part.pt")
+    with pytest.raises(InputDataError, match=r"misses the keys \['cpd'\]"):  # (a bare KeyError: 'cpd')
+        ShapeSpace.load(tmp_path / "part.pt")
+
+
 def test_load_refuses_a_file_that_is_not_a_shape_space(tmp_path):
     theta = torch.rand(8, 2, dtype=torch.float64)
     psi = torch.rand(8, 6, dtype=torch.float64)
