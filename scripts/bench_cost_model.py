@@ -2,7 +2,8 @@
 
 Each of ``--rounds`` rounds adds ``--add`` points to ``--start`` synthetic points over
 ``k + 6 = 11`` inputs and refits, once with ``warm_start=True`` and once with ``False``
-(the default). Prints JSON: median seconds per refit of each, their ratio, and the
+(the default). Prints JSON: the median seconds per refit of each (for an even
+``--rounds``, the upper of the two middle refits), their ratio, and the
 held-out RMSE of the final models (so the speed does not come at a loss of fit).
 
     python scripts/bench_cost_model.py --json bench_cost_model.json
@@ -50,7 +51,7 @@ def parse_args() -> Args:
     """The arguments, checked before any fit."""
     args = parse_dataclass_args(Args, __doc__)
     check_at_least(args, {"start": 1, "add": 1, "rounds": 1})
-    check_output_paths(files={"json": args.json})
+    check_output_paths(files={"json": args.json or None})  # (an empty --json writes nothing)
     return args
 
 
