@@ -1,7 +1,7 @@
 """SST's Gymnasium environments and object families (PyBullet, trimesh, numpy).
 
 Importing this package registers the environments listed in :data:`ENV_IDS`
-(``sst/Pour-v1`` and ``sst/Scoop-v0``); it has no other side effects. It never imports
+(``sst/Pour-v1`` and ``sst/Scoop-v1``); it has no other side effects. It never imports
 :mod:`sst_torch`.
 """
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 from gymnasium.envs.registration import register, registry
 
 #: Ids of the registered environments.
-ENV_IDS: tuple[str, ...] = ("sst/Pour-v1", "sst/Scoop-v0")
+ENV_IDS: tuple[str, ...] = ("sst/Pour-v1", "sst/Scoop-v1")
 
-_ENTRY_POINTS = {"sst/Pour-v1": "envs.pour:PourEnv", "sst/Scoop-v0": "envs.scoop:ScoopEnv"}
+_ENTRY_POINTS = {"sst/Pour-v1": "envs.pour:PourEnv", "sst/Scoop-v1": "envs.scoop:ScoopEnv"}
 
 for _env_id, _entry in _ENTRY_POINTS.items():
     if _env_id not in registry:

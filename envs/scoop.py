@@ -1,8 +1,13 @@
-"""``sst/Scoop-v0``: scoop a patty off the table with a held spatula.
+"""``sst/Scoop-v1``: scoop a patty off the table with a held spatula.
 
-Use :class:`ScoopEnv` through ``gym.make("sst/Scoop-v0")``. The physical constants are
+Use :class:`ScoopEnv` through ``gym.make("sst/Scoop-v1")``. The physical constants are
 in :data:`SCOOP_PHYSICS`; they were fixed once, for physical plausibility, before any
 method was evaluated, and are not tuned to favour any method.
+
+Version 1 builds the spatulas of catalogue 0.3, whose neck meets the handle's whole
+start face; in version 0 (catalogue 0.2) it met only that face's lower edge, a
+construction error in :func:`envs.objects.spatulas.spatula_pieces`. The constants are
+unchanged.
 """
 
 from __future__ import annotations

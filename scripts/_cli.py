@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 T = TypeVar("T")
 
 #: The Gymnasium id of each task name the scripts accept.
-TASKS: dict[str, str] = {"pour": "sst/Pour-v1", "scoop": "sst/Scoop-v0"}
+TASKS: dict[str, str] = {"pour": "sst/Pour-v1", "scoop": "sst/Scoop-v1"}
 
 
 def task_env_id(task: str) -> str:

@@ -133,7 +133,10 @@ def spatula_pieces(params: SpatulaParams) -> tuple[np.ndarray, ...]:
         axes,
         np.array([params.handle_length / 2, HANDLE_WIDTH / 2, HANDLE_THICKNESS / 2]),
     )
-    start_face = _box(start, axes, np.array([0.0, HANDLE_WIDTH / 2, HANDLE_THICKNESS / 2]))[::2]
+    # (the box's first four corners are its -along face: with no length, the start face's
+    # four distinct corners; version 0.2 took every other corner, only the face's lower
+    # edge, so the neck met the handle along a line and the mesh had two bodies)
+    start_face = _box(start, axes, np.array([0.0, HANDLE_WIDTH / 2, HANDLE_THICKNESS / 2]))[:4]
     head_back = np.array(
         [[-half_l + 0.005, sy * HANDLE_WIDTH / 2, z] for sy in (-1, 1) for z in (0.0, t)]
     )

@@ -17,7 +17,7 @@ import numpy as np
 
 from envs.errors import InvalidArgumentError
 
-ENV_OF_TASK = {"pour": "sst/Pour-v1", "scoop": "sst/Scoop-v0"}
+ENV_OF_TASK = {"pour": "sst/Pour-v1", "scoop": "sst/Scoop-v1"}
 
 
 def make_env(task: str, **kwargs):

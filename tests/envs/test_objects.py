@@ -20,7 +20,7 @@ ALL = envs.CUPS + envs.SPATULAS
 def test_catalogue_has_twelve_stable_names_each():
     assert len(envs.CUPS) == 12 and len(envs.SPATULAS) == 12
     assert len(set(ALL)) == 24
-    assert envs.CUPS[0] == "cup_tumbler" and envs.SPATULAS[0] == "spatula_turner"
+    assert envs.CUPS[0] == "cup_tumbler" and envs.SPATULAS[0] == "spatula_fish"
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -100,6 +100,14 @@ def test_spatula_features_match_the_mesh(name):
     normal = np.linalg.svd(end - end.mean(0))[2][-1]
     angle = np.degrees(np.arctan2(abs(normal[2]), abs(normal[0])))
     assert angle == pytest.approx(obj.features["handle_angle"], abs=0.01)
+    # One solid: the neck meets the handle's whole start face (in catalogue 0.2 it met
+    # only the face's lower edge, and the mesh had two bodies)
+    assert obj.mesh.body_count == 1
+    handle_start = obj.convex_pieces[2][:4]
+    neck = obj.convex_pieces[1]
+    assert len(np.unique(neck.round(9), axis=0)) == 8
+    for corner in handle_start:
+        assert np.abs(neck - corner).max(axis=1).min() < 1e-9
 
 
 def test_families_vary_naturally():
@@ -122,7 +130,7 @@ def test_generator_is_seeded_and_scales_to_510_spatulas():
         assert x.params == y.params
         np.testing.assert_array_equal(x.mesh.vertices, y.mesh.vertices)
     assert generate_spatulas(1, seed=8)[0].params != a[0].params
-    assert all(s.mesh.is_watertight for s in a[::50])
+    assert all(s.mesh.is_watertight and s.mesh.body_count == 1 for s in a[::50])
 
 
 @pytest.mark.parametrize("n", [-1, 0, 2.5, True])

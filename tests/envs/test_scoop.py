@@ -38,6 +38,15 @@ NO_SCOOP_REASONS = {
         "5%); why this 5 cm wide head is so sensitive to the patty's offset and yaw is not "
         "isolated"
     ),
+    # Catalogue 0.3 corrected the neck (it met only the handle's lower edge, see
+    # envs.objects.spatulas.spatula_pieces); with the corrected neck the expert's best
+    # scoop of these five succeeds on fewer than half of the held-out resets
+    # (python scripts/make_demos.py --task scoop, 2026-12-18), so they left the catalogue.
+    "spatula_turner": "with the corrected neck the best scoop found (grid, then search) succeeds on 45% of the held-out resets",
+    "spatula_steep": "with the corrected neck the best scoop found (grid, then search) succeeds on 45% of the held-out resets",
+    "spatula_flat": "with the corrected neck the best scoop found (grid, then search) succeeds on 30% of the held-out resets",
+    "spatula_stubby": "with the corrected neck the best scoop found (grid, then search) succeeds on 35% of the held-out resets",
+    "spatula_slim": "with the corrected neck the best scoop found (grid, then search) succeeds on 10% of the held-out resets",
 }
 
 
@@ -85,12 +94,12 @@ def test_retired_spatulas_are_buildable_but_not_in_the_catalogue():
 def test_demonstrations_of_unknown_objects_raise(env):
     from envs.errors import UnknownObjectError
 
-    with pytest.raises(UnknownObjectError, match="spatula_turner"):
+    with pytest.raises(UnknownObjectError, match="spatula_long"):
         env.demonstrations("spatula_nonexistent")
 
 
 def test_missing_the_patty_costs_as_much_as_leaving_it(env):
-    env.reset(seed=0, options={"object": "spatula_turner"})
+    env.reset(seed=0, options={"object": "spatula_long"})
     psi = np.array([0.0, 0.0, -0.05, 0.0, 0.0, -0.02])  # head 5 cm above the table: misses
     info = env.execute_psi(psi)
     assert not info["on_head"]
@@ -118,10 +127,10 @@ def test_controller_stages_reach_intermediate_and_target(env):
 def test_scoop_expert_chooses_on_some_seeds_and_verifies_on_others(env):
     from envs.demos import find_scoop_demo
 
-    found = find_scoop_demo(env, "spatula_pancake", seeds=(0,), rescore_seeds=(1,), verify_seeds=(2, 3))
+    found = find_scoop_demo(env, "spatula_offset", seeds=(0,), rescore_seeds=(1,), verify_seeds=(2, 3))
     assert found["label"] == "left" and found["method"] == "grid" and found["verify_seeds"] == [2, 3]
     assert found["cost"] <= 0.05 and found["success_rate"] >= 0.5
-    assert found == {**found, **verify_scoop(env, "spatula_pancake", found["psi"], (2, 3))}
+    assert found == {**found, **verify_scoop(env, "spatula_offset", found["psi"], (2, 3))}
 
 
 def test_scoop_expert_reports_a_spatula_it_cannot_scoop():
