@@ -166,7 +166,7 @@ def test_cache_entry_with_nan_cost_is_a_hit(tmp_path: Path) -> None:
     cache = tmp_path / "cache"
     job = make_jobs(1)[0]
     entry = {"job": job.to_dict(), "cost": float("nan"), "info": {"name": job.object}}
-    atomic_json_dump(entry, cache / f"{job.key}.json")
+    atomic_json_dump(entry, cache / f"{job.key}.json", strict=False)  # (as the runner writes it)
     with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(cache))) as runner:
         (res,) = runner.run([job])
         assert runner.n_executed == 0
