@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import numbers
 import os
 import pickle
 import tempfile
@@ -81,10 +82,9 @@ def finite_or_null(obj: object) -> object:
         return {k: finite_or_null(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [finite_or_null(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if hasattr(obj, "dtype") and getattr(obj, "shape", None) == () and obj.dtype.kind == "f":
-        return float(obj) if math.isfinite(float(obj)) else None
+    if isinstance(obj, numbers.Real) and not isinstance(obj, numbers.Integral):  # (numpy floats register as Real)
+        value = float(obj)
+        return value if math.isfinite(value) else None
     return obj
 
 
