@@ -101,6 +101,10 @@ _ZERO_WIDTH_RTOL = 1e-10
 #: Base of the seed of the global torch RNG during a hyperparameter fit (plus the number of
 #: points); BoTorch draws retry starting points from the priors with it.
 _FIT_SEED = 0
+#: A fitted posterior mean whose spread over the training inputs is below this fraction
+#: of the training costs' spread counts as constant (:func:`_predicts_constant`); a collapsed
+#: scooping fit gave 7e-7, working fits 0.43-0.73.
+_CONSTANT_SPREAD = 1e-3
 #: What a failed hyperparameter fit raises.
 _FIT_ERRORS = (ModelFittingError, NotPSDError, torch.linalg.LinAlgError, ValueError)
 
@@ -151,7 +155,10 @@ class CostModelConfig:
             a model fitted once on a collected dataset differs slightly from the
             collection's last model. :func:`~sst_torch.acquisition.collect` saves each
             fitted model beside its dataset, so a resumed collection continues from it
-            and repeats the uninterrupted run's models and controls exactly.
+            and repeats the uninterrupted run's models and controls exactly. A
+            warm-started fit that ends predicting a constant (a collapsed output
+            scale, from which a warm start cannot climb out) is fitted again from the
+            defaults, and the better of the two kept (:attr:`CostModel.cold_refits`).
     """
 
     kernel: KernelName = "product"
@@ -376,6 +383,9 @@ class CostModel:
         self.fit_failures = 0
         #: Whether the latest call to :meth:`fit` optimised the hyperparameters.
         self.last_fit_ok = False
+        #: Number of warm-started fits that ended predicting a constant and were fitted
+        #: again from the default hyperparameters (:attr:`CostModelConfig.warm_start`).
+        self.cold_refits = 0
 
     # ------------------------------------------------------------------ properties
     @property
@@ -494,15 +504,14 @@ class CostModel:
         if self.theta_bounds is None:
             self.theta_bounds = latent_bounds(X[:, :-PSI_DIM], margin=self.config.theta_margin)
         model = self._build(X, cost)
-        if self.config.warm_start and self.model is not None:
+        warm = self.config.warm_start and self.model is not None
+        if warm:
             _copy_hyperparameters(self.model, model)
             self._pin_mean(model)
-        mll = ExactMarginalLogLikelihood(model.likelihood, model)
         try:
-            with warnings.catch_warnings(), torch.random.fork_rng():
-                warnings.simplefilter("ignore", category=UserWarning)
-                torch.manual_seed(_FIT_SEED + X.shape[0])  # retries sample the priors
-                fit_gpytorch_mll(mll, max_attempts=self.config.max_fit_attempts)
+            objective = self._optimise(model)
+            if warm and _predicts_constant(model, X, cost):
+                model = self._refit_cold(X, cost, model, objective)
         except _FIT_ERRORS as exc:
             self.fit_failures += 1
             self.last_fit_ok = False
@@ -540,6 +549,35 @@ class CostModel:
             X, cost = torch.cat([self._all_X, X]), torch.cat([self._all_y, cost])
         k = X.shape[1] - PSI_DIM
         return self.fit(X[:, :k], X[:, k:], cost)
+
+    def _optimise(self, model: SingleTaskGP) -> float:
+        """Fit ``model``'s hyperparameters in place (MAP, :func:`fit_gpytorch_mll`) and
+        return the objective it reached (the marginal log likelihood per point plus the
+        priors' log densities)."""
+        mll = ExactMarginalLogLikelihood(model.likelihood, model)
+        with warnings.catch_warnings(), torch.random.fork_rng():
+            warnings.simplefilter("ignore", category=UserWarning)
+            torch.manual_seed(_FIT_SEED + model.train_targets.shape[-1])  # retries sample the priors
+            fit_gpytorch_mll(mll, max_attempts=self.config.max_fit_attempts)
+        return _objective(mll)
+
+    def _refit_cold(self, X: Tensor, y: Tensor, warm: SingleTaskGP, warm_objective: float) -> SingleTaskGP:
+        """A warm-started fit that ended predicting a constant, fitted again from the
+        default hyperparameters; the one with the higher objective is returned.
+
+        A warm start can trap the search: once the output scale has gone to zero, the
+        lengthscales get no gradient from the data, and every later warm-started fit
+        starts (and so ends) there, whatever the new data say. (In one 204-point scooping
+        collection the chain ended at an objective of -1.58 predicting a constant, where
+        a cold fit on the same data reached -1.46 and a model that varies.)
+        """
+        self.cold_refits += 1
+        cold = self._build(X, y)
+        try:
+            cold_objective = self._optimise(cold)
+        except _FIT_ERRORS:
+            return warm
+        return cold if cold_objective > warm_objective else warm
 
     def _build(self, X: Tensor, y: Tensor) -> SingleTaskGP:
         k = X.shape[1] - PSI_DIM
@@ -627,6 +665,7 @@ class CostModel:
             "all_y": self._all_y,
             "fit_failures": self.fit_failures,
             "last_fit_ok": self.last_fit_ok,
+            "cold_refits": self.cold_refits,
             "model_state": self.model.state_dict(),
         }
 
@@ -664,6 +703,7 @@ class CostModel:
         model.load_state_dict(state["model_state"])
         out.model = model.eval()
         out.last_fit_ok = bool(state.get("last_fit_ok", True))
+        out.cold_refits = int(state.get("cold_refits", 0))  # (files saved before it was recorded: 0)
         return out
 
     def save(self, path: str | PathLike[str]) -> None:
@@ -690,6 +730,29 @@ class CostModel:
                 "saved it (e.g. ShapeSpace.load or Dataset.load)."
             )
         return cls.from_state(state, covar_module=covar_module, likelihood=likelihood)
+
+
+def _objective(mll: ExactMarginalLogLikelihood) -> float:
+    """The MAP objective :func:`fit_gpytorch_mll` maximises, at the model's current
+    hyperparameters (the model is returned to eval mode)."""
+    model = mll.model
+    model.train()
+    with torch.no_grad():
+        value = float(mll(model(*model.train_inputs), model.train_targets))
+    model.eval()
+    return value
+
+
+def _predicts_constant(model: SingleTaskGP, X: Tensor, y: Tensor) -> bool:
+    """Whether the fitted posterior mean is flat over the training inputs ``X`` (raw, not
+    normalised) with costs ``y``: its spread is
+    below ``_CONSTANT_SPREAD`` of the training costs' (a collapsed fit, e.g. an output
+    scale of zero). Costs that are all equal predict a constant rightly: False."""
+    model.eval()
+    with torch.no_grad():
+        mean = model.posterior(X).mean.reshape(-1)
+    spread = float(y.std()) if y.numel() > 1 else 0.0
+    return spread > 0 and float(mean.std()) < _CONSTANT_SPREAD * spread
 
 
 def _copy_hyperparameters(source: SingleTaskGP, target: SingleTaskGP) -> None:

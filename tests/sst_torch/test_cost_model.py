@@ -116,6 +116,40 @@ def test_warm_started_refit_matches_a_cold_fit(monkeypatch) -> None:
     assert rmse[warm] < rmse[cold] + 0.1 * truth.std()
 
 
+def _spread(model: CostModel, theta: torch.Tensor, psi: torch.Tensor) -> float:
+    with torch.no_grad():
+        return float(model.predict(theta, psi)[0].std())
+
+
+def test_warm_start_trapped_at_a_constant_is_refitted_cold(tmp_path: Path) -> None:
+    theta, psi, cost = data(80, seed=4)
+    model = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(warm_start=True))
+    model.fit(theta[:60], psi[:60], cost[:60])
+    assert model.cold_refits == 0 and _spread(model, theta, psi) > 0.3 * float(cost.std())
+    # A chain that collapsed (output scale ~0, as one scooping collection's did): the
+    # lengthscales then get no gradient, and a warm-started refit cannot leave it.
+    model.model.covar_module.outputscale = 1e-12
+    trapped = _spread(model, theta, psi)
+    assert trapped < 1e-4 * float(cost.std())
+    model.update(theta[60:], psi[60:], cost[60:])
+    assert model.cold_refits == 1 and model.last_fit_ok
+    assert _spread(model, theta, psi) > 0.3 * float(cost.std())
+    rmse = (model.predict(theta, psi)[0] - cost).pow(2).mean().sqrt()
+    assert rmse < 0.5 * cost.std()
+    # the count is saved with the model
+    model.save(tmp_path / "m.pt")
+    assert CostModel.load(tmp_path / "m.pt").cold_refits == 1
+
+
+def test_warm_start_on_constant_costs_is_not_refitted() -> None:
+    theta, psi, _ = data(40, seed=5)
+    flat = torch.full((40,), 0.7, dtype=D)  # a constant prediction is right here
+    model = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(warm_start=True))
+    model.fit(theta[:30], psi[:30], flat[:30]).update(theta[30:], psi[30:], flat[30:])
+    assert model.cold_refits == 0
+    torch.testing.assert_close(model.predict(theta, psi)[0], flat, atol=1e-6, rtol=0.0)
+
+
 def test_bounds_are_fixed_and_broadcasting_and_grad() -> None:
     theta, psi, cost = data(30)
     model = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
