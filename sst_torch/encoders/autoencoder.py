@@ -95,6 +95,9 @@ class AutoencoderEncoder(ShapeEncoder):
                 first = loss.detach()
             loss.backward()
             opt.step()
+        if cfg.epochs:  # the loss of the parameters kept (the loop's last was before its step)
+            with torch.no_grad():
+                loss = (self._forward_decode(params, self._forward_encode(params, z)) - z).pow(2).mean()
         finite = torch.isfinite(loss) and all(torch.isfinite(p).all() for p in params.values())
         if cfg.epochs and not (finite and loss <= first):
             # the encoder keeps what it had (nothing fitted, or the previous fit)

@@ -196,6 +196,14 @@ class TestAutoencoderEncoder(ShapeEncoderTestMixin):
         b = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=5, seed=1)).fit(warps)
         assert not torch.equal(a.encode(warps), b.encode(warps))
 
+    def test_final_loss_is_the_loss_of_the_kept_parameters(self):
+        # (it was the last epoch's loss before that epoch's step)
+        warps = low_dim_warps(20)
+        enc = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=3)).fit(warps)
+        recon = enc.decode(enc.encode(warps))
+        kept = float(((recon - warps) / enc.scale).pow(2).mean())
+        assert enc.final_loss == pytest.approx(kept, rel=1e-9)
+
     def test_training_lowers_the_loss(self):
         warps = low_dim_warps(20)
         short = AutoencoderEncoder(2, config=AutoencoderConfig(epochs=1)).fit(warps)
