@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import math
 from collections.abc import Iterator
 from functools import lru_cache
 from importlib import resources
@@ -23,6 +24,26 @@ TASKS = ("pour", "scoop")
 #: The largest cost a verified demonstration may have (pour: a fraction of the
 #: particles; scoop: metres from the goal).
 BOUNDS = {"pour": 0.1, "scoop": 0.05}
+
+
+def execution_cost(info: dict[str, Any]) -> float:
+    """The cost of one execution as demonstrations are chosen and verified on it: ``inf``
+    where the env flagged it anomalous (a simulator failure, whose cost says nothing
+    about the control), so that it counts as failed, never as a success."""
+    return math.inf if info.get("anomaly") else float(info["cost"])
+
+
+def summarise_costs(costs, bound: float) -> dict[str, Any]:
+    """``mean_cost`` and ``worst_cost`` over the executions that were not anomalous (None
+    if all were), ``success_rate`` (share within ``bound``; an anomalous one fails) and
+    the count of ``anomalous`` ones, from costs of :func:`execution_cost`."""
+    valid = [float(c) for c in costs if math.isfinite(c)]
+    return {
+        "mean_cost": float(np.mean(valid)) if valid else None,
+        "worst_cost": max(valid) if valid else None,
+        "success_rate": float(np.mean([c <= bound for c in costs])),
+        "anomalous": len(costs) - len(valid),
+    }
 
 
 def _check_seeds(**named) -> None:
@@ -129,7 +150,7 @@ def find_pour_demo(env, name: str, side: str, *, seeds=(0, 1), bound: float = BO
             costs = []
             for i, seed in enumerate(seeds):
                 env.reset(seed=seed, options={"object": name})
-                costs.append(env.execute_psi(psi)["cost"])
+                costs.append(execution_cost(env.execute_psi(psi)))
                 if costs[-1] > (bound / 2 if i == 0 else bound):
                     break
             tried.append((tilt, shift, costs))
@@ -177,11 +198,12 @@ SCOOP_VERIFY_SEEDS = tuple(range(1000, 1020))
 
 
 def _costs(env, name: str, psi, seeds) -> Iterator[float]:
-    """The cost of executing metric ``psi`` on ``name`` once after each reset seed, lazily."""
+    """The cost (:func:`execution_cost`) of executing metric ``psi`` on ``name`` once
+    after each reset seed, lazily."""
     psi = np.asarray(psi, float)
     for seed in seeds:
         env.reset(seed=seed, options={"object": name})
-        yield float(env.execute_psi(psi)["cost"])
+        yield execution_cost(env.execute_psi(psi))
 
 
 def _mean_cost(env, name: str, psi: np.ndarray, seeds, stop_above: float = np.inf) -> float:
@@ -220,22 +242,21 @@ def _rescored(env, name: str, psis, scored, n_select: int, rescore_seeds) -> tup
 
 
 def costs_on_seeds(env, name: str, psi, seeds) -> list[float]:
-    """The cost of executing metric ``psi`` on ``name`` once after each reset seed."""
+    """The cost of executing metric ``psi`` on ``name`` once after each reset seed
+    (``inf`` for an execution the env flagged anomalous: :func:`execution_cost`)."""
     return list(_costs(env, name, psi, seeds))
 
 
 def verify_scoop(env, name: str, psi, seeds=SCOOP_VERIFY_SEEDS, bound: float = BOUNDS["scoop"]) -> dict[str, Any]:
     """Execute ``psi`` once per reset seed and summarise: ``cost`` (the lower median),
-    ``mean_cost``, ``worst_cost``, ``success_rate`` (share within ``bound``) and the seeds.
-    The lower median is within ``bound`` exactly when at least half the runs succeed."""
+    ``mean_cost``, ``worst_cost``, ``success_rate`` (share within ``bound``), ``anomalous``
+    (:func:`summarise_costs`) and the seeds. The lower median is within ``bound`` exactly
+    when at least half the runs succeed; an anomalous run counts as failed (``inf``)."""
     _check_seeds(seeds=seeds)
     costs = costs_on_seeds(env, name, psi, seeds)
-    ordered = sorted(costs)
     return {
-        "cost": ordered[(len(ordered) - 1) // 2],
-        "mean_cost": float(np.mean(costs)),
-        "worst_cost": ordered[-1],
-        "success_rate": float(np.mean([c <= bound for c in costs])),
+        "cost": sorted(costs)[(len(costs) - 1) // 2],
+        **summarise_costs(costs, bound),
         "verify_seeds": [int(s) for s in seeds],
     }
 

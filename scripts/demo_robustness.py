@@ -6,7 +6,9 @@ jitter; scooping: the patty's offset of up to 2 mm and its yaw), so this script
 executes every demonstration unchanged on ``--num-seeds`` other seeds (from
 ``--first-seed``) and reports its mean and worst cost and its success rate (cost within
 ``--bound``, by default the bound the demonstrations were made to,
-``envs.demos.BOUNDS``: pour 0.1, scoop 0.05). It prints a Markdown table and writes JSON with ``--json PATH``.
+``envs.demos.BOUNDS``: pour 0.1, scoop 0.05). An execution the env flags anomalous counts
+as a failure, is left out of the mean and worst cost, is counted under ``anomalous`` and
+appears as ``null`` among the JSON's ``costs``. It prints a Markdown table and writes JSON with ``--json PATH``.
 
     python scripts/demo_robustness.py --task scoop --first-seed 2000 --json results/demo_robustness_scoop.json
     python scripts/demo_robustness.py --task pour --num-seeds 10 --json results/demo_robustness_pour.json
@@ -21,7 +23,7 @@ import numpy as np
 from _cli import check_output_paths, parse_dataclass_args, task_env_id
 
 import envs.registration  # noqa: F401  (registers the ids)
-from envs.demos import BOUNDS, costs_on_seeds, search_seeds
+from envs.demos import BOUNDS, costs_on_seeds, search_seeds, summarise_costs
 from sst_torch.atomic import atomic_json_dump
 
 
@@ -73,20 +75,21 @@ def main() -> None:
             if reused:
                 print(f"warning: {name}/{record['label']} was chosen or verified on seeds {reused} measured here; "
                       "pick --first-seed outside them to measure it on new resets", file=sys.stderr)
-            costs = costs_on_seeds(env, name, record["psi"], seeds)
-            c = np.asarray(costs)
+            costs = costs_on_seeds(env, name, record["psi"], seeds)  # (inf: anomalous, a failure)
             rows[f"{name}/{record['label']}"] = {
                 "stored_cost": float(record["cost"]),
-                "mean_cost": float(c.mean()),
-                "worst_cost": float(c.max()),
-                "success_rate": float((c <= args.bound).mean()),
-                "costs": costs,
+                **summarise_costs(costs, args.bound),
+                "costs": [c if np.isfinite(c) else None for c in costs],
             }
     env.close()
-    print(f"| demonstration | stored cost | mean cost | worst cost | success rate ({args.num_seeds} seeds) |")
-    print("|---|---|---|---|---|")
+    def cost(value: float | None) -> str:  # (None: every execution was anomalous)
+        return "-" if value is None else f"{value:.3f}"
+
+    print(f"| demonstration | stored cost | mean cost | worst cost | success rate ({args.num_seeds} seeds) | anomalous |")
+    print("|---|---|---|---|---|---|")
     for key, r in rows.items():
-        print(f"| {key} | {r['stored_cost']:.3f} | {r['mean_cost']:.3f} | {r['worst_cost']:.3f} | {r['success_rate']:.2f} |")
+        print(f"| {key} | {r['stored_cost']:.3f} | {cost(r['mean_cost'])} | {cost(r['worst_cost'])} "
+              f"| {r['success_rate']:.2f} | {r['anomalous']} |")
     rates = [r["success_rate"] for r in rows.values()]
     print(f"\nmean success rate {np.mean(rates):.2f} over {len(rows)} demonstrations")
     if args.json:

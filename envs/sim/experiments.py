@@ -46,7 +46,9 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         ``{"task", "label", "seed", "objects", "targets", "cost"}`` (``cost[i][j]``:
         source ``objects[i]``'s demo on ``targets[j]``), ``"diagonal_mean"``,
         ``"off_diagonal_mean"``, ``"off_diagonal_std"``, ``"off_diagonal_min"``,
-        ``"off_diagonal_max"`` (over pairs of different objects), ``"target"`` and
+        ``"off_diagonal_max"`` (over pairs of different objects), ``"anomalous"`` (the
+        ``[source, target]`` pairs whose execution the env flagged anomalous, left out
+        of those figures), ``"target"`` and
         ``"meets_target"`` (whether the off-diagonal mean is at least the target: a
         transfer task, where an unchanged demonstration fails on other shapes). The
         pouring target is 0.3; for scooping it is half of ``"leave_on_table_cost"``
@@ -71,18 +73,22 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         if not sources:
             raise InvalidArgumentError(f"none of {targets} has a {label!r} demonstration")
         cost = np.zeros((len(sources), len(targets)))
+        anomalous = np.zeros(cost.shape, bool)
         left = []
         for i, src in enumerate(sources):
             for j, dst in enumerate(targets):
                 env.reset(seed=seed, options={"object": dst})
                 info = env.execute_psi(demos[src])
                 cost[i, j] = info["cost"]
+                anomalous[i, j] = bool(info.get("anomaly"))
                 if "cost_if_left" in info:
                     left.append(info["cost_if_left"])
     finally:
         env.close()
+    # an execution the env flagged anomalous (a simulator failure) is reported, and left
+    # out of the summary figures: its cost says nothing about the demonstration
     same = np.array([[s == t for t in targets] for s in sources])
-    off = cost[~same]
+    off = cost[~same & ~anomalous]
     out: dict[str, Any] = {
         "task": task,
         "label": label,
@@ -90,7 +96,8 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         "objects": sources,
         "targets": targets,
         "cost": cost.round(4).tolist(),
-        "diagonal_mean": float(cost[same].mean()),
+        "anomalous": [[sources[i], targets[j]] for i, j in zip(*np.nonzero(anomalous))],
+        "diagonal_mean": float(cost[same & ~anomalous].mean()),
         "off_diagonal_mean": float(off.mean()),
         "off_diagonal_std": float(off.std()),
         "off_diagonal_min": float(off.min()),

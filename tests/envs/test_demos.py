@@ -2,9 +2,20 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
-from envs.demos import best_effort, find_pour_demo, load_demos, search_scoop_demo, search_seeds, verify_scoop
+from envs.demos import (
+    best_effort,
+    execution_cost,
+    find_pour_demo,
+    load_demos,
+    search_scoop_demo,
+    search_seeds,
+    summarise_costs,
+    verify_scoop,
+)
 from envs.errors import InvalidArgumentError
 from envs.pour import PourEnv
 from envs.scoop import ScoopEnv
@@ -52,3 +63,14 @@ def test_search_seeds_name_every_seed_a_stored_demo_was_chosen_or_verified_on() 
     assert search_seeds("pour", {"verify_seeds": [7]}) == {0, 1, 7}
     # scoops were chosen on 0-9, re-scored on 10-29 and verified on 1000-1019
     assert search_seeds("scoop") == set(range(30)) | set(range(1000, 1020))
+
+
+def test_an_anomalous_execution_counts_as_failed() -> None:
+    # a simulator failure's cost says nothing about the control: never a success
+    assert execution_cost({"cost": 0.01, "anomaly": True}) == math.inf
+    assert execution_cost({"cost": 0.01, "anomaly": False}) == 0.01
+    summary = summarise_costs([0.01, math.inf, 0.2], bound=0.05)
+    assert summary == {"mean_cost": pytest.approx(0.105), "worst_cost": 0.2,
+                       "success_rate": pytest.approx(1 / 3), "anomalous": 1}
+    assert summarise_costs([math.inf], bound=0.05) == {
+        "mean_cost": None, "worst_cost": None, "success_rate": 0.0, "anomalous": 1}

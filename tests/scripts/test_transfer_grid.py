@@ -25,7 +25,9 @@ def test_transfer_grid_writes_json(tmp_path):
     assert result["objects"] == ["spatula_pancake", "spatula_long"]
     assert result["targets"] == ["spatula_pancake", "spatula_long", "spatula_mini"]
     assert len(result["cost"]) == 2 and len(result["cost"][0]) == 3
-    # The statistics, recomputed from the matrix (stored rounded to 4 decimals).
+    # The statistics, recomputed from the matrix (stored rounded to 4 decimals); no
+    # execution was flagged anomalous, so none is left out of them.
+    assert result["anomalous"] == []
     cost = np.array(result["cost"])
     same = np.array([[s == t for t in result["targets"]] for s in result["objects"]])
     assert same.sum() == 2  # each source is also a target
