@@ -82,6 +82,7 @@ def main() -> None:
                 "costs": [c if np.isfinite(c) else None for c in costs],
             }
     env.close()
+
     def cost(value: float | None) -> str:  # (None: every execution was anomalous)
         return "-" if value is None else f"{value:.3f}"
 
