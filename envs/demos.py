@@ -226,6 +226,11 @@ def _top_candidates(env, name: str, psis, seeds, top: int) -> list[tuple[float, 
         cost = _mean_cost(env, name, psi, seeds, stop_above=bar)
         if cost < bar:
             best = sorted([*best, (cost, i)])[:top]
+    if not best:  # (inf < inf: every candidate had an anomalous execution)
+        raise DemoSearchError(
+            f"every one of the {len(psis)} candidates for {name!r} had an execution the env flagged "
+            f"anomalous on the seeds {list(seeds)}; none can be scored"
+        )
     return best
 
 
@@ -265,6 +270,11 @@ def _choose_and_verify(
     env, name, psis, scored, method, n_select, rescore_seeds, verify_seeds, bound
 ) -> dict[str, Any]:
     selection, i = _rescored(env, name, psis, scored, n_select, rescore_seeds)
+    if not math.isfinite(selection):
+        raise DemoSearchError(
+            f"each of the best {len(scored)} scoops of {name!r} found by {method} had an execution the "
+            "env flagged anomalous on the selection or re-scoring seeds; none can be chosen"
+        )
     check = verify_scoop(env, name, psis[i], verify_seeds, bound)
     if check["cost"] > bound:
         raise DemoSearchError(

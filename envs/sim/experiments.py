@@ -48,7 +48,7 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         ``"off_diagonal_mean"``, ``"off_diagonal_std"``, ``"off_diagonal_min"``,
         ``"off_diagonal_max"`` (over pairs of different objects), ``"anomalous"`` (the
         ``[source, target]`` pairs whose execution the env flagged anomalous, left out
-        of those figures), ``"target"`` and
+        of those figures, which are None when no pair is left), ``"target"`` and
         ``"meets_target"`` (whether the off-diagonal mean is at least the target: a
         transfer task, where an unchanged demonstration fails on other shapes). The
         pouring target is 0.3; for scooping it is half of ``"leave_on_table_cost"``
@@ -97,19 +97,26 @@ def transfer_grid(task: str, *, names: list[str] | None = None, seed: int = 0, l
         "targets": targets,
         "cost": cost.round(4).tolist(),
         "anomalous": [[sources[i], targets[j]] for i, j in zip(*np.nonzero(anomalous))],
-        "diagonal_mean": float(cost[same & ~anomalous].mean()),
-        "off_diagonal_mean": float(off.mean()),
-        "off_diagonal_std": float(off.std()),
-        "off_diagonal_min": float(off.min()),
-        "off_diagonal_max": float(off.max()),
+        "diagonal_mean": _or_none(np.mean, cost[same & ~anomalous]),
+        **{
+            f"off_diagonal_{k}": _or_none(f, off)
+            for k, f in (("mean", np.mean), ("std", np.std), ("min", np.min), ("max", np.max))
+        },
     }
     if task == "pour":
         out["target"] = 0.3
     if left:
         out["leave_on_table_cost"] = float(np.mean(left))
         out["target"] = 0.5 * out["leave_on_table_cost"]
-    out["meets_target"] = bool(out["off_diagonal_mean"] >= out["target"])
+    mean = out["off_diagonal_mean"]
+    out["meets_target"] = None if mean is None else bool(mean >= out["target"])
     return out
+
+
+def _or_none(statistic, values: np.ndarray) -> float | None:
+    """``statistic(values)`` as a float, or None when no value is left (every execution
+    of that kind was anomalous), which JSON can hold where NaN cannot."""
+    return float(statistic(values)) if values.size else None
 
 
 def _episode_plan(env, n: int, seed: int) -> list[tuple[str, np.ndarray, int]]:

@@ -206,3 +206,11 @@ def test_bench_parallel_names_a_worker_killed_without_a_result():
     thread.join(timeout=60)
     assert not thread.is_alive() and time.monotonic() - start < 90
     assert caught and re.search(r"worker \d died without a result \(exit code -9\)", str(caught[0]))
+
+
+def test_grid_figures_of_no_valid_execution_are_none() -> None:
+    # (every pair of a kind anomalous: None, which JSON holds, in place of NaN or a raise)
+    from envs.sim.experiments import _or_none
+
+    assert _or_none(np.min, np.array([])) is None and _or_none(np.mean, np.array([])) is None
+    assert _or_none(np.max, np.array([0.1, 0.3])) == 0.3
