@@ -509,9 +509,9 @@ class CostModel:
             _copy_hyperparameters(self.model, model)
             self._pin_mean(model)
         try:
-            objective = self._optimise(model)
+            self._optimise(model)
             if warm and _predicts_constant(model, X, cost):
-                model = self._refit_cold(X, cost, model, objective)
+                model = self._refit_cold(X, cost, model)
         except _FIT_ERRORS as exc:
             self.fit_failures += 1
             self.last_fit_ok = False
@@ -550,18 +550,15 @@ class CostModel:
         k = X.shape[1] - PSI_DIM
         return self.fit(X[:, :k], X[:, k:], cost)
 
-    def _optimise(self, model: SingleTaskGP) -> float:
-        """Fit ``model``'s hyperparameters in place (MAP, :func:`fit_gpytorch_mll`) and
-        return the objective it reached (the marginal log likelihood per point plus the
-        priors' log densities)."""
+    def _optimise(self, model: SingleTaskGP) -> None:
+        """Fit ``model``'s hyperparameters in place (MAP, :func:`fit_gpytorch_mll`)."""
         mll = ExactMarginalLogLikelihood(model.likelihood, model)
         with warnings.catch_warnings(), torch.random.fork_rng():
             warnings.simplefilter("ignore", category=UserWarning)
             torch.manual_seed(_FIT_SEED + model.train_targets.shape[-1])  # retries sample the priors
             fit_gpytorch_mll(mll, max_attempts=self.config.max_fit_attempts)
-        return _objective(mll)
 
-    def _refit_cold(self, X: Tensor, y: Tensor, warm: SingleTaskGP, warm_objective: float) -> SingleTaskGP:
+    def _refit_cold(self, X: Tensor, y: Tensor, warm: SingleTaskGP) -> SingleTaskGP:
         """A warm-started fit that ended predicting a constant, fitted again from the
         default hyperparameters; the one with the higher objective is returned.
 
@@ -574,10 +571,10 @@ class CostModel:
         self.cold_refits += 1
         cold = self._build(X, y)
         try:
-            cold_objective = self._optimise(cold)
+            self._optimise(cold)
         except _FIT_ERRORS:
             return warm
-        return cold if cold_objective > warm_objective else warm
+        return cold if _objective(cold) > _objective(warm) else warm
 
     def _build(self, X: Tensor, y: Tensor) -> SingleTaskGP:
         k = X.shape[1] - PSI_DIM
@@ -732,10 +729,11 @@ class CostModel:
         return cls.from_state(state, covar_module=covar_module, likelihood=likelihood)
 
 
-def _objective(mll: ExactMarginalLogLikelihood) -> float:
-    """The MAP objective :func:`fit_gpytorch_mll` maximises, at the model's current
-    hyperparameters (the model is returned to eval mode)."""
-    model = mll.model
+def _objective(model: SingleTaskGP) -> float:
+    """The MAP objective :func:`fit_gpytorch_mll` maximises (the marginal log likelihood
+    per point plus the priors' log densities), at the model's current hyperparameters
+    (the model is returned to eval mode)."""
+    mll = ExactMarginalLogLikelihood(model.likelihood, model)
     model.train()
     with torch.no_grad():
         value = float(mll(model(*model.train_inputs), model.train_targets))
