@@ -86,18 +86,21 @@ class AutoencoderEncoder(ShapeEncoder):
         for p in params.values():
             p.requires_grad_(True)
         opt = torch.optim.Adam(params.values(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+        def reconstruction_loss() -> Tensor:
+            return (self._forward_decode(params, self._forward_encode(params, z)) - z).pow(2).mean()
+
         loss = first = torch.tensor(float("nan"))
         for epoch in range(cfg.epochs):
             opt.zero_grad(set_to_none=True)
-            recon = self._forward_decode(params, self._forward_encode(params, z))
-            loss = (recon - z).pow(2).mean()
+            loss = reconstruction_loss()
             if epoch == 0:
                 first = loss.detach()
             loss.backward()
             opt.step()
         if cfg.epochs:  # the loss of the parameters kept (the loop's last was before its step)
             with torch.no_grad():
-                loss = (self._forward_decode(params, self._forward_encode(params, z)) - z).pow(2).mean()
+                loss = reconstruction_loss()
         finite = torch.isfinite(loss) and all(torch.isfinite(p).all() for p in params.values())
         if cfg.epochs and not (finite and loss <= first):
             # the encoder keeps what it had (nothing fitted, or the previous fit)
