@@ -34,6 +34,21 @@ def task_env_id(task: str) -> str:
 _TYPES = {"str": str, "int": int, "float": float}
 
 
+def parse_numbers(text: str, flag: str, kind: type) -> list:
+    """The comma-separated values of ``--flag`` as ``kind`` (int or float), each once, or
+    an exit naming the flag and an example."""
+    example = {int: "0,1024", float: "0.25,0"}[kind]
+    try:
+        values = [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"--{flag} {text!r} must be comma-separated {kind.__name__}s, e.g. {example}.") from None
+    if not values:
+        raise SystemExit(f"--{flag} is empty; give at least one value, e.g. {example}.")
+    if len(set(values)) < len(values):
+        raise SystemExit(f"--{flag} {text!r} repeats a value; give each once.")
+    return values
+
+
 @dataclass
 class CostModelArgs:
     """The cost model's flags (:class:`~sst_torch.cost_model.CostModelConfig`), shared by

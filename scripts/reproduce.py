@@ -37,6 +37,7 @@ from _cli import (
     check_output_paths,
     git_commit,
     parse_dataclass_args,
+    parse_numbers,
     task_env_id,
 )
 
@@ -91,6 +92,12 @@ class Args(AcquisitionArgs, CostModelArgs):
     """SST/FSST's weight of the posterior std in mu + kappa * sigma (0.25 as in the paper)."""
     data_candidates: int = 0
     """SST/FSST also score the controls in the cost model's data and this many perturbations of the best (SSTPolicyConfig.data_candidates; 0: uniform samples only, as in the paper)."""
+    select_data_candidates: str = ""
+    """Choose --data-candidates per repetition among these comma-separated values (e.g. 0,1024) on its policy objects
+    alone, leaving each out in turn (select_sst.py's procedure), before any test object is seen; the choice goes into
+    results.json's "selection" (empty: --data-candidates as given, as in the paper)."""
+    select_executions: int = 10
+    """With --select-data-candidates: executions per value and left-out policy object."""
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
     overwrite: bool = False
@@ -179,6 +186,15 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
             f"Unpaired and left out (WARP has no valid execution on their test object): {sum(unpaired.values())} "
             "executions (" + ", ".join(f"{m} {k}" for m, k in unpaired.items()) + ").",
         ]
+    chosen = {r.split.repetition: r.selection["chosen"] for r in result.repetitions if r.selection is not None}
+    if chosen:
+        lines += [
+            "",
+            "SST's data candidates (SSTPolicyConfig.data_candidates, also FSST's and SST on partial clouds'), chosen "
+            "per repetition on its policy objects alone (leave one out; results.json, \"selection\"): "
+            + ", ".join(f"repetition {rep}: {n}" for rep, n in chosen.items())
+            + ".",
+        ]
     failed = {m: k for m, k in result.failed_executions.items() if k}
     if failed:
         lines += [
@@ -195,7 +211,7 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
 _NOT_SETTINGS = ("out", "json", "from_csv", "backend", "ray_address", "workers", "no_progress", "overwrite")
 #: Settings of the test phase only: --overwrite may change them, since the collections
 #: (rep*_dataset.pt) are reused as they are. Every other setting changes the collections.
-_TEST_PHASE = ("kappa", "data_candidates", "executions", "repetitions")
+_TEST_PHASE = ("kappa", "data_candidates", "select_data_candidates", "select_executions", "executions", "repetitions")
 
 
 def _settings(args: Args) -> dict[str, object]:
@@ -314,19 +330,32 @@ def plot_grid(task: str, grid: dict[str, float], path: Path) -> None:
 
 
 def apply_quick(args: Args) -> None:
-    """With ``--quick``, cap the counts at 1 repetition, 3 iterations and 2 executions (a
-    smaller value given with it is kept)."""
+    """With ``--quick``, cap the counts at 1 repetition, 3 iterations and 2 executions (and
+    2 executions per value of ``--select-data-candidates``; a smaller value given with it
+    is kept)."""
     if args.quick:
         args.repetitions, args.iterations, args.executions = (
             min(args.repetitions, 1), min(args.iterations, 3), min(args.executions, 2)
         )
+        args.select_executions = min(args.select_executions, 2)
 
 
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
     env_id = task_env_id(args.task)
     # checked before --quick replaces the counts, so a bad value is named, not hidden
-    check_at_least(args, {"repetitions": 1, "iterations": 0, "executions": 1, "n_components": 1, "batch": 1}, seed="seed")
+    check_at_least(
+        args, {"repetitions": 1, "iterations": 0, "executions": 1, "n_components": 1, "batch": 1, "select_executions": 1},
+        seed="seed",
+    )
+    select = parse_numbers(args.select_data_candidates, "select-data-candidates", int) if args.select_data_candidates else []
+    if any(v < 0 for v in select):
+        raise SystemExit(f"--select-data-candidates {args.select_data_candidates!r} must hold integers >= 0, e.g. 0,1024.")
+    if select and args.data_candidates:
+        raise SystemExit(
+            f"--data-candidates {args.data_candidates} and --select-data-candidates {args.select_data_candidates!r} "
+            "both set SST's data candidates; give one of them (the choice replaces --data-candidates)."
+        )
     if args.from_csv:
         check_output_paths(files={"json": args.json})
         executions = read_csv(Path(args.from_csv))
@@ -360,6 +389,8 @@ def main() -> None:
         acquisition=acquisition,
         cost_model=args.cost_model_config(),
         policy=policy,
+        select_data_candidates=tuple(select),
+        select_executions=args.select_executions,
         seed=args.seed,
     )
     runner_config = RunnerConfig(

@@ -15,13 +15,12 @@ interrupted run resumes. Example::
 
 from __future__ import annotations
 
-import math
 import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from _cli import check_at_least, check_output_paths, git_commit, load_dataset, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, git_commit, load_dataset, parse_dataclass_args, parse_numbers
 
 
 @dataclass
@@ -56,19 +55,6 @@ class Args:
     """Where to write the JSON result; empty to only print it."""
 
 
-def _numbers(text: str, flag: str, kind: type) -> list:
-    example = {int: "0,1024", float: "0.25,0"}[kind]
-    try:
-        values = [kind(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise SystemExit(f"--{flag} {text!r} must be comma-separated {kind.__name__}s, e.g. {example}.") from None
-    if not values:
-        raise SystemExit(f"--{flag} is empty; give at least one value, e.g. {example}.")
-    if len(set(values)) < len(values):
-        raise SystemExit(f"--{flag} {text!r} repeats a value; give each once.")
-    return values
-
-
 def datasets_of(run: str, repetitions: str) -> dict[int, Path]:
     """The collections to use, by repetition index (0 for one dataset file)."""
     path = Path(run)
@@ -86,7 +72,7 @@ def datasets_of(run: str, repetitions: str) -> dict[int, Path]:
     if not found:
         raise SystemExit(f"--run {run} holds no rep<i>_dataset.pt; run scripts/reproduce.py --out {run} first.")
     if repetitions:
-        wanted = _numbers(repetitions, "repetitions", int)
+        wanted = parse_numbers(repetitions, "repetitions", int)
         missing = [r for r in wanted if r not in found]
         if missing:
             raise SystemExit(f"--repetitions {missing} are not in {run} (it holds {sorted(found)}).")
@@ -102,8 +88,8 @@ def settings_of(data_candidates: str, kappa: str) -> dict:
     try:
         return {
             f"data_candidates={d},kappa={k!r}": SSTPolicyConfig(data_candidates=d, kappa=k)
-            for d in _numbers(data_candidates, "data-candidates", int)
-            for k in _numbers(kappa, "kappa", float)
+            for d in parse_numbers(data_candidates, "data-candidates", int)
+            for k in parse_numbers(kappa, "kappa", float)
         }
     except ConfigError as exc:
         raise SystemExit(f"a setting is invalid: {exc}") from None
@@ -127,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
     from sst_torch.acquisition import Dataset, derive_seed
     from sst_torch.atomic import atomic_json_dump
     from sst_torch.runner import Runner, RunnerConfig
-    from sst_torch.selection import leave_one_object_out, summarise_folds
+    from sst_torch.selection import leave_one_object_out, lowest_mean_cost, summarise_folds
 
     start, commit = time.time(), git_commit()  # (the code this run starts with)
     datasets = datasets_of(args.run, args.repetitions)
@@ -151,8 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
             folds += [{"repetition": rep, "dataset": str(path), **asdict(r)} for r in out]
             print(f"[rep {rep}] " + ", ".join(f"{r.object} {r.setting}: {_mean(r.valid_costs)}" for r in out), flush=True)
     summary = summarise_folds(results, success_below=args.success_below)
-    # (a setting without any valid execution has no mean: it ranks last)
-    best = min(summary, key=lambda s: summary[s]["mean_cost"] if math.isfinite(summary[s]["mean_cost"]) else math.inf)
+    best = lowest_mean_cost(summary)
     for name, s in summary.items():
         d, ci, n = s["minus_reference"]
         share = f", below {args.success_below:g}: {s['success_share']:.3f}" if args.success_below is not None else ""

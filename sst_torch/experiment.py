@@ -15,6 +15,9 @@ tests on the 5 held-out objects:
 4. each method executes ``executions`` times on each test object, with fresh seeds
    (SST draws its random candidate controls anew for each execution).
 
+With ``select_data_candidates``, step 3's SST settings are first chosen on the policy
+objects alone (leave one out), so that no test object informs them.
+
 Every simulation goes through the :class:`~sst_torch.runner.Runner`, so a run resumes
 from its cache and can use Ray.
 """
@@ -25,7 +28,7 @@ import importlib
 import math
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +39,7 @@ from torch import Tensor
 from sst_torch.acquisition import (
     AcquisitionConfig,
     CollectionConfig,
+    Dataset,
     TaskSpec,
     check_cross_demonstrations,
     collect,
@@ -59,6 +63,7 @@ from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
 from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
 from sst_torch.policies.warp import WarpPolicy
 from sst_torch.runner import Job, Runner
+from sst_torch.selection import leave_one_object_out, lowest_mean_cost, summarise_folds
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 from sst_torch.trust_region import TrustRegionConfig
 
@@ -71,6 +76,7 @@ __all__ = [
     "read_task_data",
     "run_protocol",
     "run_repetition",
+    "select_policy",
     "warp_grid",
 ]
 
@@ -108,6 +114,14 @@ class ProtocolConfig:
         policy: Settings of SST's (and FSST's) second phase; its seed is replaced per
             execution, and its latent fit's seed (the random starts of SST on partial
             clouds) by ``seed``.
+        select_data_candidates: When given (e.g. ``(0, 1024)``), each repetition chooses
+            ``policy.data_candidates`` for SST, FSST and SST on partial clouds among these
+            values on its policy objects alone, after its collection and before any test
+            object is seen: each policy object is left out in turn
+            (:func:`~sst_torch.selection.leave_one_object_out`, the procedure of
+            ``scripts/select_sst.py``), and the value with the lowest mean cost wins, a
+            tie going to the first. Empty (the default): ``policy`` as given, as in the paper.
+        select_executions: Executions per value and left-out policy object of that choice.
         methods: Which methods to run; WARP is always run, as the baseline.
         seed: Seed of the splits, the collection, the partial clouds' latent fits and
             every execution. (The shape space's CPD seed is ``shape_space.cpd.seed``.)
@@ -131,6 +145,8 @@ class ProtocolConfig:
     acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
     cost_model: CostModelConfig = field(default_factory=CostModelConfig)
     policy: SSTPolicyConfig = field(default_factory=SSTPolicyConfig)
+    select_data_candidates: tuple[int, ...] = ()
+    select_executions: int = 10
     methods: tuple[str, ...] = METHODS
     seed: int = 0
 
@@ -173,6 +189,19 @@ class ProtocolConfig:
             raise ConfigError(f"cross_demonstrations={self.cross_demonstrations!r} must be True or False")
         if self.trust_region is not None and not isinstance(self.trust_region, TrustRegionConfig):
             raise ConfigError(f"trust_region={self.trust_region!r} must be None or a TrustRegionConfig")
+        values = self.select_data_candidates
+        if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not all(
+            isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in values
+        ):
+            raise ConfigError(
+                f"select_data_candidates={values!r} must be a sequence of integers >= 0 (the "
+                "SSTPolicyConfig.data_candidates values to choose among), e.g. (0, 1024), or () for no choice"
+            )
+        if len(set(values)) < len(values):
+            raise ConfigError(f"select_data_candidates={values!r} repeats a value; give each once")
+        object.__setattr__(self, "select_data_candidates", tuple(values))
+        if not isinstance(self.select_executions, int) or self.select_executions < 1:
+            raise ConfigError(f"select_executions={self.select_executions!r} must be an integer >= 1")
 
 
 @dataclass(frozen=True)
@@ -269,6 +298,37 @@ class RepetitionOutput:
     cost_model: CostModel
     canonical: str
     clipped: dict[str, int]
+    #: With ``select_data_candidates``: the value chosen (``"chosen"``), each value's
+    #: :func:`~sst_torch.selection.summarise_folds` entry (``"summary"``) and every fold's
+    #: executions (``"folds"``); None without a choice.
+    selection: dict[str, Any] | None = None
+
+
+#: The seed tag of the policy objects' leave-one-out choice, as in ``scripts/select_sst.py``
+#: (so that the script, run on a protocol's collections, replays each repetition's choice).
+_SELECT_TAG = 19
+
+
+def select_policy(
+    dataset: Dataset, config: ProtocolConfig, *, runner: Runner, repetition: int
+) -> tuple[SSTPolicyConfig, dict[str, Any]]:
+    """Choose ``config.policy.data_candidates`` among ``config.select_data_candidates``
+    on the collection's policy objects alone (leave one out; see :class:`ProtocolConfig`).
+
+    Returns:
+        The chosen policy settings and the record of the choice
+        (:attr:`RepetitionOutput.selection`).
+    """
+    settings = {
+        f"data_candidates={n}": replace(config.policy, data_candidates=n) for n in config.select_data_candidates
+    }
+    folds = leave_one_object_out(
+        dataset, settings, runner=runner, executions=config.select_executions,
+        seed=derive_seed(config.seed, repetition, _SELECT_TAG),
+    )
+    summary = summarise_folds(folds)
+    best = settings[lowest_mean_cost(summary)]
+    return best, {"chosen": best.data_candidates, "summary": summary, "folds": [asdict(f) for f in folds]}
 
 
 def run_repetition(
@@ -319,6 +379,14 @@ def run_repetition(
         resume=True,
     )
     log(f"[rep {rep}] collected {len(dataset)} executions on {list(split.policy_set)}")
+    policy_config, selection = config.policy, None
+    if config.select_data_candidates and {"SST", "FSST", "SSTpartial"} & set(config.methods):
+        policy_config, selection = select_policy(dataset, config, runner=runner, repetition=rep)
+        log(
+            f"[rep {rep}] chose data_candidates={policy_config.data_candidates} on the policy objects (mean cost "
+            + ", ".join(f"{name} {s['mean_cost']:.3f}" for name, s in selection["summary"].items())
+            + ")"
+        )
 
     # FSST: the same executions, with standardised features in place of theta.
     if "FSST" in config.methods:
@@ -366,7 +434,7 @@ def run_repetition(
                 continue
             psis[method] = []
             for e in range(config.executions):
-                pc = replace(config.policy, seed=derive_seed(config.seed, rep, t, e, 11))
+                pc = replace(policy_config, seed=derive_seed(config.seed, rep, t, e, 11))
                 if method == "FSST":
                     policy = FSSTPolicy(
                         features=features, cost_model=fsst_model, psi_bounds=bounds, config=pc
@@ -423,7 +491,7 @@ def run_repetition(
         f"[rep {rep}] {len(executions)} test executions ({failed} failed, "
         f"{sum(unrun.values())} of them not run: {unrun}), clipped {clipped}"
     )
-    return RepetitionOutput(split, executions, space, model, canonical, clipped)
+    return RepetitionOutput(split, executions, space, model, canonical, clipped, selection)
 
 
 @dataclass
@@ -491,7 +559,9 @@ class ProtocolResult:
         executed controls match their costs (:func:`prediction_check`), and under
         ``"failed"`` each method's failed executions (:attr:`failed_executions`), and
         under ``"unpaired"`` those left out for want of a WARP execution to pair with
-        (:attr:`unpaired_executions`)."""
+        (:attr:`unpaired_executions`), and, for a run that chose SST's settings on its
+        policy objects (``select_data_candidates``), each repetition's choice under
+        ``"selection"`` (:attr:`RepetitionOutput.selection`)."""
         out: dict[str, Any] = {f"{m}-W": [mean, ci] for m, (mean, ci, _) in self.table.items()}
         out["n"] = {f"{m}-W": n for m, (_, _, n) in self.table.items()}
         out["including_anomalous"] = {
@@ -501,6 +571,9 @@ class ProtocolResult:
         out["cost_model_on_test_objects"] = prediction_check(self.executions)
         out["failed"] = self.failed_executions
         out["unpaired"] = self.unpaired_executions
+        chosen = {str(r.split.repetition): r.selection for r in self.repetitions if r.selection is not None}
+        if chosen:  # (only a run that chose its SST settings has the key)
+            out["selection"] = chosen
         return out
 
 

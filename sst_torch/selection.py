@@ -39,7 +39,7 @@ from sst_torch.policies.fsst import _FeatureSpace
 from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
 from sst_torch.runner import Job, Runner
 
-__all__ = ["FoldResult", "leave_one_object_out", "summarise_folds"]
+__all__ = ["FoldResult", "leave_one_object_out", "lowest_mean_cost", "summarise_folds"]
 
 DTYPE = torch.float64
 #: The tags of the policies' and the resets' seeds (see :func:`derive_seed`).
@@ -231,3 +231,20 @@ def summarise_folds(
             entry["success_share_all"] = sum(c < success_below for c in costs) / sum(len(r.costs) for r in mine)
         out[s] = entry
     return out
+
+
+def lowest_mean_cost(summary: Mapping[str, Mapping[str, Any]]) -> str:
+    """The setting of a :func:`summarise_folds` summary with the lowest mean cost.
+
+    A setting without any valid execution (a NaN mean) ranks last, and of equal means
+    the first in the summary's order wins (so with the paper's setting first, a tie
+    keeps it).
+    """
+    if not summary:
+        raise InputDataError("the summary holds no setting to choose from")
+
+    def mean(name: str) -> float:
+        value = summary[name]["mean_cost"]
+        return value if math.isfinite(value) else math.inf
+
+    return min(summary, key=mean)

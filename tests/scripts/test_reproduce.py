@@ -212,6 +212,11 @@ def test_reproduce_names_a_bad_count_even_with_quick(tmp_path):
         (["--quick", "--json", str(tmp_path)], "is a folder; give a file path"),
         (["--quick", "--out", str(tmp_path / "taken")], "is a file; give a folder"),
         (["--quick", "--kernel", "foo"], "kernel='foo' is unknown"),  # no settings.json left to block a rerun
+        (["--quick", "--select-executions", "0"], "--select-executions must be at least 1; got 0"),
+        (["--quick", "--select-data-candidates", "0,x"], "--select-data-candidates '0,x' must be comma-separated ints"),
+        (["--quick", "--select-data-candidates", "0,-8"], "must hold integers >= 0, e.g. 0,1024"),
+        (["--quick", "--select-data-candidates", "0,1024", "--data-candidates", "64"],
+         "--data-candidates 64 and --select-data-candidates '0,1024' both set SST's data candidates"),
     ]:
         proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
@@ -245,12 +250,12 @@ def test_from_csv_refuses_another_tasks_executions(script_module):
 
 def test_quick_caps_the_counts_and_keeps_smaller_ones(script_module):
     reproduce = script_module("reproduce")
-    args = reproduce.Args(quick=True, iterations=0, executions=5)
+    args = reproduce.Args(quick=True, iterations=0, executions=5, select_executions=1)
     reproduce.apply_quick(args)
-    assert (args.repetitions, args.iterations, args.executions) == (1, 0, 2)
+    assert (args.repetitions, args.iterations, args.executions, args.select_executions) == (1, 0, 2, 1)
     full = reproduce.Args()
     reproduce.apply_quick(full)
-    assert (full.repetitions, full.iterations, full.executions) == (5, 50, 20)
+    assert (full.repetitions, full.iterations, full.executions, full.select_executions) == (5, 50, 20, 10)
 
 
 def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_module):
@@ -263,6 +268,9 @@ def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_mod
     with pytest.raises(SystemExit, match=r"other settings \(--kappa 0.25 -> 0.5\).*--overwrite to replace its table"):
         reproduce.check_same_settings(reproduce.Args(kappa=0.5), out)
     reproduce.check_same_settings(reproduce.Args(kappa=0.5, overwrite=True), out)  # a test-phase setting
+    reproduce.check_same_settings(  # choosing SST's data candidates on the policy objects: the test phase too
+        reproduce.Args(kappa=0.25, select_data_candidates="0,1024", select_executions=5, overwrite=True), out
+    )
     # settings that change the collections it would resume need another --out, even with --overwrite
     for args, flag in [(reproduce.Args(kappa=0.25, iterations=40), "--iterations"),
                        (reproduce.Args(kappa=0.25, beta=1.0, overwrite=True), "--beta")]:

@@ -216,6 +216,14 @@ def test_bad_protocol_settings():
     assert _config(env_kwargs=None).env_kwargs == {} and _config(partial_env_kwargs=None).partial_env_kwargs == {}
     with pytest.raises(ConfigError, match="env_kwargs=3 must be a mapping"):
         _config(env_kwargs=3)
+    # the policy objects' choice of SST's data candidates
+    assert _config(select_data_candidates=[0, 64]).select_data_candidates == (0, 64)
+    for bad, match in (((0, 0), "repeats a value"), ((-1,), "integers >= 0"), ("0,64", "integers >= 0"),
+                       ((0, True), "integers >= 0"), ((0.5,), "integers >= 0")):
+        with pytest.raises(ConfigError, match=rf"select_data_candidates=.*{match}"):
+            _config(select_data_candidates=bad)
+    with pytest.raises(ConfigError, match="select_executions=0 must be an integer >= 1"):
+        _config(select_data_candidates=(0, 64), select_executions=0)
 
 
 def test_protocol_draws_its_splits_from_the_objects_read(tmp_path):
@@ -309,3 +317,33 @@ def test_a_result_without_any_valid_warp_execution_has_an_empty_table():
     # counted with the anomalous ones, WARP's anomalous 0.1 on b pairs SST's 0.3 there
     assert result.table_including_anomalous["SST"][0] == pytest.approx(0.2)
     assert result.to_json()["unpaired"] == {"SST": 2}
+
+
+def test_protocol_chooses_the_data_candidates_on_the_policy_objects_alone(tmp_path):
+    config = _config(methods=("WARP", "SST", "FSST"), select_data_candidates=(0, 64), select_executions=2)
+    runner = Runner(RunnerConfig(n_workers=1, cache_dir=str(tmp_path / "cache"), progress=False))
+    data = read_task_data(config)
+    result = run_protocol(config, runner=runner, out_dir=tmp_path, data=data, log=lambda s: None)
+    rep = result.repetitions[0]
+    chosen = rep.selection
+    assert list(chosen["summary"]) == ["data_candidates=0", "data_candidates=64"]
+    means = {name: s["mean_cost"] for name, s in chosen["summary"].items()}
+    assert chosen["chosen"] == (64 if means["data_candidates=64"] < means["data_candidates=0"] else 0)
+    # every fold is a policy object left out, executed for real; no test object is used
+    folds = chosen["folds"]
+    assert sorted({f["object"] for f in folds}) == sorted(rep.split.policy_set)
+    assert not {f["object"] for f in folds} & set(rep.split.test_set)
+    assert len(folds) == 2 * len(rep.split.policy_set) and all(len(f["costs"]) == 2 for f in folds)
+    costs = [c for f in folds if f["setting"] == "data_candidates=0" for c in f["costs"]]
+    assert means["data_candidates=0"] == pytest.approx(sum(costs) / len(costs))
+    # the JSON records it, by repetition
+    assert result.to_json()["selection"]["0"]["chosen"] == chosen["chosen"]
+    # the test phase is the run with the chosen value given: the same SST and FSST
+    # controls (so the same costs, from the cache, and predictions), and WARP's unchanged
+    given = replace(config, select_data_candidates=(), policy=replace(config.policy, data_candidates=chosen["chosen"]))
+    executed = runner.n_executed
+    again = run_protocol(given, runner=runner, out_dir=tmp_path, data=data, log=lambda s: None)
+    assert runner.n_executed == executed
+    key = [(e.object, e.method, e.seed, e.cost, e.predicted) for e in result.executions]
+    assert key == [(e.object, e.method, e.seed, e.cost, e.predicted) for e in again.executions]
+    assert again.repetitions[0].selection is None and "selection" not in again.to_json()

@@ -23,7 +23,7 @@ from sst_torch.cost_model import latent_bounds  # noqa: E402
 from sst_torch.errors import ConfigError, InputDataError  # noqa: E402
 from sst_torch.policies.sst import SSTPolicyConfig  # noqa: E402
 from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
-from sst_torch.selection import FoldResult, leave_one_object_out, summarise_folds  # noqa: E402
+from sst_torch.selection import FoldResult, leave_one_object_out, lowest_mean_cost, summarise_folds  # noqa: E402
 
 D = torch.float64
 PSI_BOUNDS = torch.tensor(np.stack([PSI_LOW, PSI_HIGH]), dtype=D)
@@ -144,3 +144,12 @@ def test_bad_input_is_named(collection: Dataset) -> None:
     one = replace(collection, config={**collection.config, "objects": ["cup_a"]})
     with pytest.raises(InputDataError, match="leaves no data"):
         leave_one_object_out(one, SETTINGS, runner=runner)
+
+
+def test_lowest_mean_cost_ranks_a_setting_without_valid_executions_last_and_keeps_the_first_of_a_tie() -> None:
+    summary = {"paper": {"mean_cost": 0.3}, "data": {"mean_cost": 0.2}, "none": {"mean_cost": math.nan}}
+    assert lowest_mean_cost(summary) == "data"
+    assert lowest_mean_cost({"paper": {"mean_cost": 0.2}, "data": {"mean_cost": 0.2}}) == "paper"
+    assert lowest_mean_cost({"none": {"mean_cost": math.nan}, "paper": {"mean_cost": 0.9}}) == "paper"
+    with pytest.raises(InputDataError, match="no setting"):
+        lowest_mean_cost({})
