@@ -74,3 +74,29 @@ def test_an_anomalous_execution_counts_as_failed() -> None:
                        "success_rate": pytest.approx(1 / 3), "anomalous": 1}
     assert summarise_costs([math.inf], bound=0.05) == {
         "mean_cost": None, "worst_cost": None, "success_rate": 0.0, "anomalous": 1}
+
+
+def test_a_scoop_search_whose_every_execution_is_anomalous_raises_a_named_error(monkeypatch) -> None:
+    # every execution flagged, by the env's own check: no speed is below a negative bound
+    import envs.demos as demos
+    import envs.scoop
+
+    monkeypatch.setattr(envs.scoop, "PLAUSIBLE_SPEED", -1.0)
+    env = ScoopEnv()
+    try:
+        stored = load_demos("scoop")
+        name = next(iter(stored))
+        psi = stored[name][0]["psi"]
+        psis = [demos.scoop_candidate(*demos.SCOOP_GRID[0]), psi]
+        env.reset(seed=0, options={"object": name})
+        assert env.execute_psi(psi)["anomaly_reason"] == "patty faster than -1 m/s"
+        with pytest.raises(demos.DemoSearchError, match=rf"every one of the 2 candidates for {name!r} had an execution"):
+            demos._top_candidates(env, name, psis, seeds=(0,), top=1)
+        # the rescoring and choice: the finite selection scores do not hide anomalous re-scorings
+        with pytest.raises(demos.DemoSearchError, match=rf"each of the best 2 scoops of {name!r} found by grid"):
+            demos._choose_and_verify(env, name, psis, [(0.01, 0), (0.02, 1)], "grid", 1, (1,), (2,), 0.05)
+        # a verification whose runs are all anomalous fails, with no mean cost
+        check = verify_scoop(env, name, psi, seeds=(3, 4))
+        assert check["success_rate"] == 0.0 and check["anomalous"] == 2 and check["mean_cost"] is None
+    finally:
+        env.close()
