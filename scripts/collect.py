@@ -198,7 +198,7 @@ def main() -> None:
         "failed": int((~torch.isfinite(data.cost)).sum()),
         "anomalous": int(sum(data.anomaly)),
         "best_cost": {  # over valid costs (finite, not anomalous); None where there is none
-            o: min((c for n, c in zip(data.objects, data.model_cost.tolist()) if n == o and math.isfinite(c)), default=None)
+            o: min((c for n, c in zip(data.objects, data.valid_cost.tolist()) if n == o and math.isfinite(c)), default=None)
             for o in objects
         },
         "wall_s": round(time.monotonic() - start, 1),

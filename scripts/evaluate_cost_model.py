@@ -28,8 +28,10 @@ place of the learned latent: whether the shape representation limits the transfe
 None of these needs a new simulation. ``--initial N`` makes N of each policy
 object's executions space-filling (Sobol) instead of UCB.
 
-Executions the env flagged anomalous (simulator failures) are left out of every fit and
-every best cost, as they are from the collected data (``Dataset.model_cost``).
+Executions the env flagged anomalous (simulator failures) are left out of every best
+cost and every Spearman figure. The collected data enter each fit with them at the
+highest valid cost (``Dataset.model_cost``), as in the collection; the diagnostic fits
+on random controls leave them out.
 
 ``collection`` records the settings of the collection the model was fitted on (with
 ``--dataset``, the dataset's; ``iterations`` and ``initial`` are its too); ``beta``,
@@ -118,8 +120,8 @@ class Args(AcquisitionArgs, CostModelArgs):
 
 def valid_costs(results: list[JobResult]) -> torch.Tensor:
     """The costs of runner results, with NaN where the simulation failed or the env
-    flagged it anomalous (as :attr:`~sst_torch.acquisition.Dataset.model_cost` masks the
-    collected ones): every fit and every best cost below leaves those out."""
+    flagged it anomalous (as :attr:`~sst_torch.acquisition.Dataset.valid_cost` masks the
+    collected ones): every figure, and every fit on random controls, below leaves those out."""
     return torch.tensor(
         [math.nan if r.anomaly else r.cost for r in results], dtype=torch.float64
     )
@@ -355,7 +357,7 @@ def main() -> None:
                 psi_bounds=task.object_psi_bounds[o], theta_bounds=tb,
                 runner=runner, config=dataclasses.replace(config, iterations=args.budget, initial=0),
             )
-            costs = ucb_data.model_cost.tolist()  # NaN where failed or anomalous
+            costs = ucb_data.valid_cost.tolist()  # NaN where failed or anomalous
             demo_costs = [c for c, s in zip(costs, ucb_data.source) if s == "demo"]
             ucb_costs = [c for c, s in zip(costs, ucb_data.source) if s == "ucb"]
             rand = random_cost[o][: args.budget].tolist()

@@ -34,7 +34,7 @@ from torch import Tensor
 from sst_torch.atomic import atomic_torch_save, load_torch_file
 from sst_torch.config_values import normalise_numbers
 from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds, check_inside_bounds
-from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
+from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
 from sst_torch.runner import Job, JobResult, Runner
 from sst_torch.trust_region import TrustRegionConfig, region_box, region_length
 
@@ -48,6 +48,7 @@ __all__ = [
     "model_checkpoint_path",
     "TaskSpec",
     "job_seed",
+    "model_costs",
     "propose_controls",
     "read_task",
 ]
@@ -204,6 +205,28 @@ def job_seed(seed: int, object_index: int, execution: int) -> int:
     return derive_seed(seed, object_index, execution)
 
 
+def model_costs(cost: Tensor, anomaly: Sequence[bool]) -> Tensor:
+    """The costs a cost model is fitted on: ``cost``, with each anomalous row at the
+    highest valid cost (finite, not anomalous) among them.
+
+    An anomalous execution's own cost describes the simulator's failure (a launched
+    patty's 11-14 m), so it is not used. It is not dropped either: a dropped control
+    leaves the model unchanged, so UCB proposes it, or one next to it, again, and on a
+    held-out cup one collection repeated a single anomalous control 19 times. At the
+    worst valid cost the model learns to avoid it, as it would a failure. With no valid
+    cost among them the anomalous rows are NaN (dropped, with a warning, by the fit);
+    NaN and inf costs (failed simulations) stay as they are.
+
+    Args:
+        cost: A `n` tensor of simulated costs.
+        anomaly: Whether the env flagged each of them anomalous.
+    """
+    flags = torch.as_tensor(list(anomaly), dtype=torch.bool).reshape(cost.shape)
+    valid = torch.isfinite(cost) & ~flags
+    worst = cost[valid].max() if valid.any() else torch.tensor(math.nan, dtype=cost.dtype)
+    return torch.where(flags, worst.to(cost), cost)
+
+
 @dataclass
 class Dataset:
     """Executions ``(object, theta, psi, cost)`` collected for the cost model.
@@ -222,8 +245,9 @@ class Dataset:
         errors: The runner's error for each row, or None.
         anomaly: Whether the env flagged each row's simulation as anomalous
             (``info["anomaly"]``: e.g. the patty pushed through the table and launched
-            at 5 m/s, with a cost of 11-14 m). Such costs describe a simulator failure,
-            not the control, so :attr:`model_cost` leaves them out of the model.
+            at 5 m/s, with a cost of 11-14 m). Such a cost describes a simulator
+            failure, not the control, but the control did make the simulator fail, so
+            :attr:`model_cost` gives the row the dataset's highest valid cost.
         config: The collection configuration, as plain values.
     """
 
@@ -247,8 +271,14 @@ class Dataset:
 
     @property
     def model_cost(self) -> Tensor:
-        """:attr:`cost` with NaN at anomalous rows: what the cost model is fitted on
-        (it drops NaN with a warning)."""
+        """What the cost model is fitted on: :attr:`cost`, with each anomalous row at the
+        highest valid cost of the dataset (:func:`model_costs`)."""
+        return model_costs(self.cost, self.anomaly)
+
+    @property
+    def valid_cost(self) -> Tensor:
+        """:attr:`cost` with NaN at anomalous rows: the simulated outcomes that are real,
+        for reporting (a best cost, a success) rather than fitting."""
         flags = torch.tensor(self.anomaly, dtype=torch.bool)
         return torch.where(flags, torch.full_like(self.cost, math.nan), self.cost)
 
@@ -596,16 +626,22 @@ def collect(
         psi_bounds=psi_bounds, theta_bounds=theta_bounds, config=config.cost_model
     )
 
-    # executions left out of the model that a warning has named so far (a resumed
-    # run's earlier session named those of the dataset it saved; rows it saved but did
-    # not refit on before it stopped are counted as named too, and are not named again)
-    warned = int((~torch.isfinite(data.model_cost)).sum())
+    # rows a warning has named so far, left out of the model (failed) or at the worst
+    # valid cost (anomalous): a resumed run's earlier session named those of the dataset
+    # it saved (rows it saved but did not refit on before it stopped count as named
+    # too, and are not named again)
+    def unusual() -> tuple[list[int], list[int]]:
+        cost = data.model_cost
+        left_out = (~torch.isfinite(cost)).nonzero().flatten().tolist()
+        imputed = [r for r, a in enumerate(data.anomaly) if a and math.isfinite(float(cost[r]))]
+        return left_out, imputed
+
+    named = set(sum(unusual(), []))
 
     def refit() -> None:
         # CostModel.fit warns about every left-out point on every refit; here each is
         # named once, in the round it arrives.
-        nonlocal warned
-        left_out = (~torch.isfinite(data.model_cost)).nonzero().flatten().tolist()
+        left_out, imputed = unusual()
 
         def why(rows: list[int]) -> str:  # the runner's error of the first failure among rows
             return next((f" The first failure: {data.errors[r].splitlines()[0][:500]}" for r in rows if data.errors[r]), "")
@@ -619,16 +655,25 @@ def collect(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DroppedDataWarning)
             model.fit(data.theta, data.psi, data.model_cost)
-        if len(left_out) > warned:
-            new = left_out[warned:]
+        new = [r for r in left_out if r not in named]
+        if new:
             warnings.warn(
                 f"Left {len(new)} execution(s) out of the cost model (dataset rows {new}): a NaN or "
-                f"inf cost (failed simulation) or flagged anomalous; they stay in the dataset "
-                f"({len(left_out)} of {len(data)} left out so far).{why(new)}",
+                f"inf cost (failed simulation), or flagged anomalous before any valid execution; they stay "
+                f"in the dataset ({len(left_out)} of {len(data)} left out so far).{why(new)}",
                 DroppedDataWarning,
                 stacklevel=3,
             )
-            warned = len(left_out)
+        new_imputed = [r for r in imputed if r not in named]
+        if new_imputed:
+            warnings.warn(
+                f"{len(new_imputed)} execution(s) flagged anomalous by the env (dataset rows {new_imputed}) enter "
+                f"the cost model at the highest valid cost, {float(data.model_cost[new_imputed[0]]):.4g}, not at "
+                "their simulated cost (Dataset.model_cost); they stay in the dataset as simulated.",
+                ImputedDataWarning,
+                stacklevel=3,
+            )
+        named.update(left_out, imputed)
         if model_path is not None:
             model.save(model_path)
 
@@ -712,7 +757,8 @@ def _restore_model(
         or not torch.equal(model.psi_bounds, psi_bounds.to(model.psi_bounds))
         or not torch.equal(model.theta_bounds, theta_bounds.to(model.theta_bounds))
         or not torch.equal(saved_X, X[:n])
-        or not torch.allclose(saved_cost, data.model_cost[:n], rtol=0.0, atol=0.0, equal_nan=True)
+        # (the costs it was fitted on: the anomalous rows at the worst valid cost of its n rows)
+        or not torch.allclose(saved_cost, model_costs(data.cost[:n], data.anomaly[:n]), rtol=0.0, atol=0.0, equal_nan=True)
     ):
         warnings.warn(
             f"The cost model at {path} was not fitted on this dataset with these settings; refitting from the data.",
@@ -763,7 +809,7 @@ def _cross_demonstrations(
 
 def _trust_region(data: Dataset, model: CostModel, name: str, bounds: Tensor, config: CollectionConfig) -> Tensor:
     """Object ``name``'s trust-region box (`2 x 6`) for its next UCB round."""
-    cost = data.model_cost
+    cost = data.valid_cost  # (the region follows real outcomes: an anomalous row is no success nor failure)
     rows = [r for r, o in enumerate(data.objects) if o == name]
     ucb = [r for r in rows if data.source[r] == "ucb"]
     before = cost[[r for r in rows if data.source[r] != "ucb"]]

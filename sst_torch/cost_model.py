@@ -462,8 +462,7 @@ class CostModel:
     def fit(self, theta: Tensor, psi: Tensor, cost: Tensor) -> CostModel:
         r"""Fit the GP to all of the given executions (replacing earlier data).
 
-        NaN or inf costs (failed simulations, or anomalous ones masked by
-        :attr:`~sst_torch.acquisition.Dataset.model_cost`) are dropped with a
+        NaN or inf costs (failed simulations) are dropped with a
         :class:`~sst_torch.errors.DroppedDataWarning` and kept in :attr:`dropped_X`.
         Duplicate points are fine. If the hyperparameter fit fails, the previous model
         is kept with its training data (or, on a first fit, the initial hyperparameters
@@ -488,8 +487,8 @@ class CostModel:
             bad = (~finite).nonzero().flatten().tolist()
             warnings.warn(
                 f"Dropped {len(bad)} of {cost.shape[0]} points with NaN or inf cost "
-                f"(indices {bad[:10]}{'...' if len(bad) > 10 else ''}): failed simulations, "
-                "or ones flagged anomalous (Dataset.model_cost).",
+                f"(indices {bad[:10]}{'...' if len(bad) > 10 else ''}): failed simulations "
+                "(or, in Dataset.model_cost, ones flagged anomalous before any valid execution).",
                 DroppedDataWarning,
                 stacklevel=2,
             )

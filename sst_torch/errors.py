@@ -35,5 +35,10 @@ class DroppedDataWarning(SSTWarning):
     """Some data points were not usable (NaN or inf) and were dropped."""
 
 
+class ImputedDataWarning(SSTWarning):
+    """Some data points were fitted at a stand-in value, not their own (an execution the
+    env flagged anomalous, at the highest valid cost: :func:`sst_torch.acquisition.model_costs`)."""
+
+
 class ModelFitWarning(SSTWarning):
     """A model fit failed; the previous model (or the initial hyperparameters) is kept."""

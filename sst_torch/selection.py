@@ -31,7 +31,7 @@ from typing import Any
 
 import torch
 
-from sst_torch.acquisition import Dataset, derive_seed
+from sst_torch.acquisition import Dataset, derive_seed, model_costs
 from sst_torch.cost_model import CostModel, CostModelConfig
 from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
 from sst_torch.evaluation import mean_ci
@@ -133,7 +133,6 @@ def leave_one_object_out(
     psi_bounds = torch.tensor(inputs["psi_bounds"], dtype=DTYPE)
     theta_bounds = torch.tensor(inputs["theta_bounds"], dtype=DTYPE)
     boxes = inputs.get("object_psi_bounds") or {}
-    cost = dataset.model_cost
     results: list[FoldResult] = []
     for name in objects:
         i = collected.index(name)  # (seeds by the collection's order, whichever objects are left out)
@@ -141,10 +140,13 @@ def leave_one_object_out(
         if not rows:
             raise InputDataError(f"the dataset has no row of {name!r}, so no latent for it.")
         keep = torch.tensor([o != name for o in dataset.objects])
+        # (the other objects' rows alone: even the worst valid cost that stands in for an
+        # anomalous row's is theirs)
+        cost = model_costs(dataset.cost[keep], [a for a, k in zip(dataset.anomaly, keep.tolist()) if k])
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DroppedDataWarning)  # anomalous rows, as in the collection
+            warnings.simplefilter("ignore", DroppedDataWarning)  # failed rows, as in the collection
             model = CostModel(config=cost_config, psi_bounds=psi_bounds, theta_bounds=theta_bounds).fit(
-                dataset.theta[keep], dataset.psi[keep], cost[keep]
+                dataset.theta[keep], dataset.psi[keep], cost
             )
         theta = dataset.theta[rows[0]]
         box = torch.tensor(boxes[name], dtype=DTYPE) if name in boxes else psi_bounds

@@ -56,6 +56,7 @@ class ToyPourEnv(gymnasium.Env):
         log_path: str | None = None,
         crash_above_x: float | None = None,
         raise_above_x: float | None = None,
+        anomaly_below_x: float | None = None,
         build_s: float = 0.0,
     ) -> None:
         if build_s:
@@ -65,6 +66,7 @@ class ToyPourEnv(gymnasium.Env):
         self.log_path = log_path
         self.crash_above_x = crash_above_x
         self.raise_above_x = raise_above_x
+        self.anomaly_below_x = anomaly_below_x
         self.observation_space = spaces.Box(-1.0, 1.0, (n_points, 3), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (6,), dtype=np.float32)
         self.psi_low, self.psi_high = PSI_LOW.copy(), PSI_HIGH.copy()
@@ -116,6 +118,10 @@ class ToyPourEnv(gymnasium.Env):
                 os.close(fd)
         obs = self.cloud(self._name, self.np_random)
         info = {"name": self._name, "cost": cost, "instance": self.instance}
+        if self.anomaly_below_x is not None and psi[0] < self.anomaly_below_x:
+            # a simulator failure, as the real envs flag one: an implausible cost, flagged
+            cost = 14.0
+            info.update(cost=cost, anomaly=True, anomaly_reason=f"x1={psi[0]:.3f} below {self.anomaly_below_x}")
         return obs, -cost, True, False, info
 
 

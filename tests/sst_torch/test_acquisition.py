@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import re
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -440,7 +442,9 @@ def test_collect_where_every_simulation_fails_names_the_runners_error(tmp_path: 
     assert len(kept) == 2 and not torch.isfinite(kept.cost).any() and all(kept.errors)
 
 
-def test_anomalous_executions_are_recorded_but_left_out_of_the_model(tmp_path: Path) -> None:
+def test_anomalous_executions_are_recorded_and_fitted_at_the_worst_valid_cost(tmp_path: Path) -> None:
+    from sst_torch.acquisition import model_costs
+
     data = Dataset()
     costs = [0.1, 14.0, 0.3, 0.2]
     results = [JobResult(key=str(i), cost=c, info={"anomaly": c > 1.0}) for i, c in enumerate(costs)]
@@ -448,17 +452,60 @@ def test_anomalous_executions_are_recorded_but_left_out_of_the_model(tmp_path: P
     data.append(objects=["cup_a"] * 4, theta=THETA["cup_a"].expand(4, -1), psi=psi, results=results, seeds=[0, 1, 2, 3], source="ucb", round_index=1)
     assert data.anomaly == [False, True, False, False]
     assert data.cost[1] == 14.0  # the simulated cost stays on record
-    assert torch.isnan(data.model_cost[1]) and torch.equal(data.model_cost[[0, 2, 3]], data.cost[[0, 2, 3]])
+    # fitted at the highest valid cost (not 14 m, not dropped); reported as no outcome
+    assert data.model_cost.tolist() == pytest.approx([0.1, 0.3, 0.3, 0.2])
+    assert torch.isnan(data.valid_cost[1]) and torch.equal(data.valid_cost[[0, 2, 3]], data.cost[[0, 2, 3]])
     data.save(tmp_path / "d.pt")
     assert Dataset.load(tmp_path / "d.pt").anomaly == data.anomaly
-    with pytest.warns(DroppedDataWarning, match="Dropped 1 of 4"):
-        model = CostModel(psi_bounds=PSI_BOUNDS).fit(data.theta, data.psi, data.model_cost)
-    assert model.num_data == 3
+    model = CostModel(psi_bounds=PSI_BOUNDS).fit(data.theta, data.psi, data.model_cost)
+    assert model.num_data == 4
+    # a failed simulation stays NaN (dropped by the fit) and is no valid cost to impute
+    nan = torch.tensor([math.nan, 0.5, 9.0], dtype=D)
+    assert torch.equal(model_costs(nan, [False, False, True]).isnan(), torch.tensor([True, False, False]))
+    assert model_costs(nan, [False, False, True])[2] == 0.5
+    # with no valid cost at all, the anomalous rows have nothing to stand in: NaN
+    assert model_costs(torch.tensor([2.0, math.nan], dtype=D), [True, False]).isnan().all()
     # a dataset saved before the flag existed: its rows count as not anomalous
     old = Dataset(objects=["cup_a"] * 2, theta=data.theta[:2], psi=data.psi[:2], cost=data.cost[:2], seeds=[0, 1], source=["ucb"] * 2, rounds=[1, 1], errors=[None, None])
     torch.testing.assert_close(old.model_cost, old.cost)
     old.append(objects=["cup_a"], theta=data.theta[:1], psi=data.psi[:1], results=results[1:2], seeds=[5], source="ucb", round_index=2)
     assert old.anomaly == [False, False, True]
+
+
+def test_an_anomalous_execution_teaches_the_model_to_avoid_its_control() -> None:
+    """A dropped anomalous execution left the model unchanged, so UCB could propose the
+    same control again (on a held-out cup it did, 19 times in a row); fitted at the worst
+    valid cost, it is a failure the model has seen."""
+    import warnings
+
+    from sst_torch.errors import ImputedDataWarning
+
+    env = ToyPourEnv()
+    cfg = CollectionConfig(env_id=ENV_ID, iterations=8, seed=3, acquisition=FAST, env_module="sst_toy_env",
+                           env_kwargs={"anomaly_below_x": -0.1})  # the "simulator" fails at the box's left end
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        data, model = collect(
+            objects=["cup_a"], thetas=THETA["cup_a"][None], demonstrations={"cup_a": torch.tensor(env.demonstrations("cup_a"))},
+            psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(torch.stack(list(THETA.values()))), runner=runner, config=cfg,
+        )
+    flagged = [r for r, a in enumerate(data.anomaly) if a]
+    assert flagged and all(data.cost[r] == 14.0 and data.psi[r, 0] < -0.1 for r in flagged)  # on record as simulated
+    assert model.num_data == len(data)  # every row fitted, the anomalous ones at the worst valid cost
+    valid = [r for r in range(len(data)) if r not in flagged]
+    worst = data.cost[valid].max()
+    assert torch.equal(data.model_cost[flagged], worst.expand(len(flagged)))
+    # the model predicts a failure there, worse than at most executed controls
+    with torch.no_grad():
+        at_flagged = model.predict(THETA["cup_a"], data.psi[flagged])[0]
+    assert (at_flagged > data.cost[valid].median()).all()
+    # no anomalous control is tried twice
+    u = (data.psi - PSI_BOUNDS[0]) / (PSI_BOUNDS[1] - PSI_BOUNDS[0])
+    assert all(float((u[i] - u[j]).abs().max()) > 1e-3 for i in flagged for j in flagged if j < i)
+    # each named once, with the value it was fitted at
+    named = [str(w.message) for w in caught if issubclass(w.category, ImputedDataWarning)]
+    rows = [int(i) for m in named for i in re.search(r"rows \[([\d, ]+)\]", m).group(1).split(",")]
+    assert rows == flagged and "enter the cost model at the highest valid cost" in named[0]
 
 
 def test_overwrite_removes_the_old_datasets_model_when_it_replaces_the_dataset(tmp_path: Path) -> None:
