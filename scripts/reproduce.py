@@ -101,8 +101,8 @@ class Args(AcquisitionArgs, CostModelArgs):
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
     overwrite: bool = False
-    """Rerun into an --out that holds a run with other test-phase settings (--kappa, --data-candidates, --executions,
-    --repetitions), replacing its table and reusing its collections (without it that is refused; the same settings
+    """Rerun into an --out that holds a run with other test-phase settings (--kappa, --data-candidates,
+    --select-data-candidates, --select-executions, --executions, --repetitions), replacing its table and reusing its collections (without it that is refused; the same settings
     resume, and a setting that changes the collections is refused even with it: choose another --out)."""
     no_progress: bool = False
     """Hide the progress bars."""
@@ -224,8 +224,8 @@ def check_same_settings(args: Args, out: Path) -> None:
     ``args``).
 
     The same settings resume, and ``--iterations`` may grow (the collections continue).
-    Other test-phase settings (``--kappa``, ``--data-candidates``, ``--executions``,
-    ``--repetitions``) replace the run's table only with ``--overwrite``; the rest
+    Other test-phase settings (``--kappa``, ``--data-candidates``, ``--select-data-candidates``,
+    ``--select-executions``, ``--executions``, ``--repetitions``) replace the run's table only with ``--overwrite``; the rest
     change the collections, which are resumed from ``out``, so they need another --out.
     """
     old = _recorded_settings(out)
