@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
     from sst_torch.acquisition import Dataset, derive_seed
     from sst_torch.atomic import atomic_json_dump
     from sst_torch.runner import Runner, RunnerConfig
-    from sst_torch.selection import leave_one_object_out, lowest_mean_cost, summarise_folds
+    from sst_torch.selection import COLLECTION_SEED_TAG, leave_one_object_out, lowest_mean_cost, summarise_folds
 
     start, commit = time.time(), git_commit()  # (the code this run starts with)
     datasets = datasets_of(args.run, args.repetitions)
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> dict:
         for rep, path in datasets.items():
             out = leave_one_object_out(
                 Dataset.load(path), settings, runner=runner, executions=args.executions,
-                seed=derive_seed(args.seed, rep, 19),
+                seed=derive_seed(args.seed, rep, COLLECTION_SEED_TAG),
             )
             results += out
             folds += [{"repetition": rep, "dataset": str(path), **asdict(r)} for r in out]

@@ -63,7 +63,7 @@ from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
 from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
 from sst_torch.policies.warp import WarpPolicy
 from sst_torch.runner import Job, Runner
-from sst_torch.selection import leave_one_object_out, lowest_mean_cost, summarise_folds
+from sst_torch.selection import COLLECTION_SEED_TAG, leave_one_object_out, lowest_mean_cost, summarise_folds
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 from sst_torch.trust_region import TrustRegionConfig
 
@@ -304,11 +304,6 @@ class RepetitionOutput:
     selection: dict[str, Any] | None = None
 
 
-#: The seed tag of the policy objects' leave-one-out choice, as in ``scripts/select_sst.py``
-#: (so that the script, run on a protocol's collections, replays each repetition's choice).
-_SELECT_TAG = 19
-
-
 def select_policy(
     dataset: Dataset, config: ProtocolConfig, *, runner: Runner, repetition: int
 ) -> tuple[SSTPolicyConfig, dict[str, Any]]:
@@ -324,7 +319,7 @@ def select_policy(
     }
     folds = leave_one_object_out(
         dataset, settings, runner=runner, executions=config.select_executions,
-        seed=derive_seed(config.seed, repetition, _SELECT_TAG),
+        seed=derive_seed(config.seed, repetition, COLLECTION_SEED_TAG),
     )
     summary = summarise_folds(folds)
     best = settings[lowest_mean_cost(summary)]

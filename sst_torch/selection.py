@@ -39,11 +39,15 @@ from sst_torch.policies.fsst import _FeatureSpace
 from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
 from sst_torch.runner import Job, Runner
 
-__all__ = ["FoldResult", "leave_one_object_out", "lowest_mean_cost", "summarise_folds"]
+__all__ = ["COLLECTION_SEED_TAG", "FoldResult", "leave_one_object_out", "lowest_mean_cost", "summarise_folds"]
 
 DTYPE = torch.float64
 #: The tags of the policies' and the resets' seeds (see :func:`derive_seed`).
 _POLICY_TAG, _RESET_TAG = 13, 17
+#: The tag that derives a collection's ``seed`` for :func:`leave_one_object_out` from a run's
+#: seed and repetition (``derive_seed(seed, repetition, COLLECTION_SEED_TAG)``), as
+#: ``scripts/select_sst.py`` and the protocol's own choice do, so that both choose alike.
+COLLECTION_SEED_TAG = 19
 
 
 @dataclass(frozen=True)
