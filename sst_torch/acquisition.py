@@ -630,18 +630,18 @@ def collect(
     # valid cost (anomalous): a resumed run's earlier session named those of the dataset
     # it saved (rows it saved but did not refit on before it stopped count as named
     # too, and are not named again)
-    def unusual() -> tuple[list[int], list[int]]:
-        cost = data.model_cost
+    def unusual(cost: Tensor) -> tuple[list[int], list[int]]:  # (of data.model_cost)
         left_out = (~torch.isfinite(cost)).nonzero().flatten().tolist()
         imputed = [r for r, a in enumerate(data.anomaly) if a and math.isfinite(float(cost[r]))]
         return left_out, imputed
 
-    named = set(sum(unusual(), []))
+    named = set(sum(unusual(data.model_cost), []))
 
     def refit() -> None:
         # CostModel.fit warns about every left-out point on every refit; here each is
         # named once, in the round it arrives.
-        left_out, imputed = unusual()
+        cost = data.model_cost
+        left_out, imputed = unusual(cost)
 
         def why(rows: list[int]) -> str:  # the runner's error of the first failure among rows
             return next((f" The first failure: {data.errors[r].splitlines()[0][:500]}" for r in rows if data.errors[r]), "")
@@ -654,7 +654,7 @@ def collect(
             )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DroppedDataWarning)
-            model.fit(data.theta, data.psi, data.model_cost)
+            model.fit(data.theta, data.psi, cost)
         new = [r for r in left_out if r not in named]
         if new:
             warnings.warn(
@@ -668,7 +668,7 @@ def collect(
         if new_imputed:
             warnings.warn(
                 f"{len(new_imputed)} execution(s) flagged anomalous by the env (dataset rows {new_imputed}) enter "
-                f"the cost model at the highest valid cost, {float(data.model_cost[new_imputed[0]]):.4g}, not at "
+                f"the cost model at the highest valid cost, {float(cost[new_imputed[0]]):.4g}, not at "
                 "their simulated cost (Dataset.model_cost); they stay in the dataset as simulated.",
                 ImputedDataWarning,
                 stacklevel=3,
