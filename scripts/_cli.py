@@ -56,7 +56,8 @@ class CostModelArgs:
     :meth:`cost_model_config` builds the configuration from them."""
 
     kernel: str = "product"
-    """Cost-model kernel: "product" (shape kernel times control kernel) or "rbf"."""
+    """Cost-model kernel: "product" (shape kernel times control kernel), "shared" (a control kernel common to all
+    shapes plus the product) or "rbf"."""
     control_nu: float = 2.5
     """Matern smoothness of the product kernel's control factor: 2.5, 1.5 or 0.5."""
     psi_features: str = "points"

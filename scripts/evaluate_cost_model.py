@@ -375,6 +375,7 @@ def main() -> None:
         "product": dataclasses.replace(base, kernel="product", control_nu=2.5),
         "product_nu1.5": dataclasses.replace(base, kernel="product", control_nu=1.5),
         "product_nu0.5": dataclasses.replace(base, kernel="product", control_nu=0.5),
+        "shared": dataclasses.replace(base, kernel="shared", control_nu=2.5),
         "rbf": dataclasses.replace(base, kernel="rbf"),
     }
     kernels = compare_kernels(

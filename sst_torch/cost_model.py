@@ -23,6 +23,14 @@ The model is a BoTorch :class:`~botorch.models.SingleTaskGP` over GP inputs
     cost (a fraction of particles, with sharp edges between spilling and not) needs;
     :attr:`CostModelConfig.control_nu` makes the control factor rougher still (1.5 or
     0.5).
+  * ``"shared"``: ``ScaleKernel(Matern52_psi) + ScaleKernel(Matern52_theta * Matern52_psi)``,
+    a control surface common to every shape plus the shape-specific product. The
+    product alone says nothing about a shape far from the training shapes: there its
+    prediction reverts to the constant prior mean at every control, so the SST policy has
+    no low region to choose. With the shared term, what worked on the training shapes
+    (their demonstrations, above all) stays the prediction at a far shape, and the
+    shape-specific term corrects it near the training shapes. Both control factors have
+    their own ARD lengthscales and the same :attr:`CostModelConfig.control_nu`.
   * ``"rbf"``: BoTorch's default, one RBF kernel with ARD over all `k + 6` dims and the
     dimension-scaled prior, no output scale.
 
@@ -84,8 +92,8 @@ PSI_DIM = 6
 _FORMAT = "sst_torch.CostModel/1"
 DTYPE = torch.float64
 
-KernelName = Literal["product", "rbf"]
-_KERNELS = ("product", "rbf")
+KernelName = Literal["product", "shared", "rbf"]
+_KERNELS = ("product", "shared", "rbf")
 PsiFeatures = Literal["points", "direction"]
 _PSI_FEATURES = ("points", "direction")
 PriorMean = Literal["learned", "worst"]
@@ -114,7 +122,8 @@ class CostModelConfig:
     """Settings of :class:`CostModel`.
 
     Attributes:
-        kernel: ``"product"`` (shape kernel times control kernel, Matern-5/2, ARD) or
+        kernel: ``"product"`` (shape kernel times control kernel, Matern-5/2, ARD),
+            ``"shared"`` (a control kernel common to all shapes plus the product) or
             ``"rbf"`` (one RBF with ARD over all dims). Ignored when a ``covar_module``
             is passed to :class:`CostModel`.
         control_nu: Smoothness of the product kernel's Matern control factor: 2.5
@@ -257,9 +266,9 @@ def build_kernel(name: KernelName, *, dim_theta: int, control_nu: float = 2.5) -
     r"""Build one of the named kernels over GP inputs `n x (k + 6)`.
 
     Args:
-        name: ``"product"`` or ``"rbf"`` (see the module docstring).
+        name: ``"product"``, ``"shared"`` or ``"rbf"`` (see the module docstring).
         dim_theta: ``k``, the latent dimension; the psi dims follow the theta dims.
-        control_nu: The Matern smoothness of the product kernel's control factor
+        control_nu: The Matern smoothness of the control factors
             (:attr:`CostModelConfig.control_nu`).
 
     Returns:
@@ -270,15 +279,23 @@ def build_kernel(name: KernelName, *, dim_theta: int, control_nu: float = 2.5) -
     d = dim_theta + PSI_DIM
     if name == "rbf":
         return get_covar_module_with_dim_scaled_prior(ard_num_dims=d).to(DTYPE)
+    _check_control_nu(control_nu)
+
+    def control_kernel() -> Kernel:
+        control = get_covar_module_with_dim_scaled_prior(
+            ard_num_dims=PSI_DIM, use_rbf_kernel=False, active_dims=list(range(dim_theta, d))
+        )
+        control.nu = control_nu
+        return control
+
     shape = get_covar_module_with_dim_scaled_prior(
         ard_num_dims=dim_theta, use_rbf_kernel=False, active_dims=list(range(dim_theta))
     )
-    _check_control_nu(control_nu)
-    control = get_covar_module_with_dim_scaled_prior(
-        ard_num_dims=PSI_DIM, use_rbf_kernel=False, active_dims=list(range(dim_theta, d))
-    )
-    control.nu = control_nu
-    return ScaleKernel(shape * control).to(DTYPE)
+    specific = ScaleKernel(shape * control_kernel())
+    if name == "product":
+        return specific.to(DTYPE)
+    # "shared": a control kernel common to every shape plus the shape-specific product
+    return (ScaleKernel(control_kernel()) + specific).to(DTYPE)
 
 
 def _inputs(theta: Tensor, psi: Tensor) -> Tensor:
@@ -433,6 +450,8 @@ class CostModel:
         if self.config.kernel == "rbf":
             return covar.lengthscale.detach().reshape(-1)[-PSI_DIM:].clone()
         k = self.dim_theta
+        if self.config.kernel == "shared":
+            covar = covar.kernels[1]  # the shape-specific product
         control = next(  # the factor of the product kernel over the control dims
             kern for kern in covar.base_kernel.kernels if kern.active_dims.tolist() == list(range(k, k + PSI_DIM))
         )

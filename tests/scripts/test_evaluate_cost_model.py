@@ -43,7 +43,7 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert set(report["spearman_own_half"]) == set(report["spearman_retest"]) == set(report["held_out"])
     # the toy cost is deterministic, so a re-run with other seeds ranks identically
     assert all(v > 0.999 for v in report["spearman_retest"].values())
-    kernels = {"product", "product_nu1.5", "product_nu0.5", "rbf"}
+    kernels = {"product", "product_nu1.5", "product_nu0.5", "shared", "rbf"}
     assert set(report["kernels_leave_one_object_out"]) == kernels
     # each kernel fitted on the collected data, scored on the random controls; the
     # collecting kernel (the default product) is the model scored above

@@ -48,7 +48,7 @@ class FlakyKernel(RBFKernel):
         return -out - 10.0 if self.broken else out
 
 
-@pytest.mark.parametrize("kernel", ["product", "rbf"])
+@pytest.mark.parametrize("kernel", ["product", "shared", "rbf"])
 def test_fits_and_predicts_held_out_cost(kernel: str) -> None:
     theta, psi, cost = data(100)
     model = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(kernel=kernel))
@@ -259,6 +259,31 @@ def test_control_nu_sets_the_control_factor_and_survives_save_and_load(tmp_path:
     torch.testing.assert_close(loaded.predict(theta, between[0])[0], model.predict(theta, between[0])[0])
 
 
+def test_shared_kernel_keeps_the_control_surface_at_a_far_shape(tmp_path: Path) -> None:
+    # every training shape has the same cost surface over psi: low around one control
+    g = torch.Generator().manual_seed(1)
+    theta = torch.rand(60, 2, generator=g, dtype=D)
+    psi = (torch.rand(60, 6, generator=g, dtype=D) - 0.5) * 0.2
+    good = torch.tensor([0.05, -0.05, 0.0, 0.0, 0.0, 0.0], dtype=D)
+    cost = 1 - torch.exp(-((psi[:, :3] - good[:3]) ** 2).sum(-1) / 0.005)
+    bounds = torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=D)
+    far_theta = torch.tensor([1.0, 1.0], dtype=D) * 30  # beyond every shape lengthscale
+    probe = torch.stack([good, -good])  # the good control and its mirror, which fails
+    cfg = CostModelConfig(kernel="shared")
+    shared = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=bounds, config=cfg).fit(theta, psi, cost)
+    assert list(shared.model.covar_module.kernels[0].base_kernel.active_dims) == list(range(2, 8))
+    assert shared.psi_lengthscales.shape == (6,)
+    mean = shared.predict(far_theta, probe)[0]
+    assert mean[0] < mean[1] - 0.5  # the far shape still prefers the control that worked
+    product = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=bounds).fit(theta, psi, cost)
+    pmean = product.predict(far_theta, probe)[0]
+    assert (pmean[0] - pmean[1]).abs() < 0.05  # the product reverts to its constant mean at both
+    shared.save(tmp_path / "m.pt")
+    loaded = CostModel.load(tmp_path / "m.pt")
+    assert loaded.config.kernel == "shared"
+    torch.testing.assert_close(loaded.predict(far_theta, probe)[0], mean)
+
+
 def test_bad_settings_raise() -> None:
     with pytest.raises(InputDataError, match="out of order"):
         CostModel(psi_bounds=PSI_BOUNDS.flip(0))
@@ -291,7 +316,7 @@ def test_compare_kernels_and_spearman() -> None:
     theta, psi, cost = data(60)
     group = torch.arange(60) % 3
     res = compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=group)
-    assert set(res) == {"product", "rbf"}
+    assert set(res) == {"product", "shared", "rbf"}
     for r in res.values():
         assert r["rmse"] < cost.std() and r["spearman"] > 0.5
     x = torch.tensor([1.0, 2.0, 3.0, 4.0])
