@@ -483,10 +483,17 @@ def test_an_anomalous_execution_teaches_the_model_to_avoid_its_control() -> None
     env = ToyPourEnv()
     cfg = CollectionConfig(env_id=ENV_ID, iterations=8, seed=3, acquisition=FAST, env_module="sst_toy_env",
                            env_kwargs={"anomaly_below_x": -0.1})  # the "simulator" fails at the box's left end
+    demos = torch.tensor(env.demonstrations("cup_a"))
+    # one anomalous execution for certain, after a valid one: a demonstration in the failing
+    # region (whether UCB's own chain goes there depends on floating point, which differs
+    # between machines)
+    bad = demos[:1].clone()
+    bad[0, 0] = -0.11
+    demos = torch.cat([demos, bad])
     with Runner(RunnerConfig(n_workers=1, progress=False)) as runner, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         data, model = collect(
-            objects=["cup_a"], thetas=THETA["cup_a"][None], demonstrations={"cup_a": torch.tensor(env.demonstrations("cup_a"))},
+            objects=["cup_a"], thetas=THETA["cup_a"][None], demonstrations={"cup_a": demos},
             psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(torch.stack(list(THETA.values()))), runner=runner, config=cfg,
         )
     flagged = [r for r, a in enumerate(data.anomaly) if a]
