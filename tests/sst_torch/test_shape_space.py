@@ -293,7 +293,10 @@ def test_encode_refuses_clouds_in_millimetres_or_in_another_frame(space):
         space.encode(batch)
     padded = torch.cat([cloud, torch.full((20, 3), float("nan"), dtype=cloud.dtype)])
     mask = torch.arange(len(padded)) < len(cloud)
-    torch.testing.assert_close(space.encode(padded, target_mask=mask), space.encode(cloud))
+    # equal up to rounding, which the iterative registration and latent fit amplify: on
+    # the machine of 2026-12-23 the padded batch's other summation order moved the latent by
+    # 4e-5 (relative 6e-6); a padding that counted would give NaN or move it far more
+    torch.testing.assert_close(space.encode(padded, target_mask=mask), space.encode(cloud), rtol=1e-4, atol=1e-4)
 
 
 def test_bad_input_raises(space):
