@@ -59,7 +59,7 @@ class CostModelArgs:
     """Cost-model kernel: "product" (shape kernel times control kernel), "shared" (a control kernel common to all
     shapes plus the product) or "rbf"."""
     control_nu: float = 2.5
-    """Matern smoothness of the product kernel's control factor: 2.5, 1.5 or 0.5."""
+    """Matern smoothness of the control factors (product: one, shared: two): 2.5, 1.5 or 0.5."""
     psi_features: str = "points"
     """What the cost model's kernel sees of psi: "points" (p1, p2) or "direction" (p1 and the unit p2 - p1)."""
     prior_mean: str = "learned"

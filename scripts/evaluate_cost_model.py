@@ -6,7 +6,9 @@ held-out objects and report the Spearman correlation between predicted and simul
 cost (``spearman``, target >= 0.6). It also runs GP-UCB and random sampling at the same
 budget on each held-out object, from its demonstrations, and reports the best cost each
 found among its new executions (``ucb_best``, ``random_best``; target: UCB's mean best <= random's), and a
-leave-one-object-out comparison of the kernels on the collected data (``kernels``).
+leave-one-object-out comparison of the kernels on the collected data
+(``kernels_leave_one_object_out``, and ``kernels_on_random_controls``: each fitted on
+all of it and scored on the random controls; ``--compare`` picks the settings).
 
 Diagnostics say where a low ``spearman`` comes from. ``spearman_tie_ceiling`` is the
 best ``spearman`` a model without exact ties could reach on these controls: most of
@@ -112,10 +114,37 @@ class Args(AcquisitionArgs, CostModelArgs):
     """With --backend ray: the cluster's address (default: a local Ray instance)."""
     cache_dir: str = "runs/eval_cache"
     """The runner's result cache (reruns skip finished simulations)."""
+    compare: str = "all"
+    """Comma-separated cost-model settings compared in kernels_leave_one_object_out and kernels_on_random_controls
+    (product, product_nu1.5, product_nu0.5, shared, rbf), or "all"."""
     quick: bool = False
     """A tiny run: 5 iterations, 20 random controls, budget 5."""
     no_progress: bool = False
     """Hide the progress bars."""
+
+
+KERNEL_SETTINGS = {
+    "product": dict(kernel="product", control_nu=2.5),
+    "product_nu1.5": dict(kernel="product", control_nu=1.5),
+    "product_nu0.5": dict(kernel="product", control_nu=0.5),
+    "shared": dict(kernel="shared", control_nu=2.5),
+    "rbf": dict(kernel="rbf"),
+}
+"""The cost-model settings the report compares on the collected data (``--compare``)."""
+
+
+def compared_settings(compare: str) -> list[str]:
+    """The names ``--compare`` selects from :data:`KERNEL_SETTINGS`, checked before any work."""
+    if compare.strip() == "all":
+        return list(KERNEL_SETTINGS)
+    names = [n.strip() for n in compare.split(",") if n.strip()]
+    unknown = [n for n in names if n not in KERNEL_SETTINGS]
+    if unknown or not names:
+        raise SystemExit(
+            f"--compare {compare!r} names {unknown or 'no setting'}; give a comma-separated list of "
+            f"{', '.join(KERNEL_SETTINGS)}, or all."
+        )
+    return list(dict.fromkeys(names))
 
 
 def valid_costs(results: list[JobResult]) -> torch.Tensor:
@@ -188,6 +217,7 @@ def main() -> None:
             f"--iterations must be at least 1 (executions per policy object, and the random controls per policy "
             f"object of spearman_random_trained); got {args.iterations}."
         )
+    compared = compared_settings(args.compare)
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     data = load_dataset(args.dataset, "dataset", env_id=env_id) if args.dataset else None
 
@@ -371,13 +401,7 @@ def main() -> None:
     # the kernels compared on the collected data: leave one policy object out, and fitted
     # on all of it and scored on the random controls (no new simulation)
     base = dataclasses.replace(config.cost_model, warm_start=False)
-    configs = {
-        "product": dataclasses.replace(base, kernel="product", control_nu=2.5),
-        "product_nu1.5": dataclasses.replace(base, kernel="product", control_nu=1.5),
-        "product_nu0.5": dataclasses.replace(base, kernel="product", control_nu=0.5),
-        "shared": dataclasses.replace(base, kernel="shared", control_nu=2.5),
-        "rbf": dataclasses.replace(base, kernel="rbf"),
-    }
+    configs = {name: dataclasses.replace(base, **KERNEL_SETTINGS[name]) for name in compared}
     kernels = compare_kernels(
         data.theta[finite], data.psi[finite], data.model_cost[finite], psi_bounds=task.psi_bounds, group=group[finite],
         seed=args.seed, configs=configs,

@@ -126,9 +126,10 @@ class CostModelConfig:
             ``"shared"`` (a control kernel common to all shapes plus the product) or
             ``"rbf"`` (one RBF with ARD over all dims). Ignored when a ``covar_module``
             is passed to :class:`CostModel`.
-        control_nu: Smoothness of the product kernel's Matern control factor: 2.5
-            (default), 1.5 or 0.5 (the roughest: the exponential kernel, whose sample
-            paths are continuous but nowhere differentiable). Ignored by ``"rbf"``.
+        control_nu: Smoothness of the Matern control factors (the product kernel's one,
+            the shared kernel's two): 2.5 (default), 1.5 or 0.5 (the roughest: the
+            exponential kernel, whose sample paths are continuous but nowhere
+            differentiable). Ignored by ``"rbf"``.
             The shape factor stays Matern-5/2. Compared on pouring and scooping data in
             the project README (*Cost model*): no better than 2.5 on data it collected
             itself, and with ``warm_start`` 0.5 let two of three pouring collections end

@@ -114,12 +114,9 @@ def test_readme_example_attributes_exist(index: int) -> None:
     assert checked, f"README block {index}: no attribute was checked"
 
 
-def test_readme_commands_use_existing_scripts_and_options() -> None:
+def test_readme_commands_use_existing_scripts_and_options(run_script) -> None:
     """Every ``scripts/<name>.py --option`` in the READMEs and in the scripts' own usage
     lines names a script and options it has."""
-    import subprocess
-    import sys
-
     root = README.parent
     uses: dict[str, set[str]] = {}
     for doc in (README, root / "results" / "README.md", *sorted((root / "scripts").glob("*.py"))):
@@ -132,7 +129,7 @@ def test_readme_commands_use_existing_scripts_and_options() -> None:
         assert script.is_file(), f"the README runs scripts/{name}.py, which does not exist"
         if not options:
             continue
-        proc = subprocess.run([sys.executable, str(script), "--help"], capture_output=True, text=True, timeout=120, cwd=root)
+        proc = run_script(name, "--help")
         assert proc.returncode == 0, proc.stderr[-2000:]
         offered = set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", proc.stdout))
         missing = sorted(options - offered)

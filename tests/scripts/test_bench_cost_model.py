@@ -42,14 +42,11 @@ def test_bench_cost_model_quick_writes_json(tmp_path, script_module):
     assert result["warm_rmse"] < 1.5 * result["cold_rmse"]
 
 
-def test_bench_cost_model_refuses_counts_below_one_before_fitting(tmp_path):
+def test_bench_cost_model_refuses_counts_below_one_before_fitting(tmp_path, run_script):
     out = tmp_path / "bench.json"
     out.write_text('{"kept": true}\n')
     for flag in ("--rounds", "--add", "--start"):
-        proc = subprocess.run(
-            [sys.executable, str(ROOT / "scripts" / "bench_cost_model.py"), flag, "0", "--json", str(out)],
-            capture_output=True, text=True, cwd=ROOT, timeout=120,
-        )
+        proc = run_script("bench_cost_model", flag, "0", "--json", str(out))
         assert proc.returncode != 0 and f"{flag} must be at least 1; got 0" in proc.stderr, proc.stderr[-2000:]
         assert proc.stdout == ""  # nothing was fitted or printed
         assert out.read_text() == '{"kept": true}\n'

@@ -36,7 +36,7 @@ def test_bench_sim_quick_writes_json(tmp_path):
     assert math.isfinite(result["rss_growth_mb"]) and result["rss_growth_mb"] < 100.0
 
 
-def test_bench_sim_refuses_bad_counts_before_any_episode(tmp_path):
+def test_bench_sim_refuses_bad_counts_before_any_episode(tmp_path, run_script):
     out = tmp_path / "bench.json"
     out.write_text('{"kept": true}\n')
     cases = [
@@ -47,10 +47,7 @@ def test_bench_sim_refuses_bad_counts_before_any_episode(tmp_path):
         (["--task", "pur"], "--task 'pur' is unknown"),
     ]
     for argv, message in cases:
-        proc = subprocess.run(
-            [sys.executable, str(ROOT / "scripts" / "bench_sim.py"), *argv, "--json", str(out)],
-            capture_output=True, text=True, cwd=ROOT, timeout=120,
-        )
+        proc = run_script("bench_sim", *argv, "--json", str(out))
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
         assert proc.stdout == ""  # no result was printed
         assert out.read_text() == '{"kept": true}\n'

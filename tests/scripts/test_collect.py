@@ -8,26 +8,33 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 TOY = ROOT / "tests" / "sst_torch"
 
 
-def run(*argv: str, timeout: float = 180, check: bool = True):
-    """The script's JSON summary, or (``check=False``) the finished process."""
+def run(*argv: str, timeout: float = 180) -> dict:
+    """The JSON summary of ``scripts/collect.py argv...``, run in a subprocess."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOY), str(ROOT), os.environ.get("PYTHONPATH", "")])}
     out = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "collect.py"), *argv, "--no-progress"],
         capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT,
     )
-    if not check:
-        return out
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
+@pytest.fixture
+def refused(run_script, monkeypatch):
+    """``scripts/collect.py argv...`` run in this process, for the runs it refuses before
+    any simulation (the toy env's module on the path)."""
+    monkeypatch.syspath_prepend(str(TOY))
+    return lambda *argv: run_script("collect", *argv, "--no-progress")
+
+
+def test_collect_quick_on_toy_env_and_resume(tmp_path: Path, refused) -> None:
     from sst_torch.acquisition import Dataset
     from sst_torch.cost_model import CostModel
 
@@ -64,13 +71,13 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path) -> None:
         (("--resume", "--seed", "3"), "resume: "),
         (("--resume", "--n-components", "1"), "has 2 components, not --n-components 1"),
     ]:
-        proc = run(*common, *argv, check=False)
+        proc = refused(*common, *argv)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert all(p.read_bytes() == b for p, b in files.items())
     # --initial beyond --iterations is refused (only --quick caps it), before any work
     other = tmp_path / "other.pt"
-    proc = run("--env-id", "sst_test/ToyPour-v0", "--env-module", "sst_toy_env", "--output", str(other),
-               "--iterations", "2", "--initial", "3", check=False)
+    proc = refused("--env-id", "sst_test/ToyPour-v0", "--env-module", "sst_toy_env", "--output", str(other),
+                   "--iterations", "2", "--initial", "3")
     assert proc.returncode != 0 and "initial=3 must be an integer in [0, iterations=2]" in proc.stderr
     assert not other.exists()
     replaced = run(*common, "--overwrite", "--iterations", "1")
@@ -96,19 +103,19 @@ def test_collect_quick_on_pour(tmp_path: Path) -> None:
     assert all(c <= 0.2 for c, s in zip(data.cost.tolist(), data.source) if s == "demo")
 
 
-def test_collect_passes_the_cost_model_flags(tmp_path: Path) -> None:
+def test_collect_passes_the_cost_model_flags(tmp_path: Path, refused) -> None:
     from sst_torch.acquisition import Dataset
     from sst_torch.cost_model import CostModel
 
     output = tmp_path / "data.pt"
     common = ("--env-id", "sst_test/ToyPour-v0", "--env-module", "sst_toy_env", "--quick", "--output", str(output),
               "--iterations", "1")
-    bad = run(*common, "--control-nu", "3", check=False)
+    bad = refused(*common, "--control-nu", "3")
     assert bad.returncode != 0 and "control_nu=3.0 is not a Matern smoothness" in bad.stderr, bad.stderr[-2000:]
     assert not output.exists()  # checked before anything ran
     (tmp_path / "notes.txt").write_text("not a shape space")
     for space, message in ((tmp_path / "none.pt", "--shape-space"), (tmp_path / "notes.txt", "--shape-space")):
-        bad = run(*common, "--shape-space", str(space), check=False)  # (a traceback after the catalogue was read)
+        bad = refused(*common, "--shape-space", str(space))  # (a traceback after the catalogue was read)
         assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-2000:]
     # every flag at a value other than its default, so that a flag the script dropped fails
     run(*common, "--warm-start", "--control-nu", "1.5", "--prior-mean", "worst", "--psi-features", "direction")
@@ -119,5 +126,5 @@ def test_collect_passes_the_cost_model_flags(tmp_path: Path) -> None:
     assert model.config.warm_start and model.config.control_nu == 1.5
     assert model.config.prior_mean == "worst" and model.config.psi_features == "direction"
     # a resume with other cost-model flags is refused: its fits would not continue these
-    proc = run(*common, "--resume", check=False)
+    proc = refused(*common, "--resume")
     assert proc.returncode != 0 and "resume: " in proc.stderr and "warm_start" in proc.stderr, proc.stderr[-2000:]

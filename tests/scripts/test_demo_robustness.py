@@ -34,18 +34,12 @@ def test_demo_robustness_quick_on_scoop(tmp_path: Path, first_seed: int | None) 
         assert 0.0 <= row["stored_cost"] <= 0.05 == result["bound"]  # the stored, verified cost
 
 
-def test_demo_robustness_rejects_unknown_task() -> None:
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "demo_robustness.py"), "--task", "stir"],
-        check=False, capture_output=True, text=True, timeout=120, cwd=ROOT,
-    )
+def test_demo_robustness_rejects_unknown_task(run_script) -> None:
+    proc = run_script("demo_robustness", "--task", "stir")
     assert proc.returncode != 0 and "--task 'stir' is unknown; use one of ['pour', 'scoop']" in proc.stderr
     assert "Traceback" not in proc.stderr
 
 
-def test_demo_robustness_rejects_a_negative_first_seed() -> None:
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "demo_robustness.py"), "--task", "pour", "--quick", "--first-seed", "-3"],
-        check=False, capture_output=True, text=True, timeout=120, cwd=ROOT,
-    )
+def test_demo_robustness_rejects_a_negative_first_seed(run_script) -> None:
+    proc = run_script("demo_robustness", "--task", "pour", "--quick", "--first-seed", "-3")
     assert proc.returncode != 0 and "--first-seed must be at least 0" in proc.stderr and "Traceback" not in proc.stderr

@@ -3,24 +3,21 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import asdict
-from pathlib import Path
 
 import numpy as np
+import pytest
 
 from envs.objects.spatulas import random_spatula_params
 
-ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "scripts" / "draw_spatulas.py"
+
+@pytest.fixture
+def draw(run_script):
+    """``scripts/draw_spatulas.py args...``, run in this process."""
+    return lambda *args: run_script("draw_spatulas", *args)
 
 
-def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
-
-
-def test_resume_continues_the_recorded_draws_without_simulating(tmp_path):
+def test_resume_continues_the_recorded_draws_without_simulating(tmp_path, draw):
     rng = np.random.default_rng(7)
     params = [asdict(random_spatula_params(rng)) for _ in range(2)]
     recorded = {
@@ -33,36 +30,36 @@ def test_resume_continues_the_recorded_draws_without_simulating(tmp_path):
     }
     path = tmp_path / "draws.json"
     path.write_text(json.dumps(recorded))
-    done = _run("--seed", "7", "--count", "1", "--json", str(path), "--resume")
+    done = draw("--seed", "7", "--count", "1", "--json", str(path), "--resume")
     assert done.returncode == 0, done.stderr
     # the count was already reached: the recorded draws stand, nothing was simulated
     assert json.loads(done.stdout.strip().splitlines()[-1]) == {"draws": 2, "admitted": [1]}
     assert json.loads(path.read_text()) == recorded
 
 
-def test_bad_input_is_refused(tmp_path):
+def test_bad_input_is_refused(tmp_path, draw):
     path = tmp_path / "draws.json"
     path.write_text(json.dumps({"seed": 1, "count": 1, "draws": []}))
-    wrong_seed = _run("--seed", "2", "--json", str(path), "--resume")
+    wrong_seed = draw("--seed", "2", "--json", str(path), "--resume")
     assert wrong_seed.returncode != 0 and "--seed 2" in wrong_seed.stderr
-    zero = _run("--count", "0", "--json", str(path))
+    zero = draw("--count", "0", "--json", str(path))
     assert zero.returncode != 0 and "--count must be at least 1" in zero.stderr
-    negative = _run("--seed", "-1", "--json", str(tmp_path / "new.json"))
+    negative = draw("--seed", "-1", "--json", str(tmp_path / "new.json"))
     assert negative.returncode != 0 and "--seed must be at least 0; got -1" in negative.stderr
     # a file of another script, or not JSON, is named (they were a KeyError / a traceback)
     for content, message in [({"seed": 1}, 'holds no "draws" list'), ("{not json", "cannot read")]:
         path.write_text(content if isinstance(content, str) else json.dumps(content))
-        proc = _run("--seed", "1", "--json", str(path), "--resume")
+        proc = draw("--seed", "1", "--json", str(path), "--resume")
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
 
 
-def test_an_existing_output_is_kept_unless_resumed_or_overwritten(tmp_path):
+def test_an_existing_output_is_kept_unless_resumed_or_overwritten(tmp_path, draw):
     path = tmp_path / "draws.json"
     path.write_text(json.dumps({"seed": 1, "count": 1, "draws": [{"index": 0, "admitted": False, "reason": "old"}]}))
     before = path.read_bytes()
-    fresh = _run("--seed", "1", "--json", str(path))  # would have replaced the file at its first draw
+    fresh = draw("--seed", "1", "--json", str(path))  # would have replaced the file at its first draw
     assert fresh.returncode != 0 and "exists; add --resume to continue its draws, --overwrite" in fresh.stderr
-    both = _run("--seed", "1", "--json", str(path), "--resume", "--overwrite")
+    both = draw("--seed", "1", "--json", str(path), "--resume", "--overwrite")
     assert both.returncode != 0 and "give one of them, not both" in both.stderr
     assert "draw 0" not in fresh.stdout + both.stdout  # nothing was simulated
     assert path.read_bytes() == before

@@ -69,11 +69,10 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert set(features["spearman_random_trained"]) == {"5"}
 
 
-def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path) -> None:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOY), str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    base = [sys.executable, str(ROOT / "scripts" / "evaluate_cost_model.py"), "--env-id", "sst_test/ToyPour-v0",
-            "--env-module", "sst_toy_env", "--quick", "--no-progress", "--cache-dir", str(tmp_path / "cache")]
-    sys.path.insert(0, str(TOY))
+def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path, monkeypatch, run_script) -> None:
+    monkeypatch.syspath_prepend(str(TOY))
+    base = ["--env-id", "sst_test/ToyPour-v0", "--env-module", "sst_toy_env", "--quick", "--no-progress",
+            "--cache-dir", str(tmp_path / "cache")]
     from sst_toy_env import OBJECTS
 
     from sst_torch.acquisition import Dataset
@@ -90,13 +89,15 @@ def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path) -> None:
         (["--n-random", "1"], "--n-random must be at least 4 (half to fit, half to rank); got 1"),
         (["--budget", "0"], "--budget must be between 1 and --n-random (20); got 0"),
         (["--kernel", "foo"], "kernel='foo' is unknown"),
+        (["--compare", "product,foo"], "--compare 'product,foo' names ['foo']; give a comma-separated list of product,"),
+        (["--compare", ","], "--compare ',' names no setting"),
         (["--iterations", "0"], "--iterations must be at least 1"),
         (["--json", str(tmp_path)], "is a folder; give a file path"),
         (["--objects", a], "needs at least 2 policy objects"),
         (["--objects", ",".join(OBJECTS)], "No held-out object is left"),
     ]
     for argv, message in cases:
-        proc = subprocess.run(base + argv, capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+        proc = run_script("evaluate_cost_model", *base, *argv)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").iterdir())  # nothing simulated
 
@@ -164,7 +165,7 @@ def test_a_given_dataset_sets_the_reported_collection(tmp_path: Path, monkeypatc
     argv = [
         sys.executable, str(ROOT / "scripts" / "evaluate_cost_model.py"), "--env-id", ENV_ID, "--env-module",
         "sst_toy_env", "--quick", "--n-components", "2", "--workers", "1", "--dataset", str(tmp_path / "data.pt"),
-        "--cache-dir", str(tmp_path / "cache"), "--json", str(out), "--no-progress",
+        "--cache-dir", str(tmp_path / "cache"), "--json", str(out), "--no-progress", "--compare", "product",
     ]
     env_vars = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TOY), str(ROOT), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env_vars, cwd=ROOT)
@@ -175,3 +176,5 @@ def test_a_given_dataset_sets_the_reported_collection(tmp_path: Path, monkeypatc
     assert report["dataset"] == str(tmp_path / "data.pt") and report["objects"] == names
     assert set(report["spearman_random_trained"]) == {"2", "20"}
     assert set(report["features"]["spearman_random_trained"]) == {"2"}
+    # --compare leaves the other settings out of both kernel comparisons
+    assert set(report["kernels_leave_one_object_out"]) == set(report["kernels_on_random_controls"]) == {"product"}

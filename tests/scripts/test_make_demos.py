@@ -28,8 +28,7 @@ def test_make_demos_reproduces_a_stored_pour_demo(tmp_path: Path) -> None:
         assert new["cost"] <= 0.1
 
 
-def test_make_demos_checks_names_and_protects_the_stored_file() -> None:
-    script = [sys.executable, str(ROOT / "scripts" / "make_demos.py")]
+def test_make_demos_checks_names_and_protects_the_stored_file(run_script) -> None:
     stored = (ROOT / "envs" / "data" / "scoop_demos.json").read_bytes()
     cases = [
         (["--task", "scoop", "--objects", "spatula_wide"], "--objects without --update would rewrite"),
@@ -39,7 +38,7 @@ def test_make_demos_checks_names_and_protects_the_stored_file() -> None:
         (["--task", "pour", "--objects", "spatula_turner", "--update"], "--objects 'spatula_turner' for --task pour:"),
     ]
     for argv, message in cases:  # each stops before the first simulation
-        proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
+        proc = run_script("make_demos", *argv)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert (ROOT / "envs" / "data" / "scoop_demos.json").read_bytes() == stored
 
@@ -71,7 +70,7 @@ def _run_patched(argv: list[str], found: list[str]) -> subprocess.CompletedProce
     return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=300, cwd=ROOT)
 
 
-def test_make_demos_refuses_counts_below_one_before_anything_runs(tmp_path: Path) -> None:
+def test_make_demos_refuses_counts_below_one_before_anything_runs(tmp_path: Path, run_script) -> None:
     stored = (ROOT / "envs" / "data" / "pour_demos.json").read_bytes()
     out = tmp_path / "pour.json"
     out.write_bytes(stored)
@@ -82,17 +81,11 @@ def test_make_demos_refuses_counts_below_one_before_anything_runs(tmp_path: Path
         (["--seed", "-1"], "--seed must be at least 0 and below 2**32 (numpy's seed range); got -1"),
     ]
     for argv, message in cases:
-        proc = subprocess.run(
-            [sys.executable, str(SCRIPT), "--task", "pour", *argv, "--out", str(out)],
-            capture_output=True, text=True, timeout=120, cwd=ROOT,
-        )
+        proc = run_script("make_demos", "--task", "pour", *argv, "--out", str(out))
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
         assert out.read_bytes() == stored
     # without --out the target is the package's own file, which used to be emptied
-    proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "--task", "pour", "--num-seeds", "0"],
-        capture_output=True, text=True, timeout=120, cwd=ROOT,
-    )
+    proc = run_script("make_demos", "--task", "pour", "--num-seeds", "0")
     assert proc.returncode != 0 and "--num-seeds must be at least 1; got 0" in proc.stderr, proc.stderr[-2000:]
     assert (ROOT / "envs" / "data" / "pour_demos.json").read_bytes() == stored
 
@@ -119,7 +112,7 @@ def test_make_demos_writes_the_found_and_lists_the_failed_when_some_fail(tmp_pat
     assert made["failed"] == {"cup_bowl": ["test: no left pour of cup_bowl", "test: no right pour of cup_bowl"]}
 
 
-def test_make_demos_update_checks_the_existing_file_before_searching(tmp_path: Path) -> None:
+def test_make_demos_update_checks_the_existing_file_before_searching(tmp_path: Path, run_script) -> None:
     pour = (ROOT / "envs" / "data" / "pour_demos.json").read_bytes()
     cases = [
         (json.dumps({"task": "scoop", "frame": "object frame"}).encode(), 'is not a demo file (no "demos" object)'),
@@ -131,9 +124,7 @@ def test_make_demos_update_checks_the_existing_file_before_searching(tmp_path: P
         path.write_bytes(content)
         # a scoop search takes minutes: the refusal has to come before it (and the timeout)
         argv = ["--task", "scoop", "--objects", "spatula_wide", "--update", "--out", str(path)]
-        proc = subprocess.run(
-            [sys.executable, str(SCRIPT), *argv], capture_output=True, text=True, timeout=120, cwd=ROOT
-        )
+        proc = run_script("make_demos", *argv)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
         assert "spatula_wide" not in proc.stdout  # no object was searched
         assert path.read_bytes() == content

@@ -32,14 +32,14 @@ def test_reconstruction_table_quick(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["table.json"]
 
 
-def test_reconstruction_table_refuses_bad_sizes_before_any_warp(tmp_path: Path) -> None:
-    script = [sys.executable, str(ROOT / "scripts" / "reconstruction_table.py"), "--json", str(tmp_path / "t.json")]
+def test_reconstruction_table_refuses_bad_sizes_before_any_warp(tmp_path: Path, run_script) -> None:
+    script = ["--json", str(tmp_path / "t.json")]
     cases = [
         (["--train-sizes", "5,40"], "PCA with --n-components 5 needs more training spatulas"),
         (["--train-sizes", "6,x"], "--train-sizes must be comma-separated integers"),
         (["--n-novel", "0"], "--n-novel must be at least 1; got 0"),
     ]
     for argv, message in cases:
-        proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
+        proc = run_script("reconstruction_table", *script, *argv)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "t.json").exists()

@@ -203,8 +203,8 @@ def test_the_table_names_failed_executions(script_module):
     assert "Failed and left out (a failed simulation or a non-finite control): 3 executions (R 2, SST 1)" in table
 
 
-def test_reproduce_names_a_bad_count_even_with_quick(tmp_path):
-    script = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--out", str(tmp_path / "out"), "--no-progress"]
+def test_reproduce_names_a_bad_count_even_with_quick(tmp_path, run_script):
+    script = ["--out", str(tmp_path / "out"), "--no-progress"]
     (tmp_path / "taken").write_text("")
     for argv, message in [
         (["--quick", "--iterations", "-1"], "--iterations must be at least 0; got -1"),
@@ -218,7 +218,7 @@ def test_reproduce_names_a_bad_count_even_with_quick(tmp_path):
         (["--quick", "--select-data-candidates", "0,1024", "--data-candidates", "64"],
          "--data-candidates 64 and --select-data-candidates '0,1024' both set SST's data candidates"),
     ]:
-        proc = subprocess.run(script + argv, capture_output=True, text=True, timeout=120, cwd=ROOT)
+        proc = run_script("reproduce", *script, *argv)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "out").exists()  # nothing ran
 

@@ -58,11 +58,8 @@ def test_transfer_grid_writes_json(tmp_path):
         (["--seed", "-1"], "--seed must be at least 0"),
     ],
 )
-def test_bad_arguments_exit_naming_the_flag(tmp_path, argv, message):
+def test_bad_arguments_exit_naming_the_flag(tmp_path, argv, message, run_script):
     out = tmp_path / "grid.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "transfer_grid.py"), "--task", "pour", "--json", str(out), *argv],
-        capture_output=True, text=True, cwd=ROOT, timeout=120,
-    )
+    proc = run_script("transfer_grid", "--task", "pour", "--json", str(out), *argv)
     assert proc.returncode != 0 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
     assert not out.exists()

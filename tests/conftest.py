@@ -1,0 +1,64 @@
+"""Shared fixtures: the scripts, imported as modules or run in this process."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import subprocess
+import sys
+import traceback
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def script_module(monkeypatch):
+    """Import ``scripts/<name>.py`` as a module (undone after the test): ``script_module("reproduce")``."""
+
+    def load(name: str):
+        monkeypatch.syspath_prepend(str(ROOT / "scripts"))  # for its `from _cli import ...`
+        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        monkeypatch.setitem(sys.modules, spec.name, module)  # its dataclass looks itself up there
+        spec.loader.exec_module(module)
+        return module
+
+    return load
+
+
+@pytest.fixture
+def run_script(script_module, monkeypatch):
+    """Run ``scripts/<name>.py argv...`` in this process: ``run_script("reproduce", "--help")``.
+
+    Returns a :class:`subprocess.CompletedProcess` as ``python scripts/<name>.py`` would
+    give one: exit status 0 on return, a ``SystemExit``'s status (1 with its message on
+    stderr when it carries one, as the interpreter does), and 1 with the traceback on
+    stderr for any other exception. For the checks that refuse bad input before any
+    simulation, it saves the interpreter's start and imports (seconds per call); the
+    scripts' end-to-end tests still run them as subprocesses.
+    """
+
+    def run(name: str, *argv: str) -> subprocess.CompletedProcess:
+        module = script_module(name)
+        monkeypatch.setattr(sys, "argv", [str(ROOT / "scripts" / f"{name}.py"), *argv])
+        out, err = io.StringIO(), io.StringIO()
+        code = 0
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                module.main()
+            except SystemExit as exc:
+                if exc.code is None or isinstance(exc.code, int):
+                    code = exc.code or 0
+                else:
+                    code = 1
+                    print(exc.code, file=sys.stderr)
+            except Exception:  # noqa: BLE001 (reported like an uncaught exception)
+                code = 1
+                traceback.print_exc()
+        return subprocess.CompletedProcess([name, *argv], code, out.getvalue(), err.getvalue())
+
+    return run
