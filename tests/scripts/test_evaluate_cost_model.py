@@ -20,7 +20,7 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     argv = [
         sys.executable, str(ROOT / "scripts" / "evaluate_cost_model.py"), "--env-id", "sst_test/ToyPour-v0",
         "--env-module", "sst_toy_env", "--quick", "--initial", "2", "--n-components", "2", "--workers", "2",
-        "--cache-dir", str(tmp_path / "cache"), "--json", str(out), "--no-progress",
+        "--cache-dir", str(tmp_path / "cache"), "--json", str(out), "--no-progress", "--compare", "product,shared",
     ]
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -43,7 +43,7 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert set(report["spearman_own_half"]) == set(report["spearman_retest"]) == set(report["held_out"])
     # the toy cost is deterministic, so a re-run with other seeds ranks identically
     assert all(v > 0.999 for v in report["spearman_retest"].values())
-    kernels = {"product", "product_nu1.5", "product_nu0.5", "shared", "rbf"}
+    kernels = {"product", "shared"}  # (--compare; the default compares all five, see below)
     assert set(report["kernels_leave_one_object_out"]) == kernels
     # each kernel fitted on the collected data, scored on the random controls; the
     # collecting kernel (the default product) is the model scored above
@@ -100,6 +100,21 @@ def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path, monkeypatc
         proc = run_script("evaluate_cost_model", *base, *argv)
         assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").iterdir())  # nothing simulated
+
+
+def test_compare_selects_the_kernel_settings(script_module) -> None:
+    from sst_torch.cost_model import CostModelConfig
+
+    evaluate = script_module("evaluate_cost_model")
+    every = ["product", "product_nu1.5", "product_nu0.5", "shared", "rbf"]
+    assert evaluate.compared_settings(evaluate.Args().compare) == every  # the default: all
+    assert evaluate.compared_settings(" shared, product,shared") == ["shared", "product"]
+    for name in every:  # each a valid configuration
+        config = CostModelConfig(**evaluate.KERNEL_SETTINGS[name])
+        assert config.kernel == name.split("_")[0]
+    for bad, message in [("product,Shared", r"names \['Shared'\]"), ("", "names no setting")]:
+        with pytest.raises(SystemExit, match=message):
+            evaluate.compared_settings(bad)
 
 
 def test_default_policy_objects_leave_out_the_named_held_out_ones(script_module) -> None:

@@ -360,7 +360,7 @@ def test_compare_kernels_counts_the_folds_whose_fit_failed(monkeypatch: pytest.M
 
     monkeypatch.setattr(cm, "fit_gpytorch_mll", fails_first)
     with pytest.warns(ModelFitWarning, match=r"'product' failed on 1 of 3 folds"):
-        res = compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=group)
+        res = compare_kernels(theta, psi, cost, psi_bounds=PSI_BOUNDS, group=group, kernels=("product", "rbf"))
     assert res["product"]["failed_folds"] == 1 and res["rbf"]["failed_folds"] == 0
     assert all(map(math.isfinite, (res["product"]["rmse"], res["product"]["nlpd"])))
 
