@@ -2,12 +2,12 @@
 
 1. fit the shape space (PCA over CPD warps) on the catalogue cups but one;
 2. collect a self-supervised data set with GP-UCB on 4 of them (50 executions each, as
-   in the paper, with warm-started refits);
+   in the paper, with warm-started refits; two controls per cup and refit, by qUCB);
 3. transfer a pour to the held-out cup with SST and with WARP, execute each on 5 reset
    seeds, and print the costs;
 4. write a PNG strip of rendered frames of the SST pour.
 
-It takes about 2.5 minutes on 2 cores. Everything is seeded.
+It takes about 4 minutes on 2 cores. Everything is seeded.
 
     python scripts/demo.py --novel cup_tulip --out runs/demo
 """
@@ -47,6 +47,9 @@ class Args:
     """How many of the other cups get self-supervised executions."""
     iterations: int = 50
     """GP-UCB executions per policy cup, after its two demonstrations (50 as in the paper)."""
+    batch: int = 2
+    """Controls proposed per policy cup and round (qUCB for more than 1), so that each refit
+    serves ``batch`` executions per cup; 1 is the paper's sequential UCB."""
     executions: int = 5
     """Executions of each method on the novel cup, one per reset seed; the mean is reported."""
     frames: int = 6
@@ -77,7 +80,7 @@ def save_strip(frames: list[np.ndarray], n: int, path: Path) -> None:
 def parse_args() -> Args:
     """The arguments, checked before anything runs (the demo takes minutes)."""
     args = parse_dataclass_args(Args, __doc__)
-    check_at_least(args, {"policy_objects": 1, "iterations": 0, "executions": 1, "frames": 1}, seed="seed")
+    check_at_least(args, {"policy_objects": 1, "iterations": 0, "batch": 1, "executions": 1, "frames": 1}, seed="seed")
     check_output_paths(folders={"out": args.out})  # (a file there failed at the first cache write)
     return args
 
@@ -117,7 +120,7 @@ def main() -> None:
                 env_id=ENV_ID,
                 iterations=args.iterations,
                 seed=args.seed,
-                acquisition=AcquisitionConfig(num_restarts=4, raw_samples=128),
+                acquisition=AcquisitionConfig(num_restarts=4, raw_samples=128, batch=args.batch),
                 cost_model=CostModelConfig(warm_start=True),
             ),
             on_batch=lambda d, m: print(f"{_elapsed(start)}   {len(d)} executions, mean cost {float(d.cost.nanmean()):.2f}"),

@@ -113,3 +113,10 @@ def test_demo_refuses_an_out_that_is_a_file(script_module, monkeypatch, tmp_path
     monkeypatch.setattr("sys.argv", ["demo", "--out", str(taken)])
     with pytest.raises(SystemExit, match="--out"):  # (it failed at the first cache write, minutes in)
         module.parse_args()
+
+
+def test_demo_refuses_a_batch_below_one(script_module, monkeypatch) -> None:
+    module = script_module("demo")
+    monkeypatch.setattr("sys.argv", ["demo", "--batch", "0"])
+    with pytest.raises(SystemExit, match="--batch must be at least 1; got 0"):
+        module.parse_args()
