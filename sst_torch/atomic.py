@@ -16,8 +16,6 @@ import pickle
 import tempfile
 from pathlib import Path
 
-import torch
-
 from .errors import InputDataError
 
 __all__ = ["atomic_json_dump", "atomic_torch_save", "atomic_write_bytes", "finite_or_null", "load_torch_file"]
@@ -109,6 +107,8 @@ def atomic_json_dump(
 
 def atomic_torch_save(obj: object, path: str | os.PathLike[str]) -> None:
     """Atomically ``torch.save`` ``obj`` (load it back with ``weights_only=True``)."""
+    import torch  # (here, not at the top: the runner's workers import this module, and not torch)
+
     buf = io.BytesIO()
     torch.save(obj, buf)
     atomic_write_bytes(buf.getvalue(), path)
@@ -130,6 +130,8 @@ def load_torch_file(path: str | os.PathLike[str], *, what: str, writer: str) -> 
         InputDataError: If torch cannot read it (not a torch file, truncated, or holding
             objects other than tensors and plain containers).
     """
+    import torch
+
     path = Path(path)
     if path.is_dir():
         raise InputDataError(f"{path} is a folder, not {what}; give the file written by {writer}.")
