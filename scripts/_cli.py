@@ -49,6 +49,18 @@ def parse_numbers(text: str, flag: str, kind: type) -> list:
     return values
 
 
+def parse_names(text: str, flag: str) -> list[str]:
+    """The comma-separated names of ``--flag`` (objects, say), each once, or an exit
+    naming the flag and the repeated name."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise SystemExit(f"--{flag} {text!r} names nothing; give comma-separated names.")
+    twice = [n for n in dict.fromkeys(names) if names.count(n) > 1]
+    if twice:
+        raise SystemExit(f"--{flag} lists {twice[0]!r} twice ({names}); name each once.")
+    return names
+
+
 @dataclass
 class CostModelArgs:
     """The cost model's flags (:class:`~sst_torch.cost_model.CostModelConfig`), shared by

@@ -22,7 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import AcquisitionArgs, CostModelArgs, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import (
+    AcquisitionArgs,
+    CostModelArgs,
+    check_at_least,
+    check_output_paths,
+    parse_dataclass_args,
+    parse_names,
+    task_env_id,
+)
 
 from sst_torch.acquisition import (
     CollectionConfig,
@@ -95,6 +103,9 @@ def main() -> None:
         args.n_components = min(args.n_components, 2)
 
     # every setting is checked before the catalogue is read and the shape space fitted
+    # (the object names against the catalogue only after it is read)
+    check_at_least(args, {"n_components": 1})
+    given_objects = parse_names(args.objects, "objects") if args.objects else None
     acq = args.acquisition_config(batch=args.batch)
     if args.quick:
         acq = args.acquisition_config(batch=args.batch, num_restarts=2, raw_samples=64, mc_samples=64)
@@ -136,7 +147,7 @@ def main() -> None:
     start = time.monotonic()
     task = read_task(env_id, env_module=args.env_module, seed=args.seed)  # the whole catalogue
     default_n = 2 if args.quick else 4
-    objects = args.objects.split(",") if args.objects else list(task.catalogue[:default_n])
+    objects = given_objects or list(task.catalogue[:default_n])
     unknown = [o for o in objects if o not in task.catalogue]
     if unknown:
         raise SystemExit(f"--objects {unknown} are not in the catalogue {list(task.catalogue)}.")

@@ -16,6 +16,7 @@ appears as ``null`` among the JSON's ``costs``. It prints a Markdown table and w
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 
@@ -44,17 +45,26 @@ class Args:
     """Tiny run for the tests: 2 seeds, the first 2 objects with demonstrations."""
 
 
-def main() -> None:
+def parse_args() -> Args:
+    """The arguments, checked before any simulation."""
     args = parse_dataclass_args(Args, __doc__)
-    env_id = task_env_id(args.task)
+    task_env_id(args.task)
     check_output_paths(files={"json": args.json or None})
     if args.num_seeds < 1:
         raise SystemExit(f"--num-seeds must be >= 1; got {args.num_seeds}")
-    if args.first_seed is not None and not 0 <= args.first_seed <= 2**32 - 1 - args.num_seeds:
+    if args.first_seed is not None and not (0 <= args.first_seed and args.first_seed + args.num_seeds <= 2**32):
         raise SystemExit(
             f"--first-seed must be at least 0, and its --num-seeds seeds below 2**32 (Gymnasium's reset seeds); "
             f"got {args.first_seed}"
         )
+    if args.bound is not None and not (math.isfinite(args.bound) and args.bound >= 0):
+        raise SystemExit(f"--bound must be a finite cost of at least 0 (a success is a cost at most it); got {args.bound}")
+    return args
+
+
+def main() -> None:
+    args = parse_args()
+    env_id = task_env_id(args.task)
     if args.quick:
         args.num_seeds = 2
     if args.bound is None:

@@ -82,6 +82,14 @@ def main() -> None:
     for i in range(args.max_draws):
         params = random_spatula_params(rng)  # drawn even when resumed, to keep the order
         if i < len(draws):
+            # a resumed draw must be the one this seed draws here (code that draws in another
+            # order, or rounds otherwise, would continue another sampling run as this one)
+            if draws[i].get("params") != json.loads(json.dumps(asdict(params))):
+                raise SystemExit(
+                    f"--resume: draw {i} in {path} has other parameters than --seed {args.seed} draws now "
+                    f"({draws[i].get('params')} against {asdict(params)}); it was written by other code. "
+                    "Use --overwrite or another --json."
+                )
             continue
         if sum(d["admitted"] for d in draws) >= args.count:
             break

@@ -53,7 +53,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from _cli import AcquisitionArgs, CostModelArgs, check_output_paths, load_dataset, parse_dataclass_args, task_env_id
+from _cli import (
+    AcquisitionArgs,
+    CostModelArgs,
+    check_output_paths,
+    load_dataset,
+    parse_dataclass_args,
+    parse_names,
+    task_env_id,
+)
 
 from sst_torch.acquisition import (
     CollectionConfig,
@@ -69,6 +77,7 @@ from sst_torch.cost_model import (
     latent_bounds,
     spearman,
 )
+from sst_torch.errors import InputDataError
 from sst_torch.experiment import read_features
 from sst_torch.policies.fsst import FeatureEncoder
 from sst_torch.runner import Job, JobResult, Runner, RunnerConfig
@@ -161,13 +170,9 @@ def choose_objects(args: Args, order: list[str], recorded: list[str] | None) -> 
     ones, else the first 4 of the seeded catalogue ``order`` that are not ``--held-out``)
     and ``--held-out`` (else the next 2 of ``order``); exits naming a bad choice."""
     catalogue = sorted(order)
-    given_held_out = args.held_out.split(",") if args.held_out else []
-    objects = args.objects.split(",") if args.objects else recorded or [o for o in order if o not in given_held_out][:4]
+    given_held_out = parse_names(args.held_out, "held-out") if args.held_out else []
+    objects = parse_names(args.objects, "objects") if args.objects else recorded or [o for o in order if o not in given_held_out][:4]
     held_out = given_held_out or [o for o in order if o not in objects][:2]
-    for flag, names in (("--objects", objects), ("--held-out", held_out)):
-        twice = [o for o in dict.fromkeys(names) if names.count(o) > 1]
-        if twice:
-            raise SystemExit(f"{flag} lists {twice[0]!r} twice ({names}); name each object once.")
     unknown = [o for o in objects + held_out if o not in catalogue]
     if unknown:
         raise SystemExit(f"--objects/--held-out: {unknown} are not in the catalogue {catalogue}.")
@@ -220,6 +225,12 @@ def main() -> None:
     compared = compared_settings(args.compare)
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     data = load_dataset(args.dataset, "dataset", env_id=env_id) if args.dataset else None
+    given_space = None
+    if args.shape_space:  # (read before the catalogue, so that a wrong file is named at once)
+        try:
+            given_space = ShapeSpace.load(args.shape_space)
+        except (OSError, InputDataError) as exc:
+            raise SystemExit(f"--shape-space {args.shape_space!r}: {exc}") from None
 
     fast = dict(num_restarts=2, raw_samples=64, mc_samples=64) if args.quick else {}
     config = CollectionConfig(
@@ -248,8 +259,8 @@ def main() -> None:
         features = read_features(env_id, objects + held_out, env_module=args.env_module, seed=args.seed)
     except KeyError:  # (the env reports no info["features"]: the diagnostic is left out)
         features = None
-    if args.shape_space:
-        space = ShapeSpace.load(args.shape_space)
+    if given_space is not None:
+        space = given_space
     else:
         clouds = [c for n, c in task.clouds.items() if n not in held_out]
         space = ShapeSpace.fit(clouds, config=ShapeSpaceConfig(n_components=min(args.n_components, len(clouds) - 1)))

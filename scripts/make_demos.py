@@ -64,6 +64,17 @@ def parse_args() -> Args:
     return args
 
 
+def kept_keys(path: Path, task: str) -> dict:
+    """The existing file at ``path`` as a dict, when it is a demo file of ``task`` (its
+    keys that this script does not write are kept by a full rebuild too); else ``{}``:
+    a file of another kind, which the rebuild replaces."""
+    try:
+        existing = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+    return existing if isinstance(existing, dict) and existing.get("task") == task else {}
+
+
 def read_existing(path: Path, task: str) -> dict:
     """The demo file ``path`` that ``--update`` merges into (``{}`` if there is none),
     checked before any search so that a bad file cannot lose a search's result."""
@@ -143,6 +154,7 @@ def main() -> None:
             "other object's demonstrations; add --update to replace just these, or write to --out PATH."
         )
     old = read_existing(out, args.task) if args.update else {}
+    kept = old or kept_keys(out, args.task)  # (a full rebuild dropped them, against the note below)
     # objects outside the catalogue (e.g. retired spatulas) are still built by name
     try:
         env = gym.make(env_id, **({"objects": names} if names else {})).unwrapped
@@ -206,7 +218,7 @@ def main() -> None:
         "failed": failures,
     }
     # keys this script does not write (e.g. the notes on retired spatulas) are kept
-    payload = {**{k: v for k, v in old.items() if k not in payload}, **payload}
+    payload = {**{k: v for k, v in kept.items() if k not in payload}, **payload}
     demos.write_json_atomic(out, payload)
     print(f"wrote {out}")
 

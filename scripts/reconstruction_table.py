@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from _cli import check_at_least, check_output_paths, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, parse_numbers
 
 from envs.objects import generate_spatulas
 from sst_torch.atomic import atomic_json_dump
@@ -76,10 +76,12 @@ def parse_args() -> Args:
     if args.quick:  # (before the checks below, which then hold for the quick sizes too)
         args.train_sizes, args.n_novel, args.n_points = "6,8", 2, 200
         args.fit_steps, args.fit_points, args.ae_epochs = 20, 100, 50
-    try:
-        sizes = [int(s) for s in args.train_sizes.split(",")]
-    except ValueError:
-        raise SystemExit(f"--train-sizes must be comma-separated integers, e.g. 6,50; got {args.train_sizes!r}") from None
+    sizes = parse_numbers(args.train_sizes, "train-sizes", int)  # (a repeated size ran twice, one JSON entry)
+    if args.fit_points > args.n_points:  # (was capped at --n-points without a word)
+        raise SystemExit(
+            f"--fit-points {args.fit_points} is more than the --n-points {args.n_points} sampled per spatula; "
+            "give at most --n-points."
+        )
     if min(sizes) <= args.n_components:
         raise SystemExit(
             f"--train-sizes {args.train_sizes}: PCA with --n-components {args.n_components} needs more training "

@@ -120,3 +120,43 @@ def test_demo_refuses_a_batch_below_one(script_module, monkeypatch) -> None:
     monkeypatch.setattr("sys.argv", ["demo", "--batch", "0"])
     with pytest.raises(SystemExit, match="--batch must be at least 1; got 0"):
         module.parse_args()
+
+
+def _no_catalogue(*_args, **_kwargs):
+    raise AssertionError("read the catalogue before refusing the flags")
+
+
+def test_collect_refuses_repeated_objects_and_no_components_before_reading_the_catalogue(
+    script_module, monkeypatch, tmp_path
+) -> None:
+    module = script_module("collect")
+    monkeypatch.setattr(module, "read_task", _no_catalogue)  # (each was refused after it, and the shape space's fit)
+    out = tmp_path / "data.pt"
+    cases = [
+        (["--objects", "cup_tumbler,cup_shot,cup_tumbler"], "--objects lists 'cup_tumbler' twice"),
+        (["--objects", " , "], "--objects ' , ' names nothing"),
+        (["--n-components", "0"], "--n-components must be at least 1; got 0"),
+    ]
+    for argv, message in cases:
+        monkeypatch.setattr("sys.argv", ["collect", "--output", str(out), *argv])
+        with pytest.raises(SystemExit, match=message):
+            module.main()
+    assert not out.exists()
+
+
+def test_evaluate_names_a_bad_shape_space_before_reading_the_catalogue(script_module, monkeypatch, tmp_path) -> None:
+    module = script_module("evaluate_cost_model")
+    monkeypatch.setattr(module, "read_task", _no_catalogue)
+    (tmp_path / "space.pt").write_text("not a shape space")
+    for path, message in [(tmp_path / "nope.pt", "--shape-space .*nope.pt"), (tmp_path, "is a folder"),
+                          (tmp_path / "space.pt", "--shape-space .*space.pt.*is not a saved shape space")]:
+        monkeypatch.setattr("sys.argv", ["evaluate_cost_model", "--shape-space", str(path)])
+        with pytest.raises(SystemExit, match=message):
+            module.main()
+
+
+def test_parse_names_keeps_the_order_and_refuses_repeats(script_module) -> None:
+    parse_names = script_module("_cli").parse_names
+    assert parse_names(" b,a ,c", "objects") == ["b", "a", "c"]
+    with pytest.raises(SystemExit, match=r"--held-out lists 'a' twice \(\['a', 'b', 'a'\]\)"):
+        parse_names("a,b,a", "held-out")

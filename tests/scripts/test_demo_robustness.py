@@ -43,3 +43,17 @@ def test_demo_robustness_rejects_unknown_task(run_script) -> None:
 def test_demo_robustness_rejects_a_negative_first_seed(run_script) -> None:
     proc = run_script("demo_robustness", "--task", "pour", "--quick", "--first-seed", "-3")
     assert proc.returncode != 0 and "--first-seed must be at least 0" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_demo_robustness_checks_the_bound_and_the_last_seed(script_module, monkeypatch) -> None:
+    module = script_module("demo_robustness")
+    for bound in ("nan", "-1"):  # (each reported a 0 % success rate for every demonstration)
+        monkeypatch.setattr("sys.argv", ["demo_robustness", "--bound", bound])
+        with pytest.raises(SystemExit, match=f"--bound must be a finite cost of at least 0 .*; got {float(bound)}"):
+            module.parse_args()
+    # the last seed may be 2**32 - 1 (was refused one seed early), not 2**32
+    monkeypatch.setattr("sys.argv", ["demo_robustness", "--num-seeds", "2", "--first-seed", str(2**32 - 2)])
+    assert module.parse_args().first_seed == 2**32 - 2
+    monkeypatch.setattr("sys.argv", ["demo_robustness", "--num-seeds", "2", "--first-seed", str(2**32 - 1)])
+    with pytest.raises(SystemExit, match="--first-seed must be at least 0, and its --num-seeds seeds below 2"):
+        module.parse_args()

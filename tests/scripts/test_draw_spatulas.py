@@ -35,6 +35,13 @@ def test_resume_continues_the_recorded_draws_without_simulating(tmp_path, draw):
     # the count was already reached: the recorded draws stand, nothing was simulated
     assert json.loads(done.stdout.strip().splitlines()[-1]) == {"draws": 2, "admitted": [1]}
     assert json.loads(path.read_text()) == recorded
+    # a recorded draw that this seed does not draw here (other code) is refused, the file kept
+    recorded["draws"][1]["params"] = {**params[1], "head_width": params[1]["head_width"] + 1e-3}
+    path.write_text(json.dumps(recorded))
+    before = path.read_bytes()
+    other = draw("--seed", "7", "--count", "1", "--json", str(path), "--resume")
+    assert other.returncode != 0 and "draw 1 in" in other.stderr and "has other parameters than --seed 7" in other.stderr
+    assert path.read_bytes() == before
 
 
 def test_bad_input_is_refused(tmp_path, draw):

@@ -149,3 +149,18 @@ def test_make_demos_update_keeps_a_verified_demo_whose_new_search_fails(script_m
     assert "cup_tulip" not in merged
     assert failed == {"cup_old": ["x"], **failures}
     assert "cup_jar: kept the old right demonstration (its new search failed)" in capsys.readouterr().out
+
+
+def test_make_demos_full_rebuild_keeps_the_keys_it_does_not_write(tmp_path: Path) -> None:
+    out = tmp_path / "pour.json"
+    stored = json.loads((ROOT / "envs" / "data" / "pour_demos.json").read_text())
+    out.write_text(json.dumps({**stored, "retired": ["cup_old"], "retired_note": "why cup_old left"}))
+    proc = _run_patched(["--task", "pour", "--objects", "cup_mug", "--out", str(out)], found=["cup_mug"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    made = json.loads(out.read_text())
+    assert made["retired"] == ["cup_old"] and made["retired_note"] == "why cup_old left"  # (were dropped)
+    assert list(made["demos"]) == ["cup_mug"]  # without --update, only this run's demonstrations
+    # a file of another task is replaced, none of its keys kept
+    out.write_text(json.dumps({"task": "scoop", "demos": {}, "retired_note": "a spatula's"}))
+    proc = _run_patched(["--task", "pour", "--objects", "cup_mug", "--out", str(out)], found=["cup_mug"])
+    assert proc.returncode == 0 and "retired_note" not in json.loads(out.read_text())

@@ -36,7 +36,9 @@ def test_reconstruction_table_refuses_bad_sizes_before_any_warp(tmp_path: Path, 
     script = ["--json", str(tmp_path / "t.json")]
     cases = [
         (["--train-sizes", "5,40"], "PCA with --n-components 5 needs more training spatulas"),
-        (["--train-sizes", "6,x"], "--train-sizes must be comma-separated integers"),
+        (["--train-sizes", "6,x"], "--train-sizes '6,x' must be comma-separated ints"),
+        (["--train-sizes", "50,6,50"], "--train-sizes '50,6,50' repeats a value"),
+        (["--fit-points", "301", "--n-points", "300"], "--fit-points 301 is more than the --n-points 300"),
         (["--n-novel", "0"], "--n-novel must be at least 1; got 0"),
     ]
     for argv, message in cases:
