@@ -533,7 +533,7 @@ def collect(
     Returns:
         The dataset and the cost model fitted on all of it.
     """
-    thetas = torch.as_tensor(thetas, dtype=DTYPE)
+    thetas = torch.as_tensor(thetas, dtype=DTYPE, device="cpu")  # (a shape space's CUDA latents too)
     if thetas.dim() != 2 or thetas.shape[0] != len(objects) or len(objects) == 0:
         raise InputDataError(
             f"thetas must be `n_objects x k` with n_objects={len(objects)} >= 1; got {tuple(thetas.shape)}."
@@ -555,7 +555,9 @@ def collect(
                 f"got shape {tuple(demo.shape)}."
             )
     for name, bounds in (object_psi_bounds or {}).items():
-        check_inside_bounds(_as_bounds(bounds, dim=PSI_DIM, name=f"object_psi_bounds[{name!r}]"), psi_bounds)
+        where = f"object_psi_bounds[{name!r}]"
+        check_inside_bounds(_as_bounds(bounds, dim=PSI_DIM, name=where), psi_bounds, name=where,
+                            within="collect's psi_bounds (the cost model's)")
     cross = []
     if config.cross_demonstrations:
         cross = _cross_demonstrations(objects, demonstrations, psi_bounds, object_psi_bounds)

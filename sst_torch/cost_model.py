@@ -204,7 +204,7 @@ def _check_control_nu(nu: float) -> None:
 
 
 def _as_bounds(bounds: Tensor, *, dim: int | None, name: str) -> Tensor:
-    bounds = torch.as_tensor(bounds, dtype=DTYPE).detach().clone()
+    bounds = torch.as_tensor(bounds, dtype=DTYPE, device="cpu").detach().clone()  # (the GP lives on the CPU)
     if bounds.dim() != 2 or bounds.shape[0] != 2 or (dim is not None and bounds.shape[1] != dim):
         want = f"`2 x {dim}`" if dim is not None else "`2 x d`"
         raise InputDataError(f"{name} must have shape {want}; got {tuple(bounds.shape)}.")
@@ -220,19 +220,29 @@ def _as_bounds(bounds: Tensor, *, dim: int | None, name: str) -> Tensor:
     return bounds
 
 
-def check_inside_bounds(bounds: Tensor, model_bounds: Tensor) -> None:
+def check_inside_bounds(
+    bounds: Tensor, model_bounds: Tensor, *, name: str = "psi_bounds", within: str | None = None
+) -> None:
     """A ConfigError unless the `2 x 6` control ``bounds`` lie inside the cost model's
-    ``model_bounds`` (to 1e-6 of its range): outside them, the model only extrapolates."""
+    ``model_bounds`` (to 1e-6 of its range): outside them, the model only extrapolates.
+
+    ``name`` names ``bounds`` in the error, and ``within`` names ``model_bounds`` (None:
+    the cost model's, where a caller may also pass None to use them)."""
     model_bounds = model_bounds.to(bounds)
     tol = 1e-6 * (model_bounds[1] - model_bounds[0])
     out = ((bounds[0] < model_bounds[0] - tol) | (bounds[1] > model_bounds[1] + tol)).nonzero().flatten()
     if out.numel():
+        where = within or "the cost model's psi_bounds"
+        fix = (
+            "Pass bounds inside the cost model's (e.g. one object's box), or None to use them."
+            if within is None
+            else f"Pass bounds inside {within}, or widen those."
+        )
         raise ConfigError(
-            f"psi_bounds (lower={bounds[0].tolist()}, upper={bounds[1].tolist()}) extend outside "
-            f"the cost model's psi_bounds (lower={model_bounds[0].tolist()}, upper="
-            f"{model_bounds[1].tolist()}) in dims {out.tolist()}; the model was not trained "
-            "there, so its predictions would be extrapolation. Pass bounds inside the cost "
-            "model's (e.g. one object's box), or None to use them."
+            f"{name} (lower={bounds[0].tolist()}, upper={bounds[1].tolist()}) extend outside "
+            f"{where} (lower={model_bounds[0].tolist()}, upper={model_bounds[1].tolist()}) in dims "
+            f"{out.tolist()}; the model is not trained there, so its predictions would be "
+            f"extrapolation. {fix}"
         )
 
 
@@ -248,7 +258,7 @@ def latent_bounds(latents: Tensor, *, margin: float = 0.1) -> Tensor:
     Returns:
         A `2 x k` float64 tensor: row 0 the lower bounds, row 1 the upper bounds.
     """
-    latents = torch.as_tensor(latents, dtype=DTYPE)
+    latents = torch.as_tensor(latents, dtype=DTYPE, device="cpu")
     if latents.dim() != 2 or latents.shape[0] == 0:
         raise InputDataError(
             f"latents must have shape `n x k` with n >= 1; got {tuple(latents.shape)}."
@@ -301,8 +311,8 @@ def build_kernel(name: KernelName, *, dim_theta: int, control_nu: float = 2.5) -
 
 def _inputs(theta: Tensor, psi: Tensor) -> Tensor:
     """Concatenate broadcast ``theta`` (`... x k`) and ``psi`` (`... x 6`)."""
-    theta = torch.as_tensor(theta, dtype=DTYPE)
-    psi = torch.as_tensor(psi, dtype=DTYPE)
+    theta = torch.as_tensor(theta, dtype=DTYPE, device="cpu")  # (latents of a shape space on CUDA too)
+    psi = torch.as_tensor(psi, dtype=DTYPE, device="cpu")
     if psi.dim() == 0 or psi.shape[-1] != PSI_DIM:
         raise InputDataError(f"psi must have shape `batch_shape x 6`; got {tuple(psi.shape)}.")
     if theta.dim() == 0:
@@ -461,7 +471,16 @@ class CostModel:
     # ------------------------------------------------------------------ fitting
     def _check_data(self, theta: Tensor, psi: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:
         X = _inputs(theta, psi)
-        cost = torch.as_tensor(cost, dtype=DTYPE).reshape(-1)
+        cost = torch.as_tensor(cost, dtype=DTYPE, device="cpu").reshape(-1)
+        n = cost.shape[0]
+        shape = torch.as_tensor(theta).shape
+        if self.theta_bounds is None and len(shape) == 1 and n > 1 and shape[0] == n:
+            # one `k` latent for all n points, or n latents of one dim? (was read as the former)
+            raise InputDataError(
+                f"theta has shape ({n},), as many values as there are costs, and no theta_bounds fix k: give "
+                f"`n x k` latents, e.g. theta.unsqueeze(-1) for {n} one-dim latents, or theta.expand({n}, -1) "
+                f"for one {n}-dim latent shared by every point."
+            )
         if X.dim() != 2 or X.shape[0] != cost.shape[0]:
             raise InputDataError(
                 f"theta `n x k`, psi `n x 6` and cost `n` must agree in n; got inputs "

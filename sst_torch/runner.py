@@ -553,18 +553,26 @@ class Runner:
         remote = ray.remote(max_retries=0)(_ray_execute)
         timeout = self.config.job_timeout_s
         refs = {remote.remote(job, timeout): job for job in jobs}
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
-            for ref in done:
-                job = refs.pop(ref)
-                try:
-                    raw = ray.get(ref)
-                except Exception as exc:  # noqa: BLE001 - a dead Ray worker or task
-                    error = f"{type(exc).__name__}: {exc}"
-                    if timeout is not None:
-                        error = (
-                            f"the Ray worker running the job died: it crashed, or the job ran past "
-                            f"job_timeout_s={timeout} and was ended. Ray says: {error}"
-                        )
-                    raw = {"cost": float("nan"), "info": {}, "error": error}
-                finish(job, raw)
+        try:
+            while refs:
+                done, _ = ray.wait(list(refs), num_returns=1)
+                for ref in done:
+                    job = refs.pop(ref)
+                    try:
+                        raw = ray.get(ref)
+                    except Exception as exc:  # noqa: BLE001 - a dead Ray worker or task
+                        error = f"{type(exc).__name__}: {exc}"
+                        if timeout is not None:
+                            error = (
+                                f"the Ray worker running the job died: it crashed, or the job ran past "
+                                f"job_timeout_s={timeout} and was ended. Ray says: {error}"
+                            )
+                        raw = {"cost": float("nan"), "info": {}, "error": error}
+                    finish(job, raw)
+        except BaseException:
+            # interrupted (Ctrl-C) or a failed cache write: the jobs still queued or
+            # running would hold the cluster's CPUs into the next batch (the local pool
+            # stops its workers likewise); what finished is cached, so a rerun resumes
+            for ref in refs:
+                ray.cancel(ref, force=True)
+            raise

@@ -254,6 +254,11 @@ class ShapeSpace:
             low_rank = LowRankG.build(
                 canonical, beta=cpd.beta, k=cpd.low_rank, seed=cpd.seed, dtype=cpd.dtype or canonical.dtype
             )
+        if encoder.is_fitted:  # (refitting it would change the shape space it was fitted for)
+            raise InputDataError(
+                f"encoder {type(encoder).__name__} is already fitted, perhaps by another shape space, which "
+                "refitting it would silently change; pass a new, unfitted encoder, e.g. PCAEncoder(k)."
+            )
         flat = warps.flatten(-2).to(torch.float64)
         encoder.fit(flat)
         space = cls(

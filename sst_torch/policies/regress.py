@@ -77,8 +77,8 @@ class RegressPolicy(Policy):
         psi: Tensor,
         latent_fit: LatentFitConfig | None = None,
     ) -> None:
-        theta = torch.as_tensor(theta, dtype=DTYPE)
-        psi = torch.as_tensor(psi, dtype=DTYPE)
+        theta = torch.as_tensor(theta, dtype=DTYPE, device="cpu")  # (the regression GP lives on the CPU)
+        psi = torch.as_tensor(psi, dtype=DTYPE, device="cpu")
         if theta.dim() != 2 or psi.shape != (theta.shape[0], PSI_DIM) or theta.shape[0] < 1:
             raise InputDataError(
                 f"theta must be `n x k` and psi `n x 6` with n >= 1; got {tuple(theta.shape)} "

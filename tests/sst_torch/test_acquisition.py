@@ -104,7 +104,9 @@ def test_settings_are_validated() -> None:
         with pytest.raises(InputDataError, match=message):
             collect(**{**good, **change})
     wide = PSI_BOUNDS + torch.tensor([[-0.5], [0.5]], dtype=D)  # an object's box beyond the model's
-    with pytest.raises(ConfigError, match="extend outside the cost model's psi_bounds"):
+    # (named as the object's box inside collect's, not as a model's psi_bounds and "or None")
+    message = r"object_psi_bounds\['cup_a'\] \(lower=.*\) extend outside collect's psi_bounds \(the cost model's\)"
+    with pytest.raises(ConfigError, match=message + r".* Pass bounds inside collect's psi_bounds \(the cost model's\), or widen those\."):
         collect(**{**good, "object_psi_bounds": {"cup_a": wide}})
 
 

@@ -188,6 +188,9 @@ def test_zero_points_raise_and_duplicates_are_fine() -> None:
         model.fit(torch.zeros(2, 2, dtype=D), torch.zeros(2, 6, dtype=D), torch.full((2,), float("nan")))
     with pytest.raises(NotFittedError):
         model.predict(torch.zeros(2, dtype=D), torch.zeros(6, dtype=D))
+    # n one-dim latents given as a vector are not read as one n-dim latent (they were)
+    with pytest.raises(InputDataError, match=r"theta has shape \(8,\), as many values as there are costs"):
+        CostModel(psi_bounds=PSI_BOUNDS).fit(torch.rand(8, dtype=D), torch.rand(8, 6, dtype=D), torch.rand(8, dtype=D))
     theta, psi, cost = data(5)
     rep = lambda t: t.repeat(4, *([1] * (t.dim() - 1)))  # noqa: E731
     model.fit(rep(theta), rep(psi), rep(cost))
@@ -449,3 +452,15 @@ def test_fit_retries_are_seeded_and_leave_the_global_rng_alone(monkeypatch: pyte
         states.append(model.model.state_dict())
     for name, value in states[0].items():
         assert torch.equal(value, states[1][name]), name
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_latents_train_the_cpu_gp() -> None:
+    # a shape space fitted on CUDA clouds gives CUDA latents; the GP half lives on the CPU
+    # (a CUDA theta met CPU psi in torch.cat at the first fit)
+    theta, psi, cost = data(12)
+    on_cuda = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(theta.cuda())).fit(theta.cuda(), psi, cost)
+    on_cpu = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(theta)).fit(theta, psi, cost)
+    mean, std = on_cuda.predict(theta[0].cuda(), psi[:3])
+    assert mean.device.type == "cpu" and on_cuda.bounds.device.type == "cpu"
+    torch.testing.assert_close(mean, on_cpu.predict(theta[0], psi[:3])[0])

@@ -258,6 +258,11 @@ def test_pca_with_as_many_components_as_shapes_raises():
     with pytest.raises(InputDataError, match="n_components=4 .* 4 training samples.*n_components <= 3"):
         ShapeSpace.from_warps(CLOUDS[0], warps, encoder=PCAEncoder(4), cpd=CPDConfig(low_rank=None))
     space = ShapeSpace.from_warps(CLOUDS[0], warps, encoder=PCAEncoder(3), cpd=CPDConfig(low_rank=None))
+    # the fitted encoder is the space's: a second fit with it is refused, the first space kept
+    before = space.encode(CLOUDS[1])
+    with pytest.raises(InputDataError, match="encoder PCAEncoder is already fitted"):
+        ShapeSpace.from_warps(CLOUDS[0], warps[:4], encoder=space.encoder, cpd=CPDConfig(low_rank=None))
+    torch.testing.assert_close(space.encode(CLOUDS[1]), before, rtol=0, atol=0)
     assert space.training_latents.shape == (4, 3)
 
 
