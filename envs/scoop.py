@@ -179,7 +179,10 @@ class ScoopEnv(SkillEnv):
 
     ## Version History
 
-    - v0: first version.
+    - v1: the spatulas of catalogue 0.3, whose neck meets the handle's whole start face
+      (in v0, catalogue 0.2, it met only that face's lower edge, a construction error
+      in :func:`envs.objects.spatulas.spatula_pieces`); the constants are unchanged.
+    - v0: the first version.
     """
 
     # one rendered frame per control step: 20 Hz here (pouring's 30 Hz is the base's)
