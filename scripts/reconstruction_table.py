@@ -92,7 +92,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
-    sizes = sorted(int(s) for s in args.train_sizes.split(","))
+    sizes = sorted(parse_numbers(args.train_sizes, "train-sizes", int))  # (checked in parse_args)
     torch.set_num_threads(args.threads)
 
     # seeding: one block; every random choice below derives from args.seed
