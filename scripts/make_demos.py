@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from _cli import check_at_least, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, parse_names, task_env_id
 
 import envs
 import envs.registration  # noqa: F401  (registers the ids)
@@ -140,7 +140,7 @@ def main() -> None:
     import gymnasium as gym
 
     env_id = task_env_id(args.task)
-    names = [n for n in args.objects.split(",") if n]
+    names = parse_names(args.objects, "objects") if args.objects else []  # (empty: every object)
     for name in names:  # every name is checked before minutes of searching start
         try:
             envs.get_object(name)

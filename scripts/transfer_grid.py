@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-from _cli import check_at_least, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, parse_names, task_env_id
 
 from envs.demos import write_json_atomic
 from envs.errors import EnvError
@@ -45,7 +45,7 @@ def parse_args() -> Args:
 def main() -> None:
     args = parse_args()
     np.random.seed(args.seed)  # seeding: every execution resets with args.seed
-    names = [n for n in args.objects.split(",") if n] or None
+    names = parse_names(args.objects, "objects") if args.objects else None  # (empty: every object)
     try:  # (the objects and the label are checked before the first simulation)
         result = transfer_grid(args.task, names=names, seed=args.seed, label=args.label)
     except EnvError as exc:

@@ -34,6 +34,8 @@ def test_make_demos_checks_names_and_protects_the_stored_file(run_script) -> Non
         (["--task", "scoop", "--objects", "spatula_wide"], "--objects without --update would rewrite"),
         (["--task", "scoop", "--objects", "spatula_wid", "--update"], "unknown object 'spatula_wid'"),
         (["--task", "scop"], "--task 'scop' is unknown"),
+        # a repeated name searched the same spatula twice
+        (["--task", "scoop", "--objects", "spatula_wide,spatula_wide", "--update"], "--objects lists 'spatula_wide' twice"),
         # a name of the other family (it was a traceback from gym.make)
         (["--task", "pour", "--objects", "spatula_turner", "--update"], "--objects 'spatula_turner' for --task pour:"),
     ]

@@ -56,6 +56,9 @@ def test_transfer_grid_writes_json(tmp_path):
         (["--objects", "cup_jar,cup_nope"], "cup_nope"),
         (["--objects", "cup_jar,cup_bowl", "--label", "bogus"], "--label 'bogus'"),
         (["--seed", "-1"], "--seed must be at least 0"),
+        # a repeated name gave the grid the same object's row twice
+        (["--objects", "cup_jar,cup_bowl,cup_jar"], "--objects lists 'cup_jar' twice"),
+        (["--objects", ","], "--objects ',' names nothing"),
     ],
 )
 def test_bad_arguments_exit_naming_the_flag(tmp_path, argv, message, run_script):
