@@ -249,6 +249,22 @@ def test_ray_backend_runs_the_same_jobs(tmp_path: Path) -> None:
         start = time.monotonic()
         timed = limited.run(make_jobs(1, sleep_s=30.0) + jobs[:2])
         elapsed = time.monotonic() - start
+        # A batch that raises midway (the cache write of its first result fails) cancels
+        # its running and queued jobs: the next batch gets both CPUs at once instead of
+        # waiting behind two 30 s simulations nobody will read
+        cached = Runner(RunnerConfig(backend="ray", progress=False, cache_dir=str(tmp_path / "cache")))
+        store = cached._store
+
+        def failing_store(job: Job, result: object) -> None:
+            cached._store = store
+            raise OSError("disk full")
+
+        cached._store = failing_store
+        with pytest.raises(OSError, match="disk full"):
+            cached.run(make_jobs(1) + make_jobs(3, sleep_s=30.0)[1:])
+        start = time.monotonic()
+        after = cached.run(jobs[2:])
+        after_s = time.monotonic() - start
     finally:
         ray.shutdown()
     for job, res in zip(jobs, results):
@@ -256,6 +272,7 @@ def test_ray_backend_runs_the_same_jobs(tmp_path: Path) -> None:
     assert not results[-1].ok
     assert not timed[0].ok and "job_timeout_s=3.0" in timed[0].error and elapsed < 25
     assert [r.cost for r in timed[1:]] == [r.cost for r in results[:2]]
+    assert [r.cost for r in after] == [r.cost for r in results[2:4]] and after_s < 20
 
 
 def test_bad_jobs_and_settings_raise() -> None:
