@@ -173,19 +173,24 @@ def test_cache_entry_with_nan_cost_is_a_hit(tmp_path: Path) -> None:
     assert res.ok and res.cached and res.cost != res.cost and res.info == {"name": job.object}
 
 
+def fail_first_store(runner: Runner) -> None:
+    """Make the next cache write of ``runner`` raise OSError("disk full"), and only that one."""
+    store = runner._store
+
+    def failing_store(job: Job, result: object) -> None:
+        runner._store = store
+        raise OSError("disk full")
+
+    runner._store = failing_store
+
+
 def test_interrupted_batch_leaves_no_stale_result_for_the_next(tmp_path: Path) -> None:
     # A batch that raises midway (here: the cache write of its first result fails)
     # leaves a worker still owing a result; the next batch must not read it as its own.
     jobs = make_jobs(2, sleep_s=0.5)
     fresh = make_jobs(6)[5]
     with Runner(RunnerConfig(n_workers=2, progress=False, cache_dir=str(tmp_path / "cache"))) as runner:
-        store = runner._store
-
-        def failing_store(job: Job, result: object) -> None:
-            runner._store = store
-            raise OSError("disk full")
-
-        runner._store = failing_store
+        fail_first_store(runner)
         with pytest.raises(OSError, match="disk full"):
             runner.run(jobs)
         (res,) = runner.run([fresh])
@@ -253,13 +258,7 @@ def test_ray_backend_runs_the_same_jobs(tmp_path: Path) -> None:
         # its running and queued jobs: the next batch gets both CPUs at once instead of
         # waiting behind two 30 s simulations nobody will read
         cached = Runner(RunnerConfig(backend="ray", progress=False, cache_dir=str(tmp_path / "cache")))
-        store = cached._store
-
-        def failing_store(job: Job, result: object) -> None:
-            cached._store = store
-            raise OSError("disk full")
-
-        cached._store = failing_store
+        fail_first_store(cached)
         with pytest.raises(OSError, match="disk full"):
             cached.run(make_jobs(1) + make_jobs(3, sleep_s=30.0)[1:])
         start = time.monotonic()
