@@ -76,6 +76,9 @@ class CostModelArgs:
     """What the cost model's kernel sees of psi: "points" (p1, p2) or "direction" (p1 and the unit p2 - p1)."""
     prior_mean: str = "learned"
     """The GP's constant prior mean: "learned" (fitted) or "worst" (fixed at the highest training cost)."""
+    control_shift: bool = False
+    """Let the cost model's kernel see each control relative to a fitted linear function of the shape, psi - A theta
+    (CostModelConfig.control_shift), so that good controls may move with the shape."""
     warm_start: bool = False
     """Warm-start each GP refit from the previous fit (7.4x faster refits; the committed results/ used it). A rerun
     replays the same chain of fits, and a resumed one continues from the model saved beside its dataset, so both
@@ -91,6 +94,7 @@ class CostModelArgs:
             psi_features=self.psi_features,
             prior_mean=self.prior_mean,
             warm_start=self.warm_start,
+            control_shift=self.control_shift,
         )
 
 

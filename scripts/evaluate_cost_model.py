@@ -133,11 +133,12 @@ class Args(AcquisitionArgs, CostModelArgs):
 
 
 KERNEL_SETTINGS = {
-    "product": dict(kernel="product", control_nu=2.5),
-    "product_nu1.5": dict(kernel="product", control_nu=1.5),
-    "product_nu0.5": dict(kernel="product", control_nu=0.5),
-    "shared": dict(kernel="shared", control_nu=2.5),
-    "rbf": dict(kernel="rbf"),
+    "product": dict(kernel="product", control_nu=2.5, control_shift=False),
+    "product_nu1.5": dict(kernel="product", control_nu=1.5, control_shift=False),
+    "product_nu0.5": dict(kernel="product", control_nu=0.5, control_shift=False),
+    "product_shift": dict(kernel="product", control_nu=2.5, control_shift=True),
+    "shared": dict(kernel="shared", control_nu=2.5, control_shift=False),
+    "rbf": dict(kernel="rbf", control_shift=False),
 }
 """The cost-model settings the report compares on the collected data (``--compare``)."""
 
@@ -444,7 +445,7 @@ def main() -> None:
         "n_train": model.num_data, "n_random": args.n_random, "budget": args.budget,
         "iterations": budget_per_object, "initial": collection.get("initial", args.initial),
         "collection": collection, "dataset": args.dataset,
-        "kernel": args.kernel, "control_nu": args.control_nu,
+        "kernel": args.kernel, "control_nu": args.control_nu, "control_shift": args.control_shift,
         "psi_features": args.psi_features,
         "prior_mean": args.prior_mean, "beta": args.beta, "beta_schedule": args.beta_schedule,
         "seed": args.seed, "executed": executed,

@@ -34,6 +34,10 @@ The model is a BoTorch :class:`~botorch.models.SingleTaskGP` over GP inputs
   * ``"rbf"``: BoTorch's default, one RBF kernel with ARD over all `k + 6` dims and the
     dimension-scaled prior, no output scale.
 
+  :attr:`CostModelConfig.control_shift` wraps any of them in a
+  :class:`~sst_torch.control_shift.ControlShiftKernel`, which sees the control relative to
+  a fitted linear function of the shape, so that good controls may move with the shape.
+
   The choice is checked on held-out data with :func:`compare_kernels` (numbers in the
   project README). On pouring data the winner follows the data: collected with the
   product kernel, one RBF kernel scores better leave-one-object-out; collected with the
@@ -67,6 +71,7 @@ from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
 from sst_torch.config_values import normalise_numbers
+from sst_torch.control_shift import ControlShiftKernel, initial_shift
 from sst_torch.errors import (
     ConfigError,
     DroppedDataWarning,
@@ -169,6 +174,22 @@ class CostModelConfig:
             warm-started fit that ends predicting a constant (a collapsed output
             scale, from which a warm start cannot climb out) is fitted again from the
             defaults, and the better of the two kept (:attr:`CostModel.cold_refits`).
+        control_shift: Wrap the kernel in a
+            :class:`~sst_torch.control_shift.ControlShiftKernel`, which sees each control
+            relative to a linear function of the shape, ``psi - A theta`` (on the
+            normalised inputs), with the `6 x k` matrix ``A`` fitted with the other
+            hyperparameters, starting from each object's best control regressed on its
+            latent (:func:`~sst_torch.control_shift.initial_shift`). A region of good
+            controls that moves with the shape can then be carried to a new shape, where
+            the plain kernel reverts to its prior mean. Off by default (the paper's
+            kernel, and every committed reproduction): on our two skills it measured
+            worse (README, *Cost model*). Fitted on a pouring collection of the default
+            model it ranked held-out cups' random controls better (0.47 against 0.32),
+            but collecting with it, it ranked them at 0.06 (the default on its own
+            collection: 0.32), and the collection took about twice as long; choosing
+            scoops for a policy spatula left out, SST with it had a higher mean cost
+            (0.41 against 0.39; with ``data_candidates=1024`` 0.38 against 0.34).
+            Ignored when a ``covar_module`` is passed to :class:`CostModel`.
     """
 
     kernel: KernelName = "product"
@@ -178,6 +199,7 @@ class CostModelConfig:
     theta_margin: float = 0.1
     max_fit_attempts: int = 5
     warm_start: bool = False
+    control_shift: bool = False
 
     def __post_init__(self) -> None:
         normalise_numbers(self)
@@ -196,6 +218,9 @@ class CostModelConfig:
             )
         if self.max_fit_attempts < 1:
             raise ConfigError(f"max_fit_attempts={self.max_fit_attempts} must be >= 1.")
+        for name in ("warm_start", "control_shift"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name}={getattr(self, name)!r} must be True or False.")
 
 
 def _check_control_nu(nu: float) -> None:
@@ -458,9 +483,11 @@ class CostModel:
         if self.model is None or self._covar_template is not None or self.config.psi_features != "points":
             return None
         covar = self.model.covar_module
+        k = self.dim_theta
+        if isinstance(covar, ControlShiftKernel):
+            covar = covar.base_kernel  # (the lengthscales of the shifted control)
         if self.config.kernel == "rbf":
             return covar.lengthscale.detach().reshape(-1)[-PSI_DIM:].clone()
-        k = self.dim_theta
         if self.config.kernel == "shared":
             covar = covar.kernels[1]  # the shape-specific product
         control = next(  # the factor of the product kernel over the control dims
@@ -620,6 +647,8 @@ class CostModel:
             covar = copy.deepcopy(self._covar_template)
         else:
             covar = build_kernel(self.config.kernel, dim_theta=k, control_nu=self.config.control_nu)
+            if self.config.control_shift:
+                covar = ControlShiftKernel(covar, dim_theta=k, dim_psi=PSI_DIM).to(DTYPE)
         likelihood = (
             copy.deepcopy(self._likelihood_template) if self._likelihood_template is not None else None
         )
@@ -636,6 +665,10 @@ class CostModel:
             outcome_transform=Standardize(m=1),
         ).to(DTYPE)
         self._pin_mean(model)
+        if isinstance(model.covar_module, ControlShiftKernel) and self._covar_template is None:
+            with torch.no_grad():  # (the fit starts from each object's best control on its latent)
+                Z = model.input_transform.transform(X)
+                model.covar_module.shift.copy_(initial_shift(Z, y, dim_theta=k))
         return model
 
     def _pin_mean(self, model: SingleTaskGP) -> None:

@@ -19,6 +19,9 @@ def test_inherited_cost_model_flags_parse_and_come_after_the_scripts_own(script_
     assert args.count == 4 and args.control_nu == 0.5 and args.warm_start and args.kernel == "product"
     config = args.cost_model_config()
     assert (config.control_nu, config.warm_start, config.kernel, config.prior_mean) == (0.5, True, "product", "learned")
+    assert not config.control_shift
+    shifted = cli.parse_dataclass_args(Args, "demo", ["--control-shift"]).cost_model_config()
+    assert shifted.control_shift and not shifted.warm_start
     with pytest.raises(SystemExit):
         cli.parse_dataclass_args(Args, "demo", ["--help"])
     help_text = capsys.readouterr().out

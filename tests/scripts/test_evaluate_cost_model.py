@@ -43,12 +43,12 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     assert set(report["spearman_own_half"]) == set(report["spearman_retest"]) == set(report["held_out"])
     # the toy cost is deterministic, so a re-run with other seeds ranks identically
     assert all(v > 0.999 for v in report["spearman_retest"].values())
-    kernels = {"product", "shared"}  # (--compare; the default compares all five, see below)
+    kernels = {"product", "shared"}  # (--compare; the default compares all six, see below)
     assert set(report["kernels_leave_one_object_out"]) == kernels
     # each kernel fitted on the collected data, scored on the random controls; the
     # collecting kernel (the default product) is the model scored above
     on_random = report["kernels_on_random_controls"]
-    assert set(on_random) == kernels and report["control_nu"] == 2.5
+    assert set(on_random) == kernels and report["control_nu"] == 2.5 and report["control_shift"] is False
     assert on_random["product"]["held_out"] == pytest.approx(report["spearman"], abs=1e-9)
     assert on_random["product"]["policy_objects"] == pytest.approx(report["spearman_policy_objects"], abs=1e-9)
     # On the smooth toy cost, more controls drawn like the test controls rank them
@@ -106,12 +106,14 @@ def test_compare_selects_the_kernel_settings(script_module) -> None:
     from sst_torch.cost_model import CostModelConfig
 
     evaluate = script_module("evaluate_cost_model")
-    every = ["product", "product_nu1.5", "product_nu0.5", "shared", "rbf"]
+    every = ["product", "product_nu1.5", "product_nu0.5", "product_shift", "shared", "rbf"]
     assert evaluate.compared_settings(evaluate.Args().compare) == every  # the default: all
     assert evaluate.compared_settings(" shared, product,shared") == ["shared", "product"]
     for name in every:  # each a valid configuration
         config = CostModelConfig(**evaluate.KERNEL_SETTINGS[name])
         assert config.kernel == name.split("_")[0]
+        # (each setting names its shift, so a --control-shift run's base does not leak into the others)
+        assert "control_shift" in evaluate.KERNEL_SETTINGS[name] and config.control_shift == (name == "product_shift")
     for bad, message in [("product,Shared", r"names \['Shared'\]"), ("", "names no setting")]:
         with pytest.raises(SystemExit, match=message):
             evaluate.compared_settings(bad)
