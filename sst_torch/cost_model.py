@@ -185,8 +185,8 @@ class CostModelConfig:
             kernel, and every committed reproduction): on our two skills it measured
             worse (README, *Cost model*). Fitted on a pouring collection of the default
             model it ranked held-out cups' random controls better (0.47 against 0.32),
-            but collecting with it, it ranked them at 0.06 (the default on its own
-            collection: 0.32), and the collection took about twice as long; choosing
+            but collecting with it, it ranked them at 0.06 and 0.18 on two splits (the
+            default on its own collections: 0.32 and 0.28), and fits are slower; choosing
             scoops for a policy spatula left out, SST with it had a higher mean cost
             (0.41 against 0.39; with ``data_candidates=1024`` 0.38 against 0.34).
             Ignored when a ``covar_module`` is passed to :class:`CostModel`.
