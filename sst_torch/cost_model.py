@@ -63,10 +63,12 @@ from botorch.fit import fit_gpytorch_mll
 from botorch.models import SingleTaskGP
 from botorch.models.transforms.input import ChainedInputTransform, InputTransform, Normalize
 from botorch.models.transforms.outcome import Standardize
+from botorch.models.utils.assorted import gpt_posterior_settings
 from botorch.models.utils.gpytorch_modules import get_covar_module_with_dim_scaled_prior
 from gpytorch.kernels import Kernel, ScaleKernel
 from gpytorch.likelihoods import Likelihood
 from gpytorch.mlls import ExactMarginalLogLikelihood
+from gpytorch.models.exact_prediction_strategies import DefaultPredictionStrategy
 from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
@@ -352,6 +354,41 @@ def _inputs(theta: Tensor, psi: Tensor) -> Tensor:
     theta = theta.expand(*batch, theta.shape[-1])
     psi = psi.expand(*batch, PSI_DIM)
     return torch.cat([theta, psi], dim=-1)
+
+
+def _marginal_posterior(model: SingleTaskGP, X: Tensor) -> tuple[Tensor, Tensor]:
+    r"""The posterior mean and variance of the latent cost at each row of ``X`` (`n x d`,
+    raw inputs), each `n`, in cost units.
+
+    ``model.posterior(X)`` builds the joint `n x n` posterior covariance, of which a
+    decision needs only the diagonal; on the SST policy's 4096 candidates that dense
+    covariance is most of the time of a decision. This computes the same quantities
+    from the same caches of GPyTorch's exact prediction strategy (``mean_cache``
+    ``= (K + noise)^-1 (y - m)``, and ``covar_cache``, a root ``S`` with ``S S^T = (K +
+    noise)^-1``), under BoTorch's posterior settings: the mean is ``m(x) + k(x, X)
+    mean_cache`` and the variance ``k(x, x) - |k(x, X) S|^2``, untransformed by the
+    model's outcome transform. Means agree with ``model.posterior`` to the last bit in
+    our checks, variances to about 1e-15 (the diagonal is summed in another order, and
+    ``k(x, x)`` is evaluated at distance 0, where the joint covariance has distances of
+    about 1e-8 from rounding); several times faster on 4096 controls
+    (``scripts/bench_cost_model.py``). A model whose
+    prediction strategy is not GPyTorch's default exact one goes through
+    ``model.posterior``.
+    """
+    with gpt_posterior_settings():
+        if model.prediction_strategy is None:  # (built by the first eval-mode call)
+            model.posterior(X[:1])
+        strategy = model.prediction_strategy
+        if type(strategy) is not DefaultPredictionStrategy or not isinstance(model.outcome_transform, Standardize):
+            post = model.posterior(X)
+            return post.mean.reshape(-1), post.variance.reshape(-1)
+        Z = model.transform_inputs(X)
+        cross = model.covar_module(Z, model.train_inputs[0]).to_dense()  # `n x n_train`
+        mean = model.mean_module(Z) + cross @ strategy.mean_cache
+        root = cross @ strategy.covar_cache
+        variance = model.covar_module(Z, diag=True) - root.pow(2).sum(-1)
+        mean, variance = model.outcome_transform.untransform(mean.unsqueeze(-1), variance.unsqueeze(-1))
+    return mean.squeeze(-1), variance.squeeze(-1)
 
 
 class PsiDirectionFeatures(InputTransform):
@@ -710,10 +747,8 @@ class CostModel:
                 "check the shape encoding (theta) or the controls (psi)."
             )
         batch = X.shape[:-1]
-        post = self.model.posterior(X.reshape(-1, X.shape[-1]))
-        mean = post.mean.reshape(batch)
-        std = post.variance.clamp_min(0).sqrt().reshape(batch)
-        return mean, std
+        mean, variance = _marginal_posterior(self.model, X.reshape(-1, X.shape[-1]))
+        return mean.reshape(batch), variance.clamp_min(0).sqrt().reshape(batch)
 
     # ------------------------------------------------------------------ persistence
     def state(self) -> dict[str, object]:

@@ -41,11 +41,17 @@ def test_bench_cost_model_quick_writes_json(tmp_path, script_module):
     # on seeds 1-3; equal from 60 points on), so 1.5x cold, not equality.
     assert result["warm_rmse"] < 1.5 * result["cold_rmse"]
 
+    # The prediction timing (--quick: 512 candidates): predict's marginals are the
+    # posterior's, so the two differ by rounding only.
+    assert result["predict_512_s"] > 0 and result["posterior_512_s"] > 0
+    assert result["predict_speedup"] == pytest.approx(result["posterior_512_s"] / result["predict_512_s"], rel=1e-12)
+    assert 0 <= result["predict_max_abs_difference"] < 1e-7
+
 
 def test_bench_cost_model_refuses_counts_below_one_before_fitting(tmp_path, run_script):
     out = tmp_path / "bench.json"
     out.write_text('{"kept": true}\n')
-    for flag in ("--rounds", "--add", "--start"):
+    for flag in ("--rounds", "--add", "--start", "--candidates", "--repeats"):
         proc = run_script("bench_cost_model", flag, "0", "--json", str(out))
         assert proc.returncode != 0 and f"{flag} must be at least 1; got 0" in proc.stderr, proc.stderr[-2000:]
         assert proc.stdout == ""  # nothing was fitted or printed

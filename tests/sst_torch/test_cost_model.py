@@ -64,6 +64,65 @@ def test_fits_and_predicts_held_out_cost(kernel: str) -> None:
     assert far > near
 
 
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {"kernel": "product"},
+        {"kernel": "shared"},
+        {"kernel": "rbf"},
+        {"psi_features": "direction"},
+        {"prior_mean": "worst"},
+        {"control_shift": True},
+        {"control_nu": 0.5},
+    ],
+)
+def test_predict_is_botorchs_posterior_marginals(settings: dict, tmp_path: Path) -> None:
+    # predict computes each control's marginal without the joint `n x n` covariance;
+    # it must give BoTorch's posterior mean and std, and the same gradients
+    theta, psi, cost = data(60, seed=3)
+    model = CostModel(psi_bounds=PSI_BOUNDS, config=CostModelConfig(**settings)).fit(theta, psi, cost)
+    model.save(tmp_path / "m.pt")
+    query_theta, query_psi = data(300, seed=4)[:2]
+    for m in (model, CostModel.load(tmp_path / "m.pt")):
+        p = query_psi.clone().requires_grad_(True)
+        mean, std = m.predict(query_theta, p)
+        (mean + 0.25 * std).sum().backward()
+        p_ref = query_psi.clone().requires_grad_(True)
+        post = m.model.posterior(torch.cat([query_theta, p_ref], -1))
+        ref_mean, ref_std = post.mean.squeeze(-1), post.variance.squeeze(-1).sqrt()
+        (ref_mean + 0.25 * ref_std).sum().backward()
+        torch.testing.assert_close(mean, ref_mean, atol=1e-12, rtol=0.0)
+        # (the joint covariance's diagonal k(x, x) comes from distances of about 1e-8
+        # between a point and itself, which a Matern-1/2 factor turns into an error of
+        # that size; predict evaluates k(x, x) at distance 0)
+        torch.testing.assert_close(std, ref_std, atol=1e-7, rtol=0.0)
+        torch.testing.assert_close(p.grad, p_ref.grad, atol=1e-6, rtol=1e-6)
+        assert (std > 0).all() and std.max() > 1.5 * std.min()  # (a real spread to compare)
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_predict_with_a_custom_likelihood_and_kernel_matches_the_posterior(sparse: bool) -> None:
+    # a custom likelihood goes through the marginal path; a sparse (SGPR) kernel brings
+    # its own prediction strategy, which predict leaves to model.posterior
+    from gpytorch.kernels import InducingPointKernel, ScaleKernel
+    from gpytorch.likelihoods import GaussianLikelihood
+
+    theta, psi, cost = data(50, seed=5)
+    likelihood = GaussianLikelihood()
+    kernel = None
+    if sparse:
+        inducing = torch.rand(10, 8, generator=torch.Generator().manual_seed(7), dtype=D)
+        kernel = InducingPointKernel(ScaleKernel(RBFKernel(ard_num_dims=8)), inducing, likelihood=likelihood)
+    model = CostModel(psi_bounds=PSI_BOUNDS, likelihood=likelihood, covar_module=kernel).fit(theta, psi, cost)
+    query_theta, query_psi = data(100, seed=6)[:2]
+    mean, std = model.predict(query_theta, query_psi)
+    post = model.model.posterior(torch.cat([query_theta, query_psi], -1))
+    torch.testing.assert_close(mean, post.mean.squeeze(-1), atol=1e-12, rtol=0.0)
+    torch.testing.assert_close(std, post.variance.squeeze(-1).sqrt(), atol=1e-10, rtol=0.0)
+    strategy = type(model.model.prediction_strategy).__name__
+    assert strategy == ("SGPRPredictionStrategy" if sparse else "DefaultPredictionStrategy")
+
+
 @pytest.mark.parametrize("warm_start", [False, True])
 def test_worst_prior_mean_predicts_the_highest_cost_far_from_data(warm_start: bool) -> None:
     theta, psi, cost = data(200)
