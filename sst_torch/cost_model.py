@@ -371,8 +371,8 @@ def _marginal_posterior(model: SingleTaskGP, X: Tensor) -> tuple[Tensor, Tensor]
     our checks, variances to about 1e-15 (the diagonal is summed in another order, and
     ``k(x, x)`` is evaluated at distance 0, where the joint covariance has distances of
     about 1e-8 from rounding); several times faster on 4096 controls
-    (``scripts/bench_cost_model.py``). A model whose
-    prediction strategy is not GPyTorch's default exact one goes through
+    (``scripts/bench_cost_model.py``). A model whose prediction strategy is not
+    GPyTorch's default exact one (e.g. with an ``InducingPointKernel``) goes through
     ``model.posterior``.
     """
     with gpt_posterior_settings():
