@@ -367,7 +367,8 @@ def _marginal_posterior(model: SingleTaskGP, X: Tensor) -> tuple[Tensor, Tensor]
     ``= (K + noise)^-1 (y - m)``, and ``covar_cache``, a root ``S`` with ``S S^T = (K +
     noise)^-1``), under BoTorch's posterior settings: the mean is ``m(x) + k(x, X)
     mean_cache`` and the variance ``k(x, x) - |k(x, X) S|^2``, untransformed by the
-    model's outcome transform. Means agree with ``model.posterior`` to the last bit in
+    model's outcome transform (the ``Standardize`` that :meth:`CostModel._build` gives
+    every model). Means agree with ``model.posterior`` to the last bit in
     our checks, variances to about 1e-15 (the diagonal is summed in another order, and
     ``k(x, x)`` is evaluated at distance 0, where the joint covariance has distances of
     about 1e-8 from rounding); several times faster on 4096 controls
@@ -379,7 +380,7 @@ def _marginal_posterior(model: SingleTaskGP, X: Tensor) -> tuple[Tensor, Tensor]
         if model.prediction_strategy is None:  # (built by the first eval-mode call)
             model.posterior(X[:1])
         strategy = model.prediction_strategy
-        if type(strategy) is not DefaultPredictionStrategy or not isinstance(model.outcome_transform, Standardize):
+        if type(strategy) is not DefaultPredictionStrategy:
             post = model.posterior(X)
             return post.mean.reshape(-1), post.variance.reshape(-1)
         Z = model.transform_inputs(X)
