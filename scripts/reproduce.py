@@ -92,6 +92,8 @@ class Args(AcquisitionArgs, CostModelArgs):
     """SST/FSST's weight of the posterior std in mu + kappa * sigma (0.25 as in the paper)."""
     data_candidates: int = 0
     """SST/FSST also score the controls in the cost model's data and this many perturbations of the best (SSTPolicyConfig.data_candidates; 0: uniform samples only, as in the paper)."""
+    refine_steps: int = 0
+    """SST/FSST refine their best uniform samples by this many Adam steps on mu + kappa * sigma (SSTPolicyConfig.refine_steps; 0: off, as in the paper's default)."""
     select_data_candidates: str = ""
     """Choose --data-candidates per repetition among these comma-separated values (e.g. 0,1024) on its policy objects
     alone, leaving each out in turn (select_sst.py's procedure), before any test object is seen; the choice goes into
@@ -101,7 +103,7 @@ class Args(AcquisitionArgs, CostModelArgs):
     quick: bool = False
     """A small run for smoke tests: 1 repetition, 3 iterations, 2 executions."""
     overwrite: bool = False
-    """Rerun into an --out that holds a run with other test-phase settings (--kappa, --data-candidates,
+    """Rerun into an --out that holds a run with other test-phase settings (--kappa, --data-candidates, --refine-steps,
     --select-data-candidates, --select-executions, --executions, --repetitions), replacing its table and reusing its collections (without it that is refused; the same settings
     resume, and a setting that changes the collections is refused even with it: choose another --out)."""
     no_progress: bool = False
@@ -211,7 +213,9 @@ def markdown_table(task: str, result: ProtocolResult) -> str:
 _NOT_SETTINGS = ("out", "json", "from_csv", "backend", "ray_address", "workers", "no_progress", "overwrite")
 #: Settings of the test phase only: --overwrite may change them, since the collections
 #: (rep*_dataset.pt) are reused as they are. Every other setting changes the collections.
-_TEST_PHASE = ("kappa", "data_candidates", "select_data_candidates", "select_executions", "executions", "repetitions")
+_TEST_PHASE = (
+    "kappa", "data_candidates", "refine_steps", "select_data_candidates", "select_executions", "executions", "repetitions"
+)
 
 
 def _settings(args: Args) -> dict[str, object]:
@@ -224,7 +228,7 @@ def check_same_settings(args: Args, out: Path) -> None:
     ``args``).
 
     The same settings resume, and ``--iterations`` may grow (the collections continue).
-    Other test-phase settings (``--kappa``, ``--data-candidates``, ``--select-data-candidates``,
+    Other test-phase settings (``--kappa``, ``--data-candidates``, ``--refine-steps``, ``--select-data-candidates``,
     ``--select-executions``, ``--executions``, ``--repetitions``) replace the run's table only with ``--overwrite``; the rest
     change the collections, which are resumed from ``out``, so they need another --out.
     """
@@ -340,12 +344,22 @@ def apply_quick(args: Args) -> None:
         args.select_executions = min(args.select_executions, 2)
 
 
+def policy_config(args: Args) -> SSTPolicyConfig:
+    """SST's settings (also FSST's and SST on partial clouds') from the test-phase flags;
+    --quick scores fewer samples and fits partial clouds' latents more briefly."""
+    policy = SSTPolicyConfig(kappa=args.kappa, data_candidates=args.data_candidates, refine_steps=args.refine_steps)
+    if args.quick:
+        policy = replace(policy, n_samples=1024, latent_fit=LatentFitConfig(n_restarts=2, n_steps=60))
+    return policy
+
+
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
     env_id = task_env_id(args.task)
     # checked before --quick replaces the counts, so a bad value is named, not hidden
     check_at_least(
-        args, {"repetitions": 1, "iterations": 0, "executions": 1, "n_components": 1, "batch": 1, "select_executions": 1},
+        args, {"repetitions": 1, "iterations": 0, "executions": 1, "n_components": 1, "batch": 1, "select_executions": 1,
+                "refine_steps": 0},
         seed="seed",
     )
     select = parse_numbers(args.select_data_candidates, "select-data-candidates", int) if args.select_data_candidates else []
@@ -374,10 +388,9 @@ def main() -> None:
     torch.manual_seed(args.seed)
 
     acquisition = args.acquisition_config(batch=args.batch)
-    policy = SSTPolicyConfig(kappa=args.kappa, data_candidates=args.data_candidates)
     if args.quick:
         acquisition = args.acquisition_config(batch=args.batch, num_restarts=2, raw_samples=64)
-        policy = replace(policy, n_samples=1024, latent_fit=LatentFitConfig(n_restarts=2, n_steps=60))
+    policy = policy_config(args)
     config = ProtocolConfig(
         env_id=env_id,
         n_repetitions=args.repetitions,

@@ -3,7 +3,7 @@
 For each collection of a ``scripts/reproduce.py`` run (its ``rep*_dataset.pt``), or one
 ``scripts/collect.py`` dataset, each policy object is left out in turn: the cost model
 is fitted on the other objects' executions, and SST with each setting (every
-combination of ``--data-candidates`` and ``--kappa``) chooses ``--executions``
+combination of ``--data-candidates``, ``--kappa`` and ``--refine-steps``) chooses ``--executions``
 controls for the left-out object, which are simulated with fresh reset seeds. No test
 object is used, so the choice can be made before the test phase. Prints each setting's
 mean cost and its difference from the first setting, paired per fold, and writes them
@@ -31,6 +31,8 @@ class Args:
     """Comma-separated SSTPolicyConfig.data_candidates values to compare (0: uniform candidates only, the paper's)."""
     kappa: str = "0.25"
     """Comma-separated SSTPolicyConfig.kappa values to compare (the paper's 0.25)."""
+    refine_steps: str = "0"
+    """Comma-separated SSTPolicyConfig.refine_steps values to compare (0: no gradient refinement, the default)."""
     executions: int = 10
     """Controls chosen and simulated per setting and left-out object."""
     repetitions: str = ""
@@ -80,16 +82,20 @@ def datasets_of(run: str, repetitions: str) -> dict[int, Path]:
     return dict(sorted(found.items()))
 
 
-def settings_of(data_candidates: str, kappa: str) -> dict:
-    """Every combination of the flags' values, as named :class:`SSTPolicyConfig`."""
+def settings_of(data_candidates: str, kappa: str, refine_steps: str = "0") -> dict:
+    """Every combination of the flags' values, as named :class:`SSTPolicyConfig` (a
+    setting with gradient refinement is named with its ``refine_steps``; one without it
+    keeps the name it had before the flag, e.g. ``data_candidates=0,kappa=0.25``)."""
     from sst_torch.errors import ConfigError
     from sst_torch.policies.sst import SSTPolicyConfig
 
     try:
         return {
-            f"data_candidates={d},kappa={k!r}": SSTPolicyConfig(data_candidates=d, kappa=k)
+            f"data_candidates={d},kappa={k!r}" + (f",refine_steps={r}" if r else ""):
+                SSTPolicyConfig(data_candidates=d, kappa=k, refine_steps=r)
             for d in parse_numbers(data_candidates, "data-candidates", int)
             for k in parse_numbers(kappa, "kappa", float)
+            for r in parse_numbers(refine_steps, "refine-steps", int)
         }
     except ConfigError as exc:
         raise SystemExit(f"a setting is invalid: {exc}") from None
@@ -101,7 +107,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if not args.run:
         raise SystemExit("--run is required: a reproduce.py --out folder or a collect.py dataset.")
     check_at_least(args, {"executions": 1, "seed": 0})
-    settings_of(args.data_candidates, args.kappa)  # (each value, and each setting, checked)
+    settings_of(args.data_candidates, args.kappa, args.refine_steps)  # (each value, and each setting, checked)
     for path in datasets_of(args.run, args.repetitions).values():
         load_dataset(str(path), "run")  # (a saved dataset, of an env that is registered)
     check_output_paths(files={"json": args.json or None}, folders={"cache-dir": args.cache_dir or None})
@@ -120,7 +126,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         datasets = dict(list(datasets.items())[:1])
         args.executions = min(args.executions, 2)
-    settings = settings_of(args.data_candidates, args.kappa)
+    settings = settings_of(args.data_candidates, args.kappa, args.refine_steps)
     run = Path(args.run)
     cache = args.cache_dir or str(run / "select_cache" if run.is_dir() else run.with_name(run.stem + "_select_cache"))
     folds, results = [], []

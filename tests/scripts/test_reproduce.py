@@ -213,6 +213,7 @@ def test_reproduce_names_a_bad_count_even_with_quick(tmp_path, run_script):
         (["--quick", "--out", str(tmp_path / "taken")], "is a file; give a folder"),
         (["--quick", "--kernel", "foo"], "kernel='foo' is unknown"),  # no settings.json left to block a rerun
         (["--quick", "--select-executions", "0"], "--select-executions must be at least 1; got 0"),
+        (["--quick", "--refine-steps", "-1"], "--refine-steps must be at least 0; got -1"),
         (["--quick", "--select-data-candidates", "0,x"], "--select-data-candidates '0,x' must be comma-separated ints"),
         (["--quick", "--select-data-candidates", "0,-8"], "must hold integers >= 0, e.g. 0,1024"),
         (["--quick", "--select-data-candidates", "0,1024", "--data-candidates", "64"],
@@ -258,6 +259,16 @@ def test_quick_caps_the_counts_and_keeps_smaller_ones(script_module):
     assert (full.repetitions, full.iterations, full.executions, full.select_executions) == (5, 50, 20, 10)
 
 
+def test_the_test_phase_flags_reach_sst(script_module):
+    reproduce = script_module("reproduce")
+    policy = reproduce.policy_config(reproduce.Args(kappa=0.5, data_candidates=64, refine_steps=30))
+    assert (policy.kappa, policy.data_candidates, policy.refine_steps, policy.n_samples) == (0.5, 64, 30, 4096)
+    quick = reproduce.policy_config(reproduce.Args(quick=True, refine_steps=30))
+    assert (quick.refine_steps, quick.n_samples, quick.latent_fit.n_restarts) == (30, 1024, 2)
+    default = reproduce.policy_config(reproduce.Args())
+    assert (default.kappa, default.data_candidates, default.refine_steps) == (0.25, 0, 0)  # the paper's
+
+
 def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_module):
     reproduce = script_module("reproduce")
     out = tmp_path / "run"
@@ -268,6 +279,9 @@ def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_mod
     with pytest.raises(SystemExit, match=r"other settings \(--kappa 0.25 -> 0.5\).*--overwrite to replace its table"):
         reproduce.check_same_settings(reproduce.Args(kappa=0.5), out)
     reproduce.check_same_settings(reproduce.Args(kappa=0.5, overwrite=True), out)  # a test-phase setting
+    with pytest.raises(SystemExit, match=r"other settings \(--refine-steps 0 -> 100\).*--overwrite"):
+        reproduce.check_same_settings(reproduce.Args(kappa=0.25, refine_steps=100), out)
+    reproduce.check_same_settings(reproduce.Args(kappa=0.25, refine_steps=100, overwrite=True), out)  # SST's refinement
     reproduce.check_same_settings(  # choosing SST's data candidates on the policy objects: the test phase too
         reproduce.Args(kappa=0.25, select_data_candidates="0,1024", select_executions=5, overwrite=True), out
     )

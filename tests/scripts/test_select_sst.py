@@ -39,6 +39,12 @@ def test_bad_arguments_are_named_before_any_work(tmp_path, script_module):
     names = list(select.settings_of("0,1024", "0.25,0.2500001"))
     assert names == ["data_candidates=0,kappa=0.25", "data_candidates=0,kappa=0.2500001",
                      "data_candidates=1024,kappa=0.25", "data_candidates=1024,kappa=0.2500001"]
+    # gradient refinement is a third axis; a setting without it keeps its old name
+    names = list(select.settings_of("0", "0.25", "0,100"))
+    assert names == ["data_candidates=0,kappa=0.25", "data_candidates=0,kappa=0.25,refine_steps=100"]
+    assert [c.refine_steps for c in select.settings_of("0", "0.25", "0,100").values()] == [0, 100]
+    with pytest.raises(SystemExit, match="refine_steps=-5"):
+        select.parse_args(["--run", str(tmp_path), "--refine-steps", "0,-5"])
     # an invalid setting is named (a negative data_candidates)
     with pytest.raises(SystemExit, match="data_candidates=-1"):
         select.main(["--run", str(tmp_path / "rep0_dataset.pt"), "--data-candidates", "-1"])
