@@ -427,21 +427,20 @@ def run_repetition(
         for method in ("SST", "FSST", "SSTpartial"):
             if method not in config.methods:
                 continue
-            psis[method] = []
-            for e in range(config.executions):
-                pc = replace(policy_config, seed=derive_seed(config.seed, rep, t, e, 11))
-                if method == "FSST":
-                    policy = FSSTPolicy(
-                        features=features, cost_model=fsst_model, psi_bounds=bounds, config=pc
-                    )
-                    psis[method].append(policy.act_features(data.features[name]))
-                else:
-                    policy = SSTPolicy(
-                        shape_space=space, cost_model=model, psi_bounds=bounds, config=pc
-                    )
-                    psis[method].append(
-                        policy.act_latent(theta if method == "SST" else theta_partial)
-                    )
+            # each execution has its own samples; one call decides them all (and refines
+            # them together where refine_steps > 0)
+            seeds = [derive_seed(config.seed, rep, t, e, 11) for e in range(config.executions)]
+            if method == "FSST":
+                policy = FSSTPolicy(
+                    features=features, cost_model=fsst_model, psi_bounds=bounds, config=policy_config
+                )
+                latent = features.encode(data.features[name])
+            else:
+                policy = SSTPolicy(
+                    shape_space=space, cost_model=model, psi_bounds=bounds, config=policy_config
+                )
+                latent = theta if method == "SST" else theta_partial
+            psis[method] = list(policy.act_latent_seeds(latent, seeds).unbind(0))
         for method, values in psis.items():
             executed = torch.stack([torch.clamp(psi, bounds[0], bounds[1]) for psi in values])
             # the SST model's prediction at every executed control (of every method); a

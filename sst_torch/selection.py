@@ -161,14 +161,9 @@ def leave_one_object_out(
         jobs = []
         for setting, config in settings.items():
             chosen[setting] = []
-            for e in range(executions):
-                policy = SSTPolicy(
-                    shape_space=space,  # type: ignore[arg-type]
-                    cost_model=model,
-                    psi_bounds=box,
-                    config=replace(config, seed=policy_seeds[e]),
-                )
-                psi = torch.clamp(policy.act_latent(theta), box[0], box[1])
+            policy = SSTPolicy(shape_space=space, cost_model=model, psi_bounds=box, config=config)  # type: ignore[arg-type]
+            for e, psi in enumerate(policy.act_latent_seeds(theta, policy_seeds)):
+                psi = torch.clamp(psi, box[0], box[1])
                 chosen[setting].append(psi.tolist())
                 jobs.append(
                     Job(

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -155,8 +156,8 @@ class SSTPolicy(Policy):
         mean, std = self.cost_model.predict(theta, psi)
         return mean + self.config.kappa * std
 
-    def _samples(self) -> Tensor:
-        gen = torch.Generator().manual_seed(self.config.seed)
+    def _samples(self, seed: int) -> Tensor:
+        gen = torch.Generator().manual_seed(seed)
         u = torch.rand(self.config.n_samples, PSI_DIM, generator=gen, dtype=DTYPE)
         lo, hi = self.psi_bounds
         uniform = lo + u * (hi - lo)
@@ -170,8 +171,8 @@ class SSTPolicy(Policy):
         local = best[picks] + noise
         return torch.minimum(torch.maximum(torch.cat([uniform, data_psi, local]), lo), hi)
 
-    def _scored(self, theta: Tensor) -> tuple[Tensor, Tensor]:
-        psi = self._samples()
+    def _scored(self, theta: Tensor, seed: int | None = None) -> tuple[Tensor, Tensor]:
+        psi = self._samples(self.config.seed if seed is None else seed)
         with torch.no_grad():
             scores = torch.cat([self.score(theta, chunk) for chunk in psi.split(1024)])
         order = scores.argsort()
@@ -196,15 +197,36 @@ class SSTPolicy(Policy):
     # ------------------------------------------------------------------ acting
     def act_latent(self, theta: Tensor) -> Tensor:
         r"""The best control for a `k` latent: a `6` float64 tensor."""
+        return self.act_latent_seeds(theta, [self.config.seed])[0]
+
+    def act_latent_seeds(self, theta: Tensor, seeds: Sequence[int]) -> Tensor:
+        r"""The best control for a `k` latent under each of several sample seeds.
+
+        Row ``i`` is what :meth:`act_latent` returns with ``config.seed = seeds[i]`` (up
+        to floating-point rounding where ``refine_steps > 0``): a protocol that executes
+        one latent many times, each with fresh samples, decides them all in one call.
+        The refinement then runs once over every seed's best samples together; its Adam
+        updates are per candidate, so each candidate moves as it would alone, at a
+        fraction of the cost of one refinement per seed.
+
+        Returns:
+            A `len(seeds) x 6` float64 tensor.
+        """
+        seeds = _as_seeds(seeds)
         theta = _as_latent(theta, k=self.cost_model.dim_theta)
-        psi, scores = self._scored(theta)
+        ranked = [self._scored(theta, seed) for seed in seeds]
         if self.config.refine_steps == 0:
-            return psi[0].clone()
-        top = psi[: self.config.refine_top]
-        refined, new = self._refine(theta, top)
-        candidates = torch.cat([psi[:1], refined])
-        values = torch.cat([scores[:1], new])
-        return candidates[values.argmin()].clone()
+            return torch.stack([psi[0] for psi, _ in ranked])
+        tops = [psi[: self.config.refine_top] for psi, _ in ranked]
+        refined, new = self._refine(theta, torch.cat(tops))
+        best, start = [], 0
+        for (psi, scores), top in zip(ranked, tops):
+            end = start + top.shape[0]
+            candidates = torch.cat([psi[:1], refined[start:end]])
+            values = torch.cat([scores[:1], new[start:end]])
+            best.append(candidates[values.argmin()])
+            start = end
+        return torch.stack(best)
 
     def act(self, cloud: Tensor, *, partial: bool = False) -> Tensor:
         r"""The control with the lowest ``mu + kappa * sigma`` for a `n x 3` cloud.
@@ -290,6 +312,19 @@ class SSTPolicy(Policy):
         """
         state, parts = _read_policy(path, _FORMAT, "SSTPolicy", covar_module=covar_module, likelihood=likelihood)
         return cls(shape_space=ShapeSpace.from_state_dict(state["shape_space"]), **parts)
+
+
+def _as_seeds(seeds: Sequence[int]) -> list[int]:
+    """``seeds`` as a non-empty list of integers, or a ConfigError naming the bad one."""
+    if isinstance(seeds, (str, bytes, numbers.Number)) or not hasattr(seeds, "__iter__"):
+        raise ConfigError(f"seeds={seeds!r} must be a sequence of integer seeds, e.g. [0, 1, 2].")
+    values = list(seeds)
+    if not values:
+        raise ConfigError("seeds is empty; give at least one integer seed, e.g. [0].")
+    for seed in values:
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not -(2**63) <= seed < 2**64:
+            raise ConfigError(f"seeds holds {seed!r}; each seed must be an integer (torch.Generator.manual_seed's).")
+    return [int(seed) for seed in values]
 
 
 def _as_latent(theta: Tensor, *, k: int) -> Tensor:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,36 @@ def test_act_transfers_to_a_held_out_cup(trained: tuple[ShapeSpace, CostModel]) 
         gain = coarse.score(theta, start) - refined.score(theta, better)
     assert gain > 0.05  # (measured 0.59 on this model)
     assert not torch.equal(better, start)
+
+
+@pytest.mark.parametrize("refine_steps", [0, 30])
+def test_act_latent_seeds_decides_like_one_policy_per_seed(trained: tuple[ShapeSpace, CostModel], refine_steps: int) -> None:
+    space, model = trained
+    config = SSTPolicyConfig(n_samples=64, refine_steps=refine_steps)
+    theta = space.encode(cloud(HELD_OUT, seed=5))
+    seeds = [3, 11, 3, 42]
+    together = SSTPolicy(shape_space=space, cost_model=model, config=config).act_latent_seeds(theta, seeds)
+    alone = torch.stack([
+        SSTPolicy(shape_space=space, cost_model=model, config=replace(config, seed=s)).act_latent(theta) for s in seeds
+    ])
+    assert together.shape == (4, 6) and together.dtype == D
+    if refine_steps == 0:  # the same samples and the same ranking: bit for bit
+        assert torch.equal(together, alone)
+    else:  # one Adam run over every seed's candidates: each moves as alone, up to rounding
+        torch.testing.assert_close(together, alone, atol=1e-9, rtol=0)
+    assert torch.equal(together[0], together[2]) and not torch.equal(together[0], together[1])  # seeded per row
+
+
+def test_act_latent_seeds_names_bad_seeds(trained: tuple[ShapeSpace, CostModel]) -> None:
+    space, model = trained
+    policy = SSTPolicy(shape_space=space, cost_model=model, config=SSTPolicyConfig(n_samples=16))
+    theta = space.encode(cloud(HELD_OUT, seed=5))
+    for seeds, message in [([], "seeds is empty"), (3, "must be a sequence of integer seeds"),
+                           ("12", "must be a sequence of integer seeds"), ([1, True], "seeds holds True"),
+                           ([0.5], "seeds holds 0.5"), ([2**64], "seeds holds 18446744073709551616")]:
+        with pytest.raises(ConfigError, match=message):
+            policy.act_latent_seeds(theta, seeds)
+    assert policy.act_latent_seeds(theta, np.array([1, 2])).shape == (2, 6)  # numpy integers are seeds too
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
