@@ -171,8 +171,8 @@ class SSTPolicy(Policy):
         local = best[picks] + noise
         return torch.minimum(torch.maximum(torch.cat([uniform, data_psi, local]), lo), hi)
 
-    def _scored(self, theta: Tensor, seed: int | None = None) -> tuple[Tensor, Tensor]:
-        psi = self._samples(self.config.seed if seed is None else seed)
+    def _scored(self, theta: Tensor, seed: int) -> tuple[Tensor, Tensor]:
+        psi = self._samples(seed)
         with torch.no_grad():
             scores = torch.cat([self.score(theta, chunk) for chunk in psi.split(1024)])
         order = scores.argsort()
@@ -256,7 +256,7 @@ class SSTPolicy(Policy):
         if k > self.config.n_samples:
             raise ConfigError(f"k={k} exceeds n_samples={self.config.n_samples}; raise n_samples.")
         theta = _as_latent(theta, k=self.cost_model.dim_theta)
-        psi, scores = self._scored(theta)
+        psi, scores = self._scored(theta, self.config.seed)
         if not self.config.refine_steps:  # nothing moves: spread over every ranked sample
             return self._spread_filled(psi, k)
         seeds = self._spread(psi, self.config.min_separation / 2, max(k, self.config.refine_top))
