@@ -115,11 +115,11 @@ def test_readme_example_attributes_exist(index: int) -> None:
 
 
 def test_readme_commands_use_existing_scripts_and_options(run_script) -> None:
-    """Every ``scripts/<name>.py --option`` in the READMEs and in the scripts' own usage
-    lines names a script and options it has."""
+    """Every ``scripts/<name>.py --option`` in the README, in ``results/*.md`` and in the
+    scripts' own usage lines names a script and options it has."""
     root = README.parent
     uses: dict[str, set[str]] = {}
-    for doc in (README, root / "results" / "README.md", *sorted((root / "scripts").glob("*.py"))):
+    for doc in (README, *sorted((root / "results").glob("*.md")), *sorted((root / "scripts").glob("*.py"))):
         # a command runs to the end of its code span or line (wrapped commands: the first line)
         for name, rest in re.findall(r"scripts/(\w+)\.py([^`\n]*)", doc.read_text()):
             uses.setdefault(name, set()).update(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", rest))
