@@ -235,6 +235,52 @@ def git_commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
+#: The packages whose versions can change a run's figures (recorded by :func:`provenance`).
+PROVENANCE_PACKAGES = ("torch", "botorch", "gpytorch", "gymnasium", "pybullet", "numpy", "scipy", "trimesh")
+
+
+def provenance() -> dict[str, Any]:
+    """Where a run's figures come from, for its JSON: the commit (:func:`git_commit`), the
+    machine (processor, logical CPUs, and the 1-minute load average when this is called,
+    ``None`` where the OS has none) and the Python and package versions.
+
+    Call it when a run starts, so that the commit is the code that ran. Timings are only
+    comparable between runs with the same ``machine`` and ``cpu_count`` at a similar
+    load; a package missing from the environment is recorded as ``None``.
+    """
+    import os
+    import platform
+    from importlib import metadata
+
+    versions: dict[str, str | None] = {}
+    for name in PROVENANCE_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {
+        "commit": git_commit(),
+        "machine": platform.machine(),
+        "cpu": _cpu_model() or platform.processor() or None,
+        "cpu_count": os.cpu_count(),
+        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "versions": versions,
+    }
+
+
+def _cpu_model() -> str | None:
+    """The CPU's model name from ``/proc/cpuinfo`` (Linux), or None."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
 def check_output_paths(
     *, files: dict[str, str | None] | None = None, folders: dict[str, str | None] | None = None
 ) -> None:

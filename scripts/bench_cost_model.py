@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass
 
 import torch
-from _cli import check_at_least, check_output_paths, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, provenance
 
 from sst_torch.atomic import atomic_json_dump
 from sst_torch.cost_model import CostModel, CostModelConfig
@@ -96,6 +96,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    started = provenance()  # (the code and machine this run starts on)
     if args.quick:
         args.start, args.rounds, args.candidates, args.repeats = 30, 2, 512, 2
     torch.manual_seed(args.seed)  # seeding: the data come from args.seed
@@ -119,6 +120,7 @@ def main() -> None:
     out["speedup"] = out["cold_refit_s"] / out["warm_refit_s"]
     out["points"] = n
     out.update(time_prediction(model, theta[0], bounds, args))
+    out["provenance"] = started
     print(json.dumps(out, indent=1))
     if args.json:
         atomic_json_dump(out, args.json)

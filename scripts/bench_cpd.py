@@ -36,7 +36,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
-from _cli import check_at_least, check_output_paths, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, provenance
 
 import envs
 from sst_torch.atomic import atomic_json_dump
@@ -80,6 +80,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    started = provenance()  # (the code and machine this run starts on)
     if args.quick:
         args.n_points, args.max_iter, args.repeats = 300, 20, 1
     torch.set_num_threads(args.threads)
@@ -239,6 +240,7 @@ def main() -> None:
         "threads": args.threads,
         "repeats": args.repeats,
         "device": "cpu",
+        "provenance": started,
     }
     if args.json:
         atomic_json_dump(result, args.json)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per process, spawned workers too
 
 import numpy as np  # noqa: E402
-from _cli import check_at_least, check_output_paths, parse_dataclass_args, task_env_id
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, provenance, task_env_id
 
 from envs.demos import write_json_atomic  # noqa: E402
 from envs.sim.experiments import (  # noqa: E402
@@ -53,6 +53,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    started = provenance()  # (the code and machine this run starts on)
     np.random.seed(args.seed)  # seeding: episodes reset with args.seed + k
     if args.quick:
         args.episodes, args.parallel_episodes, args.rss_cycles = 3, 2, 5
@@ -72,6 +73,7 @@ def main() -> None:
         "load_average_1min_at_end": os.getloadavg()[0],
         "machine": platform.processor() or platform.machine(),
         "quick": args.quick,
+        "provenance": started,
     }
     if args.rss_cycles:
         result["rss_cycles"] = args.rss_cycles

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from _cli import check_at_least, check_output_paths, parse_dataclass_args
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, provenance
 
 from envs.objects.cups import generate_cups
 from envs.objects.spatulas import HANDLE_THICKNESS, NECK_LENGTH, generate_spatulas
@@ -153,6 +153,7 @@ def evaluate(shapes: list, landmarks, config: CPDConfig, n_points: int, seed: in
 
 def main() -> None:
     args = parse_args()
+    started = provenance()  # (the code and machine this run starts on)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     families = {
@@ -193,6 +194,7 @@ def main() -> None:
         "identity_met": bool(identity),
         "published_passes": bool(published),
         "args": vars(args),
+        "provenance": started,
     }
     print(f"\nchosen: beta={chosen['beta']} lambda={chosen['lambda']}")
     if args.json:

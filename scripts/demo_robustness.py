@@ -21,7 +21,7 @@ import sys
 from dataclasses import dataclass
 
 import numpy as np
-from _cli import check_output_paths, parse_dataclass_args, task_env_id
+from _cli import check_output_paths, parse_dataclass_args, provenance, task_env_id
 
 import envs.registration  # noqa: F401  (registers the ids)
 from envs.demos import BOUNDS, costs_on_seeds, search_seeds, summarise_costs
@@ -64,6 +64,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    started = provenance()  # (the code and machine this run starts on)
     env_id = task_env_id(args.task)
     if args.quick:
         args.num_seeds = 2
@@ -106,7 +107,7 @@ def main() -> None:
     if args.json:
         atomic_json_dump(
             {"task": args.task, "seeds": seeds, "bound": args.bound, "demos": rows,
-             "mean_success_rate": float(np.mean(rates))},
+             "mean_success_rate": float(np.mean(rates)), "provenance": started},
             args.json,
         )
 

@@ -60,6 +60,7 @@ from _cli import (
     load_dataset,
     parse_dataclass_args,
     parse_names,
+    provenance,
     task_env_id,
 )
 
@@ -207,6 +208,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    started = provenance()  # (the code and machine this run starts on)
     env_id = args.env_id or task_env_id(args.task)
     if args.quick:
         apply_quick(args)
@@ -450,6 +452,7 @@ def main() -> None:
         "prior_mean": args.prior_mean, "beta": args.beta, "beta_schedule": args.beta_schedule,
         "seed": args.seed, "executed": executed,
         "wall_s": round(time.monotonic() - start, 1),
+        "provenance": started,
     }
     report["targets_met"] = {
         "spearman>=0.6": report["spearman"] >= 0.6,

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from _cli import check_at_least, check_output_paths, parse_dataclass_args, parse_numbers
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, parse_numbers, provenance
 
 from envs.objects import generate_spatulas
 from sst_torch.atomic import atomic_json_dump
@@ -92,6 +92,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    started = provenance()  # (the code and machine this run starts on)
     sizes = sorted(parse_numbers(args.train_sizes, "train-sizes", int))  # (checked in parse_args)
     torch.set_num_threads(args.threads)
 
@@ -147,9 +148,9 @@ def main() -> None:
         f"warps {warp_s:.1f} s, total {time.monotonic() - start:.1f} s"
     )
     if args.json:
-        atomic_json_dump(table, args.json)
+        atomic_json_dump({**table, "provenance": started}, args.json)
     else:
-        print(json.dumps(table))
+        print(json.dumps({**table, "provenance": started}))
 
 
 if __name__ == "__main__":

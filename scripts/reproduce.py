@@ -35,9 +35,9 @@ from _cli import (
     CostModelArgs,
     check_at_least,
     check_output_paths,
-    git_commit,
     parse_dataclass_args,
     parse_numbers,
+    provenance,
     task_env_id,
 )
 
@@ -377,8 +377,9 @@ def main() -> None:
         result = ProtocolResult.from_executions(executions)
         print(markdown_table(args.task, result))
         if args.json:
+            started = provenance()
             atomic_json_dump({**result.to_json(), "task": args.task, "from_csv": args.from_csv,
-                              "commit": git_commit()}, args.json)
+                              "commit": started["commit"], "provenance": started}, args.json)
         return
     apply_quick(args)
     out = Path(args.out or f"runs/reproduce_{args.task}{'_quick' if args.quick else ''}")
@@ -414,7 +415,7 @@ def main() -> None:
         ray_address=args.ray_address,
     )
     check_same_settings(args, out)
-    commit = git_commit()  # the code this run starts with
+    started = provenance()  # the code and machine this run starts on
     start = time.monotonic()
     with Runner(runner_config) as runner:
         data = read_task_data(config)
@@ -427,7 +428,8 @@ def main() -> None:
     summary = result.to_json()
     summary["task"] = args.task
     summary["wall_s"] = round(wall, 1)
-    summary["commit"] = commit
+    summary["commit"] = started["commit"]
+    summary["provenance"] = started
     summary["args"] = asdict(args)
     summary["clipped_to_action_box"] = {
         str(r.split.repetition): r.clipped for r in result.repetitions

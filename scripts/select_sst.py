@@ -20,7 +20,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from _cli import check_at_least, check_output_paths, git_commit, load_dataset, parse_dataclass_args, parse_numbers
+from _cli import check_at_least, check_output_paths, load_dataset, parse_dataclass_args, parse_numbers, provenance
 
 
 @dataclass
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
     from sst_torch.runner import Runner, RunnerConfig
     from sst_torch.selection import COLLECTION_SEED_TAG, leave_one_object_out, lowest_mean_cost, summarise_folds
 
-    start, commit = time.time(), git_commit()  # (the code this run starts with)
+    start, started = time.time(), provenance()  # (the code and machine this run starts on)
     datasets = datasets_of(args.run, args.repetitions)
     if args.quick:
         datasets = dict(list(datasets.items())[:1])
@@ -151,7 +151,8 @@ def main(argv: list[str] | None = None) -> dict:
               f"{s['failed']} failed); minus the first {d:+.3f} ± {ci:.3f} over {n} folds")
     print(f"lowest mean cost: {best}")
     result = {
-        "run": args.run, "repetitions": list(datasets), "commit": commit, "args": asdict(args),
+        "run": args.run, "repetitions": list(datasets), "commit": started["commit"], "provenance": started,
+        "args": asdict(args),
         "settings": {n: asdict(c) for n, c in settings.items()}, "summary": summary, "best": best,
         "folds": folds, "wall_s": round(time.time() - start, 1),
     }

@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-from _cli import check_at_least, check_output_paths, parse_dataclass_args, parse_names, task_env_id
+from _cli import check_at_least, check_output_paths, parse_dataclass_args, parse_names, provenance, task_env_id
 
 from envs.demos import write_json_atomic
 from envs.errors import EnvError
@@ -44,6 +44,7 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    started = provenance()  # (the code and machine this run starts on)
     np.random.seed(args.seed)  # seeding: every execution resets with args.seed
     names = parse_names(args.objects, "objects") if args.objects else None  # (empty: every object)
     try:  # (the objects and the label are checked before the first simulation)
@@ -57,7 +58,7 @@ def main() -> None:
     summary = {k: v for k, v in result.items() if k not in ("cost", "objects", "targets")}
     print(json.dumps(summary, indent=1))
     if args.json:
-        write_json_atomic(args.json, result)
+        write_json_atomic(args.json, {**result, "provenance": started})
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ def test_bench_cost_model_quick_writes_json(tmp_path, script_module):
         check=True, cwd=ROOT, timeout=300,
     )
     result = json.loads(out.read_text())
+    assert set(result["provenance"]) >= {"commit", "machine", "cpu", "cpu_count", "versions"}  # (what it ran on)
     for key in ("warm_refit_s", "cold_refit_s"):
         assert result[key] > 0
     n = 30 + 2 * 4  # --quick: 30 starting points, 2 rounds of 4

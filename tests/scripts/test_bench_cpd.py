@@ -28,6 +28,7 @@ def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out_path.read_text())
+    assert set(result["provenance"]) >= {"commit", "machine", "cpu", "cpu_count", "versions"}  # (what it ran on)
     assert KEYS <= set(result)
     assert result == json.loads(proc.stdout)
     assert "centimetres" in result["pycpd_units"]

@@ -21,6 +21,7 @@ def test_bench_sim_quick_writes_json(tmp_path):
         check=True, cwd=ROOT, timeout=300,
     )
     result = json.loads(out.read_text())
+    assert set(result["provenance"]) >= {"commit", "machine", "cpu", "cpu_count", "versions"}  # (what it ran on)
     assert result["task"] == "scoop" and result["quick"] is True
     # --quick sets 3 timed episodes and 5 create/reset/close cycles.
     assert result["episodes"] == 3 and result["rss_cycles"] == 5

@@ -163,3 +163,27 @@ def test_parse_names_keeps_the_order_and_refuses_repeats(script_module) -> None:
     assert parse_names(" b,a ,c", "objects") == ["b", "a", "c"]
     with pytest.raises(SystemExit, match=r"--held-out lists 'a' twice \(\['a', 'b', 'a'\]\)"):
         parse_names("a,b,a", "held-out")
+
+
+def test_provenance_names_the_commit_machine_and_package_versions(script_module, monkeypatch) -> None:
+    import json
+    import os
+    import re
+    import subprocess
+
+    import torch
+
+    cli = script_module("_cli")
+    record = cli.provenance()
+    json.dumps(record)  # (it goes into each script's JSON as it is)
+    # the checkout's commit (this test runs in a clone or a working tree; dirty or not)
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                          cwd=cli.__file__.rsplit("/", 1)[0])
+    if head.returncode == 0:
+        assert re.fullmatch(re.escape(head.stdout.strip()) + r"(\+dirty)?", record["commit"]), record["commit"]
+    assert record["cpu_count"] == os.cpu_count() and record["machine"]
+    assert set(record["versions"]) == set(cli.PROVENANCE_PACKAGES)
+    assert record["versions"]["torch"] == torch.__version__
+    # a package that is not installed is recorded as missing, not an error
+    monkeypatch.setattr(cli, "PROVENANCE_PACKAGES", ("torch", "no-such-package-sst"))
+    assert cli.provenance()["versions"] == {"torch": torch.__version__, "no-such-package-sst": None}

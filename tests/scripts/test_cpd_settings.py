@@ -24,6 +24,7 @@ def test_cpd_settings_quick(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out_path.read_text())
+    assert set(result["provenance"]) >= {"commit", "machine", "cpu", "cpu_count", "versions"}  # (what it ran on)
     rows = result["rows"]
     assert {(r["beta"], r["lambda"]) for r in rows} == {(0.3, 2.0), (0.3, 3.0), (2.0, 2.0), (2.0, 3.0)}
     for row in rows:

@@ -23,6 +23,7 @@ def test_demo_robustness_quick_on_scoop(tmp_path: Path, first_seed: int | None) 
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out_path.read_text())
+    assert set(result["provenance"]) >= {"commit", "machine", "cpu", "cpu_count", "versions"}  # (what it ran on)
     # by default, seeds the scoop demonstrations were not chosen or verified on; on their
     # verification seeds (1000-1019) a warning says so
     assert result["seeds"] == ([2000, 2001] if first_seed is None else [1000, 1001]) and len(result["demos"]) == 2

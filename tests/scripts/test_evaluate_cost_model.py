@@ -25,6 +25,7 @@ def test_evaluate_cost_model_quick_on_toy_env(tmp_path: Path) -> None:
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(out.read_text())
+    assert set(report["provenance"]) >= {"commit", "machine", "cpu", "cpu_count", "versions"}  # (what it ran on)
     assert len(report["objects"]) == 4 and len(report["held_out"]) == 2
     assert not set(report["objects"]) & set(report["held_out"])
     # 4 objects x (2 demos + 5 executions, 2 of them space-filling)

@@ -22,6 +22,7 @@ def test_reconstruction_table_quick(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = json.loads(out_path.read_text())
+    assert table.pop("provenance")["versions"]["torch"]  # (the commit and machine it ran on)
     assert set(table) == {"pca", "autoencoder"}
     for row in table.values():
         assert set(row) == {"6", "8"}

@@ -30,6 +30,8 @@ def test_reproduce_quick_writes_every_output(tmp_path):
         assert -1.0 <= mean <= 1.0 and ci >= 0.0
         assert summary["n"][key] == 5 * 2  # 5 test objects x 2 executions
     assert summary["task"] == "scoop" and summary["wall_s"] > 0
+    # what it ran on; "commit" stays at the top level, as in the committed results
+    assert summary["provenance"]["commit"] == summary["commit"] and summary["provenance"]["versions"]["botorch"]
     rows = list(csv.DictReader((out / "executions.csv").open()))
     assert len(rows) == 5 * 5 * 2
     # the summary, recomputed from the CSV by hand: each valid execution's cost minus
@@ -66,6 +68,7 @@ def test_reproduce_quick_writes_every_output(tmp_path):
          str(out / "executions.csv"), "--json", str(resummed)], check=True, cwd=ROOT, timeout=120,
     )
     again = json.loads(resummed.read_text())
+    assert again["provenance"]["commit"] == again["commit"]
     for key in ("SST-W", "FSST-W", "R-W", "SSTpartial-W"):
         # the CSV keeps every float exactly (it kept 6 digits, and a rounding tie moved a
         # Spearman figure by 1.4e-5)
@@ -84,6 +87,7 @@ def test_reproduce_quick_writes_every_output(tmp_path):
         check=True, cwd=ROOT, timeout=600,
     )
     selection = json.loads(chosen.read_text())
+    assert selection["provenance"]["commit"] == selection["commit"] and selection["provenance"]["cpu_count"]
     names = ["data_candidates=0,kappa=0.25", "data_candidates=1024,kappa=0.25"]
     assert list(selection["summary"]) == names
     assert selection["best"] == min(names, key=lambda n: selection["summary"][n]["mean_cost"])

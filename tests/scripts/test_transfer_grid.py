@@ -21,6 +21,7 @@ def test_transfer_grid_writes_json(tmp_path):
         check=True, cwd=ROOT, timeout=300,
     )
     result = json.loads(out.read_text())
+    assert set(result["provenance"]) >= {"commit", "machine", "cpu", "cpu_count", "versions"}  # (what it ran on)
     # spatula_mini (retired from the catalogue) has no demonstration: a target, not a source.
     assert result["objects"] == ["spatula_pancake", "spatula_long"]
     assert result["targets"] == ["spatula_pancake", "spatula_long", "spatula_mini"]
