@@ -14,7 +14,6 @@ It takes about 4 minutes on 2 cores. Everything is seeded.
 
 from __future__ import annotations
 
-import io
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from _cli import check_at_least, check_output_paths, parse_dataclass_args
+from _strip import render_strip
 
 from sst_torch.acquisition import (
     AcquisitionConfig,
@@ -29,7 +29,6 @@ from sst_torch.acquisition import (
     collect,
     read_task,
 )
-from sst_torch.atomic import atomic_write_bytes
 from sst_torch.cost_model import CostModelConfig, latent_bounds
 from sst_torch.policies import SSTPolicy, SSTPolicyConfig
 from sst_torch.policies.warp import WarpPolicy
@@ -62,19 +61,6 @@ class Args:
 
 def _elapsed(start: float) -> str:
     return f"[{time.monotonic() - start:5.0f} s]"
-
-
-def save_strip(frames: list[np.ndarray], n: int, path: Path) -> None:
-    """A horizontal strip of ``n >= 1`` evenly spaced frames, written atomically as PNG."""
-    from PIL import Image
-
-    if n < 1 or not frames:
-        raise ValueError(f"a strip needs n >= 1 and at least one frame; got n={n} and {len(frames)} frames")
-    picks = np.linspace(0, len(frames) - 1, n).round().astype(int)
-    strip = np.concatenate([frames[i] for i in picks], axis=1)
-    png = io.BytesIO()
-    Image.fromarray(strip).save(png, format="PNG")
-    atomic_write_bytes(png.getvalue(), path)
 
 
 def parse_args() -> Args:
@@ -141,21 +127,9 @@ def main() -> None:
               f"  ({', '.join(f'{c:.3f}' for c in costs)})")
     print("    (cost = fraction of the 40 particles that miss the receptacle)")
 
-    import gymnasium as gym
-
-    import envs  # noqa: F401  (registers the ids)
-
-    env = gym.make(ENV_ID, render_mode="rgb_array")
-    env.reset(seed=args.seed, options={"object": args.novel})
-    u = env.unwrapped
-    # The same path as the runner's step: metric psi -> float32 action -> metric psi.
-    action = np.asarray(u.psi_to_action(psi_sst.numpy().astype(np.float64)), dtype=np.float32)
-    executed = u.action_to_psi(action.astype(np.float64))
-    info = u.execute_psi(executed, frame_every=4)
-    env.close()
     strip = out / "sst_pour.png"
-    save_strip(info["frames"], args.frames, strip)
-    print(f"{_elapsed(start)} wrote {strip} ({args.frames} frames of the SST pour, cost {info['cost']:.3f})")
+    cost = render_strip(ENV_ID, args.novel, psi_sst, seed=args.seed, frames=args.frames, path=strip)
+    print(f"{_elapsed(start)} wrote {strip} ({args.frames} frames of the SST pour, cost {cost:.3f})")
 
 
 if __name__ == "__main__":

@@ -62,3 +62,21 @@ def run_script(script_module, monkeypatch):
         return subprocess.CompletedProcess([name, *argv], code, out.getvalue(), err.getvalue())
 
     return run
+
+
+@pytest.fixture(scope="session")
+def quick_pour_collection(tmp_path_factory):
+    """``scripts/collect.py --task pour --quick`` run once per session: ``(dataset path,
+    the script's JSON summary)``. Its dataset, cost model and shape space are shared by
+    the tests that read them (``test_collect.py``, ``test_transfer.py``); copy them before
+    changing anything."""
+    import json
+
+    path = tmp_path_factory.mktemp("quick_pour") / "pour.pt"
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "collect.py"), "--task", "pour", "--quick", "--output", str(path),
+         "--no-progress"],
+        capture_output=True, text=True, timeout=300, cwd=ROOT,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return path, json.loads(out.stdout.strip().splitlines()[-1])

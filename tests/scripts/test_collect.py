@@ -89,11 +89,11 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path, refused) -> None:
     assert in_given["shape_space"] == str(given) and not (tmp_path / "data_shape_space.pt").exists()
 
 
-def test_collect_quick_on_pour(tmp_path: Path) -> None:
+def test_collect_quick_on_pour(quick_pour_collection) -> None:
     from sst_torch.acquisition import Dataset
 
-    summary = run("--task", "pour", "--quick", "--output", str(tmp_path / "pour.pt"))
-    data = Dataset.load(tmp_path / "pour.pt")
+    path, summary = quick_pour_collection  # (`collect.py --task pour --quick`, shared with test_transfer.py)
+    data = Dataset.load(path)
     # 2 cups x (a left and a right demonstration + 3 UCB executions), all simulated
     assert summary["rows"] == summary["executed"] == len(data) == 2 * (2 + 3)
     assert data.source == ["demo"] * 4 + ["ucb"] * 6

@@ -1,0 +1,192 @@
+"""Transfer a collected skill to an object: SST's control for it, executed and scored.
+
+The step after ``collect.py``: it loads the dataset, the cost model and the shape space
+that ``collect.py --output`` saved, builds the SST policy (``argmin mu + kappa sigma``
+over random controls in the object's box), encodes the object's cloud (its volume
+sample, or with ``--partial`` a depth-camera view), executes the chosen control on
+``--executions`` reset seeds through the runner and reports the costs beside the model's
+prediction. An object with an expert demonstration gets its demonstrations executed on
+the same seeds, for reference. ``--policy-out`` saves the policy as one file
+(``SSTPolicy.load``), ``--png`` a strip of rendered frames of the first execution.
+
+    python scripts/collect.py --task pour --output runs/pour_data.pt
+    python scripts/transfer.py --task pour --dataset runs/pour_data.pt --object cup_tulip \\
+        --json runs/transfer_tulip.json --policy-out runs/sst_pour.pt --png runs/tulip.png
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from _cli import check_at_least, check_output_paths, load_dataset, parse_dataclass_args, provenance, task_env_id
+from _strip import render_strip
+
+from sst_torch.acquisition import companion_path, model_checkpoint_path, read_task
+from sst_torch.atomic import atomic_json_dump
+from sst_torch.errors import InputDataError
+
+
+@dataclass
+class Args:
+    dataset: str | None = None
+    """A dataset saved by scripts/collect.py --output (its cost model beside it)."""
+    shape_space: str | None = None
+    """The shape space its latents live in; default: the one collect.py saved beside the dataset
+    (give the file here if the collection ran with --shape-space)."""
+    object: str | None = None
+    """The catalogue object to transfer to (a policy object of the dataset is allowed, and marked)."""
+    task: str = "pour"
+    """The skill the dataset was collected on: "pour" or "scoop"."""
+    executions: int = 5
+    """Executions of the chosen control, on reset seeds --seed, --seed + 1, ..."""
+    partial: bool = False
+    """Encode a depth-camera view of the object (the env's partial cloud) instead of its volume sample."""
+    kappa: float = 0.25
+    """SST's risk weight: the control minimises mu + kappa * sigma (0.25 as in the paper)."""
+    samples: int = 4096
+    """Random controls SST scores."""
+    refine_steps: int = 0
+    """Adam steps refining SST's best samples (0: the paper's uniform samples)."""
+    seed: int = 0
+    """Seed of SST's samples, of the cloud's reset and of the first execution's reset."""
+    json: str | None = None
+    """Also write the report here."""
+    policy_out: str | None = None
+    """Save the SST policy here, as one file (shape space, cost model, the object's control box)."""
+    png: str | None = None
+    """Write a strip of rendered frames of the first execution here."""
+    frames: int = 6
+    """Frames in the --png strip."""
+    cache_dir: str | None = None
+    """The runner's cache; default: the collection's (<dataset stem>_cache)."""
+    workers: int | None = None
+    """Simulation processes (default: one per core, at most one per execution)."""
+    no_progress: bool = False
+    """Hide the progress bar."""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """The arguments, checked before the dataset is read."""
+    args = parse_dataclass_args(Args, __doc__, argv)
+    for flag in ("dataset", "object"):
+        if not getattr(args, flag):
+            raise SystemExit(f"--{flag} is required (see --help).")
+    check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1}, seed="seed")
+    if not (math.isfinite(args.kappa) and args.kappa >= 0):
+        raise SystemExit(f"--kappa must be a finite number >= 0 (0.25 in the paper); got {args.kappa}")
+    check_output_paths(files={"json": args.json, "policy-out": args.policy_out, "png": args.png},
+                       folders={"cache-dir": args.cache_dir})
+    return args
+
+
+def load_collection(path: str, env_id: str, shape_space: str | None = None):
+    """The dataset at ``path``, and the shape space and the cost model saved beside it (a
+    model fitted on fewer rows than the dataset holds, as after an interruption, is fitted
+    again on all of them)."""
+    from sst_torch.cost_model import CostModel
+    from sst_torch.shape_space import ShapeSpace
+
+    data = load_dataset(path, "dataset", env_id=env_id)
+    if len(data) == 0:
+        raise SystemExit(f"--dataset {path} holds no executions; run scripts/collect.py into it first.")
+    recorded = data.config.get("collection", {}).get("env_id")
+    if recorded is None:
+        raise SystemExit(f"--dataset {path} does not record its env; give a dataset saved by scripts/collect.py.")
+    shape_path = Path(shape_space) if shape_space else companion_path(path, "shape_space")
+    model_path = model_checkpoint_path(path)
+    for what, p in (("shape space", shape_path), ("cost model", model_path)):
+        if not p.is_file():
+            raise SystemExit(
+                f"--dataset {path}: its {what} {p} is missing; collect.py saves both beside the dataset "
+                "(--output; the shape space only without --shape-space, whose file --shape-space names here)."
+            )
+    try:
+        space = ShapeSpace.load(shape_path)
+        model = CostModel.load(model_path)
+    except (OSError, InputDataError) as exc:
+        raise SystemExit(f"--dataset {path}: {exc}") from None
+    if data.theta.shape[1] != space.training_latents.shape[1]:
+        raise SystemExit(
+            f"--dataset {path} holds {data.theta.shape[1]}-d latents, but the shape space {shape_path} has "
+            f"{space.training_latents.shape[1]} components: they were not saved together."
+        )
+    if model.all_count < len(data):
+        model.fit(data.theta, data.psi, data.model_cost)
+    return data, space, model
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    started = provenance()  # (the code and machine this run starts on)
+    env_id = task_env_id(args.task)
+    data, space, model = load_collection(args.dataset, env_id, args.shape_space)
+
+    from sst_torch.policies import SSTPolicy, SSTPolicyConfig
+    from sst_torch.runner import Job, Runner, RunnerConfig
+
+    # seeding: every random choice below derives from args.seed
+    torch.manual_seed(args.seed)
+    observation = {"observation_mode": "partial"} if args.partial else {}
+    task = read_task(env_id, env_kwargs=observation, seed=args.seed)  # (the whole catalogue, as collect.py reads it)
+    if args.object not in task.catalogue:
+        raise SystemExit(f"--object {args.object!r} is not in the catalogue of {env_id}: {list(task.catalogue)}")
+    bounds = task.object_psi_bounds[args.object]
+    if not (torch.all(bounds[0] >= model.psi_bounds[0]) and torch.all(bounds[1] <= model.psi_bounds[1])):
+        raise SystemExit(
+            f"--object {args.object}'s control box {bounds.tolist()} leaves the cost model's {model.psi_bounds.tolist()}: "
+            "the model never saw such controls. Collect with the object's catalogue (scripts/collect.py)."
+        )
+    config = SSTPolicyConfig(kappa=args.kappa, n_samples=args.samples, refine_steps=args.refine_steps, seed=args.seed)
+    policy = SSTPolicy(shape_space=space, cost_model=model, psi_bounds=bounds, config=config)
+    cloud = task.clouds[args.object]
+    theta = policy.latent(cloud, partial=args.partial)
+    psi = policy.act_latent(theta)
+    mean, std = model.predict(theta, psi.unsqueeze(0))
+    if args.policy_out:
+        policy.save(args.policy_out)
+
+    seeds = [args.seed + i for i in range(args.executions)]
+    demos = task.demonstrations[args.object]
+    controls = {"SST": psi} | {f"demonstration {j}": d for j, d in enumerate(demos)}
+    jobs = [Job(env_id, args.object, tuple(float(v) for v in c.tolist()), seed=s) for c in controls.values() for s in seeds]
+    cache = args.cache_dir or str(Path(args.dataset).with_name(Path(args.dataset).stem + "_cache"))
+    with Runner(RunnerConfig(cache_dir=cache, n_workers=args.workers, progress=not args.no_progress)) as runner:
+        results = runner.run(jobs)
+    report = {
+        "task": args.task, "env_id": env_id, "object": args.object, "dataset": args.dataset,
+        "policy_object": args.object in set(data.objects), "partial": args.partial,
+        "theta": theta.tolist(), "seeds": seeds, "methods": {},
+        "predicted": {"mean": float(mean.detach()[0]), "std": float(std.detach()[0])},
+        "policy": asdict(config), "policy_out": args.policy_out,
+        "provenance": started,
+    }
+    for i, (name, control) in enumerate(controls.items()):
+        rows = results[i * len(seeds) : (i + 1) * len(seeds)]
+        costs = [r.cost if r.ok and not r.info.get("anomaly", False) else None for r in rows]
+        valid = [c for c in costs if c is not None]
+        report["methods"][name] = {
+            "psi": control.tolist(), "costs": costs,
+            "mean_cost": sum(valid) / len(valid) if valid else None,
+            "left_out": len(costs) - len(valid),  # (failed or flagged anomalous by the env)
+        }
+    if args.png:
+        report["png"] = {"path": args.png, "cost": render_strip(env_id, args.object, psi, seed=seeds[0],
+                                                               frames=args.frames, path=Path(args.png))}
+    for name, r in report["methods"].items():
+        mean_cost = "-" if r["mean_cost"] is None else f"{r['mean_cost']:.3f}"
+        print(f"{name:>16}: psi {[round(v, 3) for v in r['psi']]}  mean cost {mean_cost}  "
+              f"({', '.join('-' if c is None else f'{c:.3f}' for c in r['costs'])})")
+    print(f"{'':>16}  SST's predicted cost {report['predicted']['mean']:.3f} ± {report['predicted']['std']:.3f}")
+    if args.json:
+        atomic_json_dump(report, args.json)
+    else:
+        print(json.dumps({k: v for k, v in report.items() if k != "provenance"}, indent=1))
+    return report
+
+
+if __name__ == "__main__":
+    main()

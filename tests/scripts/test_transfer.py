@@ -1,0 +1,72 @@
+"""``scripts/transfer.py``: a collected skill transferred to a catalogue object."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _transfer(*argv: str) -> None:
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "transfer.py"), *argv, "--no-progress"],
+                          cwd=ROOT, timeout=300, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path, run_script, quick_pour_collection) -> None:
+    from sst_torch.policies import SSTPolicy
+
+    data = tmp_path / "pour.pt"  # a copy, with its cost model and shape space, so that the shared run stays as it is
+    source, _ = quick_pour_collection
+    for suffix in ("", "_cost_model", "_shape_space"):
+        shutil.copy(source.with_name(source.stem + suffix + ".pt"), tmp_path / f"pour{suffix}.pt")
+    report_path, policy_path, strip = tmp_path / "tulip.json", tmp_path / "sst.pt", tmp_path / "tulip.png"
+    _transfer("--task", "pour", "--dataset", str(data), "--object", "cup_tulip", "--executions", "2",
+            "--samples", "512", "--json", str(report_path), "--policy-out", str(policy_path), "--png", str(strip))
+    report = json.loads(report_path.read_text())
+    assert report["object"] == "cup_tulip" and not report["policy_object"] and report["seeds"] == [0, 1]
+    sst = report["methods"]["SST"]
+    assert len(sst["costs"]) == 2 and all(0.0 <= c <= 1.0 for c in sst["costs"])
+    assert sst["mean_cost"] == pytest.approx(sum(sst["costs"]) / 2) and sst["left_out"] == 0
+    assert report["predicted"]["std"] >= 0.0 and abs(report["predicted"]["mean"]) < 2.0
+    # cup_tulip's two expert pours, on the same seeds, for reference (they pour: worst
+    # 0.125 over 10 seeds in results/demo_robustness_pour.json)
+    demos = [v for k, v in report["methods"].items() if k.startswith("demonstration")]
+    assert len(demos) == 2 and all(d["mean_cost"] <= 0.2 for d in demos)
+    # the saved policy is the one that chose: the same control for the same latent
+    policy = SSTPolicy.load(policy_path)
+    psi = policy.act_latent(torch.tensor(report["theta"], dtype=torch.float64))
+    assert torch.allclose(psi, torch.tensor(sst["psi"], dtype=torch.float64), rtol=0, atol=1e-12)
+    # the strip renders the first scored execution: the same control, reset and cost
+    assert strip.stat().st_size > 0 and report["png"]["cost"] == sst["costs"][0]
+    assert report["provenance"]["versions"]["botorch"]
+
+    # bad input: named, before anything is simulated
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(data, bare / "pour.pt")  # (without the cost model and shape space beside it)
+    scoop = tmp_path / "scoop.pt"
+    from sst_torch.acquisition import Dataset
+
+    Dataset(config={"collection": {"env_id": "sst/Scoop-v1", "env_module": "envs"}}).save(scoop)
+    cases = [
+        ([], "--dataset is required"),
+        (["--dataset", str(data)], "--object is required"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--executions", "0"], "--executions must be at least 1"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--kappa", "-1"], "--kappa must be a finite number >= 0"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--json", str(tmp_path)], "is a folder"),
+        (["--dataset", str(tmp_path / "none.pt"), "--object", "cup_tulip"], "--dataset"),
+        (["--dataset", str(scoop), "--object", "cup_tulip"], "was collected on sst/Scoop-v1"),
+        (["--dataset", str(bare / "pour.pt"), "--object", "cup_tulip"], "is missing; collect.py saves both"),
+        (["--dataset", str(data), "--object", "cup_nope"], "--object 'cup_nope' is not in the catalogue"),
+    ]
+    for argv, message in cases:
+        proc = run_script("transfer", *argv)
+        assert proc.returncode != 0 and message in proc.stderr, (argv, proc.stderr[-2000:])
