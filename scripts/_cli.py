@@ -241,12 +241,12 @@ PROVENANCE_PACKAGES = ("torch", "botorch", "gpytorch", "gymnasium", "pybullet", 
 
 def provenance() -> dict[str, Any]:
     """Where a run's figures come from, for its JSON: the commit (:func:`git_commit`), the
-    machine (processor, logical CPUs, and the 1-minute load average when this is called,
-    ``None`` where the OS has none) and the Python and package versions.
+    machine (architecture, CPU model, logical CPUs, and the 1-minute load average when
+    this is called; ``None`` where the OS does not say) and the Python and package versions.
 
     Call it when a run starts, so that the commit is the code that ran. Timings are only
-    comparable between runs with the same ``machine`` and ``cpu_count`` at a similar
-    load; a package missing from the environment is recorded as ``None``.
+    comparable between runs with the same ``cpu`` and ``cpu_count`` at a similar load; a
+    package missing from the environment is recorded as ``None``.
     """
     import os
     import platform
