@@ -13,6 +13,7 @@ import dataclasses
 import inspect
 import textwrap
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 if TYPE_CHECKING:
@@ -219,7 +220,6 @@ def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = No
 def git_commit() -> str:
     """The checked-out commit of these scripts, with ``+dirty`` when tracked files have changed."""
     import subprocess
-    from pathlib import Path
 
     try:
         repo = Path(__file__).resolve().parent  # this checkout, wherever the script is run from
@@ -233,6 +233,13 @@ def git_commit() -> str:
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+dirty" if dirty else "")
+
+
+def collection_cache_dir(output: str | Path) -> Path:
+    """The runner cache of a ``collect.py`` dataset saved at ``output``: ``<stem>_cache``
+    beside it (``transfer.py`` reuses it for that dataset's objects)."""
+    output = Path(output)
+    return output.with_name(output.stem + "_cache")
 
 
 #: The packages whose versions can change a run's figures (recorded by :func:`provenance`).
@@ -292,7 +299,6 @@ def check_output_paths(
         folders: ``{flag: path}`` of folders it will write into: refused if the path is
             an existing file, or lies under one.
     """
-    from pathlib import Path
 
     def file_above(path: Path) -> Path | None:
         return next((p for p in path.parents if p.exists() and not p.is_dir()), None)

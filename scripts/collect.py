@@ -27,6 +27,7 @@ from _cli import (
     CostModelArgs,
     check_at_least,
     check_output_paths,
+    collection_cache_dir,
     parse_dataclass_args,
     parse_names,
     task_env_id,
@@ -136,7 +137,7 @@ def main() -> None:
     runner_config = RunnerConfig(
         backend=args.backend,
         n_workers=args.workers,
-        cache_dir=str(output.with_name(output.stem + "_cache")),
+        cache_dir=str(collection_cache_dir(output)),
         progress=not args.no_progress,
         ray_address=args.ray_address,
     )

@@ -147,10 +147,11 @@ def main() -> None:
         f"k={args.n_components}, {args.restarts} restarts; canonical = training spatula {canon}; "
         f"warps {warp_s:.1f} s, total {time.monotonic() - start:.1f} s"
     )
+    report = {**table, "provenance": started}
     if args.json:
-        atomic_json_dump({**table, "provenance": started}, args.json)
+        atomic_json_dump(report, args.json)
     else:
-        print(json.dumps({**table, "provenance": started}))
+        print(json.dumps(report))
 
 
 if __name__ == "__main__":

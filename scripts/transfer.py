@@ -22,7 +22,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from _cli import check_at_least, check_output_paths, load_dataset, parse_dataclass_args, provenance, task_env_id
+from _cli import (
+    check_at_least,
+    check_output_paths,
+    collection_cache_dir,
+    load_dataset,
+    parse_dataclass_args,
+    provenance,
+    task_env_id,
+)
 from _strip import render_strip
 
 from sst_torch.acquisition import companion_path, model_checkpoint_path, read_task
@@ -153,7 +161,7 @@ def main(argv: list[str] | None = None) -> dict:
     demos = task.demonstrations[args.object]
     controls = {"SST": psi} | {f"demonstration {j}": d for j, d in enumerate(demos)}
     jobs = [Job(env_id, args.object, tuple(float(v) for v in c.tolist()), seed=s) for c in controls.values() for s in seeds]
-    cache = args.cache_dir or str(Path(args.dataset).with_name(Path(args.dataset).stem + "_cache"))
+    cache = args.cache_dir or str(collection_cache_dir(args.dataset))
     with Runner(RunnerConfig(cache_dir=cache, n_workers=args.workers, progress=not args.no_progress)) as runner:
         results = runner.run(jobs)
     report = {
@@ -166,7 +174,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     for i, (name, control) in enumerate(controls.items()):
         rows = results[i * len(seeds) : (i + 1) * len(seeds)]
-        costs = [r.cost if r.ok and not r.info.get("anomaly", False) else None for r in rows]
+        costs = [r.cost if r.ok and not r.anomaly else None for r in rows]
         valid = [c for c in costs if c is not None]
         report["methods"][name] = {
             "psi": control.tolist(), "costs": costs,
