@@ -159,8 +159,9 @@ class PourEnv(SkillEnv):
 
     - ``observation_mode``: ``"full"`` (default) or ``"partial"``.
     - ``num_points``: ``M``, points in the cloud (default 512).
-    - ``objects``: cups the env may hold: catalogue names or ``SSTObject`` instances
-      (default: the 12 catalogue cups).
+    - ``objects``: cups the env may hold: catalogue names, ``SSTObject`` instances or
+      mesh specs (:func:`envs.objects.mesh_spec`, JSON values; default: the 12
+      catalogue cups).
     - ``psi_margin``: margin of the ``psi`` box around the bounding box, m (0.05).
     - ``camera``: a :class:`~envs.sim.camera.DepthCamera` for ``"partial"``.
     - ``render_mode``: ``None``, ``"rgb_array"`` (`H x W x 3` uint8) or ``"human"``

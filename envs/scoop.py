@@ -171,8 +171,8 @@ class ScoopEnv(SkillEnv):
 
     - ``observation_mode``: ``"full"`` (default) or ``"partial"``.
     - ``num_points``: ``M`` (default 512).
-    - ``objects``: spatulas: catalogue names or ``SSTObject`` instances (default: the
-      12 catalogue spatulas).
+    - ``objects``: spatulas: catalogue names, ``SSTObject`` instances or mesh specs
+      (:func:`envs.objects.mesh_spec`; default: the 12 catalogue spatulas).
     - ``psi_margin``: margin of the ``psi`` box, m (0.05).
     - ``camera``: a :class:`~envs.sim.camera.DepthCamera` for ``"partial"``.
     - ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.

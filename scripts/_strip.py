@@ -24,9 +24,11 @@ def save_strip(frames: list[np.ndarray], n: int, path: Path) -> None:
     atomic_write_bytes(png.getvalue(), path)
 
 
-def render_strip(env_id: str, name: str, psi: torch.Tensor, *, seed: int, frames: int, path: Path) -> float:
-    """Execute metric ``psi`` on object ``name`` (reset seed ``seed``) with rendering, write
-    a strip of ``frames`` frames to ``path``, and return the execution's cost.
+def render_strip(env_id: str, name: str, psi: torch.Tensor, *, seed: int, frames: int, path: Path,
+                 env_kwargs: dict | None = None) -> float:
+    """Execute metric ``psi`` on object ``name`` (reset seed ``seed``; the env made with
+    ``env_kwargs``, as a runner job's) with rendering, write a strip of ``frames`` frames
+    to ``path``, and return the execution's cost.
 
     The control takes the runner's path (metric psi -> float32 action -> metric psi), so
     the rendered execution is the one the runner scored.
@@ -35,7 +37,7 @@ def render_strip(env_id: str, name: str, psi: torch.Tensor, *, seed: int, frames
 
     import envs  # noqa: F401  (registers the ids)
 
-    env = gym.make(env_id, render_mode="rgb_array")
+    env = gym.make(env_id, render_mode="rgb_array", **(env_kwargs or {}))
     try:
         env.reset(seed=seed, options={"object": name})
         u = env.unwrapped

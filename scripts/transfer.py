@@ -6,12 +6,15 @@ over random controls in the object's box), encodes the object's cloud (its volum
 sample, or with ``--partial`` a depth-camera view), executes the chosen control on
 ``--executions`` reset seeds through the runner and reports the costs beside the model's
 prediction. An object with an expert demonstration gets its demonstrations executed on
-the same seeds, for reference. ``--policy-out`` saves the policy as one file
+the same seeds, for reference. ``--mesh`` transfers to your own object, a mesh file,
+instead of a catalogue object (the runner's jobs carry it as a spec, with the file's
+hash, so its cache stays apart from any other file's). ``--policy-out`` saves the policy as one file
 (``SSTPolicy.load``), ``--png`` a strip of rendered frames of the first execution.
 
     python scripts/collect.py --task pour --output runs/pour_data.pt
     python scripts/transfer.py --task pour --dataset runs/pour_data.pt --object cup_tulip \\
         --json runs/transfer_tulip.json --policy-out runs/sst_pour.pt --png runs/tulip.png
+    python scripts/transfer.py --task pour --dataset runs/pour_data.pt --mesh my_cup.stl --mesh-scale 0.001
 """
 
 from __future__ import annotations
@@ -47,6 +50,11 @@ class Args:
     (give the file here if the collection ran with --shape-space)."""
     object: str | None = None
     """The catalogue object to transfer to (a policy object of the dataset is allowed, and marked)."""
+    mesh: str | None = None
+    """Or your own object: an OBJ, STL or PLY file, in the frame of the env's objects (a cup: base
+    centred on the origin, opening up +z; a spatula: see sst/Scoop-v1); named by the file's stem."""
+    mesh_scale: float = 1.0
+    """--mesh's factor to metres (0.001 for a file in millimetres)."""
     task: str = "pour"
     """The skill the dataset was collected on: "pour" or "scoop"."""
     executions: int = 5
@@ -80,9 +88,13 @@ class Args:
 def parse_args(argv: list[str] | None = None) -> Args:
     """The arguments, checked before the dataset is read."""
     args = parse_dataclass_args(Args, __doc__, argv)
-    for flag in ("dataset", "object"):
-        if not getattr(args, flag):
-            raise SystemExit(f"--{flag} is required (see --help).")
+    if not args.dataset:
+        raise SystemExit("--dataset is required (see --help).")
+    if bool(args.object) == bool(args.mesh):
+        raise SystemExit("give one of --object (a catalogue object) and --mesh (a mesh file); "
+                         f"got --object {args.object!r} and --mesh {args.mesh!r}")
+    if not (math.isfinite(args.mesh_scale) and args.mesh_scale > 0):
+        raise SystemExit(f"--mesh-scale must be a positive number (the factor to metres); got {args.mesh_scale}")
     check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1}, seed="seed")
     if not (math.isfinite(args.kappa) and args.kappa >= 0):
         raise SystemExit(f"--kappa must be a finite number >= 0 (0.25 in the paper); got {args.kappa}")
@@ -127,6 +139,25 @@ def load_collection(path: str, env_id: str, shape_space: str | None = None):
     return data, space, model
 
 
+def object_to_transfer(args: Args) -> tuple[str, dict, str]:
+    """The object's name, the env kwargs that hold it (none for a catalogue object; for
+    --mesh its spec, JSON values that the runner's jobs carry) and what to tell the user
+    when its control box leaves the cost model's."""
+    if not args.mesh:
+        return args.object, {}, f"--object {args.object}'s control box"
+    from envs.errors import MeshError
+    from envs.objects import load_mesh_spec, mesh_spec
+
+    try:
+        spec = mesh_spec(args.mesh, scale=args.mesh_scale)
+        mesh = load_mesh_spec(spec).mesh  # (checked, and decomposed into the cache, before the env reads it)
+    except MeshError as exc:
+        raise SystemExit(f"--mesh: {exc}") from None
+    return spec["name"], {"objects": [spec]}, (
+        f"--mesh {args.mesh} ({float(mesh.extents.max()):.3f} m across with --mesh-scale {args.mesh_scale:g}): "
+        "its control box")
+
+
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     started = provenance()  # (the code and machine this run starts on)
@@ -139,18 +170,22 @@ def main(argv: list[str] | None = None) -> dict:
     # seeding: every random choice below derives from args.seed
     torch.manual_seed(args.seed)
     observation = {"observation_mode": "partial"} if args.partial else {}
-    task = read_task(env_id, env_kwargs=observation, seed=args.seed)  # (the whole catalogue, as collect.py reads it)
-    if args.object not in task.catalogue:
-        raise SystemExit(f"--object {args.object!r} is not in the catalogue of {env_id}: {list(task.catalogue)}")
-    bounds = task.object_psi_bounds[args.object]
+    name, env_kwargs, which = object_to_transfer(args)
+    # the whole catalogue, as collect.py reads it (or the mesh alone)
+    task = read_task(env_id, env_kwargs=observation | env_kwargs, seed=args.seed)
+    if name not in task.catalogue:
+        raise SystemExit(f"--object {name!r} is not in the catalogue of {env_id}: {list(task.catalogue)}")
+    bounds = task.object_psi_bounds[name]
     if not (torch.all(bounds[0] >= model.psi_bounds[0]) and torch.all(bounds[1] <= model.psi_bounds[1])):
         raise SystemExit(
-            f"--object {args.object}'s control box {bounds.tolist()} leaves the cost model's {model.psi_bounds.tolist()}: "
-            "the model never saw such controls. Collect with the object's catalogue (scripts/collect.py)."
+            f"{which} {bounds.tolist()} leaves the cost model's {model.psi_bounds.tolist()}: the model never saw "
+            "such controls. "
+            + ("Is --mesh-scale right, and is the mesh in the frame of the env's objects?" if args.mesh else
+               "Collect with the object's catalogue (scripts/collect.py).")
         )
     config = SSTPolicyConfig(kappa=args.kappa, n_samples=args.samples, refine_steps=args.refine_steps, seed=args.seed)
     policy = SSTPolicy(shape_space=space, cost_model=model, psi_bounds=bounds, config=config)
-    cloud = task.clouds[args.object]
+    cloud = task.clouds[name]
     theta = policy.latent(cloud, partial=args.partial)
     psi = policy.act_latent(theta)
     mean, std = model.predict(theta, psi.unsqueeze(0))
@@ -158,35 +193,37 @@ def main(argv: list[str] | None = None) -> dict:
         policy.save(args.policy_out)
 
     seeds = [args.seed + i for i in range(args.executions)]
-    demos = task.demonstrations[args.object]
+    demos = task.demonstrations[name]  # (none for a mesh)
     controls = {"SST": psi} | {f"demonstration {j}": d for j, d in enumerate(demos)}
-    jobs = [Job(env_id, args.object, tuple(float(v) for v in c.tolist()), seed=s) for c in controls.values() for s in seeds]
+    jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
+            for c in controls.values() for s in seeds]
     cache = args.cache_dir or str(collection_cache_dir(args.dataset))
     with Runner(RunnerConfig(cache_dir=cache, n_workers=args.workers, progress=not args.no_progress)) as runner:
         results = runner.run(jobs)
     report = {
-        "task": args.task, "env_id": env_id, "object": args.object, "dataset": args.dataset,
-        "policy_object": args.object in set(data.objects), "partial": args.partial,
+        "task": args.task, "env_id": env_id, "object": name, "dataset": args.dataset,
+        "mesh": env_kwargs["objects"][0] if args.mesh else None,
+        "policy_object": not args.mesh and name in set(data.objects), "partial": args.partial,
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "predicted": {"mean": float(mean.detach()[0]), "std": float(std.detach()[0])},
         "policy": asdict(config), "policy_out": args.policy_out,
         "provenance": started,
     }
-    for i, (name, control) in enumerate(controls.items()):
+    for i, (method, control) in enumerate(controls.items()):
         rows = results[i * len(seeds) : (i + 1) * len(seeds)]
         costs = [r.cost if r.ok and not r.anomaly else None for r in rows]
         valid = [c for c in costs if c is not None]
-        report["methods"][name] = {
+        report["methods"][method] = {
             "psi": control.tolist(), "costs": costs,
             "mean_cost": sum(valid) / len(valid) if valid else None,
             "left_out": len(costs) - len(valid),  # (failed or flagged anomalous by the env)
         }
     if args.png:
-        report["png"] = {"path": args.png, "cost": render_strip(env_id, args.object, psi, seed=seeds[0],
-                                                               frames=args.frames, path=Path(args.png))}
-    for name, r in report["methods"].items():
+        report["png"] = {"path": args.png, "cost": render_strip(env_id, name, psi, seed=seeds[0], frames=args.frames,
+                                                               path=Path(args.png), env_kwargs=env_kwargs)}
+    for method, r in report["methods"].items():
         mean_cost = "-" if r["mean_cost"] is None else f"{r['mean_cost']:.3f}"
-        print(f"{name:>16}: psi {[round(v, 3) for v in r['psi']]}  mean cost {mean_cost}  "
+        print(f"{method:>16}: psi {[round(v, 3) for v in r['psi']]}  mean cost {mean_cost}  "
               f"({', '.join('-' if c is None else f'{c:.3f}' for c in r['costs'])})")
     print(f"{'':>16}  SST's predicted cost {report['predicted']['mean']:.3f} ± {report['predicted']['std']:.3f}")
     if args.json:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from envs.objects.base import SSTObject
 from envs.objects.catalogue import CUPS, RETIRED_SPATULAS, SPATULAS, get_object
 from envs.objects.cups import CupObject, CupParams, generate_cups, make_cup
-from envs.objects.mesh_import import load_mesh_object
+from envs.objects.mesh_import import load_mesh_object, load_mesh_spec, mesh_spec
 from envs.objects.spatulas import SpatulaObject, SpatulaParams, generate_spatulas, make_spatula
 
 __all__ = [
@@ -21,6 +21,8 @@ __all__ = [
     "generate_spatulas",
     "get_object",
     "load_mesh_object",
+    "load_mesh_spec",
     "make_cup",
     "make_spatula",
+    "mesh_spec",
 ]

@@ -1,7 +1,8 @@
 """Import of a user mesh (OBJ, STL or PLY) as an :class:`SSTObject`.
 
 Use :func:`load_mesh_object` to bring your own cup, spatula or tool into the
-environments. The mesh is validated (watertight, or repaired, otherwise an error), its
+environments, or :func:`mesh_spec` for the same object as JSON values (the env kwargs of
+a runner job). The mesh is validated (watertight, or repaired, otherwise an error), its
 units are checked, and its convex decomposition is computed with CoACD and cached on
 disk under a key of the file's content and the settings.
 """
@@ -13,7 +14,9 @@ import math
 import numbers
 import os
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -59,16 +62,7 @@ def load_mesh_object(
         MeshError: If the file cannot be read, is not watertight after repair, or its
             size in metres is implausible.
     """
-    path = Path(path)
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise MeshError(
-            f"cannot read {str(path)!r}: the suffix {path.suffix!r} is not one of "
-            f"{', '.join(MESH_SUFFIXES)}; convert the file first"
-        )
-    if path.is_dir():
-        raise MeshError(f"{str(path)!r} is a folder, not a mesh file; give the path of the mesh file inside it")
-    if not path.is_file():
-        raise MeshError(f"mesh file {str(path)!r} does not exist")
+    path = _check_mesh_file(Path(path))
     if isinstance(scale, bool) or not isinstance(scale, numbers.Real) or not (math.isfinite(scale) and scale > 0):
         raise MeshError(f"scale must be a positive number (the factor to metres, e.g. 0.001 for millimetres); got {scale!r}")
     if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real) or not 0.01 <= threshold <= 1.0:
@@ -101,6 +95,90 @@ def load_mesh_object(
         features={f"extent_{a}": float(e) for a, e in zip("xyz", mesh.extents)},
         params={"path": str(path), "scale": scale, "threshold": threshold},
     )
+
+
+def _check_mesh_file(path: Path) -> Path:
+    """``path``, if it is a file with a suffix we read (else a :class:`MeshError` naming it)."""
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(
+            f"cannot read {str(path)!r}: the suffix {path.suffix!r} is not one of "
+            f"{', '.join(MESH_SUFFIXES)}; convert the file first"
+        )
+    if path.is_dir():
+        raise MeshError(f"{str(path)!r} is a folder, not a mesh file; give the path of the mesh file inside it")
+    if not path.is_file():
+        raise MeshError(f"mesh file {str(path)!r} does not exist")
+    return path
+
+
+#: The keys of a mesh spec (:func:`mesh_spec`), and which of them may be left out.
+_SPEC_KEYS = ("mesh", "name", "scale", "family", "threshold", "sha256")
+_SPEC_REQUIRED = ("mesh",)
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 of a file's bytes, in hex."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def mesh_spec(
+    path: str | os.PathLike[str],
+    *,
+    name: str | None = None,
+    scale: float = 1.0,
+    family: str = "mesh",
+    threshold: float = 0.05,
+) -> dict[str, Any]:
+    """A mesh object as JSON values, for env kwargs that must be JSON (a runner job's).
+
+    ``gymnasium.make("sst/Pour-v1", objects=[mesh_spec("my_cup.stl", scale=0.001)])``
+    builds the env with the file's object, as :func:`load_mesh_object` loads it, in every
+    process that makes the env; a :class:`sst_torch.runner.Job` can therefore carry it.
+    The spec holds the file's SHA-256, so that a job key (the runner's cache) changes when
+    the file does, and an env refuses a file edited after its spec was made.
+
+    Args:
+        path: An OBJ, STL or PLY file (stored as an absolute path).
+        name, scale, family, threshold: As in :func:`load_mesh_object`; the name is the
+            file's stem by default.
+
+    Raises:
+        MeshError: If the file does not exist, is a folder, or its suffix is not one we read.
+    """
+    path = _check_mesh_file(Path(path).expanduser().resolve())
+    return {"mesh": str(path), "name": name or path.stem, "scale": scale, "family": family, "threshold": threshold,
+            "sha256": file_sha256(path)}
+
+
+def load_mesh_spec(spec: Mapping[str, Any], *, cache_dir: str | os.PathLike[str] | None = None) -> SSTObject:
+    """The object a :func:`mesh_spec` describes (its ``sha256``, where given, checked).
+
+    Raises:
+        MeshError: If a key is unknown or ``mesh`` missing, the file's content is not the
+            one the spec was made from, or :func:`load_mesh_object` refuses the file.
+    """
+    unknown = sorted(set(spec) - set(_SPEC_KEYS))
+    missing = [k for k in _SPEC_REQUIRED if k not in spec]
+    if unknown or missing:
+        raise MeshError(
+            f"a mesh spec holds the keys {list(_SPEC_KEYS)} ('mesh', the file, is required; make one with "
+            f"envs.objects.mesh_spec); got {dict(spec)!r}"
+            + (f", whose keys {unknown} are unknown" if unknown else "") + (f", without {missing}" if missing else "")
+        )
+    path = Path(spec["mesh"])
+    expected = spec.get("sha256")
+    if expected is not None and path.is_file() and file_sha256(path) != expected:
+        raise MeshError(
+            f"mesh file {str(path)!r} changed since its spec was made (sha256 {expected[:12]}..., now "
+            f"{file_sha256(path)[:12]}...); make a new spec with envs.objects.mesh_spec, so that results "
+            "cached for the old file are not taken for the new one"
+        )
+    kwargs = {k: spec[k] for k in ("name", "scale", "family", "threshold") if k in spec}
+    return load_mesh_object(path, cache_dir=cache_dir, **kwargs)
 
 
 #: Factors to metres of the units mesh files come in.

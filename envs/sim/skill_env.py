@@ -117,7 +117,7 @@ class SkillEnv(gym.Env, EzPickle):
 
     # ------------------------------------------------------------------ catalogue
     def _resolve_objects(self, objects):
-        from envs.objects import CUPS, SPATULAS, get_object
+        from envs.objects import CUPS, SPATULAS, get_object, load_mesh_spec
 
         if objects is None:
             objects = CUPS if self.family == "cup" else SPATULAS
@@ -131,11 +131,16 @@ class SkillEnv(gym.Env, EzPickle):
             ) from None
         out = {}
         for item in objects:
-            obj = get_object(item) if isinstance(item, str) else item
+            if isinstance(item, str):
+                obj = get_object(item)
+            elif isinstance(item, Mapping):
+                obj = load_mesh_spec(item)  # (a mesh as JSON values, as a runner job carries it)
+            else:
+                obj = item
             if not (hasattr(obj, "family") and hasattr(obj, "name") and hasattr(obj, "bounds")):
                 raise InvalidArgumentError(
-                    f"objects must hold catalogue names or objects (envs.get_object, envs.objects.load_mesh_object); "
-                    f"got {item!r}"
+                    f"objects must hold catalogue names, objects (envs.get_object, envs.objects.load_mesh_object) "
+                    f"or mesh specs (envs.objects.mesh_spec); got {item!r}"
                 )
             if obj.family not in (self.family, "mesh"):
                 raise InvalidArgumentError(

@@ -109,3 +109,45 @@ def test_unreadable_files(tmp_path):
     (tmp_path / "folder.obj").mkdir()
     with pytest.raises(MeshError, match="is a folder, not a mesh file"):
         load_mesh_object(tmp_path / "folder.obj", cache_dir=tmp_path)
+
+
+def test_mesh_spec_builds_the_env_as_json_and_refuses_an_edited_file(tmp_path, monkeypatch):
+    import json
+
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the ids)
+    from envs.objects import load_mesh_spec, mesh_spec
+    from sst_torch.runner import Job
+
+    monkeypatch.setenv("SST_CACHE_DIR", str(tmp_path / "cache"))  # (the env decomposes into the default cache)
+    path = tmp_path / "mug.stl"
+    outline = np.array([[0, 0], [35, 0], [35, 90], [31, 90], [31, 6], [0, 6]], dtype=float)  # (a cup, in mm)
+    trimesh.creation.revolve(outline, sections=32).export(path)
+    spec = mesh_spec(path, scale=0.001)
+    assert json.loads(json.dumps(spec)) == spec and spec["name"] == "mug" and spec["mesh"] == str(path.resolve())
+    env = gym.make("sst/Pour-v1", objects=[spec], num_points=32)
+    try:
+        assert env.unwrapped.object_names == ("mug",)
+        assert env.unwrapped.get_object("mug").mesh.extents.max() == pytest.approx(0.09)
+        obs, _ = env.reset(seed=0)  # (the cup holds its particles: a cavity where a cup's is)
+        assert obs.shape == (32, 3) and np.abs(obs).max() <= 0.09
+    finally:
+        env.close()
+    # a runner job carries the spec; its key follows the file's content, not only its path
+    job = Job("sst/Pour-v1", "mug", (0.0,) * 6, seed=0, env_kwargs={"objects": [spec]})
+    trimesh.creation.revolve(outline * [1.0, 0.8], sections=32).export(path)  # (edited: 72 mm tall)
+    edited = mesh_spec(path, scale=0.001)
+    assert edited["sha256"] != spec["sha256"]
+    assert Job("sst/Pour-v1", "mug", (0.0,) * 6, seed=0, env_kwargs={"objects": [edited]}).key != job.key
+    with pytest.raises(MeshError, match=r"mug.stl' changed since its spec was made .*make a new spec"):
+        load_mesh_spec(spec)
+    assert load_mesh_spec(edited).mesh.extents[2] == pytest.approx(0.072)
+    with pytest.raises(MeshError, match=r"whose keys \['colour'\] are unknown"):
+        load_mesh_spec(edited | {"colour": "red"})
+    with pytest.raises(MeshError, match=r"without \['mesh'\]"):
+        load_mesh_spec({"name": "mug"})
+    with pytest.raises(MeshError, match="does not exist"):
+        mesh_spec(tmp_path / "missing.obj")
+    with pytest.raises(MeshError, match="suffix '.fbx'"):
+        mesh_spec(tmp_path / "model.fbx")

@@ -58,7 +58,7 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     Dataset(config={"collection": {"env_id": "sst/Scoop-v1", "env_module": "envs"}}).save(scoop)
     cases = [
         ([], "--dataset is required"),
-        (["--dataset", str(data)], "--object is required"),
+        (["--dataset", str(data)], "give one of --object (a catalogue object) and --mesh"),
         (["--dataset", str(data), "--object", "cup_tulip", "--executions", "0"], "--executions must be at least 1"),
         (["--dataset", str(data), "--object", "cup_tulip", "--kappa", "-1"], "--kappa must be a finite number >= 0"),
         (["--dataset", str(data), "--object", "cup_tulip", "--json", str(tmp_path)], "is a folder"),
@@ -66,6 +66,54 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
         (["--dataset", str(scoop), "--object", "cup_tulip"], "was collected on sst/Scoop-v1"),
         (["--dataset", str(bare / "pour.pt"), "--object", "cup_tulip"], "is missing; collect.py saves both"),
         (["--dataset", str(data), "--object", "cup_nope"], "--object 'cup_nope' is not in the catalogue"),
+    ]
+    for argv, message in cases:
+        proc = run_script("transfer", *argv)
+        assert proc.returncode != 0 and message in proc.stderr, (argv, proc.stderr[-2000:])
+
+
+def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_script, quick_pour_collection,
+                                                            monkeypatch) -> None:
+    import gymnasium as gym
+    import numpy as np
+    import trimesh
+
+    import envs  # noqa: F401  (registers the ids)
+    from envs.objects.mesh_import import file_sha256
+
+    monkeypatch.setenv("SST_CACHE_DIR", str(tmp_path / "sst_cache"))  # (the decompositions; the script inherits it)
+    source, _ = quick_pour_collection
+    # a plain cup drawn in millimetres (the one tests/envs/test_pour.py pours), not a catalogue cup
+    outline = np.array([[0, 0], [35, 0], [35, 90], [31, 90], [31, 6], [0, 6]], dtype=float)
+    mesh = tmp_path / "my_cup.stl"
+    trimesh.creation.revolve(outline, sections=32).export(mesh)
+    report_path = tmp_path / "my_cup.json"
+    _transfer("--task", "pour", "--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.001",
+              "--executions", "2", "--samples", "512", "--json", str(report_path), "--cache-dir", str(tmp_path / "runs"))
+    report = json.loads(report_path.read_text())
+    assert report["object"] == "my_cup" and not report["policy_object"] and list(report["methods"]) == ["SST"]
+    assert report["mesh"]["sha256"] == file_sha256(mesh) and report["mesh"]["scale"] == 0.001
+    sst = report["methods"]["SST"]
+    assert len(sst["costs"]) == 2 and sst["left_out"] == 0 and all(0.0 <= c <= 1.0 for c in sst["costs"])
+    assert len(list((tmp_path / "runs").rglob("*.json"))) == 2  # (the two executions, cached under the mesh's job keys)
+    # the runner executed the mesh: the same control on the env built from the report's spec gives the same costs
+    env = gym.make("sst/Pour-v1", objects=[report["mesh"]])
+    try:
+        for seed, cost in zip(report["seeds"], sst["costs"]):
+            env.reset(seed=seed, options={"object": "my_cup"})
+            action = env.unwrapped.psi_to_action(np.asarray(sst["psi"])).astype(np.float32)
+            assert -env.step(action)[1] == cost
+    finally:
+        env.close()
+
+    # bad input: named, before anything is simulated
+    cases = [
+        (["--dataset", str(source), "--object", "cup_tulip", "--mesh", str(mesh)], "give one of --object"),
+        (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0"], "--mesh-scale must be a positive number"),
+        (["--dataset", str(source), "--mesh", str(tmp_path / "none.stl")], "--mesh: mesh file"),
+        (["--dataset", str(source), "--mesh", str(mesh)], "pass scale=0.001 if it is in millimetres"),  # (no scale)
+        (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.004"],  # (a 36 cm cup)
+         "leaves the cost model's"),
     ]
     for argv, message in cases:
         proc = run_script("transfer", *argv)
