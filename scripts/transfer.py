@@ -5,11 +5,13 @@ that ``collect.py --output`` saved, builds the SST policy (``argmin mu + kappa s
 over random controls in the object's box), encodes the object's cloud (its volume
 sample, or with ``--partial`` a depth-camera view), executes the chosen control on
 ``--executions`` reset seeds through the runner and reports the costs beside the model's
-prediction. An object with an expert demonstration gets its demonstrations executed on
-the same seeds, for reference. ``--mesh`` transfers to your own object, a mesh file,
-instead of a catalogue object (the runner's jobs carry it as a spec, with the file's
-hash, so its cache stays apart from any other file's). ``--policy-out`` saves the policy as one file
-(``SSTPolicy.load``), ``--png`` a strip of rendered frames of the first execution.
+prediction and beside WARP's (the paper's baseline: the canonical object's
+demonstrations warped onto the object), on the same seeds. An object with an expert
+demonstration gets its demonstrations executed too, for reference. ``--mesh`` transfers
+to your own object, a mesh file, instead of a catalogue object (the runner's jobs carry
+it as a spec with the file's hash, so its cache stays apart from any other file's).
+``--policy-out`` saves the policy as one file (``SSTPolicy.load``), ``--png`` a strip of
+rendered frames of the first execution.
 
     python scripts/collect.py --task pour --output runs/pour_data.pt
     python scripts/transfer.py --task pour --dataset runs/pour_data.pt --object cup_tulip \\
@@ -158,6 +160,34 @@ def object_to_transfer(args: Args) -> tuple[str, dict, str]:
         "its control box")
 
 
+def warp_controls(data, space, env_id: str, cloud: torch.Tensor, bounds: torch.Tensor, *, partial: bool):
+    """WARP's controls for the object: each demonstration of the shape space's canonical
+    object warped onto ``cloud`` and clipped into the object's box, as in the protocol.
+
+    The canonical object is known where the shape space is the one collect.py fitted on
+    the catalogue (its canonical cloud is the catalogue cloud at its index, read as
+    collect.py read it); otherwise (a --shape-space fitted elsewhere) there is no WARP.
+
+    Returns:
+        ``(canonical name or None, {"WARP j": control}, why WARP is missing or "")``.
+    """
+    from sst_torch.policies.warp import WarpPolicy
+
+    recorded = data.config["collection"]
+    catalogue = read_task(env_id, env_module=recorded.get("env_module", "envs"), seed=int(recorded.get("seed", 0)))
+    index = space.canonical_index
+    name = catalogue.catalogue[index] if 0 <= index < len(catalogue.catalogue) else None
+    canonical = space.canonical
+    if name is None or not torch.equal(catalogue.clouds[name].to(canonical.dtype), canonical):
+        return None, {}, "the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)"
+    demos = catalogue.demonstrations[name]
+    if len(demos) == 0:
+        return name, {}, f"the canonical object {name} has no demonstration"
+    warped = WarpPolicy(shape_space=space, demonstrations=demos).candidates(cloud, partial=partial)
+    clipped = torch.minimum(torch.maximum(warped, bounds[0]), bounds[1])
+    return name, {f"WARP {j}": c for j, c in enumerate(clipped)}, ""
+
+
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     started = provenance()  # (the code and machine this run starts on)
@@ -193,8 +223,9 @@ def main(argv: list[str] | None = None) -> dict:
         policy.save(args.policy_out)
 
     seeds = [args.seed + i for i in range(args.executions)]
+    canonical, warps, no_warp = warp_controls(data, space, env_id, cloud, bounds, partial=args.partial)
     demos = task.demonstrations[name]  # (none for a mesh)
-    controls = {"SST": psi} | {f"demonstration {j}": d for j, d in enumerate(demos)}
+    controls = {"SST": psi} | warps | {f"demonstration {j}": d for j, d in enumerate(demos)}
     jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
             for c in controls.values() for s in seeds]
     cache = args.cache_dir or str(collection_cache_dir(args.dataset))
@@ -207,6 +238,7 @@ def main(argv: list[str] | None = None) -> dict:
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "predicted": {"mean": float(mean.detach()[0]), "std": float(std.detach()[0])},
         "policy": asdict(config), "policy_out": args.policy_out,
+        "warp": {"canonical": canonical, "missing": no_warp or None},
         "provenance": started,
     }
     for i, (method, control) in enumerate(controls.items()):

@@ -40,6 +40,23 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     # 0.125 over 10 seeds in results/demo_robustness_pour.json)
     demos = [v for k, v in report["methods"].items() if k.startswith("demonstration")]
     assert len(demos) == 2 and all(d["mean_cost"] <= 0.2 for d in demos)
+    # WARP beside SST: the canonical object's two demonstrations (left, right), warped onto
+    # cup_tulip's cloud by the collection's shape space and clipped into its box
+    from sst_torch.acquisition import read_task
+    from sst_torch.policies.warp import WarpPolicy
+    from sst_torch.shape_space import ShapeSpace
+
+    space = ShapeSpace.load(tmp_path / "pour_shape_space.pt")
+    task = read_task("sst/Pour-v1", seed=0)  # (the catalogue, as the collection and the transfer read it)
+    canonical = report["warp"]["canonical"]
+    assert canonical == task.catalogue[space.canonical_index] and report["warp"]["missing"] is None
+    lo, hi = task.object_psi_bounds["cup_tulip"]
+    expected = WarpPolicy(shape_space=space, demonstrations=task.demonstrations[canonical]).candidates(task.clouds["cup_tulip"])
+    for j, control in enumerate(torch.minimum(torch.maximum(expected, lo), hi)):
+        warp = report["methods"][f"WARP {j}"]
+        assert torch.allclose(torch.tensor(warp["psi"], dtype=torch.float64), control, rtol=0, atol=1e-12)
+        assert len(warp["costs"]) == 2 and all(0.0 <= c <= 1.0 for c in warp["costs"])
+    assert len([k for k in report["methods"] if k.startswith("WARP")]) == len(expected) == 2
     # the saved policy is the one that chose: the same control for the same latent
     policy = SSTPolicy.load(policy_path)
     psi = policy.act_latent(torch.tensor(report["theta"], dtype=torch.float64))
@@ -91,11 +108,13 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     _transfer("--task", "pour", "--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.001",
               "--executions", "2", "--samples", "512", "--json", str(report_path), "--cache-dir", str(tmp_path / "runs"))
     report = json.loads(report_path.read_text())
-    assert report["object"] == "my_cup" and not report["policy_object"] and list(report["methods"]) == ["SST"]
+    assert report["object"] == "my_cup" and not report["policy_object"]
+    assert list(report["methods"]) == ["SST", "WARP 0", "WARP 1"]  # (WARP, and no demonstrations of a mesh)
     assert report["mesh"]["sha256"] == file_sha256(mesh) and report["mesh"]["scale"] == 0.001
     sst = report["methods"]["SST"]
     assert len(sst["costs"]) == 2 and sst["left_out"] == 0 and all(0.0 <= c <= 1.0 for c in sst["costs"])
-    assert len(list((tmp_path / "runs").rglob("*.json"))) == 2  # (the two executions, cached under the mesh's job keys)
+    # (SST's and WARP's two controls on two seeds, cached under the mesh's job keys)
+    assert len(list((tmp_path / "runs").rglob("*.json"))) == 6
     # the runner executed the mesh: the same control on the env built from the report's spec gives the same costs
     env = gym.make("sst/Pour-v1", objects=[report["mesh"]])
     try:
@@ -118,3 +137,23 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     for argv, message in cases:
         proc = run_script("transfer", *argv)
         assert proc.returncode != 0 and message in proc.stderr, (argv, proc.stderr[-2000:])
+
+
+def test_transfer_leaves_warp_out_where_the_canonical_object_is_unknown(script_module, quick_pour_collection) -> None:
+    from sst_torch.acquisition import Dataset, read_task
+    from sst_torch.shape_space import ShapeSpace
+
+    transfer = script_module("transfer")
+    source, _ = quick_pour_collection
+    data = Dataset.load(source)
+    space = ShapeSpace.load(source.with_name("pour_shape_space.pt"))
+    cloud = read_task("sst/Pour-v1", objects=["cup_tulip"]).clouds["cup_tulip"]
+    bounds = torch.tensor([[-1.0] * 6, [1.0] * 6], dtype=torch.float64)
+    name, controls, why = transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False)
+    assert name is not None and len(controls) == 2 and why == ""
+    index = space.canonical_index
+    space.canonical_index = -1  # (a shape space fitted elsewhere: its canonical cloud is no catalogue cloud)
+    assert transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False) == (
+        None, {}, "the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)")
+    space.canonical_index = (index + 1) % 12  # (another object's index: its cloud is not the canonical one)
+    assert transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False)[0] is None
