@@ -38,6 +38,7 @@ from _cli import (
 )
 from _strip import render_strip
 
+from envs.errors import EnvError
 from sst_torch.acquisition import companion_path, model_checkpoint_path, read_task
 from sst_torch.atomic import atomic_json_dump
 from sst_torch.errors import InputDataError
@@ -202,7 +203,12 @@ def main(argv: list[str] | None = None) -> dict:
     observation = {"observation_mode": "partial"} if args.partial else {}
     name, env_kwargs, which = object_to_transfer(args)
     # the whole catalogue, as collect.py reads it (or the mesh alone)
-    task = read_task(env_id, env_kwargs=observation | env_kwargs, seed=args.seed)
+    try:
+        task = read_task(env_id, env_kwargs=observation | env_kwargs, seed=args.seed)
+    except EnvError as exc:  # (a mesh the env refuses: no cavity where a cup's is, a spatula inside the table, ...)
+        if not args.mesh:
+            raise
+        raise SystemExit(f"--mesh {args.mesh}: {env_id} refuses it: {exc}") from None
     if name not in task.catalogue:
         raise SystemExit(f"--object {name!r} is not in the catalogue of {env_id}: {list(task.catalogue)}")
     bounds = task.object_psi_bounds[name]

@@ -126,6 +126,9 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
         env.close()
 
     # bad input: named, before anything is simulated
+    brick = tmp_path / "brick.stl"
+    trimesh.creation.box(extents=[0.06, 0.06, 0.06], transform=trimesh.transformations.translation_matrix([0, 0, 0.03])
+                         ).export(brick)
     cases = [
         (["--dataset", str(source), "--object", "cup_tulip", "--mesh", str(mesh)], "give one of --object"),
         (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0"], "--mesh-scale must be a positive number"),
@@ -133,6 +136,7 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
         (["--dataset", str(source), "--mesh", str(mesh)], "pass scale=0.001 if it is in millimetres"),  # (no scale)
         (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.004"],  # (a 36 cm cup)
          "leaves the cost model's"),
+        (["--dataset", str(source), "--mesh", str(brick)], "sst/Pour-v1 refuses it: "),  # (no cavity to fill)
     ]
     for argv, message in cases:
         proc = run_script("transfer", *argv)
