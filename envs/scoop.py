@@ -29,6 +29,16 @@ from envs.sim.skill_env import PLAUSIBLE_SPEED, SkillEnv
 from envs.sim.world import World
 
 
+def head_top(mesh: trimesh.Trimesh) -> float:
+    """The height of a spatula mesh's top surface straight above its frame's origin, m:
+    where a ray from just above the origin (on the head's bottom face) leaves the solid;
+    0 where no part of the mesh lies above the origin."""
+    start = np.array([[0.0, 0.0, 1e-6]])
+    hits, _, _ = mesh.ray.intersects_location(start, np.array([[0.0, 0.0, 1.0]]))
+    above = hits[:, 2][hits[:, 2] > start[0, 2]] if len(hits) else np.empty(0)
+    return float(above.min()) if len(above) else 0.0
+
+
 @dataclass(frozen=True)
 class ScoopPhysics:
     """The scooping world's fixed constants (SI units).
@@ -236,8 +246,12 @@ class ScoopEnv(SkillEnv):
         self._patty_start = np.array([shift[0], shift[1], ph.patty_height / 2])
 
     def head_goal(self, obj) -> np.ndarray:
-        """The patty's goal in the spatula frame: above the head's centre."""
-        t = float(obj.features.get("head_thickness", 0.0)) if obj.features else 0.0
+        """The patty's goal in the spatula frame: resting on the head's top face, above its
+        centre (the frame's origin). A catalogue spatula gives its ``head_thickness``; for
+        another object (a user mesh) the top face is found on the mesh, straight above the
+        origin (:func:`head_top`)."""
+        features = obj.features or {}
+        t = float(features["head_thickness"]) if "head_thickness" in features else head_top(obj.mesh)
         return np.array([0.0, 0.0, t + self.physics.patty_height / 2])
 
     def controller_waypoints(self, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -161,3 +161,31 @@ def test_scoop_expert_reports_a_spatula_it_cannot_scoop():
             find_scoop_demo(thick, "spatula_thick", seeds=(0,), rescore_seeds=(1,), verify_seeds=(2, 3))
     finally:
         thick.close()
+
+
+def test_a_user_mesh_spatula_gets_its_goal_from_its_head_and_scoops(tmp_path):
+    from envs.objects import load_mesh_object
+    from envs.scoop import head_top
+
+    # the top face found on each catalogue mesh is the head thickness its parameters give
+    for name in SPATULAS:
+        spatula = get_object(name)
+        assert head_top(spatula.mesh) == pytest.approx(spatula.features["head_thickness"], abs=1e-9)
+    catalogue = get_object("spatula_square")
+    catalogue.mesh.export(tmp_path / "square.stl")
+    mine = load_mesh_object(tmp_path / "square.stl", name="my_square", cache_dir=tmp_path)  # (features: extents)
+    assert "head_thickness" not in mine.features
+    env = ScoopEnv(objects=[mine])
+    try:
+        # the goal sat on the head's bottom face (a 4 mm error in every cost) before it was read off the mesh
+        np.testing.assert_allclose(env.head_goal(mine), env.head_goal(catalogue), rtol=0, atol=1e-9)
+        demo = ScoopEnv(objects=["spatula_square"]).demonstrations("spatula_square")[0]
+        costs = []
+        for seed in (0, 1):
+            env.reset(seed=seed)
+            info = env.execute_psi(demo)
+            assert not info["anomaly"]
+            costs.append(info["cost"])
+        assert min(costs) < 0.05  # (scooped: the patty rests on the head, as the robustness check counts it)
+    finally:
+        env.close()
