@@ -29,14 +29,17 @@ from envs.sim.skill_env import PLAUSIBLE_SPEED, SkillEnv
 from envs.sim.world import World
 
 
-def head_top(mesh: trimesh.Trimesh) -> float:
+def head_top(mesh: trimesh.Trimesh) -> float | None:
     """The height of a spatula mesh's top surface straight above its frame's origin, m:
-    where a ray from just above the origin (on the head's bottom face) leaves the solid;
-    0 where no part of the mesh lies above the origin."""
+    the lowest point where a vertical ray from the origin leaves the solid (a face whose
+    normal points up), so a head whose bottom face lies above the origin still gives its
+    top; None where the ray leaves the mesh nowhere (nothing of it above the origin)."""
     start = np.array([[0.0, 0.0, 1e-6]])
-    hits, _, _ = mesh.ray.intersects_location(start, np.array([[0.0, 0.0, 1.0]]))
-    above = hits[:, 2][hits[:, 2] > start[0, 2]] if len(hits) else np.empty(0)
-    return float(above.min()) if len(above) else 0.0
+    hits, _, faces = mesh.ray.intersects_location(start, np.array([[0.0, 0.0, 1.0]]))
+    if not len(hits):
+        return None
+    leaving = (mesh.face_normals[faces][:, 2] > 0) & (hits[:, 2] > start[0, 2])
+    return float(hits[leaving, 2].min()) if leaving.any() else None
 
 
 @dataclass(frozen=True)
@@ -217,6 +220,13 @@ class ScoopEnv(SkillEnv):
                     "has its origin at the centre of the head's bottom face, x towards the tip and z the head's "
                     "normal: move the mesh so that its head's bottom face lies at z = 0"
                 )
+            if "head_thickness" not in (obj.features or {}) and head_top(obj.mesh) is None:
+                raise InvalidArgumentError(
+                    f"spatula {obj.name!r} has nothing straight above its frame's origin, so the patty's goal (on the "
+                    "head's top face, above its centre) is undefined; a spatula's frame has its origin at the centre "
+                    "of the head's bottom face, x towards the tip and z the head's normal: move the mesh so that its head lies "
+                    "over the origin"
+                )
         return out
 
     def _build_scene(self, world: World, obj) -> None:
@@ -252,6 +262,8 @@ class ScoopEnv(SkillEnv):
         origin (:func:`head_top`)."""
         features = obj.features or {}
         t = float(features["head_thickness"]) if "head_thickness" in features else head_top(obj.mesh)
+        if t is None:  # (such an object is refused when the env is made)
+            raise InvalidArgumentError(f"spatula {obj.name!r} has no head above its frame's origin")
         return np.array([0.0, 0.0, t + self.physics.patty_height / 2])
 
     def controller_waypoints(self, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -56,8 +56,8 @@ class Args:
     mesh: str | None = None
     """Or your own object: an OBJ, STL or PLY file, in the frame of the env's objects (a cup: base
     centred on the origin, opening up +z; a spatula: see sst/Scoop-v1); named by the file's stem."""
-    mesh_scale: float = 1.0
-    """--mesh's factor to metres (0.001 for a file in millimetres)."""
+    mesh_scale: float | None = None
+    """--mesh's factor to metres (0.001 for a file in millimetres; default 1, a file in metres)."""
     task: str = "pour"
     """The skill the dataset was collected on: "pour" or "scoop"."""
     executions: int = 5
@@ -96,8 +96,12 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if bool(args.object) == bool(args.mesh):
         raise SystemExit("give one of --object (a catalogue object) and --mesh (a mesh file); "
                          f"got --object {args.object!r} and --mesh {args.mesh!r}")
-    if not (math.isfinite(args.mesh_scale) and args.mesh_scale > 0):
+    if args.mesh_scale is not None and not args.mesh:
+        raise SystemExit(f"--mesh-scale applies to --mesh only; got --mesh-scale {args.mesh_scale} with --object {args.object}")
+    if args.mesh_scale is not None and not (math.isfinite(args.mesh_scale) and args.mesh_scale > 0):
         raise SystemExit(f"--mesh-scale must be a positive number (the factor to metres); got {args.mesh_scale}")
+    if args.mesh:
+        mesh_spec_of(args)  # (the file is there and readable by suffix: checked before the dataset is read)
     check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1}, seed="seed")
     if not (math.isfinite(args.kappa) and args.kappa >= 0):
         raise SystemExit(f"--kappa must be a finite number >= 0 (0.25 in the paper); got {args.kappa}")
@@ -142,6 +146,22 @@ def load_collection(path: str, env_id: str, shape_space: str | None = None):
     return data, space, model
 
 
+def _mesh_error(exc: Exception) -> SystemExit:
+    """A mesh's error for the command line: the library's ``scale=`` is ``--mesh-scale``."""
+    return SystemExit(f"--mesh: {str(exc).replace('scale=', '--mesh-scale ')}")
+
+
+def mesh_spec_of(args: Args) -> dict:
+    """The spec of the --mesh file (``envs.objects.mesh_spec``), or an exit naming the flag."""
+    from envs.errors import MeshError
+    from envs.objects import mesh_spec
+
+    try:
+        return mesh_spec(args.mesh, scale=1.0 if args.mesh_scale is None else args.mesh_scale)
+    except MeshError as exc:
+        raise _mesh_error(exc) from None
+
+
 def object_to_transfer(args: Args) -> tuple[str, dict, str]:
     """The object's name, the env kwargs that hold it (none for a catalogue object; for
     --mesh its spec, JSON values that the runner's jobs carry) and what to tell the user
@@ -149,44 +169,62 @@ def object_to_transfer(args: Args) -> tuple[str, dict, str]:
     if not args.mesh:
         return args.object, {}, f"--object {args.object}'s control box"
     from envs.errors import MeshError
-    from envs.objects import load_mesh_spec, mesh_spec
+    from envs.objects import load_mesh_spec
 
+    spec = mesh_spec_of(args)
     try:
-        spec = mesh_spec(args.mesh, scale=args.mesh_scale)
         mesh = load_mesh_spec(spec).mesh  # (checked, and decomposed into the cache, before the env reads it)
     except MeshError as exc:
-        raise SystemExit(f"--mesh: {exc}") from None
+        raise _mesh_error(exc) from None
     return spec["name"], {"objects": [spec]}, (
-        f"--mesh {args.mesh} ({float(mesh.extents.max()):.3f} m across with --mesh-scale {args.mesh_scale:g}): "
+        f"--mesh {args.mesh} ({float(mesh.extents.max()):.3f} m across with --mesh-scale {spec['scale']:g}): "
         "its control box")
 
 
-def warp_controls(data, space, env_id: str, cloud: torch.Tensor, bounds: torch.Tensor, *, partial: bool):
+def warp_controls(data, space, env_id: str, cloud: torch.Tensor, bounds: torch.Tensor, *, partial: bool,
+                  catalogue=None):
     """WARP's controls for the object: each demonstration of the shape space's canonical
     object warped onto ``cloud`` and clipped into the object's box, as in the protocol.
 
     The canonical object is known where the shape space is the one collect.py fitted on
     the catalogue (its canonical cloud is the catalogue cloud at its index, read as
-    collect.py read it); otherwise (a --shape-space fitted elsewhere) there is no WARP.
+    collect.py read it, with the collection's seed: ``catalogue``, where the caller has
+    read it so, else read here); otherwise (a --shape-space fitted elsewhere) there is no
+    WARP, nor where the canonical object has no demonstration. A control that is not
+    finite is left out.
 
     Returns:
-        ``(canonical name or None, {"WARP j": control}, why WARP is missing or "")``.
+        ``(canonical name or None, {"WARP j": control}, notes)``: why WARP, or one of its
+        controls, is missing, and which controls were clipped into the box.
     """
     from sst_torch.policies.warp import WarpPolicy
 
-    recorded = data.config["collection"]
-    catalogue = read_task(env_id, env_module=recorded.get("env_module", "envs"), seed=int(recorded.get("seed", 0)))
+    if catalogue is None:
+        catalogue = read_task(env_id, seed=collection_seed(data))
     index = space.canonical_index
     name = catalogue.catalogue[index] if 0 <= index < len(catalogue.catalogue) else None
     canonical = space.canonical
     if name is None or not torch.equal(catalogue.clouds[name].to(canonical.dtype), canonical):
-        return None, {}, "the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)"
+        return None, {}, ["the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)"]
     demos = catalogue.demonstrations[name]
     if len(demos) == 0:
-        return name, {}, f"the canonical object {name} has no demonstration"
+        return name, {}, [f"the canonical object {name} has no demonstration"]
     warped = WarpPolicy(shape_space=space, demonstrations=demos).candidates(cloud, partial=partial)
-    clipped = torch.minimum(torch.maximum(warped, bounds[0]), bounds[1])
-    return name, {f"WARP {j}": c for j, c in enumerate(clipped)}, ""
+    controls, notes = {}, []
+    for j, control in enumerate(warped):
+        if not torch.isfinite(control).all():
+            notes.append(f"WARP {j}: the warp gave a non-finite control {control.tolist()}; not executed")
+            continue
+        inside = torch.minimum(torch.maximum(control, bounds[0]), bounds[1])
+        if not torch.equal(inside, control):
+            notes.append(f"WARP {j}: clipped into the object's control box")
+        controls[f"WARP {j}"] = inside
+    return name, controls, notes
+
+
+def collection_seed(data) -> int:
+    """The seed collect.py read the catalogue's clouds with (its --seed)."""
+    return int(data.config["collection"].get("seed", 0))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -229,7 +267,9 @@ def main(argv: list[str] | None = None) -> dict:
         policy.save(args.policy_out)
 
     seeds = [args.seed + i for i in range(args.executions)]
-    canonical, warps, no_warp = warp_controls(data, space, env_id, cloud, bounds, partial=args.partial)
+    same_read = not args.mesh and not args.partial and args.seed == collection_seed(data)  # (the catalogue, as collected)
+    canonical, warps, warp_notes = warp_controls(data, space, env_id, cloud, bounds, partial=args.partial,
+                                                 catalogue=task if same_read else None)
     demos = task.demonstrations[name]  # (none for a mesh)
     controls = {"SST": psi} | warps | {f"demonstration {j}": d for j, d in enumerate(demos)}
     jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
@@ -244,7 +284,7 @@ def main(argv: list[str] | None = None) -> dict:
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "predicted": {"mean": float(mean.detach()[0]), "std": float(std.detach()[0])},
         "policy": asdict(config), "policy_out": args.policy_out,
-        "warp": {"canonical": canonical, "missing": no_warp or None},
+        "warp": {"canonical": canonical, "notes": warp_notes},
         "provenance": started,
     }
     for i, (method, control) in enumerate(controls.items()):
@@ -264,6 +304,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{method:>16}: psi {[round(v, 3) for v in r['psi']]}  mean cost {mean_cost}  "
               f"({', '.join('-' if c is None else f'{c:.3f}' for c in r['costs'])})")
     print(f"{'':>16}  SST's predicted cost {report['predicted']['mean']:.3f} ± {report['predicted']['std']:.3f}")
+    for note in warp_notes:
+        print(f"{'':>16}  {note}")
     if args.json:
         atomic_json_dump(report, args.json)
     else:

@@ -63,13 +63,7 @@ def load_mesh_object(
             size in metres is implausible.
     """
     path = _check_mesh_file(Path(path))
-    if isinstance(scale, bool) or not isinstance(scale, numbers.Real) or not (math.isfinite(scale) and scale > 0):
-        raise MeshError(f"scale must be a positive number (the factor to metres, e.g. 0.001 for millimetres); got {scale!r}")
-    if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real) or not 0.01 <= threshold <= 1.0:
-        raise MeshError(
-            f"threshold must be a number in CoACD's range [0.01, 1] (smaller: more, tighter convex pieces; "
-            f"0.05 by default); got {threshold!r}"
-        )
+    _check_settings(scale, threshold)
     try:
         mesh = trimesh.load(path, force="mesh")
     except Exception as exc:  # trimesh raises many types for corrupt files
@@ -111,9 +105,23 @@ def _check_mesh_file(path: Path) -> Path:
     return path
 
 
-#: The keys of a mesh spec (:func:`mesh_spec`), and which of them may be left out.
+def _check_settings(scale: Any, threshold: Any) -> None:
+    """A :class:`MeshError` naming ``scale`` or ``threshold`` where one is not a valid number."""
+    if isinstance(scale, bool) or not isinstance(scale, numbers.Real) or not (math.isfinite(scale) and scale > 0):
+        raise MeshError(f"scale must be a positive number (the factor to metres, e.g. 0.001 for millimetres); got {scale!r}")
+    if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real) or not 0.01 <= threshold <= 1.0:
+        raise MeshError(
+            f"threshold must be a number in CoACD's range [0.01, 1] (smaller: more, tighter convex pieces; "
+            f"0.05 by default); got {threshold!r}"
+        )
+
+
+#: The keys of a mesh spec (:func:`mesh_spec`), and those it must hold: the file, by its
+#: absolute path (a relative one would be read from each worker's own folder), and its hash.
 _SPEC_KEYS = ("mesh", "name", "scale", "family", "threshold", "sha256")
-_SPEC_REQUIRED = ("mesh",)
+_SPEC_REQUIRED = ("mesh", "sha256")
+#: The keys whose values are text.
+_SPEC_TEXT = ("mesh", "name", "family", "sha256")
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
@@ -147,31 +155,44 @@ def mesh_spec(
             file's stem by default.
 
     Raises:
-        MeshError: If the file does not exist, is a folder, or its suffix is not one we read.
+        MeshError: If the file does not exist, is a folder, or its suffix is not one we
+            read, or ``scale``, ``threshold``, ``name`` or ``family`` is not valid.
     """
     path = _check_mesh_file(Path(path).expanduser().resolve())
-    return {"mesh": str(path), "name": name or path.stem, "scale": scale, "family": family, "threshold": threshold,
-            "sha256": file_sha256(path)}
+    _check_settings(scale, threshold)
+    for key, value in (("name", name), ("family", family)):
+        if value is not None and not isinstance(value, str):
+            raise MeshError(f"{key} must be text; got {value!r} ({type(value).__name__})")
+    return {"mesh": str(path), "name": name or path.stem, "scale": float(scale), "family": family,
+            "threshold": float(threshold), "sha256": file_sha256(path)}
 
 
 def load_mesh_spec(spec: Mapping[str, Any], *, cache_dir: str | os.PathLike[str] | None = None) -> SSTObject:
-    """The object a :func:`mesh_spec` describes (its ``sha256``, where given, checked).
+    """The object a :func:`mesh_spec` describes, its file's ``sha256`` checked.
 
     Raises:
-        MeshError: If a key is unknown or ``mesh`` missing, the file's content is not the
-            one the spec was made from, or :func:`load_mesh_object` refuses the file.
+        MeshError: If a key is unknown, ``mesh`` or ``sha256`` missing, a text value is
+            not text, the file's path is not absolute, its content is not the one the
+            spec was made from, or :func:`load_mesh_object` refuses the file.
     """
     unknown = sorted(set(spec) - set(_SPEC_KEYS))
     missing = [k for k in _SPEC_REQUIRED if k not in spec]
-    if unknown or missing:
+    text = [k for k in _SPEC_TEXT if k in spec and not isinstance(spec[k], str)]
+    if unknown or missing or text:
         raise MeshError(
-            f"a mesh spec holds the keys {list(_SPEC_KEYS)} ('mesh', the file, is required; make one with "
-            f"envs.objects.mesh_spec); got {dict(spec)!r}"
+            f"a mesh spec holds the keys {list(_SPEC_KEYS)} ({' and '.join(_SPEC_REQUIRED)} required; "
+            f"make one with envs.objects.mesh_spec); got {dict(spec)!r}"
             + (f", whose keys {unknown} are unknown" if unknown else "") + (f", without {missing}" if missing else "")
+            + (f", whose {text} are not text" if text else "")
         )
     path = Path(spec["mesh"])
-    expected = spec.get("sha256")
-    if expected is not None and path.is_file() and file_sha256(path) != expected:
+    if not path.is_absolute():
+        raise MeshError(
+            f"a mesh spec's file must be an absolute path (each process that makes the env reads it from its own "
+            f"folder); got {spec['mesh']!r}; make the spec with envs.objects.mesh_spec"
+        )
+    expected = spec["sha256"]
+    if path.is_file() and file_sha256(path) != expected:
         raise MeshError(
             f"mesh file {str(path)!r} changed since its spec was made (sha256 {expected[:12]}..., now "
             f"{file_sha256(path)[:12]}...); make a new spec with envs.objects.mesh_spec, so that results "

@@ -62,7 +62,7 @@ class SkillEnv(gym.Env, EzPickle):
         camera: DepthCamera | None = None,
         render_mode: str | None = None,
     ) -> None:
-        if objects is not None and not isinstance(objects, (str, list, tuple)):
+        if objects is not None and not isinstance(objects, (str, list, tuple, Mapping)):
             try:  # a generator or iterator: recorded for pickling, it would come back used up
                 objects = list(objects)
             except TypeError:
@@ -123,6 +123,9 @@ class SkillEnv(gym.Env, EzPickle):
             objects = CUPS if self.family == "cup" else SPATULAS
         if isinstance(objects, str):
             raise InvalidArgumentError(f"objects must be a list of names or objects; got the string {objects!r} (use [{objects!r}])")
+        if isinstance(objects, Mapping):
+            raise InvalidArgumentError(f"objects must be a list of names, objects or mesh specs; got one mesh spec "
+                                       f"{dict(objects)!r} (use [spec])")
         try:
             objects = list(objects)
         except TypeError:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from envs.errors import MeshError
+from envs.errors import InvalidArgumentError, MeshError
 from envs.objects import load_mesh_object
 
 
@@ -146,7 +146,20 @@ def test_mesh_spec_builds_the_env_as_json_and_refuses_an_edited_file(tmp_path, m
     with pytest.raises(MeshError, match=r"whose keys \['colour'\] are unknown"):
         load_mesh_spec(edited | {"colour": "red"})
     with pytest.raises(MeshError, match=r"without \['mesh'\]"):
-        load_mesh_spec({"name": "mug"})
+        load_mesh_spec({"name": "mug", "sha256": edited["sha256"]})
+    with pytest.raises(MeshError, match=r"without \['sha256'\]"):  # (a hand-written spec: the cache would not follow the file)
+        load_mesh_spec({"mesh": edited["mesh"]})
+    with pytest.raises(MeshError, match=r"whose \['mesh', 'name'\] are not text"):
+        load_mesh_spec(edited | {"mesh": 5, "name": 7})
+    with pytest.raises(MeshError, match="must be an absolute path .*got 'mug.stl'"):
+        load_mesh_spec(edited | {"mesh": "mug.stl"})
+    with pytest.raises(MeshError, match="name must be text; got 7"):
+        mesh_spec(path, name=7)
+    with pytest.raises(MeshError, match="scale must be a positive number"):
+        mesh_spec(path, scale="0.001")
+    assert type(mesh_spec(path, scale=np.float32(0.001))["scale"]) is float  # (JSON, as a job key needs)
+    with pytest.raises(InvalidArgumentError, match=r"got one mesh spec .*\(use \[spec\]\)"):
+        gym.make("sst/Pour-v1", objects=edited)
     with pytest.raises(MeshError, match="does not exist"):
         mesh_spec(tmp_path / "missing.obj")
     with pytest.raises(MeshError, match="suffix '.fbx'"):

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from envs.demos import verify_scoop
+from envs.errors import InvalidArgumentError
 from envs.objects import RETIRED_SPATULAS, SPATULAS, get_object
 from envs.scoop import SCOOP_PHYSICS, ScoopEnv
 from envs.sim.poses import psi_frame
@@ -179,7 +181,7 @@ def test_a_user_mesh_spatula_gets_its_goal_from_its_head_and_scoops(tmp_path):
     try:
         # the goal sat on the head's bottom face (a 4 mm error in every cost) before it was read off the mesh
         np.testing.assert_allclose(env.head_goal(mine), env.head_goal(catalogue), rtol=0, atol=1e-9)
-        demo = ScoopEnv(objects=["spatula_square"]).demonstrations("spatula_square")[0]
+        demo = _demonstration("spatula_square")
         costs = []
         for seed in (0, 1):
             env.reset(seed=seed)
@@ -187,5 +189,22 @@ def test_a_user_mesh_spatula_gets_its_goal_from_its_head_and_scoops(tmp_path):
             assert not info["anomaly"]
             costs.append(info["cost"])
         assert min(costs) < 0.05  # (scooped: the patty rests on the head, as the robustness check counts it)
+    finally:
+        env.close()
+    # a head whose bottom face lies above the origin still gives its top face; a mesh with
+    # nothing above the origin is refused when the env is made, naming the frame to use
+    raised = trimesh.creation.box(extents=[0.1, 0.06, 0.004], transform=trimesh.transformations.translation_matrix([0, 0, 0.004]))
+    assert head_top(raised) == pytest.approx(0.006)
+    aside = trimesh.creation.box(extents=[0.1, 0.06, 0.004], transform=trimesh.transformations.translation_matrix([0.2, 0, 0.002]))
+    assert head_top(aside) is None
+    aside.export(tmp_path / "aside.stl")
+    with pytest.raises(InvalidArgumentError, match="has nothing straight above its frame's origin"):
+        ScoopEnv(objects=[load_mesh_object(tmp_path / "aside.stl", cache_dir=tmp_path)])
+
+
+def _demonstration(name: str) -> np.ndarray:
+    env = ScoopEnv(objects=[name])
+    try:
+        return env.demonstrations(name)[0]
     finally:
         env.close()

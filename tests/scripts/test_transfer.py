@@ -49,10 +49,13 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     space = ShapeSpace.load(tmp_path / "pour_shape_space.pt")
     task = read_task("sst/Pour-v1", seed=0)  # (the catalogue, as the collection and the transfer read it)
     canonical = report["warp"]["canonical"]
-    assert canonical == task.catalogue[space.canonical_index] and report["warp"]["missing"] is None
+    assert canonical == task.catalogue[space.canonical_index]
     lo, hi = task.object_psi_bounds["cup_tulip"]
     expected = WarpPolicy(shape_space=space, demonstrations=task.demonstrations[canonical]).candidates(task.clouds["cup_tulip"])
-    for j, control in enumerate(torch.minimum(torch.maximum(expected, lo), hi)):
+    inside = torch.minimum(torch.maximum(expected, lo), hi)
+    clipped = [j for j in range(len(expected)) if not torch.equal(inside[j], expected[j])]
+    assert report["warp"]["notes"] == [f"WARP {j}: clipped into the object's control box" for j in clipped]
+    for j, control in enumerate(inside):
         warp = report["methods"][f"WARP {j}"]
         assert torch.allclose(torch.tensor(warp["psi"], dtype=torch.float64), control, rtol=0, atol=1e-12)
         assert len(warp["costs"]) == 2 and all(0.0 <= c <= 1.0 for c in warp["costs"])
@@ -133,7 +136,9 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
         (["--dataset", str(source), "--object", "cup_tulip", "--mesh", str(mesh)], "give one of --object"),
         (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0"], "--mesh-scale must be a positive number"),
         (["--dataset", str(source), "--mesh", str(tmp_path / "none.stl")], "--mesh: mesh file"),
-        (["--dataset", str(source), "--mesh", str(mesh)], "pass scale=0.001 if it is in millimetres"),  # (no scale)
+        (["--dataset", str(source), "--mesh", str(mesh)], "pass --mesh-scale 0.001 if it is in millimetres"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--mesh-scale", "0.001"],
+         "--mesh-scale applies to --mesh only"),
         (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.004"],  # (a 36 cm cup)
          "leaves the cost model's"),
         (["--dataset", str(source), "--mesh", str(brick)], "sst/Pour-v1 refuses it: "),  # (no cavity to fill)
@@ -154,10 +159,10 @@ def test_transfer_leaves_warp_out_where_the_canonical_object_is_unknown(script_m
     cloud = read_task("sst/Pour-v1", objects=["cup_tulip"]).clouds["cup_tulip"]
     bounds = torch.tensor([[-1.0] * 6, [1.0] * 6], dtype=torch.float64)
     name, controls, why = transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False)
-    assert name is not None and len(controls) == 2 and why == ""
+    assert name is not None and len(controls) == 2 and not [n for n in why if "clipped" not in n]
     index = space.canonical_index
     space.canonical_index = -1  # (a shape space fitted elsewhere: its canonical cloud is no catalogue cloud)
     assert transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False) == (
-        None, {}, "the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)")
+        None, {}, ["the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)"])
     space.canonical_index = (index + 1) % 12  # (another object's index: its cloud is not the canonical one)
     assert transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False)[0] is None
