@@ -10,6 +10,7 @@ demonstrations warped onto the object), on the same seeds. An object with an exp
 demonstration gets its demonstrations executed too, for reference. ``--mesh`` transfers
 to your own object, a mesh file, instead of a catalogue object (the runner's jobs carry
 it as a spec with the file's hash, so its cache stays apart from any other file's).
+``--candidates K`` executes SST's K spread-apart candidates too (``SSTPolicy.propose``).
 ``--policy-out`` saves the policy as one file (``SSTPolicy.load``), ``--png`` a strip of
 rendered frames of the first execution.
 
@@ -70,6 +71,9 @@ class Args:
     """Random controls SST scores."""
     refine_steps: int = 0
     """Adam steps refining SST's best samples (0: the paper's uniform samples)."""
+    candidates: int = 0
+    """Also execute SST's K spread-apart low-cost candidates (SSTPolicy.propose: distinct modes, e.g. a
+    left and a right pour, for a planner to choose among); 0: only SST's choice."""
     seed: int = 0
     """Seed of SST's samples, of the cloud's reset and of the first execution's reset."""
     json: str | None = None
@@ -102,7 +106,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
         raise SystemExit(f"--mesh-scale must be a positive number (the factor to metres); got {args.mesh_scale}")
     if args.mesh:
         mesh_spec_of(args)  # (the file is there and readable by suffix: checked before the dataset is read)
-    check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1}, seed="seed")
+    check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0}, seed="seed")
+    if args.candidates > args.samples:
+        raise SystemExit(f"--candidates {args.candidates} exceeds --samples {args.samples}: they are chosen among the samples")
     if not (math.isfinite(args.kappa) and args.kappa >= 0):
         raise SystemExit(f"--kappa must be a finite number >= 0 (0.25 in the paper); got {args.kappa}")
     check_output_paths(files={"json": args.json, "policy-out": args.policy_out, "png": args.png},
@@ -271,7 +277,9 @@ def main(argv: list[str] | None = None) -> dict:
     canonical, warps, warp_notes = warp_controls(data, space, env_id, cloud, bounds, partial=args.partial,
                                                  catalogue=task if same_read else None)
     demos = task.demonstrations[name]  # (none for a mesh)
-    controls = {"SST": psi} | warps | {f"demonstration {j}": d for j, d in enumerate(demos)}
+    proposed = policy.propose_latent(theta, args.candidates) if args.candidates else []
+    controls = ({"SST": psi} | {f"SST candidate {j}": c for j, c in enumerate(proposed)} | warps
+                | {f"demonstration {j}": d for j, d in enumerate(demos)})
     jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
             for c in controls.values() for s in seeds]
     cache = args.cache_dir or str(collection_cache_dir(args.dataset))

@@ -29,7 +29,8 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
         shutil.copy(source.with_name(source.stem + suffix + ".pt"), tmp_path / f"pour{suffix}.pt")
     report_path, policy_path, strip = tmp_path / "tulip.json", tmp_path / "sst.pt", tmp_path / "tulip.png"
     _transfer("--task", "pour", "--dataset", str(data), "--object", "cup_tulip", "--executions", "2",
-            "--samples", "512", "--json", str(report_path), "--policy-out", str(policy_path), "--png", str(strip))
+            "--samples", "512", "--candidates", "2", "--json", str(report_path), "--policy-out", str(policy_path),
+            "--png", str(strip))
     report = json.loads(report_path.read_text())
     assert report["object"] == "cup_tulip" and not report["policy_object"] and report["seeds"] == [0, 1]
     sst = report["methods"]["SST"]
@@ -64,6 +65,13 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     policy = SSTPolicy.load(policy_path)
     psi = policy.act_latent(torch.tensor(report["theta"], dtype=torch.float64))
     assert torch.allclose(psi, torch.tensor(sst["psi"], dtype=torch.float64), rtol=0, atol=1e-12)
+    # --candidates 2: propose's spread candidates, executed too; the best is SST's choice
+    # (no refinement), the other at least min_separation from it in the unit control box
+    first, second = (torch.tensor(report["methods"][f"SST candidate {j}"]["psi"], dtype=torch.float64) for j in (0, 1))
+    assert torch.equal(first, torch.tensor(sst["psi"], dtype=torch.float64))
+    lo, hi = policy.psi_bounds
+    assert ((first - second) / (hi - lo)).norm() >= policy.config.min_separation
+    assert len(report["methods"]["SST candidate 1"]["costs"]) == 2
     # the strip renders the first scored execution: the same control, reset and cost
     assert strip.stat().st_size > 0 and report["png"]["cost"] == sst["costs"][0]
     assert report["provenance"]["versions"]["botorch"]
@@ -81,6 +89,8 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
         (["--dataset", str(data)], "give one of --object (a catalogue object) and --mesh"),
         (["--dataset", str(data), "--object", "cup_tulip", "--executions", "0"], "--executions must be at least 1"),
         (["--dataset", str(data), "--object", "cup_tulip", "--kappa", "-1"], "--kappa must be a finite number >= 0"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--candidates", "9", "--samples", "8"],
+         "--candidates 9 exceeds --samples 8"),
         (["--dataset", str(data), "--object", "cup_tulip", "--json", str(tmp_path)], "is a folder"),
         (["--dataset", str(tmp_path / "none.pt"), "--object", "cup_tulip"], "--dataset"),
         (["--dataset", str(scoop), "--object", "cup_tulip"], "was collected on sst/Scoop-v1"),
