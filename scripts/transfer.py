@@ -5,8 +5,9 @@ that ``collect.py --output`` saved, builds the SST policy (``argmin mu + kappa s
 over random controls in the object's box), encodes the object's cloud (its volume
 sample, or with ``--partial`` a depth-camera view), executes the chosen control on
 ``--executions`` reset seeds through the runner and reports the costs beside the model's
-prediction and beside WARP's (the paper's baseline: the canonical object's
-demonstrations warped onto the object), on the same seeds. An object with an expert
+prediction and beside the paper's baselines, on the same seeds: WARP (the canonical
+object's demonstrations warped onto the object) and R (a GP regression from the policy
+objects' latents to their demonstrations). An object with an expert
 demonstration gets its demonstrations executed too, for reference. ``--mesh`` transfers
 to your own object, a mesh file, instead of a catalogue object (the runner's jobs carry
 it as a spec with the file's hash, so its cache stays apart from any other file's).
@@ -187,44 +188,59 @@ def object_to_transfer(args: Args) -> tuple[str, dict, str]:
         "its control box")
 
 
-def warp_controls(data, space, env_id: str, cloud: torch.Tensor, bounds: torch.Tensor, *, partial: bool,
-                  catalogue=None):
-    """WARP's controls for the object: each demonstration of the shape space's canonical
-    object warped onto ``cloud`` and clipped into the object's box, as in the protocol.
+def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torch.Tensor, bounds: torch.Tensor, *,
+                      partial: bool, seed: int, catalogue=None):
+    """The baselines' controls for the object, each clipped into its box, as in the protocol.
 
-    The canonical object is known where the shape space is the one collect.py fitted on
-    the catalogue (its canonical cloud is the catalogue cloud at its index, read as
-    collect.py read it, with the collection's seed: ``catalogue``, where the caller has
-    read it so, else read here); otherwise (a --shape-space fitted elsewhere) there is no
-    WARP, nor where the canonical object has no demonstration. A control that is not
-    finite is left out.
+    - WARP: each demonstration of the shape space's canonical object warped onto
+      ``cloud``. The canonical object is known where the shape space is the one
+      collect.py fitted on the catalogue (its canonical cloud is the catalogue cloud at
+      its index, read as collect.py read it, with the collection's seed); otherwise (a
+      --shape-space fitted elsewhere) there is no WARP, nor where the canonical object
+      has no demonstration.
+    - R: a GP regression from the policy objects' latents (the dataset's) to one
+      demonstration each (picked with ``seed``), at the object's latent ``theta``.
+
+    ``catalogue`` is that catalogue read, where the caller has it; else it is read here.
+    A control that is not finite is left out.
 
     Returns:
-        ``(canonical name or None, {"WARP j": control}, notes)``: why WARP, or one of its
-        controls, is missing, and which controls were clipped into the box.
+        ``(canonical name or None, {"WARP j" or "R": control}, notes)``: why a baseline,
+        or one of its controls, is missing, and which controls were clipped into the box.
     """
+    from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
     from sst_torch.policies.warp import WarpPolicy
 
     if catalogue is None:
         catalogue = read_task(env_id, seed=collection_seed(data))
+    raw, notes = {}, []
     index = space.canonical_index
     name = catalogue.catalogue[index] if 0 <= index < len(catalogue.catalogue) else None
     canonical = space.canonical
     if name is None or not torch.equal(catalogue.clouds[name].to(canonical.dtype), canonical):
-        return None, {}, ["the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)"]
-    demos = catalogue.demonstrations[name]
-    if len(demos) == 0:
-        return name, {}, [f"the canonical object {name} has no demonstration"]
-    warped = WarpPolicy(shape_space=space, demonstrations=demos).candidates(cloud, partial=partial)
-    controls, notes = {}, []
-    for j, control in enumerate(warped):
+        name = None
+        notes.append("WARP: the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)")
+    elif len(catalogue.demonstrations[name]) == 0:
+        notes.append(f"WARP: the canonical object {name} has no demonstration")
+    else:
+        warped = WarpPolicy(shape_space=space, demonstrations=catalogue.demonstrations[name]).candidates(cloud, partial=partial)
+        raw |= {f"WARP {j}": control for j, control in enumerate(warped)}
+    policy = [o for o in dict.fromkeys(data.objects) if len(catalogue.demonstrations.get(o, ())) > 0]
+    if policy:
+        rows = [data.objects.index(o) for o in policy]  # (an object's latent is the same on each of its rows)
+        demos = pick_demonstrations([catalogue.demonstrations[o] for o in policy], seed=seed)
+        raw["R"] = RegressPolicy(shape_space=space, theta=data.theta[rows], psi=demos).act_latent(theta)
+    else:
+        notes.append("R: no policy object of the dataset has a demonstration")
+    controls = {}
+    for method, control in raw.items():
         if not torch.isfinite(control).all():
-            notes.append(f"WARP {j}: the warp gave a non-finite control {control.tolist()}; not executed")
+            notes.append(f"{method}: a non-finite control {control.tolist()}; not executed")
             continue
         inside = torch.minimum(torch.maximum(control, bounds[0]), bounds[1])
         if not torch.equal(inside, control):
-            notes.append(f"WARP {j}: clipped into the object's control box")
-        controls[f"WARP {j}"] = inside
+            notes.append(f"{method}: clipped into the object's control box")
+        controls[method] = inside
     return name, controls, notes
 
 
@@ -274,11 +290,11 @@ def main(argv: list[str] | None = None) -> dict:
 
     seeds = [args.seed + i for i in range(args.executions)]
     same_read = not args.mesh and not args.partial and args.seed == collection_seed(data)  # (the catalogue, as collected)
-    canonical, warps, warp_notes = warp_controls(data, space, env_id, cloud, bounds, partial=args.partial,
-                                                 catalogue=task if same_read else None)
+    canonical, baselines, notes = baseline_controls(data, space, env_id, theta, cloud, bounds, partial=args.partial,
+                                                    seed=args.seed, catalogue=task if same_read else None)
     demos = task.demonstrations[name]  # (none for a mesh)
     proposed = policy.propose_latent(theta, args.candidates) if args.candidates else []
-    controls = ({"SST": psi} | {f"SST candidate {j}": c for j, c in enumerate(proposed)} | warps
+    controls = ({"SST": psi} | {f"SST candidate {j}": c for j, c in enumerate(proposed)} | baselines
                 | {f"demonstration {j}": d for j, d in enumerate(demos)})
     jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
             for c in controls.values() for s in seeds]
@@ -292,7 +308,7 @@ def main(argv: list[str] | None = None) -> dict:
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "predicted": {"mean": float(mean.detach()[0]), "std": float(std.detach()[0])},
         "policy": asdict(config), "policy_out": args.policy_out,
-        "warp": {"canonical": canonical, "notes": warp_notes},
+        "baselines": {"canonical": canonical, "notes": notes},
         "provenance": started,
     }
     for i, (method, control) in enumerate(controls.items()):
@@ -312,7 +328,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{method:>16}: psi {[round(v, 3) for v in r['psi']]}  mean cost {mean_cost}  "
               f"({', '.join('-' if c is None else f'{c:.3f}' for c in r['costs'])})")
     print(f"{'':>16}  SST's predicted cost {report['predicted']['mean']:.3f} ± {report['predicted']['std']:.3f}")
-    for note in warp_notes:
+    for note in notes:
         print(f"{'':>16}  {note}")
     if args.json:
         atomic_json_dump(report, args.json)

@@ -49,18 +49,32 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
 
     space = ShapeSpace.load(tmp_path / "pour_shape_space.pt")
     task = read_task("sst/Pour-v1", seed=0)  # (the catalogue, as the collection and the transfer read it)
-    canonical = report["warp"]["canonical"]
+    canonical = report["baselines"]["canonical"]
     assert canonical == task.catalogue[space.canonical_index]
     lo, hi = task.object_psi_bounds["cup_tulip"]
     expected = WarpPolicy(shape_space=space, demonstrations=task.demonstrations[canonical]).candidates(task.clouds["cup_tulip"])
     inside = torch.minimum(torch.maximum(expected, lo), hi)
     clipped = [j for j in range(len(expected)) if not torch.equal(inside[j], expected[j])]
-    assert report["warp"]["notes"] == [f"WARP {j}: clipped into the object's control box" for j in clipped]
+    assert [n for n in report["baselines"]["notes"] if n.startswith("WARP")] == [
+        f"WARP {j}: clipped into the object's control box" for j in clipped]
     for j, control in enumerate(inside):
         warp = report["methods"][f"WARP {j}"]
         assert torch.allclose(torch.tensor(warp["psi"], dtype=torch.float64), control, rtol=0, atol=1e-12)
         assert len(warp["costs"]) == 2 and all(0.0 <= c <= 1.0 for c in warp["costs"])
     assert len([k for k in report["methods"] if k.startswith("WARP")]) == len(expected) == 2
+    # R: the regression from the 2 policy cups' latents to one demonstration each (seed 0),
+    # at cup_tulip's latent
+    from sst_torch.acquisition import Dataset
+    from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
+
+    collected = Dataset.load(data)
+    policy = list(dict.fromkeys(collected.objects))
+    regress = RegressPolicy(shape_space=space, theta=collected.theta[[collected.objects.index(o) for o in policy]],
+                            psi=pick_demonstrations([task.demonstrations[o] for o in policy], seed=0))
+    r = torch.tensor(report["methods"]["R"]["psi"], dtype=torch.float64)
+    theta = torch.tensor(report["theta"], dtype=torch.float64)
+    assert torch.allclose(r, torch.clamp(regress.act_latent(theta), lo, hi), rtol=0, atol=1e-9)
+    assert len(report["methods"]["R"]["costs"]) == 2
     # the saved policy is the one that chose: the same control for the same latent
     policy = SSTPolicy.load(policy_path)
     psi = policy.act_latent(torch.tensor(report["theta"], dtype=torch.float64))
@@ -122,12 +136,12 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
               "--executions", "2", "--samples", "512", "--json", str(report_path), "--cache-dir", str(tmp_path / "runs"))
     report = json.loads(report_path.read_text())
     assert report["object"] == "my_cup" and not report["policy_object"]
-    assert list(report["methods"]) == ["SST", "WARP 0", "WARP 1"]  # (WARP, and no demonstrations of a mesh)
+    assert sorted(report["methods"]) == ["R", "SST", "WARP 0", "WARP 1"]  # (the baselines; a mesh has no demonstrations)
     assert report["mesh"]["sha256"] == file_sha256(mesh) and report["mesh"]["scale"] == 0.001
     sst = report["methods"]["SST"]
     assert len(sst["costs"]) == 2 and sst["left_out"] == 0 and all(0.0 <= c <= 1.0 for c in sst["costs"])
-    # (SST's and WARP's two controls on two seeds, cached under the mesh's job keys)
-    assert len(list((tmp_path / "runs").rglob("*.json"))) == 6
+    # (SST's, WARP's two and R's controls on two seeds, cached under the mesh's job keys)
+    assert len(list((tmp_path / "runs").rglob("*.json"))) == 8
     # the runner executed the mesh: the same control on the env built from the report's spec gives the same costs
     env = gym.make("sst/Pour-v1", objects=[report["mesh"]])
     try:
@@ -167,12 +181,18 @@ def test_transfer_leaves_warp_out_where_the_canonical_object_is_unknown(script_m
     data = Dataset.load(source)
     space = ShapeSpace.load(source.with_name("pour_shape_space.pt"))
     cloud = read_task("sst/Pour-v1", objects=["cup_tulip"]).clouds["cup_tulip"]
+    theta = space.encode(cloud)
     bounds = torch.tensor([[-1.0] * 6, [1.0] * 6], dtype=torch.float64)
-    name, controls, why = transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False)
-    assert name is not None and len(controls) == 2 and not [n for n in why if "clipped" not in n]
+
+    def baselines():
+        return transfer.baseline_controls(data, space, "sst/Pour-v1", theta, cloud, bounds, partial=False, seed=0)
+
+    name, controls, notes = baselines()
+    assert name is not None and list(controls) == ["WARP 0", "WARP 1", "R"] and notes == []
     index = space.canonical_index
     space.canonical_index = -1  # (a shape space fitted elsewhere: its canonical cloud is no catalogue cloud)
-    assert transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False) == (
-        None, {}, ["the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)"])
+    name, controls, notes = baselines()
+    assert name is None and list(controls) == ["R"]
+    assert notes == ["WARP: the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)"]
     space.canonical_index = (index + 1) % 12  # (another object's index: its cloud is not the canonical one)
-    assert transfer.warp_controls(data, space, "sst/Pour-v1", cloud, bounds, partial=False)[0] is None
+    assert baselines()[0] is None
