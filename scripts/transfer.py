@@ -5,9 +5,9 @@ that ``collect.py --output`` saved, builds the SST policy (``argmin mu + kappa s
 over random controls in the object's box), encodes the object's cloud (its volume
 sample, or with ``--partial`` a depth-camera view), executes the chosen control on
 ``--executions`` reset seeds through the runner and reports the costs beside the model's
-prediction and beside the paper's baselines, on the same seeds: WARP (the canonical
+prediction (at every executed control) and beside the paper's baselines, on the same seeds: WARP (the canonical
 object's demonstrations warped onto the object) and R (a GP regression from the policy
-objects' latents to their demonstrations). An object with an expert
+objects' latents to one demonstration each, picked with ``--seed``). An object with an expert
 demonstration gets its demonstrations executed too, for reference. ``--mesh`` transfers
 to your own object, a mesh file, instead of a catalogue object (the runner's jobs carry
 it as a spec with the file's hash, so its cache stays apart from any other file's).
@@ -76,7 +76,8 @@ class Args:
     """Also execute SST's K spread-apart low-cost candidates (SSTPolicy.propose: distinct modes, e.g. a
     left and a right pour, for a planner to choose among); 0: only SST's choice."""
     seed: int = 0
-    """Seed of SST's samples, of the cloud's reset and of the first execution's reset."""
+    """Seed of SST's samples, of the cloud's reset, of the first execution's reset and of R's picks of
+    one demonstration per policy object."""
     json: str | None = None
     """Also write the report here."""
     policy_out: str | None = None
@@ -199,21 +200,23 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
       --shape-space fitted elsewhere) there is no WARP, nor where the canonical object
       has no demonstration.
     - R: a GP regression from the policy objects' latents (the dataset's) to one
-      demonstration each (picked with ``seed``), at the object's latent ``theta``.
+      demonstration each (of those the collection recorded, picked with ``seed``), at the
+      object's latent ``theta`` (the partial cloud's, with --partial).
 
     ``catalogue`` is that catalogue read, where the caller has it; else it is read here.
     A control that is not finite is left out.
 
     Returns:
-        ``(canonical name or None, {"WARP j" or "R": control}, notes)``: why a baseline,
-        or one of its controls, is missing, and which controls were clipped into the box.
+        ``(canonical name or None, {"WARP j" or "R": control}, notes, fitted)``: the
+        notes say why a baseline, or one of its controls, is missing, and which controls
+        were clipped into the box; ``fitted`` what R was fitted on.
     """
     from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
     from sst_torch.policies.warp import WarpPolicy
 
     if catalogue is None:
         catalogue = read_task(env_id, seed=collection_seed(data))
-    raw, notes = {}, []
+    raw, notes, fitted = {}, [], {}
     index = space.canonical_index
     name = catalogue.catalogue[index] if 0 <= index < len(catalogue.catalogue) else None
     canonical = space.canonical
@@ -225,13 +228,21 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
     else:
         warped = WarpPolicy(shape_space=space, demonstrations=catalogue.demonstrations[name]).candidates(cloud, partial=partial)
         raw |= {f"WARP {j}": control for j, control in enumerate(warped)}
-    policy = [o for o in dict.fromkeys(data.objects) if len(catalogue.demonstrations.get(o, ())) > 0]
+    # R: the demonstrations the collection recorded (a dataset saved before they were
+    # recorded: the catalogue's), one picked per policy object
+    recorded = data.config.get("inputs", {}).get("demonstrations")
+    demos_of = ({o: torch.tensor(d, dtype=torch.float64).reshape(-1, 6) for o, d in recorded.items()}
+                if recorded is not None else catalogue.demonstrations)
+    objects = list(dict.fromkeys(data.objects))
+    policy = [o for o in objects if len(demos_of.get(o, ())) > 0]
+    if len(policy) < len(objects):
+        notes.append(f"R: {[o for o in objects if o not in policy]} have no demonstration; "
+                     + ("fitted without them" if policy else "no R"))
     if policy:
         rows = [data.objects.index(o) for o in policy]  # (an object's latent is the same on each of its rows)
-        demos = pick_demonstrations([catalogue.demonstrations[o] for o in policy], seed=seed)
+        demos = pick_demonstrations([demos_of[o] for o in policy], seed=seed)
         raw["R"] = RegressPolicy(shape_space=space, theta=data.theta[rows], psi=demos).act_latent(theta)
-    else:
-        notes.append("R: no policy object of the dataset has a demonstration")
+        fitted["R"] = {"objects": policy, "demonstrations": demos.tolist(), "seed": seed}
     controls = {}
     for method, control in raw.items():
         if not torch.isfinite(control).all():
@@ -241,7 +252,7 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
         if not torch.equal(inside, control):
             notes.append(f"{method}: clipped into the object's control box")
         controls[method] = inside
-    return name, controls, notes
+    return name, controls, notes, fitted
 
 
 def collection_seed(data) -> int:
@@ -290,7 +301,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     seeds = [args.seed + i for i in range(args.executions)]
     same_read = not args.mesh and not args.partial and args.seed == collection_seed(data)  # (the catalogue, as collected)
-    canonical, baselines, notes = baseline_controls(data, space, env_id, theta, cloud, bounds, partial=args.partial,
+    canonical, baselines, notes, fitted = baseline_controls(data, space, env_id, theta, cloud, bounds, partial=args.partial,
                                                     seed=args.seed, catalogue=task if same_read else None)
     demos = task.demonstrations[name]  # (none for a mesh)
     proposed = policy.propose_latent(theta, args.candidates) if args.candidates else []
@@ -308,9 +319,11 @@ def main(argv: list[str] | None = None) -> dict:
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "predicted": {"mean": float(mean.detach()[0]), "std": float(std.detach()[0])},
         "policy": asdict(config), "policy_out": args.policy_out,
-        "baselines": {"canonical": canonical, "notes": notes},
+        "baselines": {"canonical": canonical, "notes": notes} | fitted,
         "provenance": started,
     }
+    with torch.no_grad():  # the cost model's prediction at every executed control, of every method
+        means, stds = model.predict(theta, torch.stack(list(controls.values())))
     for i, (method, control) in enumerate(controls.items()):
         rows = results[i * len(seeds) : (i + 1) * len(seeds)]
         costs = [r.cost if r.ok and not r.anomaly else None for r in rows]
@@ -319,15 +332,16 @@ def main(argv: list[str] | None = None) -> dict:
             "psi": control.tolist(), "costs": costs,
             "mean_cost": sum(valid) / len(valid) if valid else None,
             "left_out": len(costs) - len(valid),  # (failed or flagged anomalous by the env)
+            "predicted": {"mean": float(means[i]), "std": float(stds[i])},
         }
     if args.png:
         report["png"] = {"path": args.png, "cost": render_strip(env_id, name, psi, seed=seeds[0], frames=args.frames,
                                                                path=Path(args.png), env_kwargs=env_kwargs)}
     for method, r in report["methods"].items():
         mean_cost = "-" if r["mean_cost"] is None else f"{r['mean_cost']:.3f}"
-        print(f"{method:>16}: psi {[round(v, 3) for v in r['psi']]}  mean cost {mean_cost}  "
-              f"({', '.join('-' if c is None else f'{c:.3f}' for c in r['costs'])})")
-    print(f"{'':>16}  SST's predicted cost {report['predicted']['mean']:.3f} ± {report['predicted']['std']:.3f}")
+        print(f"{method:>16}: psi {[round(v, 3) for v in r['psi']]}  mean cost {mean_cost} "
+              f"(predicted {r['predicted']['mean']:.3f} ± {r['predicted']['std']:.3f}): "
+              f"{', '.join('-' if c is None else f'{c:.3f}' for c in r['costs'])}")
     for note in notes:
         print(f"{'':>16}  {note}")
     if args.json:

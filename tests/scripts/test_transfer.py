@@ -37,6 +37,17 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     assert len(sst["costs"]) == 2 and all(0.0 <= c <= 1.0 for c in sst["costs"])
     assert sst["mean_cost"] == pytest.approx(sum(sst["costs"]) / 2) and sst["left_out"] == 0
     assert report["predicted"]["std"] >= 0.0 and abs(report["predicted"]["mean"]) < 2.0
+    assert sst["predicted"] == report["predicted"]  # (SST's control: the prediction it was chosen by)
+    # the cost model's prediction at every method's control, as the model gives it
+    from sst_torch.cost_model import CostModel
+
+    model = CostModel.load(tmp_path / "pour_cost_model.pt")
+    for method, r in report["methods"].items():
+        with torch.no_grad():
+            mean, std = model.predict(torch.tensor(report["theta"], dtype=torch.float64),
+                                      torch.tensor([r["psi"]], dtype=torch.float64))
+        assert r["predicted"]["mean"] == pytest.approx(float(mean[0]), abs=1e-9), method
+        assert r["predicted"]["std"] == pytest.approx(float(std[0]), abs=1e-9), method
     # cup_tulip's two expert pours, on the same seeds, for reference (they pour: worst
     # 0.125 over 10 seeds in results/demo_robustness_pour.json)
     demos = [v for k, v in report["methods"].items() if k.startswith("demonstration")]
@@ -68,13 +79,19 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     from sst_torch.policies.regress import RegressPolicy, pick_demonstrations
 
     collected = Dataset.load(data)
-    policy = list(dict.fromkeys(collected.objects))
-    regress = RegressPolicy(shape_space=space, theta=collected.theta[[collected.objects.index(o) for o in policy]],
-                            psi=pick_demonstrations([task.demonstrations[o] for o in policy], seed=0))
-    r = torch.tensor(report["methods"]["R"]["psi"], dtype=torch.float64)
-    theta = torch.tensor(report["theta"], dtype=torch.float64)
-    assert torch.allclose(r, torch.clamp(regress.act_latent(theta), lo, hi), rtol=0, atol=1e-9)
-    assert len(report["methods"]["R"]["costs"]) == 2
+    fitted = report["baselines"]["R"]
+    assert fitted["objects"] == collected.config["objects"] and fitted["seed"] == 0  # (the 2 policy cups)
+    for cup, demo in zip(fitted["objects"], fitted["demonstrations"]):  # one of each cup's own demonstrations
+        assert any(torch.allclose(torch.tensor(demo, dtype=torch.float64), d) for d in task.demonstrations[cup])
+    assert pick_demonstrations([task.demonstrations[o] for o in fitted["objects"]], seed=0).tolist() == fitted["demonstrations"]
+    theta_policy = torch.stack([collected.theta[collected.objects.index(o)] for o in fitted["objects"]])
+    regress = RegressPolicy(shape_space=space, theta=theta_policy, psi=torch.tensor(fitted["demonstrations"], dtype=torch.float64))
+    raw = regress.act_latent(torch.tensor(report["theta"], dtype=torch.float64))
+    r = report["methods"]["R"]
+    assert torch.allclose(torch.tensor(r["psi"], dtype=torch.float64), torch.clamp(raw, lo, hi), rtol=0, atol=1e-9)
+    assert ("R: clipped into the object's control box" in report["baselines"]["notes"]) == bool(
+        (torch.clamp(raw, lo, hi) != raw).any())
+    assert len(r["costs"]) == 2 and all(isinstance(c, float) for c in r["costs"])
     # the saved policy is the one that chose: the same control for the same latent
     policy = SSTPolicy.load(policy_path)
     psi = policy.act_latent(torch.tensor(report["theta"], dtype=torch.float64))
@@ -187,12 +204,23 @@ def test_transfer_leaves_warp_out_where_the_canonical_object_is_unknown(script_m
     def baselines():
         return transfer.baseline_controls(data, space, "sst/Pour-v1", theta, cloud, bounds, partial=False, seed=0)
 
-    name, controls, notes = baselines()
+    name, controls, notes, fitted = baselines()
     assert name is not None and list(controls) == ["WARP 0", "WARP 1", "R"] and notes == []
     index = space.canonical_index
     space.canonical_index = -1  # (a shape space fitted elsewhere: its canonical cloud is no catalogue cloud)
-    name, controls, notes = baselines()
+    name, controls, notes, _ = baselines()
     assert name is None and list(controls) == ["R"]
     assert notes == ["WARP: the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)"]
     space.canonical_index = (index + 1) % 12  # (another object's index: its cloud is not the canonical one)
     assert baselines()[0] is None
+    space.canonical_index = index
+    # R is fitted on the demonstrations the collection recorded: a policy object recorded
+    # without any is left out (named), and with none at all there is no R
+    first, second = fitted["R"]["objects"]
+    data.config["inputs"]["demonstrations"][first] = []
+    _, controls, notes, fitted = baselines()
+    assert fitted["R"]["objects"] == [second] and "R" in controls
+    assert notes == [f"R: {[first]} have no demonstration; fitted without them"]
+    data.config["inputs"]["demonstrations"][second] = []
+    _, controls, notes, fitted = baselines()
+    assert "R" not in controls and "R" not in fitted and notes == [f"R: {[first, second]} have no demonstration; no R"]
