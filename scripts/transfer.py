@@ -4,16 +4,17 @@ The step after ``collect.py``: it loads the dataset, the cost model and the shap
 that ``collect.py --output`` saved, builds the SST policy (``argmin mu + kappa sigma``
 over random controls in the object's box), encodes the object's cloud (its volume
 sample, or with ``--partial`` a depth-camera view), executes the chosen control on
-``--executions`` reset seeds through the runner and reports the costs beside the model's
-prediction (at every executed control) and beside the paper's baselines, on the same seeds: WARP (the canonical
-object's demonstrations warped onto the object) and R (a GP regression from the policy
-objects' latents to one demonstration each, picked with ``--seed``). An object with an expert
-demonstration gets its demonstrations executed too, for reference. ``--mesh`` transfers
-to your own object, a mesh file, instead of a catalogue object (the runner's jobs carry
-it as a spec with the file's hash, so its cache stays apart from any other file's).
-``--candidates K`` executes SST's K spread-apart candidates too (``SSTPolicy.propose``).
-``--policy-out`` saves the policy as one file (``SSTPolicy.load``), ``--png`` a strip of
-rendered frames of the first execution.
+``--executions`` reset seeds through the runner and reports the costs with the model's
+prediction at every executed control, beside the paper's baselines on the same seeds:
+WARP (the canonical object's demonstrations warped onto the object) and R (a GP
+regression from the policy objects' latents to one demonstration each, picked with
+``--seed``). An object with an expert demonstration gets its demonstrations executed
+too, for reference. ``--mesh`` transfers to your own object, a mesh file, instead of a
+catalogue object (the runner's jobs carry it as a spec with the file's hash, so its
+cache stays apart from any other file's). ``--candidates K`` executes SST's K
+spread-apart candidates too (``SSTPolicy.propose``). ``--policy-out`` saves the policy
+as one file (``SSTPolicy.load``), ``--png`` a strip of rendered frames of the first
+execution.
 
     python scripts/collect.py --task pour --output runs/pour_data.pt
     python scripts/transfer.py --task pour --dataset runs/pour_data.pt --object cup_tulip \\
@@ -103,14 +104,16 @@ def parse_args(argv: list[str] | None = None) -> Args:
         raise SystemExit("give one of --object (a catalogue object) and --mesh (a mesh file); "
                          f"got --object {args.object!r} and --mesh {args.mesh!r}")
     if args.mesh_scale is not None and not args.mesh:
-        raise SystemExit(f"--mesh-scale applies to --mesh only; got --mesh-scale {args.mesh_scale} with --object {args.object}")
+        raise SystemExit(f"--mesh-scale applies to --mesh only; got --mesh-scale {args.mesh_scale} "
+                         f"with --object {args.object}")
     if args.mesh_scale is not None and not (math.isfinite(args.mesh_scale) and args.mesh_scale > 0):
         raise SystemExit(f"--mesh-scale must be a positive number (the factor to metres); got {args.mesh_scale}")
     if args.mesh:
         mesh_spec_of(args)  # (the file is there and readable by suffix: checked before the dataset is read)
     check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0}, seed="seed")
     if args.candidates > args.samples:
-        raise SystemExit(f"--candidates {args.candidates} exceeds --samples {args.samples}: they are chosen among the samples")
+        raise SystemExit(f"--candidates {args.candidates} exceeds --samples {args.samples}: "
+                         "they are chosen among the samples")
     if not (math.isfinite(args.kappa) and args.kappa >= 0):
         raise SystemExit(f"--kappa must be a finite number >= 0 (0.25 in the paper); got {args.kappa}")
     check_output_paths(files={"json": args.json, "policy-out": args.policy_out, "png": args.png},
@@ -222,11 +225,13 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
     canonical = space.canonical
     if name is None or not torch.equal(catalogue.clouds[name].to(canonical.dtype), canonical):
         name = None
-        notes.append("WARP: the shape space's canonical cloud is not a catalogue cloud (a --shape-space fitted elsewhere)")
+        notes.append("WARP: the shape space's canonical cloud is not a catalogue cloud "
+                     "(a --shape-space fitted elsewhere)")
     elif len(catalogue.demonstrations[name]) == 0:
         notes.append(f"WARP: the canonical object {name} has no demonstration")
     else:
-        warped = WarpPolicy(shape_space=space, demonstrations=catalogue.demonstrations[name]).candidates(cloud, partial=partial)
+        warp = WarpPolicy(shape_space=space, demonstrations=catalogue.demonstrations[name])
+        warped = warp.candidates(cloud, partial=partial)
         raw |= {f"WARP {j}": control for j, control in enumerate(warped)}
     # R: the demonstrations the collection recorded (a dataset saved before they were
     # recorded: the catalogue's), one picked per policy object
@@ -300,9 +305,10 @@ def main(argv: list[str] | None = None) -> dict:
         policy.save(args.policy_out)
 
     seeds = [args.seed + i for i in range(args.executions)]
-    same_read = not args.mesh and not args.partial and args.seed == collection_seed(data)  # (the catalogue, as collected)
-    canonical, baselines, notes, fitted = baseline_controls(data, space, env_id, theta, cloud, bounds, partial=args.partial,
-                                                    seed=args.seed, catalogue=task if same_read else None)
+    same_read = not args.mesh and not args.partial and args.seed == collection_seed(data)  # (the catalogue, as read)
+    canonical, baselines, notes, fitted = baseline_controls(
+        data, space, env_id, theta, cloud, bounds, partial=args.partial, seed=args.seed,
+        catalogue=task if same_read else None)
     demos = task.demonstrations[name]  # (none for a mesh)
     proposed = policy.propose_latent(theta, args.candidates) if args.candidates else []
     controls = ({"SST": psi} | {f"SST candidate {j}": c for j, c in enumerate(proposed)} | baselines
