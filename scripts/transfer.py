@@ -300,7 +300,6 @@ def main(argv: list[str] | None = None) -> dict:
     cloud = task.clouds[name]
     theta = policy.latent(cloud, partial=args.partial)
     psi = policy.act_latent(theta)
-    mean, std = model.predict(theta, psi.unsqueeze(0))
     if args.policy_out:
         policy.save(args.policy_out)
 
@@ -323,7 +322,6 @@ def main(argv: list[str] | None = None) -> dict:
         "mesh": env_kwargs["objects"][0] if args.mesh else None,
         "policy_object": not args.mesh and name in set(data.objects), "partial": args.partial,
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
-        "predicted": {"mean": float(mean.detach()[0]), "std": float(std.detach()[0])},
         "policy": asdict(config), "policy_out": args.policy_out,
         "baselines": {"canonical": canonical, "notes": notes} | fitted,
         "provenance": started,
@@ -340,6 +338,7 @@ def main(argv: list[str] | None = None) -> dict:
             "left_out": len(costs) - len(valid),  # (failed or flagged anomalous by the env)
             "predicted": {"mean": float(means[i]), "std": float(stds[i])},
         }
+    report["predicted"] = report["methods"]["SST"]["predicted"]  # (SST's, as before every method had one)
     if args.png:
         report["png"] = {"path": args.png, "cost": render_strip(env_id, name, psi, seed=seeds[0], frames=args.frames,
                                                                path=Path(args.png), env_kwargs=env_kwargs)}

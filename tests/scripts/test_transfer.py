@@ -37,7 +37,11 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     assert len(sst["costs"]) == 2 and all(0.0 <= c <= 1.0 for c in sst["costs"])
     assert sst["mean_cost"] == pytest.approx(sum(sst["costs"]) / 2) and sst["left_out"] == 0
     assert report["predicted"]["std"] >= 0.0 and abs(report["predicted"]["mean"]) < 2.0
-    assert sst["predicted"] == report["predicted"]  # (SST's control: the prediction it was chosen by)
+    with torch.no_grad():
+        alone = SSTPolicy.load(policy_path).cost_model.predict(torch.tensor(report["theta"], dtype=torch.float64),
+                                                               torch.tensor([sst["psi"]], dtype=torch.float64))
+    # (SST's row and the top-level prediction; predicted in one batch with the others, to the last bits)
+    assert report["predicted"]["mean"] == sst["predicted"]["mean"] == pytest.approx(float(alone[0][0]), abs=1e-12)
     # the cost model's prediction at every method's control, as the model gives it
     from sst_torch.cost_model import CostModel
 
