@@ -76,9 +76,17 @@ class Args:
     candidates: int = 0
     """Also execute SST's K spread-apart low-cost candidates (SSTPolicy.propose: distinct modes, e.g. a
     left and a right pour, for a planner to choose among); 0: only SST's choice."""
+    adapt: int = 0
+    """Then adapt to the object: this many trials on it, the first SST's choice and the others by UCB
+    (sst_torch.adaptation.adapt), the cost model refitted on the collection and the trials after each;
+    the trial the refitted model scores best is executed as "SST adapted" (0: the paper's one-shot transfer)."""
+    adapt_beta: float | None = None
+    """The adaptation's UCB beta (default: the collection's)."""
+    adapt_target: float | None = None
+    """Stop adapting after a trial whose cost is at most this (default: run every trial)."""
     seed: int = 0
-    """Seed of SST's samples, of the cloud's reset, of the first execution's reset and of R's picks of
-    one demonstration per policy object."""
+    """Seed of SST's samples, of the cloud's reset, of the first execution's reset, of R's picks of
+    one demonstration per policy object and of the adaptation's trials."""
     json: str | None = None
     """Also write the report here."""
     policy_out: str | None = None
@@ -110,7 +118,15 @@ def parse_args(argv: list[str] | None = None) -> Args:
         raise SystemExit(f"--mesh-scale must be a positive number (the factor to metres); got {args.mesh_scale}")
     if args.mesh:
         mesh_spec_of(args)  # (the file is there and readable by suffix: checked before the dataset is read)
-    check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0}, seed="seed")
+    check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0, "adapt": 0},
+                   seed="seed")
+    if not args.adapt and (args.adapt_beta is not None or args.adapt_target is not None):
+        raise SystemExit("--adapt-beta and --adapt-target apply with --adapt N (N >= 1 trials); "
+                         f"got --adapt {args.adapt}")
+    if args.adapt_beta is not None and not (math.isfinite(args.adapt_beta) and args.adapt_beta >= 0):
+        raise SystemExit(f"--adapt-beta must be a finite number >= 0 (UCB's beta; 2 by default); got {args.adapt_beta}")
+    if args.adapt_target is not None and not math.isfinite(args.adapt_target):
+        raise SystemExit(f"--adapt-target must be a finite cost; got {args.adapt_target}")
     if args.candidates > args.samples:
         raise SystemExit(f"--candidates {args.candidates} exceeds --samples {args.samples}: "
                          "they are chosen among the samples")
@@ -260,6 +276,22 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
     return name, controls, notes, fitted
 
 
+def adaptation_config(args: Args, data):
+    """The adaptation's settings: ``--adapt`` trials, the collection's UCB settings (its
+    beta unless ``--adapt-beta``), ``--adapt-target`` and ``--seed``."""
+    from dataclasses import fields, replace
+
+    from sst_torch.acquisition import AcquisitionConfig
+    from sst_torch.adaptation import AdaptationConfig
+
+    recorded = data.config.get("collection", {}).get("acquisition", {})
+    acquisition = AcquisitionConfig(**{f.name: recorded[f.name] for f in fields(AcquisitionConfig)
+                                       if f.name in recorded})
+    if args.adapt_beta is not None:
+        acquisition = replace(acquisition, beta=args.adapt_beta)
+    return AdaptationConfig(trials=args.adapt, acquisition=acquisition, target=args.adapt_target, seed=args.seed)
+
+
 def collection_seed(data) -> int:
     """The seed collect.py read the catalogue's clouds with (its --seed)."""
     return int(data.config["collection"].get("seed", 0))
@@ -312,10 +344,17 @@ def main(argv: list[str] | None = None) -> dict:
     proposed = policy.propose_latent(theta, args.candidates) if args.candidates else []
     controls = ({"SST": psi} | {f"SST candidate {j}": c for j, c in enumerate(proposed)} | baselines
                 | {f"demonstration {j}": d for j, d in enumerate(demos)})
-    jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
-            for c in controls.values() for s in seeds]
     cache = args.cache_dir or str(collection_cache_dir(args.dataset))
     with Runner(RunnerConfig(cache_dir=cache, n_workers=args.workers, progress=not args.no_progress)) as runner:
+        adaptation = None
+        if args.adapt:
+            from sst_torch.adaptation import adapt
+
+            adaptation = adapt(policy, theta, data=data, runner=runner, env_id=env_id, object=name,
+                               env_kwargs=env_kwargs, config=adaptation_config(args, data))
+            controls["SST adapted"] = adaptation.best_psi
+        jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
+                for c in controls.values() for s in seeds]
         results = runner.run(jobs)
     report = {
         "task": args.task, "env_id": env_id, "object": name, "dataset": args.dataset,
@@ -339,6 +378,13 @@ def main(argv: list[str] | None = None) -> dict:
             "predicted": {"mean": float(means[i]), "std": float(stds[i])},
         }
     report["predicted"] = report["methods"]["SST"]["predicted"]  # (SST's, as before every method had one)
+    if adaptation is not None:
+        with torch.no_grad():  # what the adapted model predicts at its recommendation
+            mean, std = adaptation.model.predict(theta, adaptation.best_psi)
+        report["adaptation"] = adaptation.summary() | {
+            "config": asdict(adaptation_config(args, data)),
+            "predicted_best": {"mean": float(mean), "std": float(std)},
+        }
     if args.png:
         report["png"] = {"path": args.png, "cost": render_strip(env_id, name, psi, seed=seeds[0], frames=args.frames,
                                                                path=Path(args.png), env_kwargs=env_kwargs)}
@@ -349,6 +395,10 @@ def main(argv: list[str] | None = None) -> dict:
               f"{', '.join('-' if c is None else f'{c:.3f}' for c in r['costs'])}")
     for note in notes:
         print(f"{'':>16}  {note}")
+    if adaptation is not None:
+        a = report["adaptation"]
+        print(f"{'adaptation':>16}: trial costs {', '.join('-' if c is None else f'{c:.3f}' for c in a['cost'])}; "
+              f"SST adapted = trial {a['best_index']}" + (" (stopped at --adapt-target)" if a["stopped_early"] else ""))
     if args.json:
         atomic_json_dump(report, args.json)
     else:

@@ -154,21 +154,34 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     trimesh.creation.revolve(outline, sections=32).export(mesh)
     report_path = tmp_path / "my_cup.json"
     _transfer("--task", "pour", "--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.001",
-              "--executions", "2", "--samples", "512", "--json", str(report_path), "--cache-dir", str(tmp_path / "runs"))
+              "--executions", "2", "--samples", "512", "--adapt", "3", "--json", str(report_path),
+              "--cache-dir", str(tmp_path / "runs"))
     report = json.loads(report_path.read_text())
     assert report["object"] == "my_cup" and not report["policy_object"]
-    assert sorted(report["methods"]) == ["R", "SST", "WARP 0", "WARP 1"]  # (the baselines; a mesh has no demonstrations)
+    # (the baselines, a mesh having no demonstrations, and the adapted control)
+    assert sorted(report["methods"]) == ["R", "SST", "SST adapted", "WARP 0", "WARP 1"]
     assert report["mesh"]["sha256"] == file_sha256(mesh) and report["mesh"]["scale"] == 0.001
     sst = report["methods"]["SST"]
     assert len(sst["costs"]) == 2 and sst["left_out"] == 0 and all(0.0 <= c <= 1.0 for c in sst["costs"])
-    # (SST's, WARP's two and R's controls on two seeds, cached under the mesh's job keys)
-    assert len(list((tmp_path / "runs").rglob("*.json"))) == 8
+    # --adapt 3: SST's choice first, then two UCB trials, with the collection's beta; the
+    # recommendation is a trial's control, executed on the scored seeds
+    adaptation = report["adaptation"]
+    assert adaptation["source"] == ["transfer", "ucb", "ucb"] and adaptation["psi"][0] == sst["psi"]
+    assert adaptation["config"]["acquisition"]["beta"] == 2.0 and adaptation["config"]["trials"] == 3
+    best = adaptation["psi"][adaptation["best_index"]]
+    assert report["methods"]["SST adapted"]["psi"] == adaptation["best_psi"] == best
+    assert not set(adaptation["seeds"]) & set(report["seeds"])  # (trials apart from the scored executions)
+    # (SST's, WARP's two and R's controls on two seeds, the 3 trials and the adapted
+    # control on two seeds unless it is SST's, cached under the mesh's job keys)
+    assert len(list((tmp_path / "runs").rglob("*.json"))) == 8 + 3 + (2 if adaptation["best_index"] else 0)
     # the runner executed the mesh: the same control on the env built from the report's spec gives the same costs
     env = gym.make("sst/Pour-v1", objects=[report["mesh"]])
+    executed = [(sst["psi"], seed, cost) for seed, cost in zip(report["seeds"], sst["costs"])]
+    executed += list(zip(adaptation["psi"], adaptation["seeds"], adaptation["cost"]))
     try:
-        for seed, cost in zip(report["seeds"], sst["costs"]):
+        for psi, seed, cost in executed:
             env.reset(seed=seed, options={"object": "my_cup"})
-            action = env.unwrapped.psi_to_action(np.asarray(sst["psi"])).astype(np.float32)
+            action = env.unwrapped.psi_to_action(np.asarray(psi)).astype(np.float32)
             assert -env.step(action)[1] == cost
     finally:
         env.close()
@@ -187,6 +200,12 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
         (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.004"],  # (a 36 cm cup)
          "leaves the cost model's"),
         (["--dataset", str(source), "--mesh", str(brick)], "sst/Pour-v1 refuses it: "),  # (no cavity to fill)
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "-1"], "--adapt must be at least 0"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt-beta", "1"], "apply with --adapt N"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapt-beta", "-1"],
+         "--adapt-beta must be a finite number >= 0"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapt-target", "nan"],
+         "--adapt-target must be a finite cost"),
     ]
     for argv, message in cases:
         proc = run_script("transfer", *argv)

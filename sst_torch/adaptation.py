@@ -1,0 +1,229 @@
+"""Few-shot adaptation on a new object: SST's transfer, then UCB trials on the object itself.
+
+The paper stops at the transfer: SST executes ``argmin mu + kappa * sigma`` on the new
+object once. Where the policy objects have not taught the cost model how the new shape
+behaves, that first control can fail, and a robot that may try again should learn from
+it. :func:`adapt` does what :func:`~sst_torch.acquisition.collect` does for a policy
+object, but on the new object and starting from the collection's data: its first trial
+is SST's choice, every later one is proposed by BoTorch UCB with the object's ``theta``
+fixed (:func:`~sst_torch.acquisition.propose_controls`), and after every round the cost
+model is refitted on the collection's executions plus the trials. It recommends the
+executed control that the last model scores best (``mu + kappa * sigma``), so it only
+recommends a control it has seen work or fail.
+
+Example:
+    >>> adaptation = adapt(policy, theta, data=data, runner=runner, env_id="sst/Pour-v1",
+    ...                    object="my_cup", config=AdaptationConfig(trials=5))
+    >>> adaptation.best_psi, adaptation.trials.cost      # `6`, `5`
+    >>> adaptation.policy.act_latent(theta)              # SST on the adapted model
+
+The trials go through the :class:`~sst_torch.runner.Runner`, so with its cache an
+interrupted adaptation resumes: the fits are deterministic given the data (and, with
+``warm_start``, given the same starting model), so a rerun proposes the same controls
+and finds their results in the cache.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed, propose_controls
+from sst_torch.config_values import normalise_numbers
+from sst_torch.cost_model import CostModel
+from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
+from sst_torch.policies.sst import SSTPolicy, _as_latent
+from sst_torch.runner import Job, Runner
+
+__all__ = ["Adaptation", "AdaptationConfig", "adapt"]
+
+DTYPE = torch.float64
+#: The tag of the adaptation's seeds in :func:`~sst_torch.acquisition.derive_seed` (the
+#: protocol's are 3, 5, 7 and 11), so its env seeds differ from an evaluation's.
+_SEED_TAG = 13
+
+
+@dataclass(frozen=True)
+class AdaptationConfig:
+    """Settings of :func:`adapt`.
+
+    Attributes:
+        trials: Executions on the object, the first SST's choice (at least 1).
+        acquisition: UCB settings of the later trials (``beta``; ``batch`` q runs q
+            trials per round in parallel).
+        target: Stop after the first round in which a trial's valid cost is at most
+            this (a success: e.g. the task's success threshold); None: run every trial.
+        seed: Seed of the trials' env resets and of the acquisition optimiser.
+    """
+
+    trials: int = 10
+    acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
+    target: float | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        normalise_numbers(self)
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
+            raise ConfigError(f"trials={self.trials!r} must be an integer >= 1 (the first is SST's choice).")
+        if not isinstance(self.acquisition, AcquisitionConfig):
+            raise ConfigError(f"acquisition must be an AcquisitionConfig; got {type(self.acquisition).__name__}.")
+        if self.target is not None and not (isinstance(self.target, (int, float)) and math.isfinite(self.target)):
+            raise ConfigError(f"target={self.target!r} must be a finite cost or None (run every trial).")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed={self.seed!r} must be an integer >= 0.")
+
+
+@dataclass
+class Adaptation:
+    """What :func:`adapt` did.
+
+    Attributes:
+        trials: The trials as a :class:`~sst_torch.acquisition.Dataset` (source
+            ``"transfer"`` for the first, ``"ucb"`` for the others; rounds 0, 1, ...).
+        model: The cost model refitted on the collection's executions and the trials.
+        policy: The SST policy on that model (the same shape space, box and settings).
+        best_index: The trial whose control the refitted model scores best, among those
+            with a valid cost (among all where none has one).
+        best_psi: That trial's control, the recommendation.
+        best_score: Its score ``mu + kappa * sigma`` under :attr:`model`.
+        stopped_early: Whether ``target`` was reached before the last trial.
+    """
+
+    trials: Dataset
+    model: CostModel
+    policy: SSTPolicy
+    best_index: int
+    best_psi: Tensor
+    best_score: float
+    stopped_early: bool
+
+    def summary(self) -> dict[str, Any]:
+        """Plain values, for a report."""
+        valid = self.trials.valid_cost
+        return {
+            "psi": self.trials.psi.tolist(),
+            "cost": [None if not math.isfinite(c) else c for c in self.trials.cost.tolist()],
+            "left_out": [not math.isfinite(c) for c in valid.tolist()],  # (failed or flagged anomalous)
+            "seeds": list(self.trials.seeds),
+            "source": list(self.trials.source),
+            "best_index": self.best_index,
+            "best_psi": self.best_psi.tolist(),
+            "best_score": self.best_score,
+            "stopped_early": self.stopped_early,
+        }
+
+
+def adapt(
+    policy: SSTPolicy,
+    theta: Tensor,
+    *,
+    data: Dataset,
+    runner: Runner,
+    env_id: str,
+    object: str,
+    env_kwargs: Mapping[str, Any] | None = None,
+    env_module: str = "envs",
+    config: AdaptationConfig | None = None,
+) -> Adaptation:
+    r"""Transfer to an object, then improve on it with UCB trials (see the module's docstring).
+
+    Args:
+        policy: The SST policy of the collection (its cost model is not changed: the
+            refits work on a copy). Its box, :attr:`SSTPolicy.psi_bounds`, is the
+            object's, and bounds the trials.
+        theta: The object's `k` latent (:meth:`SSTPolicy.latent` of its cloud).
+        data: The executions the cost model was fitted on (the collection's dataset);
+            the refits use them with the trials.
+        runner: Executes the trials.
+        env_id: The Gymnasium id of the skill.
+        object: The object's name in the env (a catalogue name, or a mesh spec's name,
+            with the spec in ``env_kwargs["objects"]``).
+        env_kwargs: ``gymnasium.make`` keyword arguments (JSON values).
+        env_module: The module that registers ``env_id``.
+        config: Settings; None means :class:`AdaptationConfig` defaults.
+
+    Returns:
+        An :class:`Adaptation`.
+    """
+    config = config if config is not None else AdaptationConfig()
+    if not isinstance(config, AdaptationConfig):
+        raise ConfigError(f"config must be an AdaptationConfig; got {type(config).__name__}.")
+    k = policy.cost_model.dim_theta
+    theta = _as_latent(theta, k=k)
+    if len(data) == 0:
+        raise InputDataError(
+            "data holds no executions; adapt refits the cost model on the collection's data and the trials."
+        )
+    if data.theta.shape[1] != k:
+        raise InputDataError(
+            f"data holds {data.theta.shape[1]}-d latents but the cost model takes k={k}; "
+            "give the dataset the model was fitted on."
+        )
+    model = copy.deepcopy(policy.cost_model)
+    adapted = SSTPolicy(shape_space=policy.shape_space, cost_model=model, psi_bounds=policy.psi_bounds,
+                        config=policy.config)
+    combined = copy.deepcopy(data)
+    trials = Dataset(config={"adaptation": asdict(config), "object": object, "env_id": env_id})
+    kwargs = dict(env_kwargs or {})
+
+    def run_round(psi: Tensor, source: str, round_index: int) -> None:
+        seeds = [derive_seed(config.seed, _SEED_TAG, len(trials) + j + 1) for j in range(psi.shape[0])]
+        jobs = [Job(env_id, object, tuple(float(v) for v in p.tolist()), seed=s, env_kwargs=kwargs,
+                    env_module=env_module) for p, s in zip(psi, seeds)]
+        results = runner.run(jobs)
+        for target in (trials, combined):
+            target.append(objects=[object] * len(jobs), theta=theta.expand(len(jobs), k), psi=psi, results=results,
+                          seeds=seeds, source=source, round_index=round_index)
+        with warnings.catch_warnings():  # (the fit names every left-out row on every refit; named here once)
+            warnings.simplefilter("ignore", DroppedDataWarning)
+            model.fit(combined.theta, combined.psi, combined.model_cost)
+        failed = [len(trials) - len(jobs) + j for j, r in enumerate(results) if not math.isfinite(r.cost)]
+        if failed:
+            first = next((r.error for r in results if r.error), None)
+            warnings.warn(
+                f"Adaptation trial(s) {failed} on {object!r} failed (a NaN or inf cost), so the cost model "
+                f"leaves them out; they stay in the trials."
+                + (f" The first failure: {first.splitlines()[0][:500]}" if first else ""),
+                DroppedDataWarning, stacklevel=3,
+            )
+        flagged = [len(trials) - len(jobs) + j for j, r in enumerate(results) if r.anomaly and math.isfinite(r.cost)]
+        if flagged:
+            warnings.warn(
+                f"Adaptation trial(s) {flagged} on {object!r} were flagged anomalous by the env; the cost model "
+                "takes them at the highest valid cost (Dataset.model_cost), and they are not recommended.",
+                ImputedDataWarning, stacklevel=3,
+            )
+
+    def reached() -> bool:
+        valid = trials.valid_cost
+        return config.target is not None and bool((valid[torch.isfinite(valid)] <= config.target).any())
+
+    run_round(policy.act_latent(theta).reshape(1, -1), "transfer", 0)
+    round_index = 1
+    while len(trials) < config.trials and not reached():
+        q = min(config.acquisition.batch, config.trials - len(trials))
+        acq = config.acquisition if q == config.acquisition.batch else AcquisitionConfig(
+            **{**asdict(config.acquisition), "batch": q})
+        psi = propose_controls(model, theta, config=acq, psi_bounds=policy.psi_bounds,
+                               seed=derive_seed(config.seed, _SEED_TAG, 0, round_index), step=len(trials))
+        run_round(psi, "ucb", round_index)
+        round_index += 1
+    with torch.no_grad():
+        scores = adapted.score(theta, trials.psi)
+    # recommended among the trials that gave a valid cost: a failed or anomalous one is
+    # not (the model may score it well, having left it out or imputed it); where none
+    # did, among all
+    valid = torch.isfinite(trials.valid_cost)
+    scores = torch.where(valid, scores, torch.full_like(scores, math.inf)) if valid.any() else scores
+    best = int(scores.argmin())
+    return Adaptation(
+        trials=trials, model=model, policy=adapted, best_index=best, best_psi=trials.psi[best].clone(),
+        best_score=float(scores[best]), stopped_early=len(trials) < config.trials,
+    )

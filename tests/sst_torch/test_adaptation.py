@@ -1,0 +1,171 @@
+"""Tests of :func:`sst_torch.adaptation.adapt`: transfer, then UCB trials on the new object."""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv, toy_cost  # noqa: E402
+
+from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, Dataset, collect  # noqa: E402
+from sst_torch.adaptation import AdaptationConfig, adapt  # noqa: E402
+from sst_torch.cost_model import CostModelConfig, latent_bounds  # noqa: E402
+from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError  # noqa: E402
+from sst_torch.policies import SSTPolicy, SSTPolicyConfig  # noqa: E402
+from sst_torch.registration import CPDConfig  # noqa: E402
+from sst_torch.runner import Runner, RunnerConfig  # noqa: E402
+from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig  # noqa: E402
+
+D = torch.float64
+PSI_BOUNDS = torch.tensor(np.stack([PSI_LOW, PSI_HIGH]), dtype=D)
+POLICY = ["cup_a", "cup_b", "cup_c"]
+NEW = "cup_f"
+FAST = AcquisitionConfig(num_restarts=2, raw_samples=64)
+
+
+def cloud(name: str, seed: int = 0) -> torch.Tensor:
+    return torch.tensor(ToyPourEnv(n_points=120).cloud(name, np.random.default_rng(seed)))
+
+
+@pytest.fixture(scope="module")
+def runner(tmp_path_factory: pytest.TempPathFactory):
+    """One worker and its cache for the module (each test counts the simulations it adds)."""
+    cache = tmp_path_factory.mktemp("adaptation") / "cache"
+    with Runner(RunnerConfig(n_workers=1, progress=False, cache_dir=str(cache))) as runner:
+        yield runner
+
+
+@pytest.fixture(scope="module")
+def collection(runner: Runner):
+    """A shape space of the toy cups, and a small UCB collection on three of them."""
+    config = ShapeSpaceConfig(n_components=2, cpd=CPDConfig(low_rank=None))
+    space = ShapeSpace.fit([cloud(n) for n in OBJECTS], config=config, canonical=0)
+    thetas = torch.stack([space.encode(cloud(n, seed=1)).to(D) for n in POLICY])
+    env = ToyPourEnv()
+    data, model = collect(
+        objects=POLICY, thetas=thetas, demonstrations={n: torch.tensor(env.demonstrations(n)) for n in POLICY},
+        psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(space.training_latents), runner=runner,
+        config=CollectionConfig(env_id=ENV_ID, iterations=3, seed=2, acquisition=FAST, env_module="sst_toy_env",
+                                # (warm-started fits: fast, and a rerun of adapt must still repeat its controls)
+                                cost_model=CostModelConfig(warm_start=True)),
+    )
+    policy = SSTPolicy(shape_space=space, cost_model=model, psi_bounds=PSI_BOUNDS,
+                       config=SSTPolicyConfig(n_samples=512, seed=4))
+    return policy, data, policy.latent(cloud(NEW, seed=3))
+
+
+def run_adaptation(runner, collection, *, config, env_kwargs=None):
+    """``adapt`` on the new cup, and the simulations it ran (not found in the cache)."""
+    policy, data, theta = collection
+    before = runner.n_executed
+    out = adapt(policy, theta, data=data, runner=runner, env_id=ENV_ID, object=NEW, env_kwargs=env_kwargs,
+                env_module="sst_toy_env", config=config)
+    return out, runner.n_executed - before
+
+
+def test_adapt_starts_from_sst_refits_on_all_data_and_resumes_from_the_cache(runner, collection) -> None:
+    policy, data, theta = collection
+    before = policy.cost_model.all_count
+    config = AdaptationConfig(trials=5, acquisition=FAST, seed=1)
+    out, executed = run_adaptation(runner, collection, config=config)
+    trials = out.trials
+    assert executed == 5 and len(trials) == 5
+    assert trials.source == ["transfer"] + ["ucb"] * 4 and trials.rounds == [0, 1, 2, 3, 4]
+    # the first trial is SST's transfer, every trial stays in the object's box and was executed on it
+    assert torch.equal(trials.psi[0], policy.act_latent(theta))
+    assert ((trials.psi >= PSI_BOUNDS[0]) & (trials.psi <= PSI_BOUNDS[1])).all()
+    assert trials.objects == [NEW] * 5 and torch.equal(trials.theta, theta.expand(5, -1))
+    for p, c in zip(trials.psi, trials.cost):
+        assert c.item() == pytest.approx(toy_cost(NEW, p.numpy()), abs=1e-5)
+    assert len(set(trials.seeds)) == 5 and not set(trials.seeds) & set(data.seeds)
+    # the collection's model is left as it was; the adapted one holds the collection and the trials
+    assert policy.cost_model.all_count == before == len(data)
+    assert out.model.all_count == len(data) + 5 and out.policy.cost_model is out.model
+    assert torch.equal(out.model.all_data[0][len(data):, -6:], trials.psi)
+    # the recommendation: the trial the adapted model scores best
+    with torch.no_grad():
+        scores = out.policy.score(theta, trials.psi)
+    assert out.best_index == int(scores.argmin()) and torch.equal(out.best_psi, trials.psi[out.best_index])
+    assert out.best_score == pytest.approx(float(scores.min()))
+    assert not out.stopped_early
+    # the trials taught the model the new cup: its prediction there moved to what was simulated
+    with torch.no_grad():
+        was, _ = policy.cost_model.predict(theta, trials.psi)
+        now, _ = out.model.predict(theta, trials.psi)
+    assert (now - trials.cost).abs().mean() < (was - trials.cost).abs().mean()
+    # run again on the same cache: the same trials, none simulated twice
+    again, executed = run_adaptation(runner, collection, config=config)
+    assert executed == 0 and torch.equal(again.trials.psi, trials.psi) and again.best_index == out.best_index
+    summary = out.summary()
+    assert summary["cost"] == pytest.approx(trials.cost.tolist()) and summary["best_index"] == out.best_index
+
+
+def test_adapt_stops_at_the_target_and_runs_batches(runner, collection) -> None:
+    # every toy cost is at most 1: the transfer reaches the target, and nothing more runs
+    out, executed = run_adaptation(runner, collection,
+                                   config=AdaptationConfig(trials=4, target=1.0, acquisition=FAST, seed=2))
+    assert executed == 1 and len(out.trials) == 1 and out.stopped_early and out.best_index == 0
+    # q = 2 per UCB round, the last one cut to the trials left
+    out, executed = run_adaptation(runner, collection,
+                                   config=AdaptationConfig(trials=4, acquisition=replace(FAST, batch=2), seed=3))
+    assert executed == 4 and out.trials.rounds == [0, 1, 1, 2]
+    assert not torch.equal(out.trials.psi[1], out.trials.psi[2])
+
+
+def test_adapt_does_not_recommend_a_failed_trial(runner, collection) -> None:
+    policy, data, _ = collection
+    # the env raises wherever x1 > 0: those trials fail (NaN, left out of the fit) and are not recommended
+    with pytest.warns(DroppedDataWarning, match="simulated failure") as caught:
+        out, _ = run_adaptation(runner, collection, env_kwargs={"raise_above_x": 0.0},
+                                config=AdaptationConfig(trials=4, acquisition=FAST, seed=4))
+    failed = [not math.isfinite(c) for c in out.trials.cost.tolist()]
+    assert failed == [bool(p[0] > 0) for p in out.trials.psi]
+    assert any(failed) and not all(failed)
+    assert not failed[out.best_index]
+    assert out.summary()["left_out"] == failed
+    # each failed trial named once, in the round it ran
+    named = [w for w in caught if issubclass(w.category, DroppedDataWarning)]
+    assert len(named) == sum(failed) and all("Adaptation trial" in str(w.message) for w in named)
+    assert out.model.all_count == len(data) + 4 and out.model.num_data == len(data) + 4 - sum(failed)
+    # where x1 < 0 the env flags the simulation anomalous (cost 14): fitted at the worst
+    # valid cost, named, and not recommended either
+    with pytest.warns(ImputedDataWarning, match="flagged anomalous") as caught:
+        out, _ = run_adaptation(runner, collection, env_kwargs={"anomaly_below_x": 0.0},
+                                config=AdaptationConfig(trials=4, acquisition=FAST, seed=5))
+    flagged = [bool(p[0] < 0) for p in out.trials.psi]
+    assert out.trials.anomaly == flagged and any(flagged) and not all(flagged)
+    assert out.summary()["left_out"] == flagged and not flagged[out.best_index]
+    assert out.model.num_data == len(data) + 4  # (in the fit, at the worst valid cost)
+    assert len([w for w in caught if issubclass(w.category, ImputedDataWarning)]) == sum(flagged)
+
+
+def test_adapt_refuses_bad_input(runner, collection) -> None:
+    policy, data, theta = collection
+    for bad, match in (
+        (dict(trials=0), "trials=0"), (dict(trials=True), "trials"), (dict(target=math.nan), "target=nan"),
+        (dict(seed=-1), "seed=-1"), (dict(acquisition={"beta": 2.0}), "AcquisitionConfig"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            AdaptationConfig(**bad)
+    before = runner.n_executed
+    kw = dict(runner=runner, env_id=ENV_ID, object=NEW, env_module="sst_toy_env")
+    with pytest.raises(InputDataError, match="theta"):
+        adapt(policy, torch.zeros(3, dtype=D), data=data, **kw)
+    with pytest.raises(InputDataError, match="no executions"):
+        adapt(policy, theta, data=Dataset(), **kw)
+    wrong = replace(data, theta=torch.zeros(len(data), 3, dtype=D))
+    with pytest.raises(InputDataError, match="3-d latents"):
+        adapt(policy, theta, data=wrong, **kw)
+    with pytest.raises(ConfigError, match="AdaptationConfig"):
+        adapt(policy, theta, data=data, config={"trials": 3}, **kw)
+    assert runner.n_executed == before  # (refused before anything ran)
