@@ -1,0 +1,175 @@
+"""Transfer, then adapt, to every catalogue object a collection did not train on: a table.
+
+For each object (default: every catalogue object that is not a policy object of the
+dataset), runs ``transfer.py --adapt N`` (SST's one-shot choice, the baselines, and
+``N`` trials on the object, the first SST's choice and the others by UCB with the cost
+model refitted after each) and tabulates each method's mean cost over the
+``--executions`` reset seeds, with the successes (a cost at most the task's
+demonstration bound: pour 0.1, scoop 0.05) and the trials' costs. Every simulation goes
+through the runner and the collection's cache, so a rerun resumes; each object's whole
+report is written beside the JSON (``<json stem>/<object>.json``).
+
+    python scripts/collect.py --task pour --output runs/pour.pt
+    python scripts/adapt_catalogue.py --task pour --dataset runs/pour.pt --json runs/adapt_pour.json
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from _cli import (
+    check_at_least,
+    check_output_paths,
+    load_dataset,
+    parse_dataclass_args,
+    parse_names,
+    provenance,
+    task_env_id,
+)
+
+from sst_torch.atomic import atomic_json_dump
+
+#: The methods of the table, in its order (WARP: pooled over the canonical object's warped demonstrations).
+COLUMNS = ("SST", "SST adapted", "WARP", "R", "demonstrations")
+
+
+@dataclass
+class Args:
+    dataset: str | None = None
+    """A dataset saved by scripts/collect.py --output (its cost model and shape space beside it)."""
+    task: str = "pour"
+    """The skill the dataset was collected on: "pour" or "scoop"."""
+    objects: str | None = None
+    """Comma-separated catalogue objects (default: every one that is not a policy object of the dataset)."""
+    adapt: int = 10
+    """Trials on each object (the first SST's choice)."""
+    executions: int = 10
+    """Executions of each method's control, on reset seeds --seed, --seed + 1, ..."""
+    seed: int = 0
+    """transfer.py's --seed: SST's samples, the resets, R's picks and the trials' seeds."""
+    json: str | None = None
+    """Write the table's JSON here, and each object's report in a folder beside it named after its stem."""
+    cache_dir: str | None = None
+    """The runner's cache; default: the collection's (<dataset stem>_cache)."""
+    workers: int | None = None
+    """Simulation processes (default: one per core)."""
+    no_progress: bool = False
+    """Hide the progress bars."""
+    quick: bool = False
+    """Tiny run for the tests: the first object only, 2 trials and 1 execution."""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """The arguments, checked before anything is read or simulated."""
+    args = parse_dataclass_args(Args, __doc__, argv)
+    if not args.dataset:
+        raise SystemExit("--dataset is required (see --help).")
+    task_env_id(args.task)
+    if args.quick:
+        args.adapt, args.executions = 2, 1
+    check_at_least(args, {"adapt": 1, "executions": 1}, seed="seed")
+    check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
+    return args
+
+
+def objects_to_adapt(args: Args, env_id: str, policy_objects: list[str]) -> list[str]:
+    """``--objects``, or every catalogue object outside the policy set, checked against the catalogue."""
+    import gymnasium
+
+    import envs  # noqa: F401  (registers the ids)
+
+    env = gymnasium.make(env_id)
+    try:
+        catalogue = list(env.unwrapped.objects)
+    finally:
+        env.close()
+    if args.objects is None:
+        names = [o for o in catalogue if o not in policy_objects]
+        if not names:
+            raise SystemExit(f"--dataset {args.dataset} trained on every catalogue object; name some with --objects.")
+    else:
+        names = parse_names(args.objects, "objects")
+        unknown = [o for o in names if o not in catalogue]
+        if unknown:
+            raise SystemExit(f"--objects {unknown} are not in the catalogue of {env_id}: {catalogue}")
+    return names[:1] if args.quick else names
+
+
+def row(report: dict, bound: float) -> dict:
+    """One object's figures: each method's mean cost and successes (WARP's and the
+    demonstrations' pooled over their controls; None where it has none), and the trials."""
+    methods = report["methods"]
+
+    def pooled(names: list[str]) -> dict | None:
+        costs = [c for m in names for c in methods[m]["costs"]]
+        if not costs:
+            return None
+        valid = [c for c in costs if c is not None]  # (None: failed, or flagged anomalous)
+        return {"mean_cost": sum(valid) / len(valid) if valid else None,
+                "successes": sum(c <= bound for c in valid), "executions": len(costs)}
+
+    out = {m: pooled([m] if m in methods else []) for m in ("SST", "SST adapted", "R")}
+    out["WARP"] = pooled([m for m in methods if m.startswith("WARP ")])
+    out["demonstrations"] = pooled([m for m in methods if m.startswith("demonstration ")])
+    trials = report["adaptation"]
+    good = [not left and c <= bound for c, left in zip(trials["cost"], trials["left_out"])]
+    out["trials"] = {"cost": trials["cost"], "left_out": trials["left_out"], "best_index": trials["best_index"],
+                     "successes": sum(good), "first_success": good.index(True) if any(good) else None}
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    started = provenance()
+    env_id = task_env_id(args.task)
+    data = load_dataset(args.dataset, "dataset", env_id=env_id)
+    names = objects_to_adapt(args, env_id, list(dict.fromkeys(data.objects)))
+
+    import transfer
+
+    from envs.demos import BOUNDS
+
+    bound = BOUNDS[args.task]
+    folder = Path(args.json).with_suffix("") if args.json else None
+    rows = {}
+    for name in names:
+        argv_one = ["--task", args.task, "--dataset", args.dataset, "--object", name, "--adapt", str(args.adapt),
+                    "--executions", str(args.executions), "--seed", str(args.seed)]
+        argv_one += ["--cache-dir", args.cache_dir] if args.cache_dir else []
+        argv_one += ["--workers", str(args.workers)] if args.workers else []
+        argv_one += ["--no-progress"] if args.no_progress else []
+        argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
+        if folder:
+            folder.mkdir(parents=True, exist_ok=True)
+        print(f"--- {name}", flush=True)
+        rows[name] = row(transfer.main(argv_one), bound)
+
+    def cell(r: dict | None) -> str:
+        if r is None or r["mean_cost"] is None:
+            return "-"
+        return f"{r['mean_cost']:.3f} ({r['successes']}/{r['executions']})"
+
+    print(f"\nmean cost (successes / executions; a success costs at most {bound}) of each method:\n")
+    print(f"| object | {' | '.join(COLUMNS)} | trials' costs |")
+    print("|---" * (len(COLUMNS) + 2) + "|")
+    for name, r in rows.items():
+        # (a trial that failed or that the env flagged anomalous, left out of the figures: "-")
+        trials = ", ".join("-" if left else f"{c:.2f}" for c, left in zip(r["trials"]["cost"], r["trials"]["left_out"]))
+        print(f"| `{name}` | {' | '.join(cell(r[c]) for c in COLUMNS)} | {trials} |")
+    means = {}
+    for c in COLUMNS:
+        values = [r[c]["mean_cost"] for r in rows.values() if r[c] is not None and r[c]["mean_cost"] is not None]
+        means[c] = sum(values) / len(values) if values else math.nan
+    print("| mean over the objects | " + " | ".join(f"{means[c]:.3f}" for c in COLUMNS) + " | |")
+    report = {"task": args.task, "env_id": env_id, "dataset": args.dataset, "adapt": args.adapt,
+              "executions": args.executions, "seed": args.seed, "success_bound": bound, "objects": rows,
+              "mean_cost": means, "provenance": started}
+    if args.json:
+        atomic_json_dump(report, args.json)
+    return report
+
+
+if __name__ == "__main__":
+    main()

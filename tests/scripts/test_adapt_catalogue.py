@@ -1,0 +1,60 @@
+"""``scripts/adapt_catalogue.py``: transfer and adaptation tabulated over the catalogue (``--quick``)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, run_script, quick_pour_collection) -> None:
+    from envs.demos import BOUNDS
+    from sst_torch.acquisition import Dataset
+
+    source, _ = quick_pour_collection
+    out = tmp_path / "adapt.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "adapt_catalogue.py"), "--task", "pour", "--dataset", str(source),
+         "--quick", "--json", str(out), "--cache-dir", str(tmp_path / "runs"), "--no-progress"],
+        cwd=ROOT, timeout=300, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(out.read_text())
+    # --quick: the first catalogue cup outside the collection's policy cups, 2 trials, 1 execution
+    policy = Dataset.load(source).config["objects"]
+    (name,) = report["objects"]
+    assert name not in policy and report["adapt"] == 2 and report["executions"] == 1
+    assert report["success_bound"] == BOUNDS["pour"] == 0.1
+    # each cell is the object's transfer report, summarised
+    full = json.loads((tmp_path / "adapt" / f"{name}.json").read_text())
+    row = report["objects"][name]
+    for method in ("SST", "SST adapted", "R"):
+        costs = full["methods"][method]["costs"]
+        assert row[method]["executions"] == len(costs) == 1
+        assert row[method]["mean_cost"] == pytest.approx(costs[0])
+        assert row[method]["successes"] == int(costs[0] <= 0.1)
+    warp = [c for m, r in full["methods"].items() if m.startswith("WARP ") for c in r["costs"]]
+    assert row["WARP"]["executions"] == len(warp) == 2 and row["WARP"]["mean_cost"] == pytest.approx(sum(warp) / 2)
+    assert row["trials"]["cost"] == full["adaptation"]["cost"] and len(row["trials"]["cost"]) == 2
+    assert row["trials"]["best_index"] == full["adaptation"]["best_index"]
+    assert report["mean_cost"]["SST adapted"] == pytest.approx(row["SST adapted"]["mean_cost"])
+    assert "| object | SST | SST adapted | WARP | R | demonstrations |" in proc.stdout
+    assert report["provenance"]["versions"]["botorch"]
+
+    # bad input: named, before anything is simulated
+    cases = [
+        ([], "--dataset is required"),
+        (["--dataset", str(source), "--adapt", "0"], "--adapt must be at least 1"),
+        (["--dataset", str(source), "--task", "stir"], "--task 'stir' is unknown"),
+        (["--dataset", str(tmp_path / "none.pt")], "--dataset"),
+        (["--dataset", str(source), "--objects", "cup_tulip,cup_nope"], "['cup_nope'] are not in the catalogue"),
+        (["--dataset", str(source), "--objects", "cup_tulip,cup_tulip"], "lists 'cup_tulip' twice"),
+        (["--dataset", str(source), "--task", "scoop"], "was collected on sst/Pour-v1"),
+    ]
+    for argv, message in cases:
+        proc = run_script("adapt_catalogue", *argv)
+        assert proc.returncode != 0 and message in proc.stderr, (argv, proc.stderr[-2000:])
