@@ -49,6 +49,8 @@ class Args:
     """Executions of each method's control, on reset seeds --seed, --seed + 1, ..."""
     seed: int = 0
     """transfer.py's --seed: SST's samples, the resets, R's picks and the trials' seeds."""
+    proposals: str = "ucb"
+    """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
     json: str | None = None
     """Write the table's JSON here, and each object's report in a folder beside it named after its stem."""
     cache_dir: str | None = None
@@ -70,6 +72,10 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if args.quick:
         args.adapt, args.executions = 2, 1
     check_at_least(args, {"adapt": 1, "executions": 1}, seed="seed")
+    from sst_torch.adaptation import PROPOSALS
+
+    if args.proposals not in PROPOSALS:
+        raise SystemExit(f"--proposals {args.proposals!r} is unknown; use one of {list(PROPOSALS)}")
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     return args
 
@@ -136,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
     rows = {}
     for name in names:
         argv_one = ["--task", args.task, "--dataset", args.dataset, "--object", name, "--adapt", str(args.adapt),
-                    "--executions", str(args.executions), "--seed", str(args.seed)]
+                    "--executions", str(args.executions), "--seed", str(args.seed), "--adapt-proposals", args.proposals]
         argv_one += ["--cache-dir", args.cache_dir] if args.cache_dir else []
         argv_one += ["--workers", str(args.workers)] if args.workers else []
         argv_one += ["--no-progress"] if args.no_progress else []
@@ -164,6 +170,7 @@ def main(argv: list[str] | None = None) -> dict:
         means[c] = sum(values) / len(values) if values else math.nan
     print("| mean over the objects | " + " | ".join(f"{means[c]:.3f}" for c in COLUMNS) + " | |")
     report = {"task": args.task, "env_id": env_id, "dataset": args.dataset, "adapt": args.adapt,
+              "proposals": args.proposals,
               "executions": args.executions, "seed": args.seed, "success_bound": bound, "objects": rows,
               "mean_cost": means, "provenance": started}
     if args.json:

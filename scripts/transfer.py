@@ -84,6 +84,8 @@ class Args:
     """The adaptation's UCB beta (default: the collection's)."""
     adapt_target: float | None = None
     """Stop adapting after a trial whose cost is at most this (default: run every trial)."""
+    adapt_proposals: str = "ucb"
+    """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
     seed: int = 0
     """Seed of SST's samples, of the cloud's reset, of the first execution's reset, of R's picks of
     one demonstration per policy object and of the adaptation's trials."""
@@ -120,9 +122,14 @@ def parse_args(argv: list[str] | None = None) -> Args:
         mesh_spec_of(args)  # (the file is there and readable by suffix: checked before the dataset is read)
     check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0, "adapt": 0},
                    seed="seed")
-    if not args.adapt and (args.adapt_beta is not None or args.adapt_target is not None):
-        raise SystemExit("--adapt-beta and --adapt-target apply with --adapt N (N >= 1 trials); "
+    if not args.adapt and (args.adapt_beta is not None or args.adapt_target is not None
+                           or args.adapt_proposals != "ucb"):
+        raise SystemExit("--adapt-beta, --adapt-target and --adapt-proposals apply with --adapt N (N >= 1 trials); "
                          f"got --adapt {args.adapt}")
+    from sst_torch.adaptation import PROPOSALS
+
+    if args.adapt_proposals not in PROPOSALS:
+        raise SystemExit(f"--adapt-proposals {args.adapt_proposals!r} is unknown; use one of {list(PROPOSALS)}")
     if args.adapt_beta is not None and not (math.isfinite(args.adapt_beta) and args.adapt_beta >= 0):
         raise SystemExit(f"--adapt-beta must be a finite number >= 0 (UCB's beta; 2 by default); got {args.adapt_beta}")
     if args.adapt_target is not None and not math.isfinite(args.adapt_target):
@@ -289,7 +296,8 @@ def adaptation_config(args: Args, data):
                                        if f.name in recorded})
     if args.adapt_beta is not None:
         acquisition = replace(acquisition, beta=args.adapt_beta)
-    return AdaptationConfig(trials=args.adapt, acquisition=acquisition, target=args.adapt_target, seed=args.seed)
+    return AdaptationConfig(trials=args.adapt, acquisition=acquisition, target=args.adapt_target, seed=args.seed,
+                            proposals=args.adapt_proposals)
 
 
 def collection_seed(data) -> int:

@@ -9,7 +9,8 @@ is SST's choice, every later one is proposed by BoTorch UCB with the object's ``
 fixed (:func:`~sst_torch.acquisition.propose_controls`), and after every round the cost
 model is refitted on the collection's executions plus the trials. It recommends the
 executed control that the last model scores best (``mu + kappa * sigma``), so it only
-recommends a control it has seen work or fail.
+recommends a control it has seen work or fail. ``proposals="random"`` draws the later
+trials uniformly in the box instead: the ablation of UCB's proposals.
 
 Example:
     >>> adaptation = adapt(policy, theta, data=data, runner=runner, env_id="sst/Pour-v1",
@@ -42,12 +43,14 @@ from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning
 from sst_torch.policies.sst import SSTPolicy, _as_latent
 from sst_torch.runner import Job, Runner
 
-__all__ = ["Adaptation", "AdaptationConfig", "adapt"]
+__all__ = ["PROPOSALS", "Adaptation", "AdaptationConfig", "adapt"]
 
 DTYPE = torch.float64
 #: The tag of the adaptation's seeds in :func:`~sst_torch.acquisition.derive_seed` (the
 #: protocol's are 3, 5, 7 and 11), so its env seeds differ from an evaluation's.
 _SEED_TAG = 13
+#: How :func:`adapt` proposes the trials after the first (:attr:`AdaptationConfig.proposals`).
+PROPOSALS = ("ucb", "random")
 
 
 @dataclass(frozen=True)
@@ -61,12 +64,17 @@ class AdaptationConfig:
         target: Stop after the first round in which a trial's valid cost is at most
             this (a success: e.g. the task's success threshold); None: run every trial.
         seed: Seed of the trials' env resets and of the acquisition optimiser.
+        proposals: How the trials after the first are chosen: ``"ucb"`` (default) or
+            ``"random"``, uniform random controls in the object's box (seeded), ``q``
+            per round, with the same refits and the same recommendation: the ablation
+            that shows what the cost model's proposals add to trying controls at random.
     """
 
     trials: int = 10
     acquisition: AcquisitionConfig = field(default_factory=AcquisitionConfig)
     target: float | None = None
     seed: int = 0
+    proposals: str = "ucb"
 
     def __post_init__(self) -> None:
         normalise_numbers(self)
@@ -78,6 +86,8 @@ class AdaptationConfig:
             raise ConfigError(f"target={self.target!r} must be a finite cost or None (run every trial).")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed={self.seed!r} must be an integer >= 0.")
+        if self.proposals not in PROPOSALS:
+            raise ConfigError(f"proposals={self.proposals!r} is unknown; use one of {list(PROPOSALS)}.")
 
 
 @dataclass
@@ -86,7 +96,8 @@ class Adaptation:
 
     Attributes:
         trials: The trials as a :class:`~sst_torch.acquisition.Dataset` (source
-            ``"transfer"`` for the first, ``"ucb"`` for the others; rounds 0, 1, ...).
+            ``"transfer"`` for the first, ``"ucb"`` or ``"random"`` for the others;
+            rounds 0, 1, ...).
         model: The cost model refitted on the collection's executions and the trials.
         policy: The SST policy on that model (the same shape space, box and settings).
         best_index: The trial whose control the refitted model scores best, among those
@@ -211,9 +222,14 @@ def adapt(
         q = min(config.acquisition.batch, config.trials - len(trials))
         acq = config.acquisition if q == config.acquisition.batch else AcquisitionConfig(
             **{**asdict(config.acquisition), "batch": q})
-        psi = propose_controls(model, theta, config=acq, psi_bounds=policy.psi_bounds,
-                               seed=derive_seed(config.seed, _SEED_TAG, 0, round_index), step=len(trials))
-        run_round(psi, "ucb", round_index)
+        seed = derive_seed(config.seed, _SEED_TAG, 0, round_index)
+        if config.proposals == "ucb":
+            psi = propose_controls(model, theta, config=acq, psi_bounds=policy.psi_bounds, seed=seed, step=len(trials))
+        else:
+            lo, hi = policy.psi_bounds
+            u = torch.rand(q, lo.shape[0], generator=torch.Generator().manual_seed(seed), dtype=DTYPE)
+            psi = lo + u * (hi - lo)
+        run_round(psi, config.proposals, round_index)
         round_index += 1
     with torch.no_grad():
         scores = adapted.score(theta, trials.psi)

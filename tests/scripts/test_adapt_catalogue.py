@@ -12,7 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, run_script, quick_pour_collection) -> None:
+def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, run_script,
+                                                              quick_pour_collection) -> None:
     from envs.demos import BOUNDS
     from sst_torch.acquisition import Dataset
 
@@ -54,6 +55,7 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
         (["--dataset", str(source), "--objects", "cup_tulip,cup_nope"], "['cup_nope'] are not in the catalogue"),
         (["--dataset", str(source), "--objects", "cup_tulip,cup_tulip"], "lists 'cup_tulip' twice"),
         (["--dataset", str(source), "--task", "scoop"], "was collected on sst/Pour-v1"),
+        (["--dataset", str(source), "--proposals", "grid"], "--proposals 'grid' is unknown"),
     ]
     for argv, message in cases:
         proc = run_script("adapt_catalogue", *argv)

@@ -206,6 +206,9 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
          "--adapt-beta must be a finite number >= 0"),
         (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapt-target", "nan"],
          "--adapt-target must be a finite cost"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt-proposals", "random"], "apply with --adapt N"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapt-proposals", "grid"],
+         "--adapt-proposals 'grid' is unknown"),
     ]
     for argv, message in cases:
         proc = run_script("transfer", *argv)

@@ -120,6 +120,15 @@ def test_adapt_stops_at_the_target_and_runs_batches(runner, collection) -> None:
                                    config=AdaptationConfig(trials=4, acquisition=replace(FAST, batch=2), seed=3))
     assert executed == 4 and out.trials.rounds == [0, 1, 1, 2]
     assert not torch.equal(out.trials.psi[1], out.trials.psi[2])
+    # the ablation: the later trials drawn uniformly in the box, seeded, refitted and recommended alike
+    config = AdaptationConfig(trials=3, acquisition=FAST, seed=3, proposals="random")
+    out, executed = run_adaptation(runner, collection, config=config)
+    again, _ = run_adaptation(runner, collection, config=config)
+    assert executed == 2 and out.trials.source == ["transfer", "random", "random"]  # (the transfer: cached above)
+    assert torch.equal(again.trials.psi, out.trials.psi) and out.model.all_count == len(collection[1]) + 3
+    assert ((out.trials.psi >= PSI_BOUNDS[0]) & (out.trials.psi <= PSI_BOUNDS[1])).all()
+    ucb, _ = run_adaptation(runner, collection, config=replace(config, proposals="ucb"))
+    assert torch.equal(ucb.trials.psi[0], out.trials.psi[0]) and not torch.equal(ucb.trials.psi[1:], out.trials.psi[1:])
 
 
 def test_adapt_does_not_recommend_a_failed_trial(runner, collection) -> None:
@@ -154,6 +163,7 @@ def test_adapt_refuses_bad_input(runner, collection) -> None:
     for bad, match in (
         (dict(trials=0), "trials=0"), (dict(trials=True), "trials"), (dict(target=math.nan), "target=nan"),
         (dict(seed=-1), "seed=-1"), (dict(acquisition={"beta": 2.0}), "AcquisitionConfig"),
+        (dict(proposals="sobol"), "proposals='sobol' is unknown"),
     ):
         with pytest.raises(ConfigError, match=match):
             AdaptationConfig(**bad)
