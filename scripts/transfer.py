@@ -12,7 +12,10 @@ regression from the policy objects' latents to one demonstration each, picked wi
 too, for reference. ``--mesh`` transfers to your own object, a mesh file, instead of a
 catalogue object (the runner's jobs carry it as a spec with the file's hash, so its
 cache stays apart from any other file's). ``--candidates K`` executes SST's K
-spread-apart candidates too (``SSTPolicy.propose``). ``--policy-out`` saves the policy
+spread-apart candidates too (``SSTPolicy.propose``). ``--adapt N`` then adapts to the
+object (``sst_torch.adaptation.adapt``: N trials on it, SST's choice and then UCB, the
+cost model refitted after each) and executes the trial the refitted model scores best
+as "SST adapted". ``--policy-out`` saves the policy
 as one file (``SSTPolicy.load``), ``--png`` a strip of rendered frames of the first
 execution.
 
@@ -390,7 +393,7 @@ def main(argv: list[str] | None = None) -> dict:
         with torch.no_grad():  # what the adapted model predicts at its recommendation
             mean, std = adaptation.model.predict(theta, adaptation.best_psi)
         report["adaptation"] = adaptation.summary() | {
-            "config": asdict(adaptation_config(args, data)),
+            "config": adaptation.trials.config["adaptation"],
             "predicted_best": {"mean": float(mean), "std": float(std)},
         }
     if args.png:

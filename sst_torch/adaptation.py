@@ -21,16 +21,19 @@ Example:
 The trials go through the :class:`~sst_torch.runner.Runner`, so with its cache an
 interrupted adaptation resumes: the fits are deterministic given the data (and, with
 ``warm_start``, given the same starting model), so a rerun proposes the same controls
-and finds their results in the cache.
+and finds their results in the cache. The runner does not cache a failed simulation,
+so a rerun simulates a failed trial again (and, where it now succeeds, goes on from a
+different model).
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 import warnings
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import torch
@@ -46,9 +49,10 @@ from sst_torch.runner import Job, Runner
 __all__ = ["PROPOSALS", "Adaptation", "AdaptationConfig", "adapt"]
 
 DTYPE = torch.float64
-#: The tag of the adaptation's seeds in :func:`~sst_torch.acquisition.derive_seed` (the
-#: protocol's are 3, 5, 7 and 11), so its env seeds differ from an evaluation's.
-_SEED_TAG = 13
+#: The tag of the adaptation's seeds, the last part of each
+#: :func:`~sst_torch.acquisition.derive_seed` (the protocol's are 3, 5, 7 and 11, model
+#: selection's 13, 17 and 19), so that they differ from every other seed of the project.
+_SEED_TAG = 23
 #: How :func:`adapt` proposes the trials after the first (:attr:`AdaptationConfig.proposals`).
 PROPOSALS = ("ucb", "random")
 
@@ -101,8 +105,9 @@ class Adaptation:
         model: The cost model refitted on the collection's executions and the trials.
         policy: The SST policy on that model (the same shape space, box and settings).
         best_index: The trial whose control the refitted model scores best, among those
-            with a valid cost (among all where none has one).
-        best_psi: That trial's control, the recommendation.
+            with a valid cost (among all where none has one; where every trial failed in
+            the runner, :func:`adapt` raises ``InputDataError`` instead).
+        best_psi: That trial's control, the recommendation: a `6` float64 tensor.
         best_score: Its score ``mu + kappa * sigma`` under :attr:`model`.
         stopped_early: Whether ``target`` was reached before the last trial.
     """
@@ -177,6 +182,12 @@ def adapt(
             f"data holds {data.theta.shape[1]}-d latents but the cost model takes k={k}; "
             "give the dataset the model was fitted on."
         )
+    if policy.cost_model.all_count != len(data):
+        raise InputDataError(
+            f"data holds {len(data)} executions but the policy's cost model was fitted on "
+            f"{policy.cost_model.all_count}; give the dataset the model was fitted on (the refits replace "
+            "the model's data with data and the trials)."
+        )
     model = copy.deepcopy(policy.cost_model)
     adapted = SSTPolicy(shape_space=policy.shape_space, cost_model=model, psi_bounds=policy.psi_bounds,
                         config=policy.config)
@@ -185,7 +196,8 @@ def adapt(
     kwargs = dict(env_kwargs or {})
 
     def run_round(psi: Tensor, source: str, round_index: int) -> None:
-        seeds = [derive_seed(config.seed, _SEED_TAG, len(trials) + j + 1) for j in range(psi.shape[0])]
+        # (four parts, so that numpy's padding of shorter entropy cannot make it a collection's job_seed)
+        seeds = [derive_seed(config.seed, len(trials) + j + 1, 0, _SEED_TAG) for j in range(psi.shape[0])]
         jobs = [Job(env_id, object, tuple(float(v) for v in p.tolist()), seed=s, env_kwargs=kwargs,
                     env_module=env_module) for p, s in zip(psi, seeds)]
         results = runner.run(jobs)
@@ -217,12 +229,13 @@ def adapt(
         return config.target is not None and bool((valid[torch.isfinite(valid)] <= config.target).any())
 
     run_round(policy.act_latent(theta).reshape(1, -1), "transfer", 0)
+    # the proposals' seeds take the object's name too, so that random trials differ between objects
+    code = int.from_bytes(hashlib.sha256(object.encode()).digest()[:4], "big") >> 1
     round_index = 1
     while len(trials) < config.trials and not reached():
         q = min(config.acquisition.batch, config.trials - len(trials))
-        acq = config.acquisition if q == config.acquisition.batch else AcquisitionConfig(
-            **{**asdict(config.acquisition), "batch": q})
-        seed = derive_seed(config.seed, _SEED_TAG, 0, round_index)
+        acq = replace(config.acquisition, batch=q)
+        seed = derive_seed(config.seed, round_index, code, _SEED_TAG)
         if config.proposals == "ucb":
             psi = propose_controls(model, theta, config=acq, psi_bounds=policy.psi_bounds, seed=seed, step=len(trials))
         else:
@@ -231,11 +244,17 @@ def adapt(
             psi = lo + u * (hi - lo)
         run_round(psi, config.proposals, round_index)
         round_index += 1
+    if all(trials.errors):
+        raise InputDataError(
+            f"Every one of the {len(trials)} trials on {object!r} in {env_id} (module {env_module}) failed, so there "
+            f"is nothing to recommend. The first failure: {trials.errors[0].splitlines()[0][:500]} Check the env "
+            "id, the object's name and env_kwargs (a mesh's spec in env_kwargs['objects'])."
+        )
     with torch.no_grad():
         scores = adapted.score(theta, trials.psi)
     # recommended among the trials that gave a valid cost: a failed or anomalous one is
     # not (the model may score it well, having left it out or imputed it); where none
-    # did, among all
+    # did (all anomalous, or failed), among all
     valid = torch.isfinite(trials.valid_cost)
     scores = torch.where(valid, scores, torch.full_like(scores, math.inf)) if valid.any() else scores
     best = int(scores.argmin())

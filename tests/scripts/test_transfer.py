@@ -170,7 +170,9 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     assert adaptation["config"]["acquisition"]["beta"] == 2.0 and adaptation["config"]["trials"] == 3
     best = adaptation["psi"][adaptation["best_index"]]
     assert report["methods"]["SST adapted"]["psi"] == adaptation["best_psi"] == best
-    assert not set(adaptation["seeds"]) & set(report["seeds"])  # (trials apart from the scored executions)
+    from sst_torch.acquisition import derive_seed
+
+    assert adaptation["seeds"] == [derive_seed(0, t, 0, 23) for t in (1, 2, 3)]  # (--seed 0; the adaptation's own tag)
     # (SST's, WARP's two and R's controls on two seeds, the 3 trials and the adapted
     # control on two seeds unless it is SST's, cached under the mesh's job keys)
     assert len(list((tmp_path / "runs").rglob("*.json"))) == 8 + 3 + (2 if adaptation["best_index"] else 0)

@@ -17,7 +17,14 @@ if str(HERE) not in sys.path:
 
 from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv, toy_cost  # noqa: E402
 
-from sst_torch.acquisition import AcquisitionConfig, CollectionConfig, Dataset, collect  # noqa: E402
+from sst_torch.acquisition import (  # noqa: E402
+    AcquisitionConfig,
+    CollectionConfig,
+    Dataset,
+    collect,
+    derive_seed,
+    job_seed,
+)
 from sst_torch.adaptation import AdaptationConfig, adapt  # noqa: E402
 from sst_torch.cost_model import CostModelConfig, latent_bounds  # noqa: E402
 from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError  # noqa: E402
@@ -87,7 +94,9 @@ def test_adapt_starts_from_sst_refits_on_all_data_and_resumes_from_the_cache(run
     assert trials.objects == [NEW] * 5 and torch.equal(trials.theta, theta.expand(5, -1))
     for p, c in zip(trials.psi, trials.cost):
         assert c.item() == pytest.approx(toy_cost(NEW, p.numpy()), abs=1e-5)
-    assert len(set(trials.seeds)) == 5 and not set(trials.seeds) & set(data.seeds)
+    # the trials' env seeds: the adaptation's own (tag 23, last), never a collection's job_seed
+    assert trials.seeds == [derive_seed(1, t, 0, 23) for t in range(1, 6)]
+    assert not set(trials.seeds) & {job_seed(1, i, e) for i in range(30) for e in range(100)}
     # the collection's model is left as it was; the adapted one holds the collection and the trials
     assert policy.cost_model.all_count == before == len(data)
     assert out.model.all_count == len(data) + 5 and out.policy.cost_model is out.model
@@ -176,6 +185,15 @@ def test_adapt_refuses_bad_input(runner, collection) -> None:
     wrong = replace(data, theta=torch.zeros(len(data), 3, dtype=D))
     with pytest.raises(InputDataError, match="3-d latents"):
         adapt(policy, theta, data=wrong, **kw)
+    fewer = Dataset(**{f: getattr(data, f)[:-1] for f in ("objects", "theta", "psi", "cost", "seeds", "source",
+                                                           "rounds", "errors", "anomaly")})
+    with pytest.raises(InputDataError, match=f"holds {len(data) - 1} executions but the policy's cost model"):
+        adapt(policy, theta, data=fewer, **kw)
     with pytest.raises(ConfigError, match="AdaptationConfig"):
         adapt(policy, theta, data=data, config={"trials": 3}, **kw)
     assert runner.n_executed == before  # (refused before anything ran)
+    # a mistyped object: every trial fails in the env, which ends in an error naming the first failure
+    message = "Every one of the 2 trials on 'cup_nope' in sst_test/ToyPour-v0 .* The first failure: "
+    with pytest.warns(DroppedDataWarning), pytest.raises(InputDataError, match=message):
+        adapt(policy, theta, data=data, config=AdaptationConfig(trials=2, acquisition=FAST),
+              **(kw | {"object": "cup_nope"}))
