@@ -361,8 +361,11 @@ def main(argv: list[str] | None = None) -> dict:
         if args.adapt:
             from sst_torch.adaptation import adapt
 
-            adaptation = adapt(policy, theta, data=data, runner=runner, env_id=env_id, object=name,
-                               env_kwargs=env_kwargs, config=adaptation_config(args, data))
+            try:
+                adaptation = adapt(policy, theta, data=data, runner=runner, env_id=env_id, object=name,
+                                   env_kwargs=env_kwargs, config=adaptation_config(args, data))
+            except InputDataError as exc:  # (every trial failed in the env)
+                raise SystemExit(f"--adapt {args.adapt}: {exc}") from None
             controls["SST adapted"] = adaptation.best_psi
         jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
                 for c in controls.values() for s in seeds]
