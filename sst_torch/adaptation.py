@@ -39,7 +39,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed, propose_controls
+from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed, model_costs, propose_controls
 from sst_torch.config_values import normalise_numbers
 from sst_torch.cost_model import CostModel
 from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
@@ -191,7 +191,6 @@ def adapt(
     model = copy.deepcopy(policy.cost_model)
     adapted = SSTPolicy(shape_space=policy.shape_space, cost_model=model, psi_bounds=policy.psi_bounds,
                         config=policy.config)
-    combined = copy.deepcopy(data)
     trials = Dataset(config={"adaptation": asdict(config), "object": object, "env_id": env_id})
     kwargs = dict(env_kwargs or {})
 
@@ -201,12 +200,13 @@ def adapt(
         jobs = [Job(env_id, object, tuple(float(v) for v in p.tolist()), seed=s, env_kwargs=kwargs,
                     env_module=env_module) for p, s in zip(psi, seeds)]
         results = runner.run(jobs)
-        for target in (trials, combined):
-            target.append(objects=[object] * len(jobs), theta=theta.expand(len(jobs), k), psi=psi, results=results,
-                          seeds=seeds, source=source, round_index=round_index)
+        trials.append(objects=[object] * len(jobs), theta=theta.expand(len(jobs), k), psi=psi, results=results,
+                      seeds=seeds, source=source, round_index=round_index)
+        # the collection's rows and the trials, anomalous ones at the worst valid cost of both (as Dataset.model_cost)
+        cost = model_costs(torch.cat([data.cost, trials.cost]), data.anomaly + trials.anomaly)
         with warnings.catch_warnings():  # (the fit names every left-out row on every refit; named here once)
             warnings.simplefilter("ignore", DroppedDataWarning)
-            model.fit(combined.theta, combined.psi, combined.model_cost)
+            model.fit(torch.cat([data.theta, trials.theta]), torch.cat([data.psi, trials.psi]), cost)
         failed = [len(trials) - len(jobs) + j for j, r in enumerate(results) if not math.isfinite(r.cost)]
         if failed:
             first = next((r.error for r in results if r.error), None)
