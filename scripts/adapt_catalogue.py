@@ -9,19 +9,29 @@ demonstration bound: pour 0.1, scoop 0.05) and the trials' costs. Every simulati
 through the runner and the collection's cache, so a rerun resumes; each object's whole
 report is written beside the JSON (``<json stem>/<object>.json``).
 
+``--sequential`` is continual transfer: each object starts from the collection adapted
+on the objects before it, in the order given (``transfer.py --adapted-out``, saved as
+``<json stem>/<object>_collection.pt``), so SST's one-shot choice on a later object
+uses the trials on the earlier ones too. The runner's cache stays the first
+collection's, so the rows of a sequential run repeat an independent one's up to the
+first object.
+
     python scripts/collect.py --task pour --output runs/pour.pt
     python scripts/adapt_catalogue.py --task pour --dataset runs/pour.pt --json runs/adapt_pour.json
+    python scripts/adapt_catalogue.py --task pour --dataset runs/pour.pt --sequential --json runs/adapt_pour_seq.json
 """
 
 from __future__ import annotations
 
 import math
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from _cli import (
     check_at_least,
     check_output_paths,
+    collection_cache_dir,
     load_dataset,
     parse_dataclass_args,
     parse_names,
@@ -51,6 +61,9 @@ class Args:
     """transfer.py's --seed: SST's samples, the resets, R's picks and the trials' seeds."""
     proposals: str = "ucb"
     """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
+    sequential: bool = False
+    """Continual transfer: each object starts from the collection adapted on the ones before it (default: each
+    starts from --dataset)."""
     json: str | None = None
     """Write the table's JSON here, and each object's report in a folder beside it named after its stem."""
     cache_dir: str | None = None
@@ -60,7 +73,7 @@ class Args:
     no_progress: bool = False
     """Hide the progress bars."""
     quick: bool = False
-    """Tiny run for the tests: the first object only, 2 trials and 1 execution."""
+    """Tiny run for the tests: 2 trials and 1 execution, on the first object only unless --objects names them."""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -100,7 +113,7 @@ def objects_to_adapt(args: Args, env_id: str, policy_objects: list[str]) -> list
         unknown = [o for o in names if o not in catalogue]
         if unknown:
             raise SystemExit(f"--objects {unknown} are not in the catalogue of {env_id}: {catalogue}")
-    return names[:1] if args.quick else names
+    return names[:1] if args.quick and args.objects is None else names
 
 
 def row(report: dict, bound: float) -> dict:
@@ -139,18 +152,30 @@ def main(argv: list[str] | None = None) -> dict:
 
     bound = BOUNDS[args.task]
     folder = Path(args.json).with_suffix("") if args.json else None
-    rows = {}
-    for name in names:
-        argv_one = ["--task", args.task, "--dataset", args.dataset, "--object", name, "--adapt", str(args.adapt),
-                    "--executions", str(args.executions), "--seed", str(args.seed), "--adapt-proposals", args.proposals]
-        argv_one += ["--cache-dir", args.cache_dir] if args.cache_dir else []
-        argv_one += ["--workers", str(args.workers)] if args.workers else []
-        argv_one += ["--no-progress"] if args.no_progress else []
-        argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
-        if folder:
-            folder.mkdir(parents=True, exist_ok=True)
-        print(f"--- {name}", flush=True)
-        rows[name] = row(transfer.main(argv_one), bound)
+    if folder:
+        folder.mkdir(parents=True, exist_ok=True)
+    # (--sequential without --json: the adapted collections in a folder removed at the end)
+    scratch = tempfile.TemporaryDirectory() if args.sequential and not folder else None
+    # one cache for every object: with --sequential, the first collection's, not each adapted one's
+    cache = args.cache_dir or str(collection_cache_dir(args.dataset))
+    rows, dataset, started_from = {}, args.dataset, {}
+    try:
+        for name in names:
+            argv_one = ["--task", args.task, "--dataset", dataset, "--object", name, "--adapt", str(args.adapt),
+                        "--executions", str(args.executions), "--seed", str(args.seed),
+                        "--adapt-proposals", args.proposals, "--cache-dir", cache]
+            argv_one += ["--workers", str(args.workers)] if args.workers else []
+            argv_one += ["--no-progress"] if args.no_progress else []
+            argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
+            adapted = Path(folder or scratch.name) / f"{name}_collection.pt" if args.sequential else None
+            argv_one += ["--adapted-out", str(adapted)] if adapted else []
+            print(f"--- {name}" + (f" (from {dataset})" if args.sequential else ""), flush=True)
+            rows[name] = row(transfer.main(argv_one), bound)
+            started_from[name] = dataset
+            dataset = str(adapted) if adapted else dataset
+    finally:
+        if scratch is not None:
+            scratch.cleanup()
 
     def cell(r: dict | None) -> str:
         if r is None or r["mean_cost"] is None:
@@ -170,8 +195,9 @@ def main(argv: list[str] | None = None) -> dict:
         means[c] = sum(values) / len(values) if values else math.nan
     print("| mean over the objects | " + " | ".join(f"{means[c]:.3f}" for c in COLUMNS) + " | |")
     report = {"task": args.task, "env_id": env_id, "dataset": args.dataset, "adapt": args.adapt,
-              "proposals": args.proposals,
-              "executions": args.executions, "seed": args.seed, "success_bound": bound, "objects": rows,
+              "proposals": args.proposals, "sequential": args.sequential,
+              "started_from": started_from if args.sequential else None,
+              "executions": args.executions, "seed": args.seed, "success_bound": bound, "order": names, "objects": rows,
               "mean_cost": means, "provenance": started}
     if args.json:
         atomic_json_dump(report, args.json)

@@ -15,7 +15,10 @@ cache stays apart from any other file's). ``--candidates K`` executes SST's K
 spread-apart candidates too (``SSTPolicy.propose``). ``--adapt N`` then adapts to the
 object (``sst_torch.adaptation.adapt``: N trials on it, SST's choice and then UCB, the
 cost model refitted after each) and executes the trial the refitted model scores best
-as "SST adapted". ``--policy-out`` saves the policy
+as "SST adapted"; ``--adapted-out`` saves the collection's executions and the trials, with
+the refitted cost model and the shape space beside them, as a collection that these
+scripts read (``--dataset``): a transfer to the next object then starts from what was
+learnt on this one. ``--policy-out`` saves the policy
 as one file (``SSTPolicy.load``), ``--png`` a strip of rendered frames of the first
 execution.
 
@@ -89,13 +92,18 @@ class Args:
     """Stop adapting after a trial whose cost is at most this (default: run every trial)."""
     adapt_proposals: str = "ucb"
     """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
+    adapted_out: str | None = None
+    """Save the adapted collection here (the dataset's executions and the trials, the refitted cost model and the
+    shape space beside it, as collect.py --output saves them): a --dataset for the next transfer. Its runner cache
+    defaults to <stem>_cache; pass --cache-dir to reuse this run's simulations."""
     seed: int = 0
     """Seed of SST's samples, of the cloud's reset, of the first execution's reset, of R's picks of
     one demonstration per policy object and of the adaptation's trials."""
     json: str | None = None
     """Also write the report here."""
     policy_out: str | None = None
-    """Save the SST policy here, as one file (shape space, cost model, the object's control box)."""
+    """Save the SST policy here, as one file (shape space, the collection's cost model, the object's control box;
+    the adapted one: --adapted-out's collection, transferred from)."""
     png: str | None = None
     """Write a strip of rendered frames of the first execution here."""
     frames: int = 6
@@ -126,9 +134,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
     check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0, "adapt": 0},
                    seed="seed")
     if not args.adapt and (args.adapt_beta is not None or args.adapt_target is not None
-                           or args.adapt_proposals != "ucb"):
-        raise SystemExit("--adapt-beta, --adapt-target and --adapt-proposals apply with --adapt N (N >= 1 trials); "
-                         f"got --adapt {args.adapt}")
+                           or args.adapt_proposals != "ucb" or args.adapted_out):
+        raise SystemExit("--adapt-beta, --adapt-target, --adapt-proposals and --adapted-out apply with --adapt N "
+                         f"(N >= 1 trials); got --adapt {args.adapt}")
     from sst_torch.adaptation import PROPOSALS
 
     if args.adapt_proposals not in PROPOSALS:
@@ -142,9 +150,36 @@ def parse_args(argv: list[str] | None = None) -> Args:
                          "they are chosen among the samples")
     if not (math.isfinite(args.kappa) and args.kappa >= 0):
         raise SystemExit(f"--kappa must be a finite number >= 0 (0.25 in the paper); got {args.kappa}")
-    check_output_paths(files={"json": args.json, "policy-out": args.policy_out, "png": args.png},
-                       folders={"cache-dir": args.cache_dir})
+    check_output_paths(files={"json": args.json, "policy-out": args.policy_out, "png": args.png,
+                              "adapted-out": args.adapted_out}, folders={"cache-dir": args.cache_dir})
+    if args.adapted_out:
+        check_adapted_out(args)
     return args
+
+
+def check_adapted_out(args: Args) -> None:
+    """Exit if a file --adapted-out writes is one the run reads (the collection is never overwritten)."""
+    reads = {p.resolve(): f"the {what}" for what, p in collection_files(args.dataset, args.shape_space).items()}
+    for what, path in collection_files(args.adapted_out).items():
+        if path.resolve() in reads:
+            raise SystemExit(f"--adapted-out {args.adapted_out} would write its {what} to {path}, which is "
+                             f"{reads[path.resolve()]} of --dataset {args.dataset}; give another path.")
+
+
+def save_adapted(path: str, adaptation, space) -> dict[str, str]:
+    """Write the adapted collection at ``path`` in collect.py's layout (the shape space and
+    the cost model first, so the dataset is never there without them); returns its files."""
+    files = collection_files(path)
+    space.save(files["shape space"])
+    adaptation.model.save(files["cost model"])
+    adaptation.data.save(files["dataset"])
+    return {what: str(p) for what, p in files.items()}
+
+
+def collection_files(dataset: str | Path, shape_space: str | None = None) -> dict[str, Path]:
+    """The files of a collection saved at ``dataset``: it, its cost model and its shape space."""
+    return {"dataset": Path(dataset), "cost model": model_checkpoint_path(dataset),
+            "shape space": Path(shape_space) if shape_space else companion_path(dataset, "shape_space")}
 
 
 def load_collection(path: str, env_id: str, shape_space: str | None = None):
@@ -160,8 +195,8 @@ def load_collection(path: str, env_id: str, shape_space: str | None = None):
     recorded = data.config.get("collection", {}).get("env_id")
     if recorded is None:
         raise SystemExit(f"--dataset {path} does not record its env; give a dataset saved by scripts/collect.py.")
-    shape_path = Path(shape_space) if shape_space else companion_path(path, "shape_space")
-    model_path = model_checkpoint_path(path)
+    files = collection_files(path, shape_space)
+    shape_path, model_path = files["shape space"], files["cost model"]
     for what, p in (("shape space", shape_path), ("cost model", model_path)):
         if not p.is_file():
             raise SystemExit(
@@ -367,6 +402,8 @@ def main(argv: list[str] | None = None) -> dict:
             except InputDataError as exc:  # (every trial failed in the env)
                 raise SystemExit(f"--adapt {args.adapt}: {exc}") from None
             controls["SST adapted"] = adaptation.best_psi
+            if args.adapted_out:
+                adapted_files = save_adapted(args.adapted_out, adaptation, space)
         jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
                 for c in controls.values() for s in seeds]
         results = runner.run(jobs)
@@ -398,6 +435,7 @@ def main(argv: list[str] | None = None) -> dict:
         report["adaptation"] = adaptation.summary() | {
             "config": adaptation.trials.config["adaptation"],
             "predicted_best": {"mean": float(mean), "std": float(std)},
+            "adapted_out": adapted_files if args.adapted_out else None,
         }
     if args.png:
         report["png"] = {"path": args.png, "cost": render_strip(env_id, name, psi, seed=seeds[0], frames=args.frames,

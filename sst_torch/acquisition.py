@@ -13,6 +13,7 @@ atomically after every batch, and ``resume=True`` continues it.
 
 from __future__ import annotations
 
+import copy
 import math
 import pickle
 import warnings
@@ -307,6 +308,25 @@ class Dataset:
         self.errors += [r.error for r in results]
         self.anomaly += [r.anomaly for r in results]
 
+    def joined(self, other: Dataset, *, config: Mapping[str, Any] | None = None) -> Dataset:
+        """A new dataset: this one's rows, then ``other``'s (``other``'s latents must have
+        this one's `k`), with ``config`` as its record (default: this one's)."""
+        if len(self) and len(other) and other.theta.shape[1] != self.theta.shape[1]:
+            raise InputDataError(
+                f"cannot join a dataset of {other.theta.shape[1]}-d latents to one of {self.theta.shape[1]}-d "
+                "latents: they live in different shape spaces."
+            )
+        # (an empty dataset's latents are `0 x 0`)
+        parts = [d.theta for d in (self, other) if len(d)]
+        theta = torch.cat(parts) if parts else self.theta
+        return Dataset(
+            objects=self.objects + other.objects, theta=theta, psi=torch.cat([self.psi, other.psi]),
+            cost=torch.cat([self.cost, other.cost]), seeds=self.seeds + other.seeds,
+            source=self.source + other.source, rounds=self.rounds + other.rounds, errors=self.errors + other.errors,
+            anomaly=self.anomaly + other.anomaly,
+            config=copy.deepcopy(dict(self.config if config is None else config)),
+        )
+
     def count(self, name: str, *, source: str | None = None) -> int:
         """Rows of object ``name`` (optionally of one source)."""
         return sum(o == name and (source is None or s == source) for o, s in zip(self.objects, self.source))
@@ -461,6 +481,13 @@ def _check_resumable(
 ) -> None:
     """Raise if the dataset at ``path`` was collected with other settings, objects, latents,
     boxes or demonstrations."""
+    adapted = [a.get("object") for a in data.config.get("adaptations", [])]
+    if adapted:
+        raise ConfigError(
+            f"resume: {path} is an adapted collection (it holds adaptation trials on {adapted}, from "
+            "sst_torch.adaptation.adapt or transfer.py --adapted-out); collect resumes only a dataset it "
+            "wrote: resume the original collection, or write to a new output path."
+        )
     stored = data.config.get("collection", {})
     default = CollectionConfig(env_id=config.env_id).to_dict()
     differ = _differences(stored, config.to_dict(), default)

@@ -39,7 +39,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed, model_costs, propose_controls
+from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed, propose_controls
 from sst_torch.config_values import normalise_numbers
 from sst_torch.cost_model import CostModel
 from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
@@ -102,6 +102,12 @@ class Adaptation:
         trials: The trials as a :class:`~sst_torch.acquisition.Dataset` (source
             ``"transfer"`` for the first, ``"ucb"`` or ``"random"`` for the others;
             rounds 0, 1, ...).
+        data: The collection's rows and then the trials, as one dataset: what
+            :attr:`model` was fitted on. Its record is the collection's, with the
+            adaptation's settings appended to ``config["adaptations"]``. Passed with
+            :attr:`policy` to :func:`adapt` on another object, it carries what was learnt
+            on this one (continual transfer); saved beside the model, in
+            ``scripts/collect.py``'s layout, it is a collection the scripts read.
         model: The cost model refitted on the collection's executions and the trials.
         policy: The SST policy on that model (the same shape space, box and settings).
         best_index: The trial whose control the refitted model scores best, among those
@@ -113,6 +119,7 @@ class Adaptation:
     """
 
     trials: Dataset
+    data: Dataset
     model: CostModel
     policy: SSTPolicy
     best_index: int
@@ -202,11 +209,11 @@ def adapt(
         results = runner.run(jobs)
         trials.append(objects=[object] * len(jobs), theta=theta.expand(len(jobs), k), psi=psi, results=results,
                       seeds=seeds, source=source, round_index=round_index)
-        # the collection's rows and the trials, anomalous ones at the worst valid cost of both (as Dataset.model_cost)
-        cost = model_costs(torch.cat([data.cost, trials.cost]), data.anomaly + trials.anomaly)
+        # the collection's rows and the trials, anomalous ones at the worst valid cost of both (Dataset.model_cost)
+        both = data.joined(trials)
         with warnings.catch_warnings():  # (the fit names every left-out row on every refit; named here once)
             warnings.simplefilter("ignore", DroppedDataWarning)
-            model.fit(torch.cat([data.theta, trials.theta]), torch.cat([data.psi, trials.psi]), cost)
+            model.fit(both.theta, both.psi, both.model_cost)
         failed = [len(trials) - len(jobs) + j for j, r in enumerate(results) if not math.isfinite(r.cost)]
         if failed:
             first = next((r.error for r in results if r.error), None)
@@ -258,7 +265,9 @@ def adapt(
     valid = torch.isfinite(trials.valid_cost)
     scores = torch.where(valid, scores, torch.full_like(scores, math.inf)) if valid.any() else scores
     best = int(scores.argmin())
+    # the data the adapted model holds, as one dataset that a next adaptation can start from
+    record = dict(data.config) | {"adaptations": list(data.config.get("adaptations", [])) + [trials.config]}
     return Adaptation(
-        trials=trials, model=model, policy=adapted, best_index=best, best_psi=trials.psi[best].clone(),
-        best_score=float(scores[best]), stopped_early=len(trials) < config.trials,
+        trials=trials, data=data.joined(trials, config=record), model=model, policy=adapted, best_index=best,
+        best_psi=trials.psi[best].clone(), best_score=float(scores[best]), stopped_early=len(trials) < config.trials,
     )

@@ -46,6 +46,32 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
     assert "| object | SST | SST adapted | WARP | R | demonstrations |" in proc.stdout
     assert report["provenance"]["versions"]["botorch"]
 
+    # --sequential: each object starts from the collection adapted on the one before it; on
+    # the same cache the first object's row is the independent run's
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers the ids)
+
+    env = gym.make("sst/Pour-v1")
+    second = next(o for o in env.unwrapped.objects if o not in policy and o != name)  # (the next cup outside)
+    env.close()
+    seq = tmp_path / "seq.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "adapt_catalogue.py"), "--task", "pour", "--dataset", str(source),
+         "--quick", "--sequential", "--objects", f"{name},{second}", "--json", str(seq),
+         "--cache-dir", str(tmp_path / "runs"), "--no-progress"],
+        cwd=ROOT, timeout=300, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    chained = json.loads(seq.read_text())
+    assert chained["sequential"] and chained["order"] == [name, second] and not report["sequential"]
+    assert chained["objects"][name] == row
+    first = tmp_path / "seq" / f"{name}_collection.pt"
+    assert chained["started_from"] == {name: str(source), second: str(first)}
+    assert json.loads((tmp_path / "seq" / f"{second}.json").read_text())["dataset"] == str(first)
+    data = Dataset.load(tmp_path / "seq" / f"{second}_collection.pt")
+    assert len(data) == len(Dataset.load(source)) + 4 and data.objects[-4:] == [name] * 2 + [second] * 2
+    assert [a["object"] for a in data.config["adaptations"]] == [name, second]
+
     # bad input: named, before anything is simulated
     cases = [
         ([], "--dataset is required"),

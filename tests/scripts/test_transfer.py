@@ -155,7 +155,7 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     report_path = tmp_path / "my_cup.json"
     _transfer("--task", "pour", "--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.001",
               "--executions", "2", "--samples", "512", "--adapt", "3", "--json", str(report_path),
-              "--cache-dir", str(tmp_path / "runs"))
+              "--cache-dir", str(tmp_path / "runs"), "--adapted-out", str(tmp_path / "adapted" / "pour.pt"))
     report = json.loads(report_path.read_text())
     assert report["object"] == "my_cup" and not report["policy_object"]
     # (the baselines, a mesh having no demonstrations, and the adapted control)
@@ -176,6 +176,24 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     # (SST's, WARP's two and R's controls on two seeds, the 3 trials and the adapted
     # control on two seeds unless it is SST's, cached under the mesh's job keys)
     assert len(list((tmp_path / "runs").rglob("*.json"))) == 8 + 3 + (2 if adaptation["best_index"] else 0)
+    # --adapted-out: the collection and the trials, with the refitted model and the shape
+    # space beside them in collect.py's layout (what transfer.py --dataset reads)
+    from sst_torch.acquisition import Dataset
+    from sst_torch.cost_model import CostModel
+    from sst_torch.shape_space import ShapeSpace
+
+    files = adaptation["adapted_out"]
+    assert files == {"dataset": str(tmp_path / "adapted" / "pour.pt"),
+                     "cost model": str(tmp_path / "adapted" / "pour_cost_model.pt"),
+                     "shape space": str(tmp_path / "adapted" / "pour_shape_space.pt")}
+    collection, adapted = Dataset.load(source), Dataset.load(files["dataset"])
+    assert len(adapted) == len(collection) + 3 and adapted.objects[-3:] == ["my_cup"] * 3
+    assert adapted.psi[-3:].tolist() == adaptation["psi"] and adapted.seeds[-3:] == adaptation["seeds"]
+    assert adapted.config["collection"] == collection.config["collection"]
+    assert [a["object"] for a in adapted.config["adaptations"]] == ["my_cup"]
+    assert CostModel.load(files["cost model"]).all_count == len(adapted)
+    assert torch.equal(ShapeSpace.load(files["shape space"]).training_latents,
+                       ShapeSpace.load(source.with_name("pour_shape_space.pt")).training_latents)
     # the runner executed the mesh: the same control on the env built from the report's spec gives the same costs
     env = gym.make("sst/Pour-v1", objects=[report["mesh"]])
     executed = [(sst["psi"], seed, cost) for seed, cost in zip(report["seeds"], sst["costs"])]
@@ -211,6 +229,13 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
         (["--dataset", str(source), "--object", "cup_tulip", "--adapt-proposals", "random"], "apply with --adapt N"),
         (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapt-proposals", "grid"],
          "--adapt-proposals 'grid' is unknown"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapted-out", str(tmp_path / "a.pt")],
+         "apply with --adapt N"),
+        # (the collection is never overwritten: neither the dataset nor a file beside it)
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapted-out", str(source)],
+         "would write its dataset to"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapted-out",
+          str(source.with_name("pour_cost_model.pt"))], "which is the cost model of --dataset"),
     ]
     for argv, message in cases:
         proc = run_script("transfer", *argv)

@@ -119,6 +119,48 @@ def test_adapt_starts_from_sst_refits_on_all_data_and_resumes_from_the_cache(run
     assert summary["cost"] == pytest.approx(trials.cost.tolist()) and summary["best_index"] == out.best_index
 
 
+def test_adapted_data_continue_to_the_next_object_and_refuse_a_collection_resume(runner, collection,
+                                                                                tmp_path: Path) -> None:
+    policy, data, theta = collection
+    config = AdaptationConfig(trials=3, acquisition=FAST, seed=6)
+    out, _ = run_adaptation(runner, collection, config=config)
+    # the data the adapted model holds: the collection's rows, then the trials, with the record of both
+    assert len(out.data) == len(data) + 3 == out.model.all_count
+    assert out.data.objects == data.objects + [NEW] * 3 and out.data.seeds == data.seeds + out.trials.seeds
+    assert torch.equal(out.data.psi, torch.cat([data.psi, out.trials.psi]))
+    X, y = out.model.all_data  # (the model was fitted on exactly these rows and costs)
+    assert torch.equal(X[:, -6:], out.data.psi) and torch.equal(X[:, :-6], out.data.theta)
+    assert torch.equal(y, out.data.model_cost)
+    assert out.data.config["objects"] == data.config["objects"] == POLICY
+    assert [a["object"] for a in out.data.config["adaptations"]] == [NEW]
+    assert out.data.config["adaptations"][0]["adaptation"] == {**out.trials.config["adaptation"]}
+    assert "adaptations" not in data.config and len(data) == policy.cost_model.all_count  # (left as it was)
+    # continual transfer: the next object starts from the adapted model and its data
+    nxt = SSTPolicy(shape_space=out.policy.shape_space, cost_model=out.model, psi_bounds=PSI_BOUNDS,
+                    config=out.policy.config)
+    second = adapt(nxt, nxt.latent(cloud("cup_e", seed=3)), data=out.data, runner=runner, env_id=ENV_ID,
+                   object="cup_e", env_module="sst_toy_env", config=replace(config, trials=2))
+    assert second.model.all_count == len(second.data) == len(data) + 5
+    assert [a["object"] for a in second.data.config["adaptations"]] == [NEW, "cup_e"]
+    assert second.data.objects[-5:] == [NEW] * 3 + ["cup_e"] * 2
+    # the adapted data saved and loaded keep every row; collect refuses to resume them as its own
+    path = tmp_path / "adapted.pt"
+    second.data.save(path)
+    loaded = Dataset.load(path)
+    assert loaded.objects == second.data.objects and torch.equal(loaded.cost, second.data.cost)
+    assert loaded.config["adaptations"] == second.data.config["adaptations"]
+    with pytest.raises(ConfigError, match=r"adapted collection \(it holds adaptation trials on \['cup_f', 'cup_e'\]"):
+        collect(objects=POLICY, thetas=data.theta[[data.objects.index(o) for o in POLICY]],
+                demonstrations={n: torch.tensor(ToyPourEnv().demonstrations(n)) for n in POLICY},
+                psi_bounds=PSI_BOUNDS, theta_bounds=out.model.theta_bounds, runner=runner,
+                config=CollectionConfig(env_id=ENV_ID, iterations=3, seed=2, acquisition=FAST,
+                                        env_module="sst_toy_env", cost_model=CostModelConfig(warm_start=True)),
+                output=path, resume=True)
+    # joining datasets of two shape spaces is refused
+    with pytest.raises(InputDataError, match="cannot join a dataset of 3-d latents to one of 2-d"):
+        data.joined(replace(out.trials, theta=torch.zeros(3, 3, dtype=D)))
+
+
 def test_adapt_stops_at_the_target_and_runs_batches(runner, collection) -> None:
     # every toy cost is at most 1: the transfer reaches the target, and nothing more runs
     out, executed = run_adaptation(runner, collection,
