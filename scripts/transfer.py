@@ -263,8 +263,8 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
       its index, read as collect.py read it, with the collection's seed); otherwise (a
       --shape-space fitted elsewhere) there is no WARP, nor where the canonical object
       has no demonstration.
-    - R: a GP regression from the policy objects' latents (the dataset's) to one
-      demonstration each (of those the collection recorded, picked with ``seed``), at the
+    - R: a GP regression from the policy objects' latents (the dataset's; not an
+      adapted collection's other objects, whose rows are trials) to one demonstration each (of those the collection recorded, picked with ``seed``), at the
       object's latent ``theta`` (the partial cloud's, with --partial).
 
     ``catalogue`` is that catalogue read, where the caller has it; else it is read here.
@@ -299,7 +299,8 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
     recorded = data.config.get("inputs", {}).get("demonstrations")
     demos_of = ({o: torch.tensor(d, dtype=torch.float64).reshape(-1, 6) for o, d in recorded.items()}
                 if recorded is not None else catalogue.demonstrations)
-    objects = list(dict.fromkeys(data.objects))
+    # (the collection's policy objects: an adapted collection's trials on other objects are no demonstrations)
+    objects = data.config.get("objects") or list(dict.fromkeys(data.objects))
     policy = [o for o in objects if len(demos_of.get(o, ())) > 0]
     if len(policy) < len(objects):
         notes.append(f"R: {[o for o in objects if o not in policy]} have no demonstration; "

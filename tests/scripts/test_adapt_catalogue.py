@@ -67,7 +67,11 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
     assert chained["objects"][name] == row
     first = tmp_path / "seq" / f"{name}_collection.pt"
     assert chained["started_from"] == {name: str(source), second: str(first)}
-    assert json.loads((tmp_path / "seq" / f"{second}.json").read_text())["dataset"] == str(first)
+    chained_report = json.loads((tmp_path / "seq" / f"{second}.json").read_text())
+    assert chained_report["dataset"] == str(first)
+    # R stays the regression on the policy cups' demonstrations (the first cup's trials are none)
+    assert chained_report["baselines"]["R"]["objects"] == full["baselines"]["R"]["objects"] == policy
+    assert not any(note.startswith("R:") for note in chained_report["baselines"]["notes"])
     data = Dataset.load(tmp_path / "seq" / f"{second}_collection.pt")
     assert len(data) == len(Dataset.load(source)) + 4 and data.objects[-4:] == [name] * 2 + [second] * 2
     assert [a["object"] for a in data.config["adaptations"]] == [name, second]
