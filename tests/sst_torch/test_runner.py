@@ -274,6 +274,32 @@ def test_ray_backend_runs_the_same_jobs(tmp_path: Path) -> None:
     assert [r.cost for r in after] == [r.cost for r in results[2:4]] and after_s < 20
 
 
+def test_ray_backend_runs_a_user_mesh_job(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A job whose env kwargs carry a mesh spec (a user's file, by path and hash) gives
+    the same result on a Ray worker as in the local pool."""
+    ray = pytest.importorskip("ray")
+    import trimesh
+
+    from envs.objects import mesh_spec
+
+    monkeypatch.setenv("SST_CACHE_DIR", str(tmp_path / "sst_cache"))  # (the decomposition; the workers inherit it)
+    outline = np.array([[0, 0], [35, 0], [35, 90], [31, 90], [31, 6], [0, 6]], dtype=float)  # (a plain cup, in mm)
+    path = tmp_path / "my_cup.stl"
+    trimesh.creation.revolve(outline, sections=32).export(path)
+    spec = mesh_spec(path, scale=0.001)
+    job = Job("sst/Pour-v1", spec["name"], (0.0, 0.0, 0.09, -0.026, 0.0, 0.105), seed=0,
+              env_kwargs={"objects": [spec]})
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as local:
+        expected = local.run([job])[0]
+    try:
+        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+        (got,) = Runner(RunnerConfig(backend="ray", progress=False)).run([job])
+    finally:
+        ray.shutdown()
+    assert expected.ok and not expected.anomaly and expected.cost <= 0.2  # (it pours, as a catalogue cup does)
+    assert got.ok and got.cost == expected.cost and got.info == expected.info
+
+
 def test_bad_jobs_and_settings_raise() -> None:
     with pytest.raises(InputDataError, match="6 values"):
         Job(ENV_ID, "cup_a", (0.0,) * 5, seed=0)
