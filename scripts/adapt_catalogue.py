@@ -35,6 +35,7 @@ from _cli import (
     load_dataset,
     parse_dataclass_args,
     parse_names,
+    policy_objects,
     provenance,
     task_env_id,
 )
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> dict:
     started = provenance()
     env_id = task_env_id(args.task)
     data = load_dataset(args.dataset, "dataset", env_id=env_id)
-    names = objects_to_adapt(args, env_id, list(dict.fromkeys(data.objects)))
+    names = objects_to_adapt(args, env_id, policy_objects(data))
 
     import transfer
 

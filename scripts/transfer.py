@@ -16,9 +16,9 @@ spread-apart candidates too (``SSTPolicy.propose``). ``--adapt N`` then adapts t
 object (``sst_torch.adaptation.adapt``: N trials on it, SST's choice and then UCB, the
 cost model refitted after each) and executes the trial the refitted model scores best
 as "SST adapted"; ``--adapted-out`` saves the collection's executions and the trials, with
-the refitted cost model and the shape space beside them, as a collection that these
-scripts read (``--dataset``): a transfer to the next object then starts from what was
-learnt on this one. ``--policy-out`` saves the policy
+the refitted cost model and the shape space beside them, as a collection that this
+script and ``adapt_catalogue.py`` read (``--dataset``): a transfer to the next object
+then starts from what was learnt on this one. ``--policy-out`` saves the policy
 as one file (``SSTPolicy.load``), ``--png`` a strip of rendered frames of the first
 execution.
 
@@ -37,11 +37,13 @@ from pathlib import Path
 
 import torch
 from _cli import (
+    adapted_objects,
     check_at_least,
     check_output_paths,
     collection_cache_dir,
     load_dataset,
     parse_dataclass_args,
+    policy_objects,
     provenance,
     task_env_id,
 )
@@ -158,18 +160,24 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 
 def check_adapted_out(args: Args) -> None:
-    """Exit if a file --adapted-out writes is one the run reads (the collection is never overwritten)."""
-    reads = {p.resolve(): f"the {what}" for what, p in collection_files(args.dataset, args.shape_space).items()}
+    """Exit if a file --adapted-out writes is one the run reads (the collection is never
+    overwritten) or one another flag writes."""
+    reads = {p.resolve(): f"the {what} of --dataset {args.dataset}"
+             for what, p in collection_files(args.dataset, args.shape_space).items()}
+    reads |= {Path(v).resolve(): f"--{flag}'s file" for flag, v in
+              (("json", args.json), ("policy-out", args.policy_out), ("png", args.png)) if v}
     for what, path in collection_files(args.adapted_out).items():
         if path.resolve() in reads:
             raise SystemExit(f"--adapted-out {args.adapted_out} would write its {what} to {path}, which is "
-                             f"{reads[path.resolve()]} of --dataset {args.dataset}; give another path.")
+                             f"{reads[path.resolve()]}; give another path.")
 
 
 def save_adapted(path: str, adaptation, space) -> dict[str, str]:
-    """Write the adapted collection at ``path`` in collect.py's layout (the shape space and
-    the cost model first, so the dataset is never there without them); returns its files."""
+    """Write the adapted collection at ``path`` in collect.py's layout: an old dataset there
+    goes first and the new one comes last, so that a run stopped midway leaves no dataset
+    beside another one's model; returns its files."""
     files = collection_files(path)
+    files["dataset"].unlink(missing_ok=True)
     space.save(files["shape space"])
     adaptation.model.save(files["cost model"])
     adaptation.data.save(files["dataset"])
@@ -213,6 +221,9 @@ def load_collection(path: str, env_id: str, shape_space: str | None = None):
             f"--dataset {path} holds {data.theta.shape[1]}-d latents, but the shape space {shape_path} has "
             f"{space.training_latents.shape[1]} components: they were not saved together."
         )
+    if model.all_count > len(data):
+        raise SystemExit(f"--dataset {path} holds {len(data)} executions but its cost model {model_path} was fitted "
+                         f"on {model.all_count}: they were not saved together.")
     if model.all_count < len(data):
         model.fit(data.theta, data.psi, data.model_cost)
     return data, space, model
@@ -299,8 +310,7 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
     recorded = data.config.get("inputs", {}).get("demonstrations")
     demos_of = ({o: torch.tensor(d, dtype=torch.float64).reshape(-1, 6) for o, d in recorded.items()}
                 if recorded is not None else catalogue.demonstrations)
-    # (the collection's policy objects: an adapted collection's trials on other objects are no demonstrations)
-    objects = data.config.get("objects") or list(dict.fromkeys(data.objects))
+    objects = policy_objects(data)  # (an adapted collection's trials on other objects are no demonstrations)
     policy = [o for o in objects if len(demos_of.get(o, ())) > 0]
     if len(policy) < len(objects):
         notes.append(f"R: {[o for o in objects if o not in policy]} have no demonstration; "
@@ -411,7 +421,8 @@ def main(argv: list[str] | None = None) -> dict:
     report = {
         "task": args.task, "env_id": env_id, "object": name, "dataset": args.dataset,
         "mesh": env_kwargs["objects"][0] if args.mesh else None,
-        "policy_object": not args.mesh and name in set(data.objects), "partial": args.partial,
+        "policy_object": not args.mesh and name in policy_objects(data),
+        "adapted_object": name in adapted_objects(data),  # (an adapted collection holds trials on it) "partial": args.partial,
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "policy": asdict(config), "policy_out": args.policy_out,
         "baselines": {"canonical": canonical, "notes": notes} | fitted,

@@ -104,10 +104,11 @@ class Adaptation:
             rounds 0, 1, ...).
         data: The collection's rows and then the trials, as one dataset: what
             :attr:`model` was fitted on. Its record is the collection's, with the
-            adaptation's settings appended to ``config["adaptations"]``. Passed with
-            :attr:`policy` to :func:`adapt` on another object, it carries what was learnt
-            on this one (continual transfer); saved beside the model, in
-            ``scripts/collect.py``'s layout, it is a collection the scripts read.
+            adaptation's settings appended to ``config["adaptations"]``. Passed to
+            :func:`adapt` on another object with an SST policy on :attr:`model` (in that
+            object's box), it carries what was learnt on this one (continual transfer);
+            saved beside the model in ``scripts/collect.py``'s layout, it is a collection
+            that ``transfer.py`` and ``adapt_catalogue.py`` read.
         model: The cost model refitted on the collection's executions and the trials.
         policy: The SST policy on that model (the same shape space, box and settings).
         best_index: The trial whose control the refitted model scores best, among those

@@ -187,3 +187,21 @@ def test_provenance_names_the_commit_machine_and_package_versions(script_module,
     # a package that is not installed is recorded as missing, not an error
     monkeypatch.setattr(cli, "PROVENANCE_PACKAGES", ("torch", "no-such-package-sst"))
     assert cli.provenance()["versions"] == {"torch": torch.__version__, "no-such-package-sst": None}
+
+
+def test_an_adapted_collections_policy_objects_are_its_records(script_module) -> None:
+    import torch
+
+    from sst_torch.acquisition import Dataset
+
+    cli = script_module("_cli")
+    n = 4
+    data = Dataset(objects=["cup_a", "cup_b", "my_cup", "cup_c"], theta=torch.zeros(n, 2, dtype=torch.float64),
+                   psi=torch.zeros(n, 6, dtype=torch.float64), cost=torch.zeros(n, dtype=torch.float64),
+                   seeds=[0] * n, source=["demo", "demo", "transfer", "transfer"], rounds=[0] * n, errors=[None] * n,
+                   config={"objects": ["cup_a", "cup_b"],
+                           "adaptations": [{"object": "my_cup"}, {"object": "cup_c"}]})
+    assert cli.policy_objects(data) == ["cup_a", "cup_b"] and cli.adapted_objects(data) == ["my_cup", "cup_c"]
+    # a dataset saved without the record: its rows' objects, in order; no adaptation
+    data.config = {}
+    assert cli.policy_objects(data) == ["cup_a", "cup_b", "my_cup", "cup_c"] and cli.adapted_objects(data) == []

@@ -79,12 +79,16 @@ def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path, monkeypatc
     from sst_torch.acquisition import Dataset
 
     Dataset(config={"collection": {"env_id": "sst/Pour-v1", "env_module": "envs"}}).save(tmp_path / "pour.pt")
+    Dataset(config={"collection": {"env_id": "sst_test/ToyPour-v0", "env_module": "sst_toy_env"},
+                     "adaptations": [{"object": "my_cup"}]}).save(tmp_path / "adapted.pt")
     (tmp_path / "r.json").write_text("{}")
     a, b, c = list(OBJECTS)[:3]
     cases = [
         # another env's collection: named, not blamed on objects the user did not pass
         (["--dataset", str(tmp_path / "pour.pt")], "was collected on sst/Pour-v1, but this run simulates sst_test/ToyPour-v0"),
         (["--dataset", str(tmp_path / "r.json")], "--dataset"),
+        # an adapted collection (transfer.py --adapted-out): its trials' objects are no policy objects
+        (["--dataset", str(tmp_path / "adapted.pt")], "is an adapted collection (trials on ['my_cup']"),
         (["--objects", f"{a},{b}", "--held-out", f"{b},{c}"], "must not share objects"),
         (["--objects", f"{a},nope"], "['nope'] are not in the catalogue"),
         (["--n-random", "1"], "--n-random must be at least 4 (half to fit, half to rank); got 1"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -236,6 +237,15 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
          "would write its dataset to"),
         (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapted-out",
           str(source.with_name("pour_cost_model.pt"))], "which is the cost model of --dataset"),
+        # (a relative path is resolved: the dataset itself, named from the working folder)
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapted-out",
+          os.path.relpath(source)], "would write its dataset to"),
+        (["--dataset", str(source), "--shape-space", str(tmp_path / "space.pt"), "--object", "cup_tulip", "--adapt",
+          "2", "--adapted-out", str(tmp_path / "space.pt")], "which is the shape space of --dataset"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapted-out", str(tmp_path / "a.pt"),
+          "--policy-out", str(tmp_path / "a_cost_model.pt")], "which is --policy-out's file"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--adapt", "2", "--adapted-out", str(tmp_path / "a.pt"),
+          "--json", str(tmp_path / "a.pt")], "which is --json's file"),
     ]
     for argv, message in cases:
         proc = run_script("transfer", *argv)

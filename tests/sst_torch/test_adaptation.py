@@ -133,7 +133,8 @@ def test_adapted_data_continue_to_the_next_object_and_refuse_a_collection_resume
     assert torch.equal(y, out.data.model_cost)
     assert out.data.config["objects"] == data.config["objects"] == POLICY
     assert [a["object"] for a in out.data.config["adaptations"]] == [NEW]
-    assert out.data.config["adaptations"][0]["adaptation"] == {**out.trials.config["adaptation"]}
+    assert out.data.config["adaptations"][0]["adaptation"]["seed"] == 6
+    assert out.data.config["adaptations"][0]["adaptation"]["trials"] == 3
     assert "adaptations" not in data.config and len(data) == policy.cost_model.all_count  # (left as it was)
     # continual transfer: the next object starts from the adapted model and its data
     nxt = SSTPolicy(shape_space=out.policy.shape_space, cost_model=out.model, psi_bounds=PSI_BOUNDS,
@@ -159,6 +160,27 @@ def test_adapted_data_continue_to_the_next_object_and_refuse_a_collection_resume
     # joining datasets of two shape spaces is refused
     with pytest.raises(InputDataError, match="cannot join a dataset of 3-d latents to one of 2-d"):
         data.joined(replace(out.trials, theta=torch.zeros(3, 3, dtype=D)))
+
+
+def test_joined_datasets_keep_every_row_and_price_anomalies_over_both() -> None:
+    def rows(objects, cost, anomaly, theta):
+        n = len(objects)
+        return Dataset(objects=objects, theta=torch.full((n, 2), theta, dtype=D), psi=torch.zeros(n, 6, dtype=D),
+                       cost=torch.tensor(cost, dtype=D), seeds=list(range(n)), source=["demo"] * n, rounds=[0] * n,
+                       errors=[None] * n, anomaly=anomaly, config={"objects": ["x"]})
+
+    first, second = rows(["x", "x"], [0.2, 0.7], [False, False], 0.0), rows(["y"], [5.0], [True], 1.0)
+    both = first.joined(second)
+    assert both.objects == ["x", "x", "y"] and both.seeds == [0, 1, 0] and both.anomaly == [False, False, True]
+    assert both.theta[:, 0].tolist() == [0.0, 0.0, 1.0]
+    # an anomalous row enters the fit at the worst valid cost of both parts (here the first's)
+    assert both.model_cost.tolist() == [0.2, 0.7, 0.7] and second.model_cost.isnan().all()
+    # the record is copied: changing the joined one leaves the first's as it was
+    both.config["objects"].append("y")
+    assert first.config == {"objects": ["x"]}
+    # empty parts: an empty dataset's `0 x 0` latents are no obstacle
+    assert Dataset().joined(second).theta.shape == (1, 2) and len(first.joined(Dataset())) == 2
+    assert len(Dataset().joined(Dataset())) == 0
 
 
 def test_adapt_stops_at_the_target_and_runs_batches(runner, collection) -> None:
