@@ -34,6 +34,7 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
             "--png", str(strip))
     report = json.loads(report_path.read_text())
     assert report["object"] == "cup_tulip" and not report["policy_object"] and report["seeds"] == [0, 1]
+    assert report["partial"] is False and report["adapted_object"] is False
     sst = report["methods"]["SST"]
     assert len(sst["costs"]) == 2 and all(0.0 <= c <= 1.0 for c in sst["costs"])
     assert sst["mean_cost"] == pytest.approx(sum(sst["costs"]) / 2) and sst["left_out"] == 0
