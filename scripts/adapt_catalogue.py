@@ -9,6 +9,9 @@ demonstration bound: pour 0.1, scoop 0.05) and the trials' costs. Every simulati
 through the runner and the collection's cache, so a rerun resumes; each object's whole
 report is written beside the JSON (``<json stem>/<object>.json``).
 
+``--baselines`` starts each object's trials after SST's choice with the baselines'
+controls (``transfer.py --adapt-baselines``).
+
 ``--sequential`` is continual transfer: each object starts from the collection adapted
 on the objects before it, in the order given (``transfer.py --adapted-out``, saved as
 ``<json stem>/<object>_collection.pt``), so SST's one-shot choice on a later object
@@ -62,6 +65,9 @@ class Args:
     """transfer.py's --seed: SST's samples, the resets, R's picks and the trials' seeds."""
     proposals: str = "ucb"
     """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
+    baselines: bool = False
+    """transfer.py's --adapt-baselines: the trials after SST's choice start with the baselines' controls (WARP's
+    warped demonstrations, R's), then the proposals."""
     sequential: bool = False
     """Continual transfer: each object starts from the collection adapted on the ones before it (default: each
     starts from --dataset)."""
@@ -165,6 +171,7 @@ def main(argv: list[str] | None = None) -> dict:
             argv_one = ["--task", args.task, "--dataset", dataset, "--object", name, "--adapt", str(args.adapt),
                         "--executions", str(args.executions), "--seed", str(args.seed),
                         "--adapt-proposals", args.proposals, "--cache-dir", cache]
+            argv_one += ["--adapt-baselines"] if args.baselines else []
             argv_one += ["--workers", str(args.workers)] if args.workers else []
             argv_one += ["--no-progress"] if args.no_progress else []
             argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
@@ -196,7 +203,7 @@ def main(argv: list[str] | None = None) -> dict:
         means[c] = sum(values) / len(values) if values else math.nan
     print("| mean over the objects | " + " | ".join(f"{means[c]:.3f}" for c in COLUMNS) + " | |")
     report = {"task": args.task, "env_id": env_id, "dataset": args.dataset, "adapt": args.adapt,
-              "proposals": args.proposals, "sequential": args.sequential,
+              "proposals": args.proposals, "baselines": args.baselines, "sequential": args.sequential,
               "started_from": started_from if args.sequential else None,
               "executions": args.executions, "seed": args.seed, "success_bound": bound, "order": names, "objects": rows,
               "mean_cost": means, "provenance": started}

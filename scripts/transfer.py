@@ -15,7 +15,8 @@ cache stays apart from any other file's). ``--candidates K`` executes SST's K
 spread-apart candidates too (``SSTPolicy.propose``). ``--adapt N`` then adapts to the
 object (``sst_torch.adaptation.adapt``: N trials on it, SST's choice and then UCB, the
 cost model refitted after each) and executes the trial the refitted model scores best
-as "SST adapted"; ``--adapted-out`` saves the collection's executions and the trials, with
+as "SST adapted" (``--adapt-baselines``: the trials after SST's choice start with the
+baselines' controls); ``--adapted-out`` saves the collection's executions and the trials, with
 the refitted cost model and the shape space beside them, as a collection that this
 script and ``adapt_catalogue.py`` read (``--dataset``): a transfer to the next object
 then starts from what was learnt on this one. ``--policy-out`` saves the policy
@@ -94,6 +95,9 @@ class Args:
     """Stop adapting after a trial whose cost is at most this (default: run every trial)."""
     adapt_proposals: str = "ucb"
     """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
+    adapt_baselines: bool = False
+    """Try the baselines' controls (WARP's warped demonstrations, R's) right after SST's choice, then UCB: the
+    trials also start where the demonstrations point (counted in --adapt)."""
     adapted_out: str | None = None
     """Save the adapted collection here (the dataset's executions and the trials, the refitted cost model and the
     shape space beside it, as collect.py --output saves them): a --dataset for the next transfer. Its runner cache
@@ -136,9 +140,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
     check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0, "adapt": 0},
                    seed="seed")
     if not args.adapt and (args.adapt_beta is not None or args.adapt_target is not None
-                           or args.adapt_proposals != "ucb" or args.adapted_out):
-        raise SystemExit("--adapt-beta, --adapt-target, --adapt-proposals and --adapted-out apply with --adapt N "
-                         f"(N >= 1 trials); got --adapt {args.adapt}")
+                           or args.adapt_proposals != "ucb" or args.adapted_out or args.adapt_baselines):
+        raise SystemExit("--adapt-beta, --adapt-target, --adapt-proposals, --adapt-baselines and --adapted-out apply "
+                         f"with --adapt N (N >= 1 trials); got --adapt {args.adapt}")
     from sst_torch.adaptation import PROPOSALS
 
     if args.adapt_proposals not in PROPOSALS:
@@ -275,7 +279,8 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
       --shape-space fitted elsewhere) there is no WARP, nor where the canonical object
       has no demonstration.
     - R: a GP regression from the policy objects' latents (the dataset's; not an
-      adapted collection's other objects, whose rows are trials) to one demonstration each (of those the collection recorded, picked with ``seed``), at the
+      adapted collection's other objects, whose rows are trials) to one demonstration
+      each (of those the collection recorded, picked with ``seed``), at the
       object's latent ``theta`` (the partial cloud's, with --partial).
 
     ``catalogue`` is that catalogue read, where the caller has it; else it is read here.
@@ -406,10 +411,17 @@ def main(argv: list[str] | None = None) -> dict:
         adaptation = None
         if args.adapt:
             from sst_torch.adaptation import adapt
+            from sst_torch.errors import ConfigError
 
+            initial = list(baselines) if args.adapt_baselines else []  # (the methods whose controls start the trials)
+            if args.adapt_baselines and not initial:
+                notes.append("--adapt-baselines: no baseline control for this object; the trials are SST's and UCB's")
             try:
                 adaptation = adapt(policy, theta, data=data, runner=runner, env_id=env_id, object=name,
-                                   env_kwargs=env_kwargs, config=adaptation_config(args, data))
+                                   env_kwargs=env_kwargs, config=adaptation_config(args, data),
+                                   initial=torch.stack([baselines[m] for m in initial]) if initial else None)
+            except ConfigError as exc:  # (more baseline controls than trials after SST's choice)
+                raise SystemExit(f"--adapt {args.adapt} --adapt-baselines: {exc}") from None
             except InputDataError as exc:  # (every trial failed in the env)
                 raise SystemExit(f"--adapt {args.adapt}: {exc}") from None
             controls["SST adapted"] = adaptation.best_psi
@@ -449,6 +461,7 @@ def main(argv: list[str] | None = None) -> dict:
             "config": adaptation.trials.config["adaptation"],
             "predicted_best": {"mean": float(mean), "std": float(std)},
             "adapted_out": adapted_files if args.adapted_out else None,
+            "initial_methods": initial,  # (whose controls the "initial" trials are)
         }
     if args.png:
         report["png"] = {"path": args.png, "cost": render_strip(env_id, name, psi, seed=seeds[0], frames=args.frames,

@@ -10,7 +10,10 @@ fixed (:func:`~sst_torch.acquisition.propose_controls`), and after every round t
 model is refitted on the collection's executions plus the trials. It recommends the
 executed control that the last model scores best (``mu + kappa * sigma``), so it only
 recommends a control it has seen work or fail. ``proposals="random"`` draws the later
-trials uniformly in the box instead: the ablation of UCB's proposals.
+trials uniformly in the box instead: the ablation of UCB's proposals. ``initial=`` adds
+controls to try right after SST's choice, such as the baselines' (WARP's warped
+demonstrations, R's regression), so that the trials also start where the demonstrations
+point.
 
 Example:
     >>> adaptation = adapt(policy, theta, data=data, runner=runner, env_id="sst/Pour-v1",
@@ -100,7 +103,8 @@ class Adaptation:
 
     Attributes:
         trials: The trials as a :class:`~sst_torch.acquisition.Dataset` (source
-            ``"transfer"`` for the first, ``"ucb"`` or ``"random"`` for the others;
+            ``"transfer"`` for the first, ``"initial"`` for the ``initial`` controls,
+            ``"ucb"`` or ``"random"`` for the others;
             rounds 0, 1, ...).
         data: The collection's rows and then the trials, as one dataset: what
             :attr:`model` was fitted on. Its record is the collection's, with the
@@ -155,6 +159,7 @@ def adapt(
     env_kwargs: Mapping[str, Any] | None = None,
     env_module: str = "envs",
     config: AdaptationConfig | None = None,
+    initial: Tensor | None = None,
 ) -> Adaptation:
     r"""Transfer to an object, then improve on it with UCB trials (see the module's docstring).
 
@@ -172,6 +177,12 @@ def adapt(
         env_kwargs: ``gymnasium.make`` keyword arguments (JSON values).
         env_module: The module that registers ``env_id``.
         config: Settings; None means :class:`AdaptationConfig` defaults.
+        initial: An `m x 6` tensor of controls to try after SST's choice and before
+            UCB, in one round (source ``"initial"``), counted in ``config.trials``: e.g.
+            the baselines' controls for the object (WARP's warped demonstrations, R's
+            regression), which start the trials from where the demonstrations point
+            when SST's model does not know the shape. Each must lie in the policy's box.
+            None (default): SST's choice, then the proposals.
 
     Returns:
         An :class:`Adaptation`.
@@ -196,10 +207,12 @@ def adapt(
             f"{policy.cost_model.all_count}; give the dataset the model was fitted on (the refits replace "
             "the model's data with data and the trials)."
         )
+    initial = _initial_controls(initial, policy.psi_bounds, config.trials)
     model = copy.deepcopy(policy.cost_model)
     adapted = SSTPolicy(shape_space=policy.shape_space, cost_model=model, psi_bounds=policy.psi_bounds,
                         config=policy.config)
-    trials = Dataset(config={"adaptation": asdict(config), "object": object, "env_id": env_id})
+    trials = Dataset(config={"adaptation": asdict(config), "object": object, "env_id": env_id,
+                             "initial": None if initial is None else initial.tolist()})
     kwargs = dict(env_kwargs or {})
 
     def run_round(psi: Tensor, source: str, round_index: int) -> None:
@@ -237,13 +250,17 @@ def adapt(
         return config.target is not None and bool((valid[torch.isfinite(valid)] <= config.target).any())
 
     run_round(policy.act_latent(theta).reshape(1, -1), "transfer", 0)
+    round_index = 1
+    if initial is not None and not reached():
+        run_round(initial, "initial", round_index)
+        round_index += 1
     # the proposals' seeds take the object's name too, so that random trials differ between objects
     code = int.from_bytes(hashlib.sha256(object.encode()).digest()[:4], "big") >> 1
-    round_index = 1
     while len(trials) < config.trials and not reached():
         q = min(config.acquisition.batch, config.trials - len(trials))
         acq = replace(config.acquisition, batch=q)
-        seed = derive_seed(config.seed, round_index, code, _SEED_TAG)
+        # (the proposals' round count, so that a round of initial controls leaves their seeds as they were)
+        seed = derive_seed(config.seed, round_index - (initial is not None), code, _SEED_TAG)
         if config.proposals == "ucb":
             psi = propose_controls(model, theta, config=acq, psi_bounds=policy.psi_bounds, seed=seed, step=len(trials))
         else:
@@ -272,3 +289,30 @@ def adapt(
         trials=trials, data=data.joined(trials, config=record), model=model, policy=adapted, best_index=best,
         best_psi=trials.psi[best].clone(), best_score=float(scores[best]), stopped_early=len(trials) < config.trials,
     )
+
+
+def _initial_controls(initial: Tensor | None, bounds: Tensor, trials: int) -> Tensor | None:
+    """``initial`` as an `m x 6` float64 tensor inside ``bounds``, with room for it among
+    the trials after SST's choice, or an error naming the bad value."""
+    if initial is None:
+        return None
+    initial = torch.as_tensor(initial, dtype=DTYPE, device=bounds.device)
+    if initial.dim() != 2 or initial.shape[1] != bounds.shape[1] or initial.shape[0] == 0:
+        raise InputDataError(
+            f"initial must be an `m x {bounds.shape[1]}` tensor of controls (m >= 1); got shape {tuple(initial.shape)}."
+        )
+    if not torch.isfinite(initial).all():
+        raise InputDataError(f"initial holds a non-finite control: {initial.tolist()}.")
+    tol = 1e-9 * (bounds[1] - bounds[0])
+    outside = ((initial < bounds[0] - tol) | (initial > bounds[1] + tol)).any(dim=1).nonzero().flatten().tolist()
+    if outside:
+        raise InputDataError(
+            f"initial controls {outside} lie outside the policy's box (lower={bounds[0].tolist()}, "
+            f"upper={bounds[1].tolist()}): clip them into it, as the baselines' controls are."
+        )
+    if initial.shape[0] > trials - 1:
+        raise ConfigError(
+            f"{initial.shape[0]} initial controls do not fit in trials={trials} after SST's choice; "
+            f"give trials >= {initial.shape[0] + 1}."
+        )
+    return initial

@@ -31,7 +31,7 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     report_path, policy_path, strip = tmp_path / "tulip.json", tmp_path / "sst.pt", tmp_path / "tulip.png"
     _transfer("--task", "pour", "--dataset", str(data), "--object", "cup_tulip", "--executions", "2",
             "--samples", "512", "--candidates", "2", "--json", str(report_path), "--policy-out", str(policy_path),
-            "--png", str(strip))
+            "--png", str(strip), "--adapt", "5", "--adapt-baselines")
     report = json.loads(report_path.read_text())
     assert report["object"] == "cup_tulip" and not report["policy_object"] and report["seeds"] == [0, 1]
     assert report["partial"] is False and report["adapted_object"] is False
@@ -112,6 +112,15 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     # the strip renders the first scored execution: the same control, reset and cost
     assert strip.stat().st_size > 0 and report["png"]["cost"] == sst["costs"][0]
     assert report["provenance"]["versions"]["botorch"]
+    # --adapt 5 --adapt-baselines: SST's choice, then the baselines' controls (WARP's two, R's)
+    # as one round, then one UCB trial; the recommendation is one of them
+    adaptation = report["adaptation"]
+    assert adaptation["initial_methods"] == ["WARP 0", "WARP 1", "R"]
+    assert adaptation["source"] == ["transfer", "initial", "initial", "initial", "ucb"]
+    assert adaptation["config"]["trials"] == 5
+    assert adaptation["psi"][0] == sst["psi"]
+    assert adaptation["psi"][1:4] == [report["methods"][m]["psi"] for m in ("WARP 0", "WARP 1", "R")]
+    assert report["methods"]["SST adapted"]["psi"] == adaptation["psi"][adaptation["best_index"]]
 
     # bad input: named, before anything is simulated
     bare = tmp_path / "bare"
@@ -133,6 +142,10 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
         (["--dataset", str(scoop), "--object", "cup_tulip"], "was collected on sst/Scoop-v1"),
         (["--dataset", str(bare / "pour.pt"), "--object", "cup_tulip"], "is missing; collect.py saves both"),
         (["--dataset", str(data), "--object", "cup_nope"], "--object 'cup_nope' is not in the catalogue"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--adapt-baselines"], "apply with --adapt N"),
+        # (the baselines' three controls do not fit in the 2 trials after SST's choice)
+        (["--dataset", str(data), "--object", "cup_tulip", "--adapt", "3", "--adapt-baselines", "--no-progress"],
+         "--adapt 3 --adapt-baselines: 3 initial controls do not fit in trials=3"),
     ]
     for argv, message in cases:
         proc = run_script("transfer", *argv)

@@ -15,7 +15,7 @@ HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
-from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv, toy_cost  # noqa: E402
+from sst_toy_env import ENV_ID, OBJECTS, PSI_HIGH, PSI_LOW, ToyPourEnv, targets, toy_cost  # noqa: E402
 
 from sst_torch.acquisition import (  # noqa: E402
     AcquisitionConfig,
@@ -71,12 +71,12 @@ def collection(runner: Runner):
     return policy, data, policy.latent(cloud(NEW, seed=3))
 
 
-def run_adaptation(runner, collection, *, config, env_kwargs=None):
+def run_adaptation(runner, collection, *, config, env_kwargs=None, initial=None):
     """``adapt`` on the new cup, and the simulations it ran (not found in the cache)."""
     policy, data, theta = collection
     before = runner.n_executed
     out = adapt(policy, theta, data=data, runner=runner, env_id=ENV_ID, object=NEW, env_kwargs=env_kwargs,
-                env_module="sst_toy_env", config=config)
+                env_module="sst_toy_env", config=config, initial=initial)
     return out, runner.n_executed - before
 
 
@@ -202,6 +202,34 @@ def test_adapt_stops_at_the_target_and_runs_batches(runner, collection) -> None:
     assert ((out.trials.psi >= PSI_BOUNDS[0]) & (out.trials.psi <= PSI_BOUNDS[1])).all()
     ucb, _ = run_adaptation(runner, collection, config=replace(config, proposals="ucb"))
     assert torch.equal(ucb.trials.psi[0], out.trials.psi[0]) and not torch.equal(ucb.trials.psi[1:], out.trials.psi[1:])
+
+
+def test_adapt_tries_the_initial_controls_after_sst_and_before_ucb(runner, collection) -> None:
+    policy, data, theta = collection
+    initial = torch.tensor(targets(NEW), dtype=D)  # (the toy cup's two ideal controls, as a baseline would give)
+    out, executed = run_adaptation(runner, collection, config=AdaptationConfig(trials=4, acquisition=FAST, seed=7),
+                                   initial=initial)
+    trials = out.trials
+    assert executed == 4 and trials.source == ["transfer", "initial", "initial", "ucb"]
+    assert trials.rounds == [0, 1, 1, 2]
+    assert torch.equal(trials.psi[0], policy.act_latent(theta)) and torch.equal(trials.psi[1:3], initial)
+    assert trials.seeds == [derive_seed(7, t, 0, 23) for t in range(1, 5)]
+    assert trials.config["initial"] == initial.tolist()
+    # the ideal controls cost (almost) nothing, so the recommendation is one of them or as good
+    assert trials.cost[1:3].max() < 1e-3 and float(trials.cost[out.best_index]) < 1e-3
+    assert out.model.all_count == len(data) + 4
+    # refused before anything runs, the value named
+    before = runner.n_executed
+    kw = dict(config=AdaptationConfig(trials=3, acquisition=FAST))
+    for bad, error, match in (
+        (initial[0], InputDataError, r"initial must be an `m x 6` tensor of controls \(m >= 1\); got shape \(6,\)"),
+        (initial.new_full((1, 6), math.nan), InputDataError, "non-finite control"),
+        (PSI_BOUNDS[1:] + 0.01, InputDataError, r"initial controls \[0\] lie outside the policy's box"),
+        (initial.repeat(2, 1), ConfigError, r"4 initial controls do not fit in trials=3 after SST's choice"),
+    ):
+        with pytest.raises(error, match=match):
+            run_adaptation(runner, collection, initial=bad, **kw)
+    assert runner.n_executed == before
 
 
 def test_adapt_does_not_recommend_a_failed_trial(runner, collection) -> None:
