@@ -65,6 +65,9 @@ class Args:
     """transfer.py's --seed: SST's samples, the resets, R's picks and the trials' seeds."""
     proposals: str = "ucb"
     """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
+    recommend: str = "model"
+    """transfer.py's --adapt-recommend: "model" (the trial the refitted model scores best) or "observed" (the
+    lowest simulated cost)."""
     baselines: bool = False
     """transfer.py's --adapt-baselines: the trials after SST's choice start with the baselines' controls (WARP's
     warped demonstrations, R's), then the proposals."""
@@ -92,10 +95,12 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if args.quick:
         args.adapt, args.executions = 2, 1
     check_at_least(args, {"adapt": 1, "executions": 1}, seed="seed")
-    from sst_torch.adaptation import PROPOSALS
+    from sst_torch.adaptation import PROPOSALS, RECOMMENDATIONS
 
     if args.proposals not in PROPOSALS:
         raise SystemExit(f"--proposals {args.proposals!r} is unknown; use one of {list(PROPOSALS)}")
+    if args.recommend not in RECOMMENDATIONS:
+        raise SystemExit(f"--recommend {args.recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}")
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     return args
 
@@ -172,6 +177,7 @@ def main(argv: list[str] | None = None) -> dict:
                         "--executions", str(args.executions), "--seed", str(args.seed),
                         "--adapt-proposals", args.proposals, "--cache-dir", cache]
             argv_one += ["--adapt-baselines"] if args.baselines else []
+            argv_one += ["--adapt-recommend", args.recommend]
             argv_one += ["--workers", str(args.workers)] if args.workers else []
             argv_one += ["--no-progress"] if args.no_progress else []
             argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
@@ -203,7 +209,7 @@ def main(argv: list[str] | None = None) -> dict:
         means[c] = sum(values) / len(values) if values else math.nan
     print("| mean over the objects | " + " | ".join(f"{means[c]:.3f}" for c in COLUMNS) + " | |")
     report = {"task": args.task, "env_id": env_id, "dataset": args.dataset, "adapt": args.adapt,
-              "proposals": args.proposals, "baselines": args.baselines, "sequential": args.sequential,
+              "proposals": args.proposals, "baselines": args.baselines, "recommend": args.recommend, "sequential": args.sequential,
               "started_from": started_from if args.sequential else None,
               "executions": args.executions, "seed": args.seed, "success_bound": bound, "order": names, "objects": rows,
               "mean_cost": means, "provenance": started}

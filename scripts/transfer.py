@@ -95,6 +95,9 @@ class Args:
     """Stop adapting after a trial whose cost is at most this (default: run every trial)."""
     adapt_proposals: str = "ucb"
     """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
+    adapt_recommend: str = "model"
+    """Which trial is executed as "SST adapted": "model" (the one the refitted model scores best) or "observed"
+    (the one with the lowest simulated cost)."""
     adapt_baselines: bool = False
     """Try the baselines' controls (WARP's warped demonstrations, R's) right after SST's choice, then UCB: the
     trials also start where the demonstrations point (counted in --adapt)."""
@@ -140,13 +143,16 @@ def parse_args(argv: list[str] | None = None) -> Args:
     check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0, "adapt": 0},
                    seed="seed")
     if not args.adapt and (args.adapt_beta is not None or args.adapt_target is not None
-                           or args.adapt_proposals != "ucb" or args.adapted_out or args.adapt_baselines):
-        raise SystemExit("--adapt-beta, --adapt-target, --adapt-proposals, --adapt-baselines and --adapted-out apply "
-                         f"with --adapt N (N >= 1 trials); got --adapt {args.adapt}")
-    from sst_torch.adaptation import PROPOSALS
+                           or args.adapt_proposals != "ucb" or args.adapted_out or args.adapt_baselines
+                           or args.adapt_recommend != "model"):
+        raise SystemExit("--adapt-beta, --adapt-target, --adapt-proposals, --adapt-recommend, --adapt-baselines and "
+                         f"--adapted-out apply with --adapt N (N >= 1 trials); got --adapt {args.adapt}")
+    from sst_torch.adaptation import PROPOSALS, RECOMMENDATIONS
 
     if args.adapt_proposals not in PROPOSALS:
         raise SystemExit(f"--adapt-proposals {args.adapt_proposals!r} is unknown; use one of {list(PROPOSALS)}")
+    if args.adapt_recommend not in RECOMMENDATIONS:
+        raise SystemExit(f"--adapt-recommend {args.adapt_recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}")
     if args.adapt_beta is not None and not (math.isfinite(args.adapt_beta) and args.adapt_beta >= 0):
         raise SystemExit(f"--adapt-beta must be a finite number >= 0 (UCB's beta; 2 by default); got {args.adapt_beta}")
     if args.adapt_target is not None and not math.isfinite(args.adapt_target):
@@ -351,7 +357,7 @@ def adaptation_config(args: Args, data):
     if args.adapt_beta is not None:
         acquisition = replace(acquisition, beta=args.adapt_beta)
     return AdaptationConfig(trials=args.adapt, acquisition=acquisition, target=args.adapt_target, seed=args.seed,
-                            proposals=args.adapt_proposals)
+                            proposals=args.adapt_proposals, recommend=args.adapt_recommend)
 
 
 def collection_seed(data) -> int:

@@ -8,7 +8,8 @@ object, but on the new object and starting from the collection's data: its first
 is SST's choice, every later one is proposed by BoTorch UCB with the object's ``theta``
 fixed (:func:`~sst_torch.acquisition.propose_controls`), and after every round the cost
 model is refitted on the collection's executions plus the trials. It recommends the
-executed control that the last model scores best (``mu + kappa * sigma``), so it only
+executed control that the last model scores best (``mu + kappa * sigma``; with
+``recommend="observed"``, the one with the lowest simulated cost), so it only
 recommends a control it has seen work or fail. ``proposals="random"`` draws the later
 trials uniformly in the box instead: the ablation of UCB's proposals. ``initial=`` adds
 controls to try right after SST's choice, such as the baselines' (WARP's warped
@@ -49,7 +50,7 @@ from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning
 from sst_torch.policies.sst import SSTPolicy, _as_latent
 from sst_torch.runner import Job, Runner
 
-__all__ = ["PROPOSALS", "Adaptation", "AdaptationConfig", "adapt"]
+__all__ = ["PROPOSALS", "RECOMMENDATIONS", "Adaptation", "AdaptationConfig", "adapt"]
 
 DTYPE = torch.float64
 #: The tag of the adaptation's seeds, the last part of each
@@ -58,6 +59,8 @@ DTYPE = torch.float64
 _SEED_TAG = 23
 #: How :func:`adapt` proposes the trials after the first (:attr:`AdaptationConfig.proposals`).
 PROPOSALS = ("ucb", "random")
+#: How :func:`adapt` picks the trial it recommends (:attr:`AdaptationConfig.recommend`).
+RECOMMENDATIONS = ("model", "observed")
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,11 @@ class AdaptationConfig:
             ``"random"``, uniform random controls in the object's box (seeded), ``q``
             per round, with the same refits and the same recommendation: the ablation
             that shows what the cost model's proposals add to trying controls at random.
+        recommend: Which trial is recommended: ``"model"`` (default), the one the
+            refitted model scores best (``mu + kappa * sigma``), which discounts a lucky
+            reset; or ``"observed"``, the one with the lowest valid cost as simulated,
+            which keeps a success that the model smooths away as noise (a narrow dip,
+            such as a scoop among pushes). Both pick among the trials with a valid cost.
     """
 
     trials: int = 10
@@ -82,6 +90,7 @@ class AdaptationConfig:
     target: float | None = None
     seed: int = 0
     proposals: str = "ucb"
+    recommend: str = "model"
 
     def __post_init__(self) -> None:
         normalise_numbers(self)
@@ -95,6 +104,8 @@ class AdaptationConfig:
             raise ConfigError(f"seed={self.seed!r} must be an integer >= 0.")
         if self.proposals not in PROPOSALS:
             raise ConfigError(f"proposals={self.proposals!r} is unknown; use one of {list(PROPOSALS)}.")
+        if self.recommend not in RECOMMENDATIONS:
+            raise ConfigError(f"recommend={self.recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}.")
 
 
 @dataclass
@@ -115,7 +126,8 @@ class Adaptation:
             that ``transfer.py`` and ``adapt_catalogue.py`` read.
         model: The cost model refitted on the collection's executions and the trials.
         policy: The SST policy on that model (the same shape space, box and settings).
-        best_index: The trial whose control the refitted model scores best, among those
+        best_index: The recommended trial (:attr:`AdaptationConfig.recommend`): by
+            default the one whose control the refitted model scores best, among those
             with a valid cost (among all where none has one; where every trial failed in
             the runner, :func:`adapt` raises ``InputDataError`` instead).
         best_psi: That trial's control, the recommendation: a `6` float64 tensor.
@@ -281,8 +293,10 @@ def adapt(
     # not (the model may score it well, having left it out or imputed it); where none
     # did (all anomalous, or failed), among all
     valid = torch.isfinite(trials.valid_cost)
-    scores = torch.where(valid, scores, torch.full_like(scores, math.inf)) if valid.any() else scores
-    best = int(scores.argmin())
+    if config.recommend == "observed" and valid.any():  # (the lowest simulated cost; the first of equal ones)
+        best = int(torch.where(valid, trials.valid_cost, torch.full_like(scores, math.inf)).argmin())
+    else:
+        best = int((torch.where(valid, scores, torch.full_like(scores, math.inf)) if valid.any() else scores).argmin())
     # the data the adapted model holds, as one dataset that a next adaptation can start from
     record = dict(data.config) | {"adaptations": list(data.config.get("adaptations", [])) + [trials.config]}
     return Adaptation(

@@ -86,6 +86,7 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
         (["--dataset", str(source), "--objects", "cup_tulip,cup_tulip"], "lists 'cup_tulip' twice"),
         (["--dataset", str(source), "--task", "scoop"], "was collected on sst/Pour-v1"),
         (["--dataset", str(source), "--proposals", "grid"], "--proposals 'grid' is unknown"),
+        (["--dataset", str(source), "--recommend", "best"], "--recommend 'best' is unknown"),
     ]
     for argv, message in cases:
         proc = run_script("adapt_catalogue", *argv)

@@ -218,6 +218,11 @@ def test_adapt_tries_the_initial_controls_after_sst_and_before_ucb(runner, colle
     # the ideal controls cost (almost) nothing, so the recommendation is one of them or as good
     assert trials.cost[1:3].max() < 1e-3 and float(trials.cost[out.best_index]) < 1e-3
     assert out.model.all_count == len(data) + 4
+    # recommend="observed": the same trials (all from the cache), the lowest simulated cost recommended
+    seen, executed = run_adaptation(runner, collection, initial=initial,
+                                    config=AdaptationConfig(trials=4, acquisition=FAST, seed=7, recommend="observed"))
+    assert executed == 0 and torch.equal(seen.trials.psi, trials.psi)
+    assert seen.best_index == int(trials.cost.argmin()) and seen.trials.config["adaptation"]["recommend"] == "observed"
     # refused before anything runs, the value named
     before = runner.n_executed
     kw = dict(config=AdaptationConfig(trials=3, acquisition=FAST))
@@ -265,6 +270,7 @@ def test_adapt_refuses_bad_input(runner, collection) -> None:
         (dict(trials=0), "trials=0"), (dict(trials=True), "trials"), (dict(target=math.nan), "target=nan"),
         (dict(seed=-1), "seed=-1"), (dict(acquisition={"beta": 2.0}), "AcquisitionConfig"),
         (dict(proposals="sobol"), "proposals='sobol' is unknown"),
+        (dict(recommend="best"), "recommend='best' is unknown; use one of \\['model', 'observed'\\]"),
     ):
         with pytest.raises(ConfigError, match=match):
             AdaptationConfig(**bad)
