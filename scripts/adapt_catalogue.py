@@ -209,7 +209,8 @@ def main(argv: list[str] | None = None) -> dict:
         means[c] = sum(values) / len(values) if values else math.nan
     print("| mean over the objects | " + " | ".join(f"{means[c]:.3f}" for c in COLUMNS) + " | |")
     report = {"task": args.task, "env_id": env_id, "dataset": args.dataset, "adapt": args.adapt,
-              "proposals": args.proposals, "baselines": args.baselines, "recommend": args.recommend, "sequential": args.sequential,
+              "proposals": args.proposals, "baselines": args.baselines, "recommend": args.recommend,
+              "sequential": args.sequential,
               "started_from": started_from if args.sequential else None,
               "executions": args.executions, "seed": args.seed, "success_bound": bound, "order": names, "objects": rows,
               "mean_cost": means, "provenance": started}
