@@ -206,12 +206,6 @@ def policy_objects(data: Any) -> list[str]:
     return list(data.config.get("objects") or dict.fromkeys(data.objects))
 
 
-def adapted_objects(data: Any) -> list[str]:
-    """The objects an adapted collection holds trials on, in the order they were adapted
-    (``config["adaptations"]``; none for a collection)."""
-    return [a.get("object") for a in data.config.get("adaptations", [])]
-
-
 def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = None) -> None:
     """Exit naming the first option of ``args`` below its minimum.
 

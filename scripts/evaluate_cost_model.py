@@ -56,7 +56,6 @@ import torch
 from _cli import (
     AcquisitionArgs,
     CostModelArgs,
-    adapted_objects,
     check_output_paths,
     load_dataset,
     parse_dataclass_args,
@@ -229,9 +228,9 @@ def main() -> None:
     compared = compared_settings(args.compare)
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     data = load_dataset(args.dataset, "dataset", env_id=env_id) if args.dataset else None
-    if data is not None and adapted_objects(data):
-        raise SystemExit(f"--dataset {args.dataset} is an adapted collection (trials on {adapted_objects(data)}, from "
-                         "transfer.py --adapted-out): a held-out evaluation needs the collection itself, whose "
+    if data is not None and data.adapted_objects:
+        raise SystemExit(f"--dataset {args.dataset} is an adapted collection (trials on {data.adapted_objects}, "
+                         "from transfer.py --adapted-out): a held-out evaluation needs the collection itself, whose "
                          "objects are all policy objects; give the dataset the adaptation started from.")
     given_space = None
     if args.shape_space:  # (read before the catalogue, so that a wrong file is named at once)

@@ -38,7 +38,6 @@ from pathlib import Path
 
 import torch
 from _cli import (
-    adapted_objects,
     check_at_least,
     check_output_paths,
     collection_cache_dir,
@@ -440,7 +439,7 @@ def main(argv: list[str] | None = None) -> dict:
         "task": args.task, "env_id": env_id, "object": name, "dataset": args.dataset,
         "mesh": env_kwargs["objects"][0] if args.mesh else None,
         "policy_object": not args.mesh and name in policy_objects(data),
-        "adapted_object": name in adapted_objects(data),  # (an adapted collection holds trials on it)
+        "adapted_object": name in data.adapted_objects,  # (an adapted collection holds trials on it)
         "partial": args.partial,
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "policy": asdict(config), "policy_out": args.policy_out,

@@ -308,6 +308,13 @@ class Dataset:
         self.errors += [r.error for r in results]
         self.anomaly += [r.anomaly for r in results]
 
+    @property
+    def adapted_objects(self) -> list[str]:
+        """The objects an adapted dataset holds trials on, in the order they were adapted
+        (its record's ``"adaptations"``, from :func:`~sst_torch.adaptation.adapt`; none
+        for a collection)."""
+        return [a.get("object") for a in self.config.get("adaptations", [])]
+
     def joined(self, other: Dataset, *, config: Mapping[str, Any] | None = None) -> Dataset:
         """A new dataset: this one's rows, then ``other``'s (``other``'s latents must have
         this one's `k`), with ``config`` as its record (default: this one's)."""
@@ -481,11 +488,10 @@ def _check_resumable(
 ) -> None:
     """Raise if the dataset at ``path`` was collected with other settings, objects, latents,
     boxes or demonstrations."""
-    adapted = [a.get("object") for a in data.config.get("adaptations", [])]
-    if adapted:
+    if data.adapted_objects:
         raise ConfigError(
-            f"resume: {path} is an adapted collection (it holds adaptation trials on {adapted}, from "
-            "sst_torch.adaptation.adapt or transfer.py --adapted-out); collect resumes only a dataset it "
+            f"resume: {path} is an adapted collection (it holds adaptation trials on {data.adapted_objects}, "
+            "from sst_torch.adaptation.adapt or transfer.py --adapted-out); collect resumes only a dataset it "
             "wrote: resume the original collection, or write to a new output path."
         )
     stored = data.config.get("collection", {})

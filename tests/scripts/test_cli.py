@@ -201,7 +201,7 @@ def test_an_adapted_collections_policy_objects_are_its_records(script_module) ->
                    seeds=[0] * n, source=["demo", "demo", "transfer", "transfer"], rounds=[0] * n, errors=[None] * n,
                    config={"objects": ["cup_a", "cup_b"],
                            "adaptations": [{"object": "my_cup"}, {"object": "cup_c"}]})
-    assert cli.policy_objects(data) == ["cup_a", "cup_b"] and cli.adapted_objects(data) == ["my_cup", "cup_c"]
+    assert cli.policy_objects(data) == ["cup_a", "cup_b"] and data.adapted_objects == ["my_cup", "cup_c"]
     # a dataset saved without the record: its rows' objects, in order; no adaptation
     data.config = {}
-    assert cli.policy_objects(data) == ["cup_a", "cup_b", "my_cup", "cup_c"] and cli.adapted_objects(data) == []
+    assert cli.policy_objects(data) == ["cup_a", "cup_b", "my_cup", "cup_c"] and data.adapted_objects == []

@@ -142,7 +142,7 @@ def test_adapted_data_continue_to_the_next_object_and_refuse_a_collection_resume
     second = adapt(nxt, nxt.latent(cloud("cup_e", seed=3)), data=out.data, runner=runner, env_id=ENV_ID,
                    object="cup_e", env_module="sst_toy_env", config=replace(config, trials=2))
     assert second.model.all_count == len(second.data) == len(data) + 5
-    assert [a["object"] for a in second.data.config["adaptations"]] == [NEW, "cup_e"]
+    assert second.data.adapted_objects == [NEW, "cup_e"]
     assert second.data.objects[-5:] == [NEW] * 3 + ["cup_e"] * 2
     # the adapted data saved and loaded keep every row; collect refuses to resume them as its own
     path = tmp_path / "adapted.pt"
