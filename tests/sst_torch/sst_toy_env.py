@@ -58,6 +58,7 @@ class ToyPourEnv(gymnasium.Env):
         raise_above_x: float | None = None,
         anomaly_below_x: float | None = None,
         build_s: float = 0.0,
+        cost_noise: float = 0.0,
     ) -> None:
         if build_s:
             time.sleep(build_s)  # (a slow env to build, as PyBullet's are)
@@ -67,6 +68,7 @@ class ToyPourEnv(gymnasium.Env):
         self.crash_above_x = crash_above_x
         self.raise_above_x = raise_above_x
         self.anomaly_below_x = anomaly_below_x
+        self.cost_noise = cost_noise  # (the std of a uniform draw added to the cost, seeded by the reset: a noisy env)
         self.observation_space = spaces.Box(-1.0, 1.0, (n_points, 3), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (6,), dtype=np.float32)
         self.psi_low, self.psi_high = PSI_LOW.copy(), PSI_HIGH.copy()
@@ -108,6 +110,8 @@ class ToyPourEnv(gymnasium.Env):
         if self.raise_above_x is not None and psi[0] > self.raise_above_x:
             raise ValueError(f"simulated failure at x1={psi[0]:.3f}")
         cost = toy_cost(self._name, psi)
+        if self.cost_noise:
+            cost += self.cost_noise * float(self.np_random.uniform(-1.0, 1.0)) * 3**0.5
         if self.log_path is not None:
             line = json.dumps({"object": self._name, "seed": self._seed, "instance": self.instance}) + "\n"
             fd = os.open(self.log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT)

@@ -223,6 +223,17 @@ def test_adapt_tries_the_initial_controls_after_sst_and_before_ucb(runner, colle
                                     config=AdaptationConfig(trials=4, acquisition=FAST, seed=7, recommend="observed"))
     assert executed == 0 and torch.equal(seen.trials.psi, trials.psi)
     assert seen.best_index == int(trials.cost.argmin()) and seen.trials.config["adaptation"]["recommend"] == "observed"
+    # in a noisy env the same control three times: the model scores the three alike (its
+    # pick: the first), the lowest observed cost is the luckiest reset's (at seed 10 not
+    # the first's, so the two rules pick different trials)
+    same = initial[:1].repeat(3, 1)
+    for recommend in ("model", "observed"):
+        noisy, _ = run_adaptation(runner, collection, env_kwargs={"cost_noise": 0.05}, initial=same,
+                                  config=AdaptationConfig(trials=4, acquisition=FAST, seed=10, recommend=recommend))
+        if recommend == "model":
+            assert noisy.best_index == 1 and len(set(noisy.trials.cost[1:4].tolist())) == 3
+        else:
+            assert noisy.best_index == 1 + int(noisy.trials.cost[1:4].argmin()) != 1
     # refused before anything runs, the value named
     before = runner.n_executed
     kw = dict(config=AdaptationConfig(trials=3, acquisition=FAST))
