@@ -17,7 +17,9 @@ on the objects before it, in the order given (``transfer.py --adapted-out``, sav
 ``<json stem>/<object>_collection.pt``), so SST's one-shot choice on a later object
 uses the trials on the earlier ones too. The runner's cache stays the first
 collection's, so the rows of a sequential run repeat an independent one's up to the
-first object.
+first object. The JSON records, for each object, the collection it started from
+(``started_from``; None for one adapted in a scratch folder, without ``--json``) and the
+objects whose trials that collection held (``adapted_on``).
 
     python scripts/collect.py --task pour --output runs/pour.pt
     python scripts/adapt_catalogue.py --task pour --dataset runs/pour.pt --json runs/adapt_pour.json
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> dict:
     scratch = tempfile.TemporaryDirectory() if args.sequential and not folder else None
     # one cache for every object: with --sequential, the first collection's, not each adapted one's
     cache = args.cache_dir or str(collection_cache_dir(args.dataset))
-    rows, dataset, started_from = {}, args.dataset, {}
+    rows, dataset, started_from, adapted_on = {}, args.dataset, {}, {}
     try:
         for name in names:
             argv_one = ["--task", args.task, "--dataset", dataset, "--object", name, "--adapt", str(args.adapt),
@@ -185,7 +187,9 @@ def main(argv: list[str] | None = None) -> dict:
             argv_one += ["--adapted-out", str(adapted)] if adapted else []
             print(f"--- {name}" + (f" (from {dataset})" if args.sequential else ""), flush=True)
             rows[name] = row(transfer.main(argv_one), bound)
-            started_from[name] = dataset
+            # (a collection adapted in the scratch folder is gone after the run: None)
+            started_from[name] = dataset if folder or dataset == args.dataset else None
+            adapted_on[name] = list(rows)[:-1] if args.sequential else []
             dataset = str(adapted) if adapted else dataset
     finally:
         if scratch is not None:
@@ -212,6 +216,7 @@ def main(argv: list[str] | None = None) -> dict:
               "proposals": args.proposals, "baselines": args.baselines, "recommend": args.recommend,
               "sequential": args.sequential,
               "started_from": started_from if args.sequential else None,
+              "adapted_on": adapted_on if args.sequential else None,
               "executions": args.executions, "seed": args.seed, "success_bound": bound, "order": names, "objects": rows,
               "mean_cost": means, "provenance": started}
     if args.json:

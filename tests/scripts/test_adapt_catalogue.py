@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, run_script,
+def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, run_script, script_module,
                                                               quick_pour_collection) -> None:
     from envs.demos import BOUNDS
     from sst_torch.acquisition import Dataset
@@ -67,6 +67,7 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
     assert chained["objects"][name] == row
     first = tmp_path / "seq" / f"{name}_collection.pt"
     assert chained["started_from"] == {name: str(source), second: str(first)}
+    assert chained["adapted_on"] == {name: [], second: [name]} and report["adapted_on"] is None
     chained_report = json.loads((tmp_path / "seq" / f"{second}.json").read_text())
     assert chained_report["dataset"] == str(first)
     # R stays the regression on the policy cups' demonstrations (the first cup's trials are none)
@@ -75,6 +76,13 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
     data = Dataset.load(tmp_path / "seq" / f"{second}_collection.pt")
     assert len(data) == len(Dataset.load(source)) + 4 and data.objects[-4:] == [name] * 2 + [second] * 2
     assert [a["object"] for a in data.config["adaptations"]] == [name, second]
+    # without --json the adapted collections live in a scratch folder, removed at the end:
+    # the report names no path that is gone (the simulations: the run above's cache)
+    scratch = script_module("adapt_catalogue").main(
+        ["--task", "pour", "--dataset", str(source), "--quick", "--sequential", "--objects", f"{name},{second}",
+         "--cache-dir", str(tmp_path / "runs"), "--no-progress"])
+    assert scratch["started_from"] == {name: str(source), second: None}
+    assert scratch["adapted_on"] == chained["adapted_on"] and scratch["objects"] == chained["objects"]
 
     # bad input: named, before anything is simulated
     cases = [
