@@ -10,7 +10,8 @@ through the runner and the collection's cache, so a rerun resumes; each object's
 report is written beside the JSON (``<json stem>/<object>.json``).
 
 ``--baselines`` starts each object's trials after SST's choice with the baselines'
-controls (``transfer.py --adapt-baselines``).
+controls (``transfer.py --adapt-baselines``); ``--recommend`` and ``--hyperparameters``
+pass ``--adapt-recommend`` and ``--adapt-hyperparameters``.
 
 ``--sequential`` is continual transfer: each object starts from the collection adapted
 on the objects before it, in the order given (``transfer.py --adapted-out``, saved as
@@ -70,6 +71,9 @@ class Args:
     recommend: str = "model"
     """transfer.py's --adapt-recommend: "model" (the trial the refitted model scores best) or "observed" (the
     lowest simulated cost)."""
+    hyperparameters: str = "refit"
+    """transfer.py's --adapt-hyperparameters: "refit" (each round fits the cost model's hyperparameters again) or
+    "keep" (the collection's, conditioned on the trials)."""
     baselines: bool = False
     """transfer.py's --adapt-baselines: the trials after SST's choice start with the baselines' controls (WARP's
     warped demonstrations, R's), then the proposals."""
@@ -97,12 +101,14 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if args.quick:
         args.adapt, args.executions = 2, 1
     check_at_least(args, {"adapt": 1, "executions": 1}, seed="seed")
-    from sst_torch.adaptation import PROPOSALS, RECOMMENDATIONS
+    from sst_torch.adaptation import HYPERPARAMETERS, PROPOSALS, RECOMMENDATIONS
 
     if args.proposals not in PROPOSALS:
         raise SystemExit(f"--proposals {args.proposals!r} is unknown; use one of {list(PROPOSALS)}")
     if args.recommend not in RECOMMENDATIONS:
         raise SystemExit(f"--recommend {args.recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}")
+    if args.hyperparameters not in HYPERPARAMETERS:
+        raise SystemExit(f"--hyperparameters {args.hyperparameters!r} is unknown; use one of {list(HYPERPARAMETERS)}")
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     return args
 
@@ -179,7 +185,7 @@ def main(argv: list[str] | None = None) -> dict:
                         "--executions", str(args.executions), "--seed", str(args.seed),
                         "--adapt-proposals", args.proposals, "--cache-dir", cache]
             argv_one += ["--adapt-baselines"] if args.baselines else []
-            argv_one += ["--adapt-recommend", args.recommend]
+            argv_one += ["--adapt-recommend", args.recommend, "--adapt-hyperparameters", args.hyperparameters]
             argv_one += ["--workers", str(args.workers)] if args.workers else []
             argv_one += ["--no-progress"] if args.no_progress else []
             argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
@@ -214,6 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
     print("| mean over the objects | " + " | ".join(f"{means[c]:.3f}" for c in COLUMNS) + " | |")
     report = {"task": args.task, "env_id": env_id, "dataset": args.dataset, "adapt": args.adapt,
               "proposals": args.proposals, "baselines": args.baselines, "recommend": args.recommend,
+              "hyperparameters": args.hyperparameters,
               "sequential": args.sequential,
               "started_from": started_from if args.sequential else None,
               "adapted_on": adapted_on if args.sequential else None,

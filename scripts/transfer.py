@@ -97,6 +97,9 @@ class Args:
     adapt_recommend: str = "model"
     """Which trial is executed as "SST adapted": "model" (the one the refitted model scores best) or "observed"
     (the one with the lowest simulated cost)."""
+    adapt_hyperparameters: str = "refit"
+    """What each of the adaptation's rounds does to the cost model: "refit" (fit its hyperparameters again on the
+    collection and the trials) or "keep" (keep the collection's and condition on the trials: no fit)."""
     adapt_baselines: bool = False
     """Try the baselines' controls (WARP's warped demonstrations, R's) right after SST's choice, then UCB: the
     trials also start where the demonstrations point (counted in --adapt)."""
@@ -143,15 +146,19 @@ def parse_args(argv: list[str] | None = None) -> Args:
                    seed="seed")
     if not args.adapt and (args.adapt_beta is not None or args.adapt_target is not None
                            or args.adapt_proposals != "ucb" or args.adapted_out or args.adapt_baselines
-                           or args.adapt_recommend != "model"):
-        raise SystemExit("--adapt-beta, --adapt-target, --adapt-proposals, --adapt-recommend, --adapt-baselines and "
-                         f"--adapted-out apply with --adapt N (N >= 1 trials); got --adapt {args.adapt}")
-    from sst_torch.adaptation import PROPOSALS, RECOMMENDATIONS
+                           or args.adapt_recommend != "model" or args.adapt_hyperparameters != "refit"):
+        raise SystemExit("--adapt-beta, --adapt-target, --adapt-proposals, --adapt-recommend, "
+                         "--adapt-hyperparameters, --adapt-baselines and --adapted-out apply with --adapt N "
+                         f"(N >= 1 trials); got --adapt {args.adapt}")
+    from sst_torch.adaptation import HYPERPARAMETERS, PROPOSALS, RECOMMENDATIONS
 
     if args.adapt_proposals not in PROPOSALS:
         raise SystemExit(f"--adapt-proposals {args.adapt_proposals!r} is unknown; use one of {list(PROPOSALS)}")
     if args.adapt_recommend not in RECOMMENDATIONS:
         raise SystemExit(f"--adapt-recommend {args.adapt_recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}")
+    if args.adapt_hyperparameters not in HYPERPARAMETERS:
+        raise SystemExit(f"--adapt-hyperparameters {args.adapt_hyperparameters!r} is unknown; "
+                         f"use one of {list(HYPERPARAMETERS)}")
     if args.adapt_beta is not None and not (math.isfinite(args.adapt_beta) and args.adapt_beta >= 0):
         raise SystemExit(f"--adapt-beta must be a finite number >= 0 (UCB's beta; 2 by default); got {args.adapt_beta}")
     if args.adapt_target is not None and not math.isfinite(args.adapt_target):
@@ -344,7 +351,8 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
 
 def adaptation_config(args: Args, data):
     """The adaptation's settings: ``--adapt`` trials, the collection's UCB settings (its
-    beta unless ``--adapt-beta``), ``--adapt-target`` and ``--seed``."""
+    beta unless ``--adapt-beta``), ``--adapt-target``, ``--adapt-proposals``,
+    ``--adapt-recommend``, ``--adapt-hyperparameters`` and ``--seed``."""
     from dataclasses import fields, replace
 
     from sst_torch.acquisition import AcquisitionConfig
@@ -356,7 +364,8 @@ def adaptation_config(args: Args, data):
     if args.adapt_beta is not None:
         acquisition = replace(acquisition, beta=args.adapt_beta)
     return AdaptationConfig(trials=args.adapt, acquisition=acquisition, target=args.adapt_target, seed=args.seed,
-                            proposals=args.adapt_proposals, recommend=args.adapt_recommend)
+                            proposals=args.adapt_proposals, recommend=args.adapt_recommend,
+                            hyperparameters=args.adapt_hyperparameters)
 
 
 def collection_seed(data) -> int:

@@ -7,7 +7,9 @@ it. :func:`adapt` does what :func:`~sst_torch.acquisition.collect` does for a po
 object, but on the new object and starting from the collection's data: its first trial
 is SST's choice, every later one is proposed by BoTorch UCB with the object's ``theta``
 fixed (:func:`~sst_torch.acquisition.propose_controls`), and after every round the cost
-model is refitted on the collection's executions plus the trials. It recommends the
+model is refitted on the collection's executions plus the trials (with
+``hyperparameters="keep"``, conditioned on them with the collection's hyperparameters).
+It recommends the
 executed control that the last model scores best (``mu + kappa * sigma``; with
 ``recommend="observed"``, the one with the lowest simulated cost), so it only
 recommends a control it has seen work or fail. ``proposals="random"`` draws the later
@@ -50,7 +52,7 @@ from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning
 from sst_torch.policies.sst import SSTPolicy, _as_latent
 from sst_torch.runner import Job, Runner
 
-__all__ = ["PROPOSALS", "RECOMMENDATIONS", "Adaptation", "AdaptationConfig", "adapt"]
+__all__ = ["HYPERPARAMETERS", "PROPOSALS", "RECOMMENDATIONS", "Adaptation", "AdaptationConfig", "adapt"]
 
 DTYPE = torch.float64
 #: The tag of the adaptation's seeds, the last part of each
@@ -61,6 +63,8 @@ _SEED_TAG = 23
 PROPOSALS = ("ucb", "random")
 #: How :func:`adapt` picks the trial it recommends (:attr:`AdaptationConfig.recommend`).
 RECOMMENDATIONS = ("model", "observed")
+#: What :func:`adapt`'s refits do with the cost model's hyperparameters (:attr:`AdaptationConfig.hyperparameters`).
+HYPERPARAMETERS = ("refit", "keep")
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,13 @@ class AdaptationConfig:
             reset; or ``"observed"``, the one with the lowest valid cost as simulated,
             which keeps a success that the model smooths away as noise (a narrow dip,
             such as a scoop among pushes). Both pick among the trials with a valid cost.
+        hyperparameters: What each round does to the cost model: ``"refit"`` (default)
+            fits its hyperparameters again on the collection and the trials
+            (:meth:`~sst_torch.cost_model.CostModel.fit`, warm-started as the
+            collection's); ``"keep"`` keeps the policy's cost model's hyperparameters
+            and conditions it on them (:meth:`~sst_torch.cost_model.CostModel.condition`:
+            no fit, so a few trials cannot move the kernel's lengthscales, and a round
+            costs a GP solve instead of a fit).
     """
 
     trials: int = 10
@@ -91,6 +102,7 @@ class AdaptationConfig:
     seed: int = 0
     proposals: str = "ucb"
     recommend: str = "model"
+    hyperparameters: str = "refit"
 
     def __post_init__(self) -> None:
         normalise_numbers(self)
@@ -106,6 +118,10 @@ class AdaptationConfig:
             raise ConfigError(f"proposals={self.proposals!r} is unknown; use one of {list(PROPOSALS)}.")
         if self.recommend not in RECOMMENDATIONS:
             raise ConfigError(f"recommend={self.recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}.")
+        if self.hyperparameters not in HYPERPARAMETERS:
+            raise ConfigError(
+                f"hyperparameters={self.hyperparameters!r} is unknown; use one of {list(HYPERPARAMETERS)}."
+            )
 
 
 @dataclass
@@ -239,7 +255,8 @@ def adapt(
         both = data.joined(trials)
         with warnings.catch_warnings():  # (the fit names every left-out row on every refit; named here once)
             warnings.simplefilter("ignore", DroppedDataWarning)
-            model.fit(both.theta, both.psi, both.model_cost)
+            (model.fit if config.hyperparameters == "refit" else model.condition)(
+                both.theta, both.psi, both.model_cost)
         failed = [len(trials) - len(jobs) + j for j, r in enumerate(results) if not math.isfinite(r.cost)]
         if failed:
             first = next((r.error for r in results if r.error), None)

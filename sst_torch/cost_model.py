@@ -585,27 +585,7 @@ class CostModel:
         Raises:
             InputDataError: If there are no finite costs, or the shapes disagree.
         """
-        X, cost = self._check_data(theta, psi, cost)
-        finite = torch.isfinite(cost)
-        if not finite.all():
-            bad = (~finite).nonzero().flatten().tolist()
-            warnings.warn(
-                f"Dropped {len(bad)} of {cost.shape[0]} points with NaN or inf cost "
-                f"(indices {bad[:10]}{'...' if len(bad) > 10 else ''}): failed simulations "
-                "(or, in Dataset.model_cost, ones flagged anomalous before any valid execution).",
-                DroppedDataWarning,
-                stacklevel=2,
-            )
-        if not finite.any():
-            raise InputDataError(
-                f"The cost model needs at least one point with a finite cost; got none of "
-                f"{cost.shape[0]}. Collect demonstrations or executions first."
-            )
-        self._all_X, self._all_y = X, cost
-        self.dropped_X = X[~finite]
-        X, cost = X[finite], cost[finite]
-        if self.theta_bounds is None:
-            self.theta_bounds = latent_bounds(X[:, :-PSI_DIM], margin=self.config.theta_margin)
+        X, cost = self._take_data(theta, psi, cost)
         model = self._build(X, cost)
         warm = self.config.warm_start and self.model is not None
         if warm:
@@ -635,6 +615,69 @@ class CostModel:
         self.train_X, self.train_Y = X, cost
         self.last_fit_ok = True
         return self
+
+    def condition(self, theta: Tensor, psi: Tensor, cost: Tensor) -> CostModel:
+        r"""Condition the GP on the given executions (replacing earlier data), keeping
+        its hyperparameters: the posterior of the fitted kernel, likelihood and mean on
+        the new data, with no hyperparameter fit.
+
+        A few executions added to a large collection (an adaptation's trials) then move
+        the posterior near them but leave the kernel's lengthscales as the collection
+        fitted them, where a refit on a few new points can move them a lot. The
+        outcome transform is refitted to the costs (``Standardize``), so the
+        hyperparameters act on the new data's standardised costs, as in a warm-started
+        :meth:`fit`. Failed (NaN or inf) costs are dropped as in :meth:`fit`;
+        :attr:`last_fit_ok` and :attr:`fit_failures` are left as they were.
+
+        Args:
+            theta: A `n x k` tensor of latents (or `k`, broadcast over n).
+            psi: A `n x 6` tensor of metric controls.
+            cost: A `n` tensor of costs.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            NotFittedError: If the model has not been fitted (there are no
+                hyperparameters to keep): call :meth:`fit` first.
+            InputDataError: As :meth:`fit`.
+        """
+        if self.model is None:
+            raise NotFittedError("condition keeps the fitted hyperparameters, and this model has none; call fit first.")
+        X, cost = self._take_data(theta, psi, cost)
+        model = self._build(X, cost)
+        for part in ("covar_module", "likelihood", "mean_module"):
+            getattr(model, part).load_state_dict(getattr(self.model, part).state_dict())
+        self._pin_mean(model)
+        self.model = model.eval()
+        self.train_X, self.train_Y = X, cost
+        return self
+
+    def _take_data(self, theta: Tensor, psi: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:
+        """Check the executions, record them all (:attr:`all_data`, :attr:`dropped_X`),
+        warn of the non-finite costs and return the finite ones' inputs and costs."""
+        X, cost = self._check_data(theta, psi, cost)
+        finite = torch.isfinite(cost)
+        if not finite.all():
+            bad = (~finite).nonzero().flatten().tolist()
+            warnings.warn(
+                f"Dropped {len(bad)} of {cost.shape[0]} points with NaN or inf cost "
+                f"(indices {bad[:10]}{'...' if len(bad) > 10 else ''}): failed simulations "
+                "(or, in Dataset.model_cost, ones flagged anomalous before any valid execution).",
+                DroppedDataWarning,
+                stacklevel=3,  # (the caller of fit or condition)
+            )
+        if not finite.any():
+            raise InputDataError(
+                f"The cost model needs at least one point with a finite cost; got none of "
+                f"{cost.shape[0]}. Collect demonstrations or executions first."
+            )
+        self._all_X, self._all_y = X, cost
+        self.dropped_X = X[~finite]
+        X, cost = X[finite], cost[finite]
+        if self.theta_bounds is None:
+            self.theta_bounds = latent_bounds(X[:, :-PSI_DIM], margin=self.config.theta_margin)
+        return X, cost
 
     def update(self, theta: Tensor, psi: Tensor, cost: Tensor) -> CostModel:
         r"""Add executions to the training data and refit on all of it.

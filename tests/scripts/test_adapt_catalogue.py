@@ -44,7 +44,7 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
     assert row["trials"]["best_index"] == full["adaptation"]["best_index"]
     assert report["mean_cost"]["SST adapted"] == pytest.approx(row["SST adapted"]["mean_cost"])
     assert "| object | SST | SST adapted | WARP | R | demonstrations |" in proc.stdout
-    assert report["provenance"]["versions"]["botorch"]
+    assert report["provenance"]["versions"]["botorch"] and report["hyperparameters"] == "refit"
 
     # --sequential: each object starts from the collection adapted on the one before it; on
     # the same cache the first object's row is the independent run's
@@ -95,6 +95,7 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
         (["--dataset", str(source), "--task", "scoop"], "was collected on sst/Pour-v1"),
         (["--dataset", str(source), "--proposals", "grid"], "--proposals 'grid' is unknown"),
         (["--dataset", str(source), "--recommend", "best"], "--recommend 'best' is unknown"),
+        (["--dataset", str(source), "--hyperparameters", "fixed"], "--hyperparameters 'fixed' is unknown"),
     ]
     for argv, message in cases:
         proc = run_script("adapt_catalogue", *argv)

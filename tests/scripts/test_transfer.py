@@ -146,6 +146,9 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
         (["--dataset", str(data), "--object", "cup_tulip", "--adapt-recommend", "observed"], "apply with --adapt N"),
         (["--dataset", str(data), "--object", "cup_tulip", "--adapt", "2", "--adapt-recommend", "best"],
          "--adapt-recommend 'best' is unknown; use one of ['model', 'observed']"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--adapt-hyperparameters", "keep"], "apply with --adapt N"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--adapt", "2", "--adapt-hyperparameters", "fixed"],
+         "--adapt-hyperparameters 'fixed' is unknown; use one of ['refit', 'keep']"),
         # (the baselines' three controls do not fit in the 2 trials after SST's choice)
         (["--dataset", str(data), "--object", "cup_tulip", "--adapt", "3", "--adapt-baselines", "--no-progress"],
          "--adapt 3 --adapt-baselines: 3 initial controls do not fit in trials=3"),
@@ -173,7 +176,8 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     report_path = tmp_path / "my_cup.json"
     _transfer("--task", "pour", "--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.001",
               "--executions", "2", "--samples", "512", "--adapt", "3", "--json", str(report_path),
-              "--cache-dir", str(tmp_path / "runs"), "--adapted-out", str(tmp_path / "adapted" / "pour.pt"))
+              "--cache-dir", str(tmp_path / "runs"), "--adapted-out", str(tmp_path / "adapted" / "pour.pt"),
+              "--adapt-hyperparameters", "keep")
     report = json.loads(report_path.read_text())
     assert report["object"] == "my_cup" and not report["policy_object"]
     # (the baselines, a mesh having no demonstrations, and the adapted control)
@@ -210,6 +214,11 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     assert adapted.config["collection"] == collection.config["collection"]
     assert [a["object"] for a in adapted.config["adaptations"]] == ["my_cup"]
     assert CostModel.load(files["cost model"]).all_count == len(adapted)
+    # --adapt-hyperparameters keep: the saved model is the collection's kernel, conditioned on the trials
+    assert adaptation["config"]["hyperparameters"] == "keep"
+    kept = CostModel.load(files["cost model"]).model.covar_module.state_dict()
+    for name, value in CostModel.load(source.with_name("pour_cost_model.pt")).model.covar_module.state_dict().items():
+        assert torch.equal(kept[name], value), name
     assert torch.equal(ShapeSpace.load(files["shape space"]).training_latents,
                        ShapeSpace.load(source.with_name("pour_shape_space.pt")).training_latents)
     # the runner executed the mesh: the same control on the env built from the report's spec gives the same costs

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 from dataclasses import replace
@@ -117,6 +118,29 @@ def test_adapt_starts_from_sst_refits_on_all_data_and_resumes_from_the_cache(run
     assert executed == 0 and torch.equal(again.trials.psi, trials.psi) and again.best_index == out.best_index
     summary = out.summary()
     assert summary["cost"] == pytest.approx(trials.cost.tolist()) and summary["best_index"] == out.best_index
+
+
+def test_adapt_with_kept_hyperparameters_conditions_the_collections_model(runner, collection) -> None:
+    policy, data, theta = collection
+    config = AdaptationConfig(trials=4, acquisition=FAST, seed=1, hyperparameters="keep")
+    out, _ = run_adaptation(runner, collection, config=config)
+    refit, _ = run_adaptation(runner, collection, config=replace(config, hyperparameters="refit"))
+    # the same first trial (SST's choice on the collection's model); the kernel the collection's
+    kept = out.model.model.covar_module.state_dict()
+    for name, value in policy.cost_model.model.covar_module.state_dict().items():
+        torch.testing.assert_close(kept[name], value, msg=name)
+    assert torch.equal(out.trials.psi[0], refit.trials.psi[0]) and out.model.all_count == len(data) + 4
+    assert any(not torch.equal(kept[n], v) for n, v in refit.model.model.covar_module.state_dict().items())
+    # it is the collection's model conditioned on the collection and the trials
+    both = data.joined(out.trials)
+    expected = copy.deepcopy(policy.cost_model).condition(both.theta, both.psi, both.model_cost)
+    with torch.no_grad():
+        for a, b in zip(out.model.predict(theta, out.trials.psi), expected.predict(theta, out.trials.psi)):
+            torch.testing.assert_close(a, b)
+        was, _ = policy.cost_model.predict(theta, out.trials.psi)
+        now, _ = out.model.predict(theta, out.trials.psi)
+    assert (now - out.trials.cost).abs().mean() < (was - out.trials.cost).abs().mean()
+    assert out.trials.config["adaptation"]["hyperparameters"] == "keep"
 
 
 def test_adapted_data_continue_to_the_next_object_and_refuse_a_collection_resume(runner, collection,
@@ -282,6 +306,7 @@ def test_adapt_refuses_bad_input(runner, collection) -> None:
         (dict(seed=-1), "seed=-1"), (dict(acquisition={"beta": 2.0}), "AcquisitionConfig"),
         (dict(proposals="sobol"), "proposals='sobol' is unknown"),
         (dict(recommend="best"), "recommend='best' is unknown; use one of \\['model', 'observed'\\]"),
+        (dict(hyperparameters="fixed"), "hyperparameters='fixed' is unknown; use one of \\['refit', 'keep'\\]"),
     ):
         with pytest.raises(ConfigError, match=match):
             AdaptationConfig(**bad)

@@ -280,6 +280,42 @@ def test_fit_failure_keeps_previous_model_and_all_data(tmp_path: Path) -> None:
     assert model.last_fit_ok and model.model.train_inputs[0].shape[0] == 25
 
 
+def test_condition_keeps_the_hyperparameters_and_conditions_on_the_new_data(tmp_path: Path) -> None:
+    import copy
+
+    theta, psi, cost = data(50)
+    model = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(theta))
+    with pytest.raises(NotFittedError, match="call fit first"):
+        model.condition(theta, psi, cost)
+    model.fit(theta[:40], psi[:40], cost[:40])
+    fitted = {part: copy.deepcopy(getattr(model.model, part).state_dict())
+              for part in ("covar_module", "likelihood", "mean_module")}
+    before_mean, before_std = (v.detach() for v in model.predict(theta[40:], psi[40:]))
+    # on the fit's own data it is the fitted posterior
+    same = copy.deepcopy(model).condition(theta[:40], psi[:40], cost[:40])
+    for a, b in zip(same.predict(theta, psi), model.predict(theta, psi)):
+        torch.testing.assert_close(a, b)
+    # ten new executions, one failed: the posterior moves to them, the hyperparameters stay
+    cost = cost.clone()
+    cost[45] = float("nan")
+    with pytest.warns(DroppedDataWarning, match="Dropped 1 of 50"):
+        model.condition(theta, psi, cost)
+    assert model.num_data == 49 and model.all_count == 50 and model.last_fit_ok and model.fit_failures == 0
+    for part, state in fitted.items():
+        for name, value in getattr(model.model, part).state_dict().items():
+            torch.testing.assert_close(value, state[name], msg=f"{part}.{name} changed")
+    after_mean, after_std = (v.detach() for v in model.predict(theta[40:], psi[40:]))
+    seen = torch.arange(10) != 5
+    assert (after_std[seen] < before_std[seen]).all()
+    error = lambda m: (m[seen] - cost[40:][seen]).abs().mean()  # noqa: E731
+    assert error(after_mean) < 0.5 * error(before_mean)
+    # it saves and loads as a fitted model does
+    model.save(tmp_path / "conditioned.pt")
+    loaded = CostModel.load(tmp_path / "conditioned.pt")
+    for a, b in zip(loaded.predict(theta, psi), model.predict(theta, psi)):
+        torch.testing.assert_close(a, b)
+
+
 def test_save_load_roundtrip_weights_only(tmp_path: Path) -> None:
     theta, psi, cost = data(30)
     cost[0] = float("nan")
