@@ -12,6 +12,7 @@ import ast
 import dataclasses
 import inspect
 import textwrap
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -221,6 +222,20 @@ def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = No
     if seed is not None and not 0 <= getattr(args, seed) < 2**32:
         value = getattr(args, seed)
         raise SystemExit(f"--{seed.replace('_', '-')} must be at least 0 and below 2**32 (numpy's seed range); got {value}")
+
+
+def check_choices(args: Any, choices: dict[str, Sequence[str]]) -> None:
+    """Exit naming the first option of ``args`` whose value is not one of its choices.
+
+    Args:
+        args: The parsed arguments (a dataclass instance).
+        choices: ``{field_name: allowed values}``, e.g. ``{"adapt_recommend": RECOMMENDATIONS}``
+            for ``--adapt-recommend``.
+    """
+    for name, allowed in choices.items():
+        value = getattr(args, name)
+        if value not in allowed:
+            raise SystemExit(f"--{name.replace('_', '-')} {value!r} is unknown; use one of {list(allowed)}")
 
 
 def git_commit() -> str:

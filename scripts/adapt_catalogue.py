@@ -36,6 +36,7 @@ from pathlib import Path
 
 from _cli import (
     check_at_least,
+    check_choices,
     check_output_paths,
     collection_cache_dir,
     load_dataset,
@@ -103,12 +104,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     check_at_least(args, {"adapt": 1, "executions": 1}, seed="seed")
     from sst_torch.adaptation import HYPERPARAMETERS, PROPOSALS, RECOMMENDATIONS
 
-    if args.proposals not in PROPOSALS:
-        raise SystemExit(f"--proposals {args.proposals!r} is unknown; use one of {list(PROPOSALS)}")
-    if args.recommend not in RECOMMENDATIONS:
-        raise SystemExit(f"--recommend {args.recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}")
-    if args.hyperparameters not in HYPERPARAMETERS:
-        raise SystemExit(f"--hyperparameters {args.hyperparameters!r} is unknown; use one of {list(HYPERPARAMETERS)}")
+    check_choices(args, {"proposals": PROPOSALS, "recommend": RECOMMENDATIONS, "hyperparameters": HYPERPARAMETERS})
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     return args
 

@@ -39,6 +39,7 @@ from pathlib import Path
 import torch
 from _cli import (
     check_at_least,
+    check_choices,
     check_output_paths,
     collection_cache_dir,
     load_dataset,
@@ -152,13 +153,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
                          f"(N >= 1 trials); got --adapt {args.adapt}")
     from sst_torch.adaptation import HYPERPARAMETERS, PROPOSALS, RECOMMENDATIONS
 
-    if args.adapt_proposals not in PROPOSALS:
-        raise SystemExit(f"--adapt-proposals {args.adapt_proposals!r} is unknown; use one of {list(PROPOSALS)}")
-    if args.adapt_recommend not in RECOMMENDATIONS:
-        raise SystemExit(f"--adapt-recommend {args.adapt_recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}")
-    if args.adapt_hyperparameters not in HYPERPARAMETERS:
-        raise SystemExit(f"--adapt-hyperparameters {args.adapt_hyperparameters!r} is unknown; "
-                         f"use one of {list(HYPERPARAMETERS)}")
+    check_choices(args, {"adapt_proposals": PROPOSALS, "adapt_recommend": RECOMMENDATIONS,
+                         "adapt_hyperparameters": HYPERPARAMETERS})
     if args.adapt_beta is not None and not (math.isfinite(args.adapt_beta) and args.adapt_beta >= 0):
         raise SystemExit(f"--adapt-beta must be a finite number >= 0 (UCB's beta; 2 by default); got {args.adapt_beta}")
     if args.adapt_target is not None and not math.isfinite(args.adapt_target):

@@ -165,6 +165,24 @@ def test_parse_names_keeps_the_order_and_refuses_repeats(script_module) -> None:
         parse_names("a,b,a", "held-out")
 
 
+def test_adaptation_choices_are_checked_by_flag_before_any_work(script_module, monkeypatch, tmp_path) -> None:
+    missing = str(tmp_path / "none.pt")  # (refused before the dataset is read)
+    cases = [
+        ("transfer", ["--object", "cup_tulip", "--adapt", "2", "--adapt-hyperparameters", "fixed"],
+         r"--adapt-hyperparameters 'fixed' is unknown; use one of \['refit', 'keep'\]"),
+        ("transfer", ["--object", "cup_tulip", "--adapt", "2", "--adapt-proposals", "sobol"],
+         r"--adapt-proposals 'sobol' is unknown; use one of \['ucb', 'random'\]"),
+        ("adapt_catalogue", ["--recommend", "best"], r"--recommend 'best' is unknown; use one of \['model', 'observed'\]"),
+        ("adapt_catalogue", ["--hyperparameters", "fixed"], r"--hyperparameters 'fixed' is unknown"),
+    ]
+    for script, argv, message in cases:
+        monkeypatch.setattr("sys.argv", [script, "--dataset", missing, *argv])
+        with pytest.raises(SystemExit, match=message):
+            script_module(script).parse_args()
+    monkeypatch.setattr("sys.argv", ["adapt_catalogue", "--dataset", missing, "--hyperparameters", "keep"])
+    assert script_module("adapt_catalogue").parse_args().hyperparameters == "keep"
+
+
 def test_provenance_names_the_commit_machine_and_package_versions(script_module, monkeypatch) -> None:
     import json
     import os
