@@ -267,6 +267,15 @@ def collection_cache_dir(output: str | Path) -> Path:
 PROVENANCE_PACKAGES = ("torch", "botorch", "gpytorch", "gymnasium", "pybullet", "numpy", "scipy", "trimesh")
 
 
+def collection_files(dataset: str | Path, shape_space: str | None = None) -> dict[str, Path]:
+    """The files of a collection saved at ``dataset`` (``collect.py --output``): it, its
+    cost model and its shape space (``shape_space`` if the collection was given one)."""
+    from sst_torch.acquisition import companion_path, model_checkpoint_path
+
+    return {"dataset": Path(dataset), "cost model": model_checkpoint_path(dataset),
+            "shape space": Path(shape_space) if shape_space else companion_path(dataset, "shape_space")}
+
+
 def provenance() -> dict[str, Any]:
     """Where a run's figures come from, for its JSON: the commit (:func:`git_commit`), the
     machine (architecture, CPU model, logical CPUs, and the 1-minute load average when

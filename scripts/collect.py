@@ -28,6 +28,7 @@ from _cli import (
     check_at_least,
     check_output_paths,
     collection_cache_dir,
+    collection_files,
     parse_dataclass_args,
     parse_names,
     task_env_id,
@@ -36,8 +37,6 @@ from _cli import (
 from sst_torch.acquisition import (
     CollectionConfig,
     collect,
-    companion_path,
-    model_checkpoint_path,
     read_task,
 )
 from sst_torch.cost_model import latent_bounds
@@ -127,7 +126,8 @@ def main() -> None:
         raise SystemExit(f"--output {output} exists; pass --resume to continue it, --overwrite to replace it, or another --output.")
     if args.resume and args.overwrite:
         raise SystemExit("--resume continues the dataset at --output and --overwrite replaces it; pass one.")
-    space_path = Path(args.shape_space) if args.shape_space else companion_path(output, "shape_space")
+    files = collection_files(output, args.shape_space)
+    space_path = files["shape space"]
     given_space = None
     if args.shape_space:  # (a missing or wrong file was found only after the catalogue was read)
         try:
@@ -170,7 +170,7 @@ def main() -> None:
     saved = bool(args.shape_space) or resumed_space  # a given or resumed shape-space file is not rewritten
     # an overwritten dataset collected in a given shape space: the old dataset's saved
     # space beside it goes (a later --resume without --shape-space would load it)
-    beside = companion_path(output, "shape_space")
+    beside = collection_files(output)["shape space"]  # (with --shape-space, not space_path)
     stale = bool(args.overwrite and args.shape_space and beside.is_file() and beside.resolve() != space_path.resolve())
 
     def save_space(*_: object) -> None:
@@ -203,7 +203,7 @@ def main() -> None:
         executed = runner.n_executed
     summary = {
         "output": str(output),
-        "cost_model": str(model_checkpoint_path(output)),
+        "cost_model": str(files["cost model"]),
         "shape_space": str(space_path),
         "rows": len(data),
         "executed": executed,

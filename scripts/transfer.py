@@ -42,6 +42,7 @@ from _cli import (
     check_choices,
     check_output_paths,
     collection_cache_dir,
+    collection_files,
     load_dataset,
     parse_dataclass_args,
     policy_objects,
@@ -51,7 +52,7 @@ from _cli import (
 from _strip import render_strip
 
 from envs.errors import EnvError
-from sst_torch.acquisition import companion_path, model_checkpoint_path, read_task
+from sst_torch.acquisition import read_task
 from sst_torch.atomic import atomic_json_dump
 from sst_torch.errors import InputDataError
 
@@ -194,12 +195,6 @@ def save_adapted(path: str, adaptation, space) -> dict[str, str]:
     adaptation.model.save(files["cost model"])
     adaptation.data.save(files["dataset"])
     return {what: str(p) for what, p in files.items()}
-
-
-def collection_files(dataset: str | Path, shape_space: str | None = None) -> dict[str, Path]:
-    """The files of a collection saved at ``dataset``: it, its cost model and its shape space."""
-    return {"dataset": Path(dataset), "cost model": model_checkpoint_path(dataset),
-            "shape space": Path(shape_space) if shape_space else companion_path(dataset, "shape_space")}
 
 
 def load_collection(path: str, env_id: str, shape_space: str | None = None):
