@@ -14,9 +14,10 @@ catalogue object (the runner's jobs carry it as a spec with the file's hash, so 
 cache stays apart from any other file's). ``--candidates K`` executes SST's K
 spread-apart candidates too (``SSTPolicy.propose``). ``--adapt N`` then adapts to the
 object (``sst_torch.adaptation.adapt``: N trials on it, SST's choice and then UCB, the
-cost model refitted after each) and executes the trial the refitted model scores best
-as "SST adapted" (``--adapt-baselines``: the trials after SST's choice start with the
-baselines' controls); ``--adapted-out`` saves the collection's executions and the trials, with
+cost model refitted after each, or with ``--adapt-hyperparameters keep`` conditioned on
+them) and executes the trial the refitted model scores best as "SST adapted"
+(``--adapt-baselines``: the trials after SST's choice start with the baselines'
+controls); ``--adapted-out`` saves the collection's executions and the trials, with
 the refitted cost model and the shape space beside them, as a collection that this
 script and ``adapt_catalogue.py`` read (``--dataset``): a transfer to the next object
 then starts from what was learnt on this one. ``--policy-out`` saves the policy
@@ -88,7 +89,8 @@ class Args:
     left and a right pour, for a planner to choose among); 0: only SST's choice."""
     adapt: int = 0
     """Then adapt to the object: this many trials on it, the first SST's choice and the others by UCB
-    (sst_torch.adaptation.adapt), the cost model refitted on the collection and the trials after each;
+    (sst_torch.adaptation.adapt), the cost model refitted on the collection and the trials after each (or
+    conditioned on them: --adapt-hyperparameters keep);
     the trial the refitted model scores best is executed as "SST adapted" (0: the paper's one-shot transfer)."""
     adapt_beta: float | None = None
     """The adaptation's UCB beta (default: the collection's)."""

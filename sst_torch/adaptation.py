@@ -89,9 +89,10 @@ class AdaptationConfig:
             such as a scoop among pushes). Both pick among the trials with a valid cost.
         hyperparameters: What each round does to the cost model: ``"refit"`` (default)
             fits its hyperparameters again on the collection and the trials
-            (:meth:`~sst_torch.cost_model.CostModel.fit`, warm-started as the
-            collection's); ``"keep"`` keeps the policy's cost model's hyperparameters
-            and conditions it on them (:meth:`~sst_torch.cost_model.CostModel.condition`:
+            (:meth:`~sst_torch.cost_model.CostModel.fit`, warm-started from the
+            collection's only with its ``CostModelConfig.warm_start``); ``"keep"``
+            keeps the policy's cost model's hyperparameters and conditions it on the
+            collection and the trials (:meth:`~sst_torch.cost_model.CostModel.condition`:
             no fit, so a few trials cannot move the kernel's lengthscales, and a round
             costs a GP solve instead of a fit).
     """
@@ -140,7 +141,8 @@ class Adaptation:
             object's box), it carries what was learnt on this one (continual transfer);
             saved beside the model in ``scripts/collect.py``'s layout, it is a collection
             that ``transfer.py`` and ``adapt_catalogue.py`` read.
-        model: The cost model refitted on the collection's executions and the trials.
+        model: The cost model refitted on the collection's executions and the trials
+            (conditioned on them, with :attr:`AdaptationConfig.hyperparameters` ``"keep"``).
         policy: The SST policy on that model (the same shape space, box and settings).
         best_index: The recommended trial (:attr:`AdaptationConfig.recommend`): by
             default the one whose control the refitted model scores best, among those

@@ -627,7 +627,9 @@ class CostModel:
         outcome transform is refitted to the costs (``Standardize``), so the
         hyperparameters act on the new data's standardised costs, as in a warm-started
         :meth:`fit`. Failed (NaN or inf) costs are dropped as in :meth:`fit`;
-        :attr:`last_fit_ok` and :attr:`fit_failures` are left as they were.
+        :attr:`last_fit_ok` and :attr:`fit_failures` are left as they were. Where the
+        last fit failed, the hyperparameters kept are the ones it fell back to (an
+        earlier fit's, or the initial ones), with a ``ModelFitWarning``.
 
         Args:
             theta: A `n x k` tensor of latents (or `k`, broadcast over n).
@@ -644,6 +646,13 @@ class CostModel:
         """
         if self.model is None:
             raise NotFittedError("condition keeps the fitted hyperparameters, and this model has none; call fit first.")
+        if not self.last_fit_ok:
+            warnings.warn(
+                "The last fit of this cost model failed, so condition keeps the hyperparameters it fell back to "
+                "(an earlier fit's, or the initial ones); fit it again first to condition on fitted ones.",
+                ModelFitWarning,
+                stacklevel=2,
+            )
         X, cost = self._take_data(theta, psi, cost)
         model = self._build(X, cost)
         for part in ("covar_module", "likelihood", "mean_module"):

@@ -198,7 +198,7 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     # (SST's, WARP's two and R's controls on two seeds, the 3 trials and the adapted
     # control on two seeds unless it is SST's, cached under the mesh's job keys)
     assert len(list((tmp_path / "runs").rglob("*.json"))) == 8 + 3 + (2 if adaptation["best_index"] else 0)
-    # --adapted-out: the collection and the trials, with the refitted model and the shape
+    # --adapted-out: the collection and the trials, with the adapted model and the shape
     # space beside them in collect.py's layout (what transfer.py --dataset reads)
     from sst_torch.acquisition import Dataset
     from sst_torch.cost_model import CostModel

@@ -275,6 +275,9 @@ def test_fit_failure_keeps_previous_model_and_all_data(tmp_path: Path) -> None:
     loaded = CostModel.load(tmp_path / "kept.pt", covar_module=FlakyKernel(ard_num_dims=8))
     torch.testing.assert_close(loaded.predict(theta, psi)[0].detach(), before)
     assert loaded.all_count == 25 and not loaded.last_fit_ok
+    with pytest.warns(ModelFitWarning, match="last fit of this cost model failed"):
+        loaded.condition(theta, psi, cost)  # (it keeps the earlier fit's hyperparameters, and says so)
+    assert loaded.num_data == 25 and not loaded.last_fit_ok
     kernel.broken = False
     model.update(theta[:0], psi[:0], cost[:0])
     assert model.last_fit_ok and model.model.train_inputs[0].shape[0] == 25
@@ -313,6 +316,24 @@ def test_condition_keeps_the_hyperparameters_and_conditions_on_the_new_data(tmp_
     model.save(tmp_path / "conditioned.pt")
     loaded = CostModel.load(tmp_path / "conditioned.pt")
     for a, b in zip(loaded.predict(theta, psi), model.predict(theta, psi)):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize(
+    "config", [dict(prior_mean="worst"), dict(psi_features="direction"), dict(kernel="shared"), dict(control_shift=True)],
+    ids=str,
+)
+def test_condition_on_the_fits_own_data_is_the_fitted_posterior(config: dict, tmp_path: Path) -> None:
+    import copy
+
+    theta, psi, cost = data(30)
+    model = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(theta), config=CostModelConfig(**config))
+    model.fit(theta, psi, cost)
+    same = copy.deepcopy(model).condition(theta, psi, cost)
+    for a, b in zip(same.predict(theta, psi), model.predict(theta, psi)):
+        torch.testing.assert_close(a, b)
+    same.save(tmp_path / "conditioned.pt")
+    for a, b in zip(CostModel.load(tmp_path / "conditioned.pt").predict(theta, psi), model.predict(theta, psi)):
         torch.testing.assert_close(a, b)
 
 
