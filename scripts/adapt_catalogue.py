@@ -22,6 +22,15 @@ first object. The JSON records, for each object, the collection it started from
 (``started_from``; None for one adapted in a scratch folder, without ``--json``) and the
 objects whose trials that collection held (``adapted_on``).
 
+With ``--json``, a rerun resumes: every finished object is recorded in
+``<json stem>/progress.json`` with the settings it ran with and the SHA-256 of the
+collection it started from, and an object whose record matches (and whose report, and
+with ``--sequential`` its adapted collection, are still there) is not transferred again;
+the JSON lists those under ``resumed``. Any other setting, or another starting
+collection, runs the object again (and, with ``--sequential``, the objects after it,
+whose starting collection it rewrites). ``--no-resume`` runs every object again. As with
+the runner's cache, a resume assumes the same code.
+
     python scripts/collect.py --task pour --output runs/pour.pt
     python scripts/adapt_catalogue.py --task pour --dataset runs/pour.pt --json runs/adapt_pour.json
     python scripts/adapt_catalogue.py --task pour --dataset runs/pour.pt --sequential --json runs/adapt_pour_seq.json
@@ -29,6 +38,7 @@ objects whose trials that collection held (``adapted_on``).
 
 from __future__ import annotations
 
+import json
 import math
 import tempfile
 from dataclasses import dataclass
@@ -39,6 +49,7 @@ from _cli import (
     check_choices,
     check_output_paths,
     collection_cache_dir,
+    collection_files,
     load_dataset,
     parse_dataclass_args,
     parse_names,
@@ -89,6 +100,8 @@ class Args:
     """Simulation processes (default: one per core)."""
     no_progress: bool = False
     """Hide the progress bars."""
+    no_resume: bool = False
+    """Run every object again, even where <json stem>/progress.json records it as finished with these settings."""
     quick: bool = False
     """Tiny run for the tests: 2 trials and 1 execution, on the first object only unless --objects names them."""
 
@@ -155,6 +168,28 @@ def row(report: dict, bound: float) -> dict:
     return out
 
 
+#: The record of the finished objects, in the folder beside ``--json``.
+PROGRESS_FILE = "progress.json"
+
+
+def resume_key(argv_one: list[str], dataset: str) -> dict:
+    """What an object's result depends on: transfer.py's arguments (less those that only
+    change how it runs: --cache-dir, --workers, --no-progress) and the SHA-256 of each
+    file of the collection it starts from (None for a missing one, which transfer.py names)."""
+    from envs.objects.mesh_import import file_sha256
+
+    flags, skip = [], False
+    for a in argv_one:
+        if skip:
+            skip = False
+        elif a in ("--cache-dir", "--workers"):
+            skip = True
+        elif a != "--no-progress":
+            flags.append(a)
+    files = collection_files(dataset)
+    return {"argv": flags, "inputs": {what: file_sha256(p) if p.is_file() else None for what, p in files.items()}}
+
+
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     started = provenance()
@@ -174,7 +209,17 @@ def main(argv: list[str] | None = None) -> dict:
     scratch = tempfile.TemporaryDirectory() if args.sequential and not folder else None
     # one cache for every object: with --sequential, the first collection's, not each adapted one's
     cache = args.cache_dir or str(collection_cache_dir(args.dataset))
-    rows, dataset, started_from, adapted_on = {}, args.dataset, {}, {}
+    rows, dataset, started_from, adapted_on, resumed = {}, args.dataset, {}, {}, []
+    progress_path = folder / PROGRESS_FILE if folder else None
+    progress = {}
+    if progress_path is not None and progress_path.is_file() and not args.no_resume:
+        try:
+            progress = json.loads(progress_path.read_text())["objects"]
+            if not isinstance(progress, dict):
+                raise TypeError(f"'objects' is a {type(progress).__name__}, not a dict")
+        except (ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"{progress_path} is not the record this script writes ({exc!r}); remove it, "
+                             "or pass --no-resume to run every object again (it is rewritten).") from None
     try:
         for name in names:
             argv_one = ["--task", args.task, "--dataset", dataset, "--object", name, "--adapt", str(args.adapt),
@@ -187,8 +232,20 @@ def main(argv: list[str] | None = None) -> dict:
             argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
             adapted = Path(folder or scratch.name) / f"{name}_collection.pt" if args.sequential else None
             argv_one += ["--adapted-out", str(adapted)] if adapted else []
-            print(f"--- {name}" + (f" (from {dataset})" if args.sequential else ""), flush=True)
-            rows[name] = row(transfer.main(argv_one), bound)
+            key = resume_key(argv_one, dataset) if folder else None
+            done = progress.get(name)
+            there = folder and (folder / f"{name}.json").is_file() and (
+                adapted is None or all(p.is_file() for p in collection_files(adapted).values()))
+            if done is not None and done["key"] == key and there:
+                print(f"--- {name}: finished with these settings ({progress_path}); not run again", flush=True)
+                rows[name] = done["row"]
+                resumed.append(name)
+            else:
+                print(f"--- {name}" + (f" (from {dataset})" if args.sequential else ""), flush=True)
+                rows[name] = row(transfer.main(argv_one), bound)
+                if progress_path is not None:
+                    progress[name] = {"key": key, "row": rows[name]}
+                    atomic_json_dump({"objects": progress}, progress_path)
             # (a collection adapted in the scratch folder is gone after the run: None)
             started_from[name] = dataset if folder or dataset == args.dataset else None
             adapted_on[name] = list(rows)[:-1] if args.sequential else []
@@ -219,7 +276,7 @@ def main(argv: list[str] | None = None) -> dict:
               "hyperparameters": args.hyperparameters,
               "sequential": args.sequential,
               "started_from": started_from if args.sequential else None,
-              "adapted_on": adapted_on if args.sequential else None,
+              "adapted_on": adapted_on if args.sequential else None, "resumed": resumed,
               "executions": args.executions, "seed": args.seed, "success_bound": bound, "order": names, "objects": rows,
               "mean_cost": means, "provenance": started}
     if args.json:

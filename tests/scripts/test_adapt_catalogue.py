@@ -45,6 +45,15 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
     assert report["mean_cost"]["SST adapted"] == pytest.approx(row["SST adapted"]["mean_cost"])
     assert "| object | SST | SST adapted | WARP | R | demonstrations |" in proc.stdout
     assert report["provenance"]["versions"]["botorch"] and report["hyperparameters"] == "refit"
+    assert report["resumed"] == [] and name in json.loads((tmp_path / "adapt" / "progress.json").read_text())["objects"]
+    # a rerun with the same settings resumes (the object is not transferred again); another setting runs it
+    main = script_module("adapt_catalogue").main
+    argv = ["--task", "pour", "--dataset", str(source), "--quick", "--json", str(out),
+            "--cache-dir", str(tmp_path / "runs"), "--no-progress"]
+    again = main(argv + ["--workers", "1"])  # (how it runs is not a setting)
+    assert again["resumed"] == [name] and again["objects"] == report["objects"]
+    assert main(argv + ["--recommend", "observed"])["resumed"] == []
+    assert main(argv + ["--recommend", "observed"])["resumed"] == [name]
 
     # --sequential: each object starts from the collection adapted on the one before it; on
     # the same cache the first object's row is the independent run's
@@ -83,6 +92,19 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
          "--cache-dir", str(tmp_path / "runs"), "--no-progress"])
     assert scratch["started_from"] == {name: str(source), second: None}
     assert scratch["adapted_on"] == chained["adapted_on"] and scratch["objects"] == chained["objects"]
+    # --sequential resumes too, and an object whose adapted collection is gone runs again
+    argv = ["--task", "pour", "--dataset", str(source), "--quick", "--sequential", "--objects", f"{name},{second}",
+            "--json", str(seq), "--cache-dir", str(tmp_path / "runs"), "--no-progress"]
+    assert main(argv)["resumed"] == [name, second]
+    (tmp_path / "seq" / f"{second}_collection.pt").unlink()
+    again = main(argv)
+    assert again["resumed"] == [name] and again["objects"] == chained["objects"]
+    assert (tmp_path / "seq" / f"{second}_collection.pt").is_file() and main(argv + ["--no-resume"])["resumed"] == []
+    # a progress record it did not write is named, before anything runs
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "progress.json").write_text('{"objects": []}')
+    with pytest.raises(SystemExit, match=r"bad/progress.json is not the record this script writes .*--no-resume"):
+        main(["--task", "pour", "--dataset", str(source), "--quick", "--json", str(tmp_path / "bad.json")])
 
     # bad input: named, before anything is simulated
     cases = [
