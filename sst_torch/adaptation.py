@@ -9,10 +9,9 @@ is SST's choice, every later one is proposed by BoTorch UCB with the object's ``
 fixed (:func:`~sst_torch.acquisition.propose_controls`), and after every round the cost
 model is refitted on the collection's executions plus the trials (with
 ``hyperparameters="keep"``, conditioned on them with the collection's hyperparameters).
-It recommends the
-executed control that the last model scores best (``mu + kappa * sigma``; with
-``recommend="observed"``, the one with the lowest simulated cost), so it only
-recommends a control it has seen work or fail. ``proposals="random"`` draws the later
+It recommends the executed control that the last model scores best (``mu + kappa *
+sigma``; with ``recommend="observed"``, the one with the lowest simulated cost), so it
+only recommends a control it has seen work or fail. ``proposals="random"`` draws the later
 trials uniformly in the box instead: the ablation of UCB's proposals. ``initial=`` adds
 controls to try right after SST's choice, such as the baselines' (WARP's warped
 demonstrations, R's regression), so that the trials also start where the demonstrations
