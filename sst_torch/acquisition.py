@@ -33,7 +33,7 @@ from botorch.utils.sampling import draw_sobol_samples
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save, load_torch_file
-from sst_torch.config_values import normalise_numbers
+from sst_torch.config_values import check_choices, normalise_numbers
 from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds, check_inside_bounds
 from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
 from sst_torch.runner import Job, JobResult, Runner
@@ -95,8 +95,7 @@ class AcquisitionConfig:
         normalise_numbers(self)
         if not (isinstance(self.beta, (int, float)) and math.isfinite(self.beta) and self.beta >= 0):
             raise ConfigError(f"beta={self.beta} must be a finite number >= 0 (e.g. 2.0).")
-        if self.beta_schedule not in BETA_SCHEDULES:
-            raise ConfigError(f"beta_schedule={self.beta_schedule!r} is unknown; use one of {list(BETA_SCHEDULES)}.")
+        check_choices(self, {"beta_schedule": BETA_SCHEDULES})
         if not (isinstance(self.delta, (int, float)) and 0 < self.delta < 1):
             raise ConfigError(f"delta={self.delta!r} must be a number in (0, 1) (e.g. 0.1), the schedule's confidence.")
         for name in ("batch", "num_restarts", "raw_samples", "mc_samples"):

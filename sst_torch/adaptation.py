@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed, propose_controls
-from sst_torch.config_values import normalise_numbers
+from sst_torch.config_values import check_choices, normalise_numbers
 from sst_torch.cost_model import CostModel
 from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
 from sst_torch.policies.sst import SSTPolicy, _as_latent
@@ -114,14 +114,7 @@ class AdaptationConfig:
             raise ConfigError(f"target={self.target!r} must be a finite cost or None (run every trial).")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed={self.seed!r} must be an integer >= 0.")
-        if self.proposals not in PROPOSALS:
-            raise ConfigError(f"proposals={self.proposals!r} is unknown; use one of {list(PROPOSALS)}.")
-        if self.recommend not in RECOMMENDATIONS:
-            raise ConfigError(f"recommend={self.recommend!r} is unknown; use one of {list(RECOMMENDATIONS)}.")
-        if self.hyperparameters not in HYPERPARAMETERS:
-            raise ConfigError(
-                f"hyperparameters={self.hyperparameters!r} is unknown; use one of {list(HYPERPARAMETERS)}."
-            )
+        check_choices(self, {"proposals": PROPOSALS, "recommend": RECOMMENDATIONS, "hyperparameters": HYPERPARAMETERS})
 
 
 @dataclass

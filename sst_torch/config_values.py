@@ -20,10 +20,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+from collections.abc import Sequence
 
 from sst_torch.errors import ConfigError
 
-__all__ = ["as_count", "as_positive", "normalise_numbers"]
+__all__ = ["as_count", "as_positive", "check_choices", "normalise_numbers"]
 
 
 def _kinds(annotation: object) -> tuple[set[str], bool]:
@@ -81,3 +82,12 @@ def as_positive(value: object, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
         raise ConfigError(f"{name} must be a finite number > 0; got {value!r}.")
     return float(value)
+
+
+def check_choices(config: object, choices: dict[str, Sequence[str]]) -> None:
+    """Raise a ``ConfigError`` naming the first field of ``config`` whose value is not one
+    of its choices, e.g. ``check_choices(self, {"recommend": RECOMMENDATIONS})``."""
+    for name, allowed in choices.items():
+        value = getattr(config, name)
+        if value not in allowed:
+            raise ConfigError(f"{name}={value!r} is unknown; use one of {list(allowed)}.")
