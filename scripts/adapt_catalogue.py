@@ -172,22 +172,15 @@ def row(report: dict, bound: float) -> dict:
 PROGRESS_FILE = "progress.json"
 
 
-def resume_key(argv_one: list[str], dataset: str) -> dict:
-    """What an object's result depends on: transfer.py's arguments (less those that only
-    change how it runs: --cache-dir, --workers, --no-progress) and the SHA-256 of each
-    file of the collection it starts from (None for a missing one, which transfer.py names)."""
+def resume_key(argv: list[str], dataset: str) -> dict:
+    """What an object's result depends on: transfer.py's arguments that set it (``argv``,
+    without those that only change how it runs: --cache-dir, --workers, --no-progress) and
+    the SHA-256 of each file of the collection it starts from (None for a missing one,
+    which transfer.py names)."""
     from envs.objects.mesh_import import file_sha256
 
-    flags, skip = [], False
-    for a in argv_one:
-        if skip:
-            skip = False
-        elif a in ("--cache-dir", "--workers"):
-            skip = True
-        elif a != "--no-progress":
-            flags.append(a)
     files = collection_files(dataset)
-    return {"argv": flags, "inputs": {what: file_sha256(p) if p.is_file() else None for what, p in files.items()}}
+    return {"argv": list(argv), "inputs": {what: file_sha256(p) if p.is_file() else None for what, p in files.items()}}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -224,15 +217,16 @@ def main(argv: list[str] | None = None) -> dict:
         for name in names:
             argv_one = ["--task", args.task, "--dataset", dataset, "--object", name, "--adapt", str(args.adapt),
                         "--executions", str(args.executions), "--seed", str(args.seed),
-                        "--adapt-proposals", args.proposals, "--cache-dir", cache]
+                        "--adapt-proposals", args.proposals]
             argv_one += ["--adapt-baselines"] if args.baselines else []
             argv_one += ["--adapt-recommend", args.recommend, "--adapt-hyperparameters", args.hyperparameters]
-            argv_one += ["--workers", str(args.workers)] if args.workers else []
-            argv_one += ["--no-progress"] if args.no_progress else []
             argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
             adapted = Path(folder or scratch.name) / f"{name}_collection.pt" if args.sequential else None
             argv_one += ["--adapted-out", str(adapted)] if adapted else []
             key = resume_key(argv_one, dataset) if folder else None
+            # (how it runs, not what it gives: left out of the key)
+            argv_one += ["--cache-dir", cache] + (["--workers", str(args.workers)] if args.workers else [])
+            argv_one += ["--no-progress"] if args.no_progress else []
             done = progress.get(name)
             there = folder and (folder / f"{name}.json").is_file() and (
                 adapted is None or all(p.is_file() for p in collection_files(adapted).values()))
