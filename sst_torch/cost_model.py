@@ -72,7 +72,7 @@ from gpytorch.models.exact_prediction_strategies import DefaultPredictionStrateg
 from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
-from sst_torch.config_values import normalise_numbers
+from sst_torch.config_values import check_choices, normalise_numbers
 from sst_torch.control_shift import ControlShiftKernel, initial_shift
 from sst_torch.errors import (
     ConfigError,
@@ -205,15 +205,9 @@ class CostModelConfig:
 
     def __post_init__(self) -> None:
         normalise_numbers(self)
-        if self.kernel not in _KERNELS:
-            raise ConfigError(f"kernel={self.kernel!r} is unknown; use one of {_KERNELS}.")
+        check_choices(self, {"kernel": _KERNELS})
         _check_control_nu(self.control_nu)
-        if self.prior_mean not in _PRIOR_MEANS:
-            raise ConfigError(f"prior_mean={self.prior_mean!r} is unknown; use one of {_PRIOR_MEANS}.")
-        if self.psi_features not in _PSI_FEATURES:
-            raise ConfigError(
-                f"psi_features={self.psi_features!r} is unknown; use one of {_PSI_FEATURES}."
-            )
+        check_choices(self, {"prior_mean": _PRIOR_MEANS, "psi_features": _PSI_FEATURES})
         if not (math.isfinite(self.theta_margin) and self.theta_margin >= 0):
             raise ConfigError(
                 f"theta_margin={self.theta_margin} must be a finite number >= 0, e.g. 0.1."
@@ -313,7 +307,7 @@ def build_kernel(name: KernelName, *, dim_theta: int, control_nu: float = 2.5) -
         A GPyTorch kernel, in float64.
     """
     if name not in _KERNELS:
-        raise ConfigError(f"kernel={name!r} is unknown; use one of {_KERNELS}.")
+        raise ConfigError(f"kernel={name!r} is unknown; use one of {list(_KERNELS)}.")
     d = dim_theta + PSI_DIM
     if name == "rbf":
         return get_covar_module_with_dim_scaled_prior(ard_num_dims=d).to(DTYPE)
