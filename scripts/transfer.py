@@ -361,6 +361,12 @@ def adaptation_config(args: Args, data):
                             hyperparameters=args.adapt_hyperparameters)
 
 
+def model_record(model) -> dict:
+    """How a cost model was made, for the report: whether its GP was conditioned on data
+    other than its hyperparameters' (``CostModel.condition``), and on how many points each."""
+    return {"conditioned": model.conditioned, "fitted_count": model.fitted_count, "num_data": model.num_data}
+
+
 def collection_seed(data) -> int:
     """The seed collect.py read the catalogue's clouds with (its --seed)."""
     return int(data.config["collection"].get("seed", 0))
@@ -446,6 +452,7 @@ def main(argv: list[str] | None = None) -> dict:
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "policy": asdict(config), "policy_out": args.policy_out,
         "baselines": {"canonical": canonical, "notes": notes} | fitted,
+        "cost_model": model_record(model),  # (the collection's, as loaded)
         "provenance": started,
     }
     with torch.no_grad():  # the cost model's prediction at every executed control, of every method
@@ -467,6 +474,7 @@ def main(argv: list[str] | None = None) -> dict:
         report["adaptation"] = adaptation.summary() | {
             "config": adaptation.trials.config["adaptation"],
             "predicted_best": {"mean": float(mean), "std": float(std)},
+            "cost_model": model_record(adaptation.model),
             "adapted_out": adapted_files if args.adapted_out else None,
             "initial_methods": initial,  # (whose controls the "initial" trials are)
         }

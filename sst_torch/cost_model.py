@@ -471,6 +471,15 @@ class CostModel:
         #: Number of warm-started fits that ended predicting a constant and were fitted
         #: again from the default hyperparameters (:attr:`CostModelConfig.warm_start`).
         self.cold_refits = 0
+        #: Whether the GP's hyperparameters were fitted on other data and the GP then
+        #: conditioned on its training data by :meth:`condition` (False after a fit).
+        #: None for a file saved before it was recorded.
+        self.conditioned: bool | None = False
+        #: Number of training points (finite costs) the GP's hyperparameters were
+        #: optimised on: :attr:`num_data` after a successful :meth:`fit`, the fit's own
+        #: count after :meth:`condition`, and 0 for the initial ones (a first fit that
+        #: failed). None for a file saved before it was recorded.
+        self.fitted_count: int | None = 0
 
     # ------------------------------------------------------------------ properties
     @property
@@ -603,11 +612,13 @@ class CostModel:
                 model.load_state_dict(self._build(X, cost).state_dict())
                 self.model = model.eval()
                 self.train_X, self.train_Y = X, cost
+                self.conditioned, self.fitted_count = False, 0
             # (otherwise train_X and train_Y stay the kept model's; all_data has everything)
             return self
         self.model = model.eval()
         self.train_X, self.train_Y = X, cost
         self.last_fit_ok = True
+        self.conditioned, self.fitted_count = False, X.shape[0]
         return self
 
     def condition(self, theta: Tensor, psi: Tensor, cost: Tensor) -> CostModel:
@@ -654,6 +665,7 @@ class CostModel:
         self._pin_mean(model)
         self.model = model.eval()
         self.train_X, self.train_Y = X, cost
+        self.conditioned = True  # (fitted_count stays the fit's)
         return self
 
     def _take_data(self, theta: Tensor, psi: Tensor, cost: Tensor) -> tuple[Tensor, Tensor]:
@@ -816,6 +828,8 @@ class CostModel:
             "fit_failures": self.fit_failures,
             "last_fit_ok": self.last_fit_ok,
             "cold_refits": self.cold_refits,
+            "conditioned": self.conditioned,
+            "fitted_count": self.fitted_count,
             "model_state": self.model.state_dict(),
         }
 
@@ -854,6 +868,10 @@ class CostModel:
         out.model = model.eval()
         out.last_fit_ok = bool(state.get("last_fit_ok", True))
         out.cold_refits = int(state.get("cold_refits", 0))  # (files saved before it was recorded: 0)
+        # (None for a file saved before they were recorded: it may hold a conditioned GP)
+        conditioned, count = state.get("conditioned"), state.get("fitted_count")
+        out.conditioned = None if conditioned is None else bool(conditioned)
+        out.fitted_count = None if count is None else int(count)
         return out
 
     def save(self, path: str | PathLike[str]) -> None:

@@ -216,6 +216,13 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     assert CostModel.load(files["cost model"]).all_count == len(adapted)
     # --adapt-hyperparameters keep: the saved model is the collection's kernel, conditioned on the trials
     assert adaptation["config"]["hyperparameters"] == "keep"
+    collected = CostModel.load(source.with_name("pour_cost_model.pt"))
+    assert report["cost_model"] == {"conditioned": False, "fitted_count": collected.num_data,
+                                    "num_data": collected.num_data}
+    saved = CostModel.load(files["cost model"])  # (the collection's rows and the three trials; the file says so too)
+    assert saved.conditioned and saved.num_data == collected.num_data + 3
+    assert adaptation["cost_model"] == {"conditioned": True, "fitted_count": collected.num_data,
+                                        "num_data": saved.num_data}
     kept = CostModel.load(files["cost model"]).model.covar_module.state_dict()
     for name, value in CostModel.load(source.with_name("pour_cost_model.pt")).model.covar_module.state_dict().items():
         assert torch.equal(kept[name], value), name

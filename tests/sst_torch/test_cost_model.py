@@ -269,6 +269,7 @@ def test_fit_failure_keeps_previous_model_and_all_data(tmp_path: Path) -> None:
     with pytest.warns(ModelFitWarning, match="keeping the previous model"):
         model.update(theta[20:], psi[20:], cost[20:])
     assert model.model is old and model.fit_failures == 1 and not model.last_fit_ok
+    assert model.fitted_count == 20  # (the kept model's)
     assert model.all_count == 25 and model.num_data == 20  # all data kept; the model's own data
     torch.testing.assert_close(model.predict(theta, psi)[0].detach(), before)
     model.save(tmp_path / "kept.pt")  # what was saved is the model that was kept
@@ -283,6 +284,20 @@ def test_fit_failure_keeps_previous_model_and_all_data(tmp_path: Path) -> None:
     assert model.last_fit_ok and model.model.train_inputs[0].shape[0] == 25
 
 
+def test_a_failed_first_fit_keeps_the_initial_hyperparameters_and_all_data() -> None:
+    theta, psi, cost = data(12)
+    kernel = FlakyKernel(ard_num_dims=8)
+    kernel.broken = True
+    model = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=latent_bounds(theta), covar_module=kernel)
+    with pytest.warns(ModelFitWarning, match="keeping the initial hyperparameters and all data"):
+        model.fit(theta, psi, cost)
+    assert model.is_fitted and not model.last_fit_ok and model.fit_failures == 1
+    assert model.num_data == model.all_count == 12 and model.fitted_count == 0 and not model.conditioned
+    kernel.broken = False  # (each fit deep-copies the template)
+    model.fit(theta, psi, cost)
+    assert model.last_fit_ok and model.fitted_count == 12
+
+
 def test_condition_keeps_the_hyperparameters_and_conditions_on_the_new_data(tmp_path: Path) -> None:
     import copy
 
@@ -291,6 +306,7 @@ def test_condition_keeps_the_hyperparameters_and_conditions_on_the_new_data(tmp_
     with pytest.raises(NotFittedError, match="call fit first"):
         model.condition(theta, psi, cost)
     model.fit(theta[:40], psi[:40], cost[:40])
+    assert not model.conditioned and model.fitted_count == 40
     fitted = {part: copy.deepcopy(getattr(model.model, part).state_dict())
               for part in ("covar_module", "likelihood", "mean_module")}
     before_mean, before_std = (v.detach() for v in model.predict(theta[40:], psi[40:]))
@@ -304,6 +320,7 @@ def test_condition_keeps_the_hyperparameters_and_conditions_on_the_new_data(tmp_
     with pytest.warns(DroppedDataWarning, match="Dropped 1 of 50"):
         model.condition(theta, psi, cost)
     assert model.num_data == 49 and model.all_count == 50 and model.last_fit_ok and model.fit_failures == 0
+    assert model.conditioned and model.fitted_count == 40  # (the hyperparameters' data, not the GP's)
     for part, state in fitted.items():
         for name, value in getattr(model.model, part).state_dict().items():
             torch.testing.assert_close(value, state[name], msg=f"{part}.{name} changed")
@@ -317,6 +334,15 @@ def test_condition_keeps_the_hyperparameters_and_conditions_on_the_new_data(tmp_
     loaded = CostModel.load(tmp_path / "conditioned.pt")
     for a, b in zip(loaded.predict(theta, psi), model.predict(theta, psi)):
         torch.testing.assert_close(a, b)
+    assert loaded.conditioned and loaded.fitted_count == 40
+    with pytest.warns(DroppedDataWarning):
+        loaded.fit(theta, psi, cost)  # a fit makes it a fitted model again
+    assert not loaded.conditioned and loaded.fitted_count == 49
+    # a file saved before the two were recorded reads as unknown
+    state = torch.load(tmp_path / "conditioned.pt", weights_only=True)
+    del state["conditioned"], state["fitted_count"]
+    old = CostModel.from_state(state)
+    assert old.conditioned is None and old.fitted_count is None
 
 
 @pytest.mark.parametrize(
