@@ -29,7 +29,9 @@ with ``--sequential`` its adapted collection, are still there) is not transferre
 the JSON lists those under ``resumed``. Any other setting, or another starting
 collection, runs the object again (and, with ``--sequential``, the objects after it,
 whose starting collection it rewrites). ``--no-resume`` runs every object again. As with
-the runner's cache, a resume assumes the same code.
+the runner's cache, a resume assumes the same code: the record keeps the commit each
+object ran at, the JSON gives it under ``resumed_commits``, and a resume at another
+commit says so.
 
     python scripts/collect.py --task pour --output runs/pour.pt
     python scripts/adapt_catalogue.py --task pour --dataset runs/pour.pt --json runs/adapt_pour.json
@@ -202,7 +204,7 @@ def main(argv: list[str] | None = None) -> dict:
     scratch = tempfile.TemporaryDirectory() if args.sequential and not folder else None
     # one cache for every object: with --sequential, the first collection's, not each adapted one's
     cache = args.cache_dir or str(collection_cache_dir(args.dataset))
-    rows, dataset, started_from, adapted_on, resumed = {}, args.dataset, {}, {}, []
+    rows, dataset, started_from, adapted_on, resumed, resumed_commits = {}, args.dataset, {}, {}, [], {}
     progress_path = folder / PROGRESS_FILE if folder else None
     progress = {}
     if progress_path is not None and progress_path.is_file() and not args.no_resume:
@@ -231,14 +233,18 @@ def main(argv: list[str] | None = None) -> dict:
             there = folder and (folder / f"{name}.json").is_file() and (
                 adapted is None or all(p.is_file() for p in collection_files(adapted).values()))
             if done is not None and done["key"] == key and there:
-                print(f"--- {name}: finished with these settings ({progress_path}); not run again", flush=True)
+                ran_at = done.get("commit")  # (None: recorded before the commit was)
+                other = "" if ran_at == started["commit"] else f" at commit {ran_at}, not this run's {started['commit']}"
+                print(f"--- {name}: finished with these settings{other} ({progress_path}); not run again "
+                      "(--no-resume runs it again)", flush=True)
                 rows[name] = done["row"]
                 resumed.append(name)
+                resumed_commits[name] = ran_at
             else:
                 print(f"--- {name}" + (f" (from {dataset})" if args.sequential else ""), flush=True)
                 rows[name] = row(transfer.main(argv_one), bound)
                 if progress_path is not None:
-                    progress[name] = {"key": key, "row": rows[name]}
+                    progress[name] = {"key": key, "row": rows[name], "commit": started["commit"]}
                     atomic_json_dump({"objects": progress}, progress_path)
             # (a collection adapted in the scratch folder is gone after the run: None)
             started_from[name] = dataset if folder or dataset == args.dataset else None
@@ -271,6 +277,7 @@ def main(argv: list[str] | None = None) -> dict:
               "sequential": args.sequential,
               "started_from": started_from if args.sequential else None,
               "adapted_on": adapted_on if args.sequential else None, "resumed": resumed,
+              "resumed_commits": resumed_commits,
               "executions": args.executions, "seed": args.seed, "success_bound": bound, "order": names, "objects": rows,
               "mean_cost": means, "provenance": started}
     if args.json:

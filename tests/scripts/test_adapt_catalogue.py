@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, run_script, script_module,
-                                                              quick_pour_collection) -> None:
+                                                              quick_pour_collection, capsys) -> None:
     from envs.demos import BOUNDS
     from sst_torch.acquisition import Dataset
 
@@ -52,6 +52,15 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
             "--cache-dir", str(tmp_path / "runs"), "--no-progress"]
     again = main(argv + ["--workers", "1"])  # (how it runs is not a setting)
     assert again["resumed"] == [name] and again["objects"] == report["objects"]
+    commit = report["provenance"]["commit"]
+    assert again["resumed_commits"] == {name: commit} and "not this run's" not in capsys.readouterr().out
+    # a record made at another commit still resumes, and says so
+    progress_path = tmp_path / "adapt" / "progress.json"
+    record = json.loads(progress_path.read_text())
+    record["objects"][name]["commit"] = "0123abc"
+    progress_path.write_text(json.dumps(record))
+    assert main(argv)["resumed_commits"] == {name: "0123abc"}
+    assert f"at commit 0123abc, not this run's {commit}" in capsys.readouterr().out
     assert main(argv + ["--recommend", "observed"])["resumed"] == []
     assert main(argv + ["--recommend", "observed"])["resumed"] == [name]
 
