@@ -285,7 +285,9 @@ def adapt(
         # (the proposals' round count, so that a round of initial controls leaves their seeds as they were)
         seed = derive_seed(config.seed, round_index - (initial is not None), code, _SEED_TAG)
         if config.proposals == "ucb":
-            psi = propose_controls(model, theta, config=acq, psi_bounds=policy.psi_bounds, seed=seed, step=len(trials))
+            # (step: the index of the trial to come, as collect counts an object's executions; GP-UCB's beta_t)
+            psi = propose_controls(model, theta, config=acq, psi_bounds=policy.psi_bounds, seed=seed,
+                                   step=len(trials) + 1)
         else:
             lo, hi = policy.psi_bounds
             u = torch.rand(q, lo.shape[0], generator=torch.Generator().manual_seed(seed), dtype=DTYPE)

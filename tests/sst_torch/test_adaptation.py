@@ -228,6 +228,22 @@ def test_adapt_stops_at_the_target_and_runs_batches(runner, collection) -> None:
     assert torch.equal(ucb.trials.psi[0], out.trials.psi[0]) and not torch.equal(ucb.trials.psi[1:], out.trials.psi[1:])
 
 
+def test_adapt_takes_gp_ucb_beta_at_the_index_of_the_trial_to_come(runner, collection, monkeypatch) -> None:
+    # GP-UCB's beta_t grows with the execution's index, counted as collect counts a policy
+    # object's: SST's choice is trial 1, so the first UCB trial is step 2
+    steps = []
+    beta_at = AcquisitionConfig.beta_at
+    monkeypatch.setattr(AcquisitionConfig, "beta_at", lambda self, step: steps.append(step) or beta_at(self, step))
+    acquisition = replace(FAST, beta_schedule="gp-ucb")
+    run_adaptation(runner, collection, config=AdaptationConfig(trials=4, acquisition=acquisition, seed=5))
+    assert steps == [2, 3, 4]
+    steps.clear()  # (an initial control is trial 2; q = 2 takes the beta_t of its first)
+    initial = PSI_BOUNDS.mean(dim=0, keepdim=True)
+    run_adaptation(runner, collection, config=AdaptationConfig(trials=5, acquisition=replace(acquisition, batch=2),
+                                                               seed=5), initial=initial)
+    assert steps == [3, 5]
+
+
 def test_adapt_tries_the_initial_controls_after_sst_and_before_ucb(runner, collection) -> None:
     policy, data, theta = collection
     initial = torch.tensor(targets(NEW), dtype=D)  # (the toy cup's two ideal controls, as a baseline would give)
