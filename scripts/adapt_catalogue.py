@@ -28,7 +28,9 @@ collection it started from, and an object whose record matches (and whose report
 with ``--sequential`` its adapted collection, are still there) is not transferred again;
 the JSON lists those under ``resumed``. Any other setting, or another starting
 collection, runs the object again (and, with ``--sequential``, the objects after it,
-whose starting collection it rewrites). ``--no-resume`` runs every object again. As with
+whose starting collection it rewrites); so does, with ``--sequential``, an adapted
+collection whose files are not the ones recorded (SHA-256), as after a run with other
+settings was interrupted. ``--no-resume`` runs every object again. As with
 the runner's cache, a resume assumes the same code: the record keeps the commit each
 object ran at, the JSON gives it under ``resumed_commits``, and a resume at another
 commit says so.
@@ -174,15 +176,19 @@ def row(report: dict, bound: float) -> dict:
 PROGRESS_FILE = "progress.json"
 
 
+def collection_hashes(dataset: str | Path) -> dict[str, str | None]:
+    """The SHA-256 of each file of the collection at ``dataset`` (None for a missing one)."""
+    from envs.objects.mesh_import import file_sha256
+
+    return {what: file_sha256(p) if p.is_file() else None for what, p in collection_files(dataset).items()}
+
+
 def resume_key(argv: list[str], dataset: str) -> dict:
     """What an object's result depends on: transfer.py's arguments that set it (``argv``,
     without those that only change how it runs: --cache-dir, --workers, --no-progress) and
     the SHA-256 of each file of the collection it starts from (None for a missing one,
     which transfer.py names)."""
-    from envs.objects.mesh_import import file_sha256
-
-    files = collection_files(dataset)
-    return {"argv": list(argv), "inputs": {what: file_sha256(p) if p.is_file() else None for what, p in files.items()}}
+    return {"argv": list(argv), "inputs": collection_hashes(dataset)}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -230,11 +236,14 @@ def main(argv: list[str] | None = None) -> dict:
             argv_one += ["--cache-dir", cache] + (["--workers", str(args.workers)] if args.workers else [])
             argv_one += ["--no-progress"] if args.no_progress else []
             done = progress.get(name)
+            # (and with --sequential its adapted collection as that run left it: one that a later,
+            # interrupted run rewrote is not the one the next object should start from)
             there = folder and (folder / f"{name}.json").is_file() and (
-                adapted is None or all(p.is_file() for p in collection_files(adapted).values()))
+                adapted is None or (done or {}).get("adapted") == collection_hashes(adapted))
             if done is not None and done["key"] == key and there:
                 ran_at = done.get("commit")  # (None: recorded before the commit was)
-                other = "" if ran_at == started["commit"] else f" at commit {ran_at}, not this run's {started['commit']}"
+                other = ("" if ran_at == started["commit"] else
+                         f" at commit {ran_at}, not this run's {started['commit']}")
                 print(f"--- {name}: finished with these settings{other} ({progress_path}); not run again "
                       "(--no-resume runs it again)", flush=True)
                 rows[name] = done["row"]
@@ -245,6 +254,8 @@ def main(argv: list[str] | None = None) -> dict:
                 rows[name] = row(transfer.main(argv_one), bound)
                 if progress_path is not None:
                     progress[name] = {"key": key, "row": rows[name], "commit": started["commit"]}
+                    if adapted:
+                        progress[name]["adapted"] = collection_hashes(adapted)
                     atomic_json_dump({"objects": progress}, progress_path)
             # (a collection adapted in the scratch folder is gone after the run: None)
             started_from[name] = dataset if folder or dataset == args.dataset else None

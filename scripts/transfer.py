@@ -438,11 +438,13 @@ def main(argv: list[str] | None = None) -> dict:
             except InputDataError as exc:  # (every trial failed in the env)
                 raise SystemExit(f"--adapt {args.adapt}: {exc}") from None
             controls["SST adapted"] = adaptation.best_psi
-            if args.adapted_out:
-                adapted_files = save_adapted(args.adapted_out, adaptation, space)
         jobs = [Job(env_id, name, tuple(float(v) for v in c.tolist()), seed=s, env_kwargs=env_kwargs)
                 for c in controls.values() for s in seeds]
         results = runner.run(jobs)
+    # (saved once every execution has run, so that a run stopped before leaves an old collection there as it was)
+    adapted_files = None
+    if adaptation is not None and args.adapted_out:
+        adapted_files = save_adapted(args.adapted_out, adaptation, space)
     report = {
         "task": args.task, "env_id": env_id, "object": name, "dataset": args.dataset,
         "mesh": env_kwargs["objects"][0] if args.mesh else None,
@@ -475,7 +477,7 @@ def main(argv: list[str] | None = None) -> dict:
             "config": adaptation.trials.config["adaptation"],
             "predicted_best": {"mean": float(mean), "std": float(std)},
             "cost_model": model_record(adaptation.model),
-            "adapted_out": adapted_files if args.adapted_out else None,
+            "adapted_out": adapted_files,
             "initial_methods": initial,  # (whose controls the "initial" trials are)
         }
     if args.png:

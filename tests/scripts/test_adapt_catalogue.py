@@ -109,6 +109,12 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
     again = main(argv)
     assert again["resumed"] == [name] and again["objects"] == chained["objects"]
     assert (tmp_path / "seq" / f"{second}_collection.pt").is_file() and main(argv + ["--no-resume"])["resumed"] == []
+    # an adapted collection that another run rewrote (one with other settings, say, stopped
+    # after transfer.py saved it) is not resumed from: its object runs again
+    Dataset.load(source).save(first)
+    rerun = main(argv)
+    assert name not in rerun["resumed"] and rerun["objects"] == chained["objects"]
+    assert len(Dataset.load(first)) == len(Dataset.load(source)) + 2
     # a progress record it did not write is named, before anything runs
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "progress.json").write_text('{"objects": []}')
