@@ -122,6 +122,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
     from sst_torch.adaptation import HYPERPARAMETERS, PROPOSALS, RECOMMENDATIONS
 
     check_choices(args, {"proposals": PROPOSALS, "recommend": RECOMMENDATIONS, "hyperparameters": HYPERPARAMETERS})
+    if args.json and Path(args.json).with_suffix("") == Path(args.json):  # (the JSON would be its own folder)
+        raise SystemExit(f"--json {args.json} has no suffix, so the folder beside it for each object's report "
+                         f"(<json stem>/) would be the same path; give a file name such as {args.json}.json.")
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     return args
 

@@ -133,7 +133,9 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
         (["--dataset", str(source), "--proposals", "grid"], "--proposals 'grid' is unknown"),
         (["--dataset", str(source), "--recommend", "best"], "--recommend 'best' is unknown"),
         (["--dataset", str(source), "--hyperparameters", "fixed"], "--hyperparameters 'fixed' is unknown"),
+        (["--dataset", str(source), "--json", str(tmp_path / "table")], f"--json {tmp_path / 'table'} has no suffix"),
     ]
     for argv, message in cases:
         proc = run_script("adapt_catalogue", *argv)
         assert proc.returncode != 0 and message in proc.stderr, (argv, proc.stderr[-2000:])
+    assert not (tmp_path / "table").exists()
