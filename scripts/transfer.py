@@ -109,8 +109,8 @@ class Args:
     trials also start where the demonstrations point (counted in --adapt)."""
     adapted_out: str | None = None
     """Save the adapted collection here (the dataset's executions and the trials, the refitted cost model and the
-    shape space beside it, as collect.py --output saves them): a --dataset for the next transfer. Its runner cache
-    defaults to <stem>_cache; pass --cache-dir to reuse this run's simulations."""
+    shape space beside it, as collect.py --output saves them), once every execution has run: a --dataset for the
+    next transfer. Its runner cache defaults to <stem>_cache; pass --cache-dir to reuse this run's simulations."""
     seed: int = 0
     """Seed of SST's samples, of the cloud's reset, of the first execution's reset, of R's picks of
     one demonstration per policy object and of the adaptation's trials."""
