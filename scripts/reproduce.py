@@ -9,8 +9,8 @@ R and SST-on-partial-clouds on each of the 5 test objects) and writes, under --o
 - ``bars.png``: the differences with their 95 % confidence intervals;
 - ``executions.csv``: every execution (repetition, object, method, seed, cost, anomaly,
   and the SST cost model's prediction at its control), written first;
-- ``warp_grid.json`` / ``warp_grid.png``: Fig. 3, the first object's demonstration
-  warped onto every object.
+- ``warp_grid.json`` / ``warp_grid.png``: Fig. 3, the first demonstration of the first
+  object with one, warped onto every object.
 
 Every simulation goes through the runner's cache under --out, so an interrupted run
 resumes where it stopped (run the same command again), and --backend ray sends the
@@ -49,6 +49,7 @@ from sst_torch.experiment import (
     read_task_data,
     run_protocol,
     warp_grid,
+    warp_grid_source,
 )
 from sst_torch.policies.sst import SSTPolicyConfig
 from sst_torch.runner import Runner, RunnerConfig
@@ -315,7 +316,7 @@ def plot_bars(task: str, result: ProtocolResult, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_grid(task: str, grid: dict[str, float], path: Path) -> None:
+def plot_grid(task: str, grid: dict[str, float], path: Path, source: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -328,7 +329,7 @@ def plot_grid(task: str, grid: dict[str, float], path: Path) -> None:
         ax.text(i, 0, f"{grid[n]:.2f}", ha="center", va="center", color="w", fontsize=8)
     ax.set_xticks(range(len(names)), [n.split("_", 1)[-1] for n in names], rotation=45, ha="right")
     ax.set_yticks([])
-    ax.set_title(f"{task}: cost of warping {names[0]}'s demonstration (Fig. 3)")
+    ax.set_title(f"{task}: cost of warping {source}'s demonstration (Fig. 3)")
     atomic_write_bytes(_png(fig), path)
     plt.close(fig)
 
@@ -444,7 +445,7 @@ def main() -> None:
         atomic_json_dump(summary, args.json)
     plot_bars(args.task, result, out / "bars.png")
     atomic_json_dump(grid, out / "warp_grid.json")
-    plot_grid(args.task, grid, out / "warp_grid.png")
+    plot_grid(args.task, grid, out / "warp_grid.png", warp_grid_source(data))
     record_settings(args, out)  # (last: a run that failed leaves the earlier run's)
     print(table)
     print(f"wall time {wall:.0f} s; outputs in {out}")

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import warnings
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -48,7 +49,7 @@ from sst_torch.acquisition import (
 )
 from sst_torch.config_values import normalise_numbers
 from sst_torch.cost_model import CostModel, CostModelConfig, latent_bounds
-from sst_torch.errors import ConfigError, InputDataError
+from sst_torch.errors import ConfigError, InputDataError, SSTWarning
 from sst_torch.evaluation import (
     Execution,
     Split,
@@ -78,6 +79,7 @@ __all__ = [
     "run_repetition",
     "select_policy",
     "warp_grid",
+    "warp_grid_source",
 ]
 
 DTYPE = torch.float64
@@ -200,6 +202,11 @@ class ProtocolConfig:
         if len(set(values)) < len(values):
             raise ConfigError(f"select_data_candidates={values!r} repeats a value; give each once")
         object.__setattr__(self, "select_data_candidates", tuple(values))
+        if values and self.n_policy < 2:
+            raise ConfigError(
+                f"select_data_candidates={values!r} chooses by leaving each policy object out in turn, which needs "
+                f"n_policy >= 2 (got {self.n_policy}); raise n_policy or give () for no choice"
+            )
         if not isinstance(self.select_executions, int) or self.select_executions < 1:
             raise ConfigError(f"select_executions={self.select_executions!r} must be an integer >= 1")
 
@@ -404,6 +411,13 @@ def run_repetition(
             ),
         )
     warp = WarpPolicy(shape_space=space, demonstrations=spec.demonstrations[canonical])
+    n_demos = len(spec.demonstrations[canonical])
+    if config.executions % n_demos:  # (WARP cycles through them, and its baseline is the mean of its executions)
+        message = (f"executions={config.executions} is not a multiple of the {n_demos} demonstrations of the "
+                   f"canonical object {canonical!r}, so WARP's baseline weights them unequally; use a multiple of "
+                   f"{n_demos} for the average over the demonstrations")
+        log(f"[rep {rep}] {message}")
+        warnings.warn(message, SSTWarning, stacklevel=2)
 
     jobs: list[Job | None] = []  # None: a non-finite control, not run
     labels: list[tuple[str, str, int, float]] = []
@@ -442,10 +456,11 @@ def run_repetition(
                 latent = theta if method == "SST" else theta_partial
             psis[method] = list(policy.act_latent_seeds(latent, seeds).unbind(0))
         for method, values in psis.items():
-            executed = torch.stack([torch.clamp(psi, bounds[0], bounds[1]) for psi in values])
             # the SST model's prediction at every executed control (of every method); a
             # non-finite control is not run: it is a failed execution, with no prediction
-            finite = torch.isfinite(executed).all(-1)
+            # (tested before clipping, which would move an infinite value onto the bound)
+            finite = torch.isfinite(torch.stack(values)).all(-1)
+            executed = torch.stack([torch.clamp(psi, bounds[0], bounds[1]) for psi in values])
             if not finite.all():
                 unrun[method] = unrun.get(method, 0) + int((~finite).sum())
                 log(f"[rep {rep}] {method} gave a non-finite control on {name}: "
@@ -617,6 +632,14 @@ def run_protocol(
     return ProtocolResult.from_executions(executions, reps)
 
 
+def warp_grid_source(data: TaskData) -> str:
+    """The object whose demonstration :func:`warp_grid` warps by default: the first object
+    read with a demonstration (:attr:`TaskData.demonstrated`)."""
+    if not data.demonstrated:
+        raise InputDataError("none of the objects read has a demonstration; warp_grid has nothing to warp")
+    return data.demonstrated[0]
+
+
 def warp_grid(
     data: TaskData,
     *,
@@ -626,18 +649,20 @@ def warp_grid(
 ) -> dict[str, float]:
     """The paper's Fig. 3: the cost of warping one object's first demonstration onto each object.
 
-    The shape space is fitted on the whole catalogue with ``source`` (default: the first
-    catalogue object with a demonstration) as the canonical shape.
+    The shape space is fitted on the objects read (the whole catalogue, unless ``data``
+    was read for fewer) with ``source`` (default: :func:`warp_grid_source`, the first
+    of them with a demonstration) as the canonical shape.
 
     Returns:
-        ``{object: cost}`` for every catalogue object, the source included.
+        ``{object: cost}`` for every object read, the source included.
     """
     spec = data.spec
-    names = list(spec.catalogue)
-    source = data.demonstrated[0] if source is None else source
-    if source not in data.demonstrated:
+    names = [n for n in spec.catalogue if n in spec.clouds]  # (the objects read)
+    source = warp_grid_source(data) if source is None else source
+    if source not in data.demonstrated or source not in names:
         raise InputDataError(
-            f"source {source!r} has no demonstration; choose one of {list(data.demonstrated)}"
+            f"source {source!r} has no demonstration among the objects read; choose one of "
+            f"{[n for n in data.demonstrated if n in names]}"
         )
     space = ShapeSpace.fit(
         [spec.clouds[n] for n in names],

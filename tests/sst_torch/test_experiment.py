@@ -224,6 +224,9 @@ def test_bad_protocol_settings():
             _config(select_data_candidates=bad)
     with pytest.raises(ConfigError, match="select_executions=0 must be an integer >= 1"):
         _config(select_data_candidates=(0, 64), select_executions=0)
+    # the choice leaves each policy object out in turn: named before any collection
+    with pytest.raises(ConfigError, match=r"needs n_policy >= 2 \(got 1\)"):
+        _config(select_data_candidates=(0, 64), n_policy=1)
 
 
 def test_protocol_draws_its_splits_from_the_objects_read(tmp_path):
@@ -241,11 +244,29 @@ def test_protocol_draws_its_splits_from_the_objects_read(tmp_path):
                           data=TaskData(sub, {}, {}), log=lambda s: None)  # (was a KeyError on an object not read)
     split = result.repetitions[0].split
     assert set(split.shape_set) | set(split.test_set) <= set(read)
+    # Fig. 3 on the same data: the objects read (was a KeyError on the first one not read)
+    grid = warp_grid(TaskData(sub, {}, {}), config=config, runner=Runner(RunnerConfig(n_workers=1, progress=False)))
+    assert list(grid) == read and all(0 <= c <= 1 for c in grid.values())
 
 
-def test_protocol_records_a_non_finite_control_as_failed_and_unpredicted(tmp_path, monkeypatch):
-    # fault injection: a regression that returns NaN (e.g. from a degenerate training set)
-    monkeypatch.setattr(RegressPolicy, "act_latent", lambda self, theta: torch.full((6,), math.nan, dtype=torch.float64))
+def test_protocol_warns_where_warp_cannot_weight_its_demonstrations_equally(tmp_path):
+    # the toy cups have two demonstrations each: three executions run the first twice
+    from sst_torch.errors import SSTWarning
+
+    config = _config(methods=("WARP",), executions=3)
+    lines = []
+    with pytest.warns(SSTWarning, match="executions=3 is not a multiple of the 2 demonstrations"):
+        result = run_protocol(config, runner=Runner(RunnerConfig(n_workers=1, progress=False)), out_dir=tmp_path,
+                              data=read_task_data(config), log=lines.append)
+    assert any("use a multiple of 2" in line for line in lines)
+    assert len(result.executions) == 3 * len(result.repetitions[0].split.test_set)
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf])
+def test_protocol_records_a_non_finite_control_as_failed_and_unpredicted(tmp_path, monkeypatch, value):
+    # fault injection: a regression that returns NaN or inf (e.g. from a degenerate training
+    # set); an infinite control is not clipped onto the bound and run
+    monkeypatch.setattr(RegressPolicy, "act_latent", lambda self, theta: torch.full((6,), value, dtype=torch.float64))
     config = _config(methods=("WARP", "R"))
     runner = Runner(RunnerConfig(n_workers=1, progress=False))
     lines = []
