@@ -1,5 +1,6 @@
-"""Benchmark the simulation: median seconds per episode on one core, and the speed-up
-of 2 worker processes over 1. Prints JSON (and writes it with ``--json``). Example::
+"""Benchmark the simulation: median seconds per episode on one core, the speed-up of 2
+worker processes over 1, and the memory growth over create/close cycles and over the
+resets of one env. Prints JSON (and writes it with ``--json``). Example::
 
     python scripts/bench_sim.py --task pour --json bench_pour.json
 """
@@ -20,6 +21,7 @@ from envs.demos import write_json_atomic  # noqa: E402
 from envs.sim.experiments import (  # noqa: E402
     bench_episodes,
     bench_parallel,
+    reset_rss_growth_mb,
     rss_growth_mb,
 )
 
@@ -34,19 +36,21 @@ class Args:
     """Timed episodes per worker for the parallel speed-up."""
     rss_cycles: int = 200
     """Create/reset/close cycles for the memory-growth figure (0 to skip)."""
+    rss_resets: int = 1000
+    """Resets of one env for the per-reset memory-growth figure (0 to skip)."""
     seed: int = 0
     """First reset seed."""
     json: str = ""
     """Where to write the JSON result; empty to only print it."""
     quick: bool = False
-    """A tiny run for tests: 3 episodes, 2 per worker, 5 memory cycles."""
+    """A tiny run for tests: 3 episodes, 2 per worker, 5 memory cycles, 10 resets."""
 
 
 def parse_args() -> Args:
     """The arguments, checked before any episode runs."""
     args = parse_dataclass_args(Args, __doc__)
     task_env_id(args.task)  # an exit naming the tasks there are
-    check_at_least(args, {"episodes": 1, "parallel_episodes": 1, "rss_cycles": 0}, seed="seed")
+    check_at_least(args, {"episodes": 1, "parallel_episodes": 1, "rss_cycles": 0, "rss_resets": 0}, seed="seed")
     check_output_paths(files={"json": args.json or None})
     return args
 
@@ -56,7 +60,7 @@ def main() -> None:
     started = provenance()  # (the code and machine this run starts on)
     np.random.seed(args.seed)  # seeding: episodes reset with args.seed + k
     if args.quick:
-        args.episodes, args.parallel_episodes, args.rss_cycles = 3, 2, 5
+        args.episodes, args.parallel_episodes, args.rss_cycles, args.rss_resets = 3, 2, 5, 10
     times = bench_episodes(args.task, args.episodes, seed=args.seed)
     one = bench_parallel(args.task, args.parallel_episodes, 1, seed=args.seed)
     two = bench_parallel(args.task, args.parallel_episodes, 2, seed=args.seed)
@@ -78,6 +82,9 @@ def main() -> None:
     if args.rss_cycles:
         result["rss_cycles"] = args.rss_cycles
         result["rss_growth_mb"] = rss_growth_mb(args.task, args.rss_cycles)
+    if args.rss_resets:
+        result["rss_resets"] = args.rss_resets
+        result["rss_growth_resets_mb"] = reset_rss_growth_mb(args.task, args.rss_resets)
     print(json.dumps(result, indent=1))
     if args.json:
         write_json_atomic(args.json, result)

@@ -248,17 +248,28 @@ def bench_parallel(
     return workers * episodes_per_worker / max(elapsed)
 
 
+def _rss_mb() -> float:
+    """This process's resident memory, MB (Linux: read from /proc), after a garbage
+    collection and, with glibc, ``malloc_trim(0)``: memory that is free but still held by
+    the allocator (a 20 MB block came and went between measurements of pour's cycles)
+    is not counted as growth."""
+    import ctypes
+    import gc
+    import os
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # (not glibc)
+        pass
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
 def rss_growth_mb(task: str, cycles: int) -> float:
     """Resident-memory growth, MB, over ``cycles`` create/reset/close cycles (after one
     warm-up cycle)."""
-    import resource  # noqa: F401  (Linux only: read /proc below)
-
-    def rss() -> float:
-        with open("/proc/self/statm") as f:
-            pages = int(f.read().split()[1])
-        import os
-
-        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
     def cycle():
         env = make_env(task)
@@ -266,7 +277,24 @@ def rss_growth_mb(task: str, cycles: int) -> float:
         env.close()
 
     cycle()
-    before = rss()
+    before = _rss_mb()
     for _ in range(cycles):
         cycle()
-    return rss() - before
+    return _rss_mb() - before
+
+
+def reset_rss_growth_mb(task: str, resets: int, *, warmup: int = 20) -> float:
+    """Resident-memory growth, MB, over ``resets`` resets of one env (after ``warmup``
+    resets), cycling through the catalogue's objects: what a long-lived worker, or a
+    demonstration search that resets one env thousands of times, grows by."""
+    env = make_env(task)
+    try:
+        n = len(env.objects)
+        for i in range(warmup):
+            env.reset(seed=i, options={"object": i % n})
+        before = _rss_mb()
+        for i in range(resets):
+            env.reset(seed=warmup + i, options={"object": i % n})
+        return _rss_mb() - before
+    finally:
+        env.close()

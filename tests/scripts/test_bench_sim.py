@@ -35,6 +35,7 @@ def test_bench_sim_quick_writes_json(tmp_path):
     # cycles still allocate (about 20 MB measured, then about 0 per further 5 cycles), so
     # this is no leak check; tests/envs/test_env_api.py checks 20 cycles after warm-up.
     assert math.isfinite(result["rss_growth_mb"]) and result["rss_growth_mb"] < 100.0
+    assert result["rss_resets"] == 10 and math.isfinite(result["rss_growth_resets_mb"])
 
 
 def test_bench_sim_refuses_bad_counts_before_any_episode(tmp_path, run_script):
@@ -43,6 +44,7 @@ def test_bench_sim_refuses_bad_counts_before_any_episode(tmp_path, run_script):
     cases = [
         (["--episodes", "0"], "--episodes must be at least 1; got 0"),
         (["--parallel-episodes", "0"], "--parallel-episodes must be at least 1; got 0"),
+        (["--rss-resets", "-1"], "--rss-resets must be at least 0; got -1"),
         (["--rss-cycles", "-1"], "--rss-cycles must be at least 0; got -1"),
         (["--seed", "-1"], "--seed must be at least 0 and below 2**32 (numpy's seed range); got -1"),
         (["--task", "pur"], "--task 'pur' is unknown"),
