@@ -12,6 +12,7 @@ unchanged.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -108,6 +109,13 @@ def patty_vertices(ph: ScoopPhysics, sections: int = 32) -> np.ndarray:
     h, r, ch = ph.patty_height, ph.patty_radius, ph.patty_chamfer
     layers = [(r - ch, -h / 2), (r, -h / 2 + ch), (r, h / 2)]
     return np.concatenate([np.column_stack([rad * ring, np.full(sections, z)]) for rad, z in layers])
+
+
+@functools.lru_cache(maxsize=8)
+def _patty_vertex_list(ph: ScoopPhysics) -> list[list[float]]:
+    """:func:`patty_vertices` as the nested list ``createCollisionShape`` takes, made once
+    per physics (never modify it)."""
+    return patty_vertices(ph).tolist()
 
 
 #: The constants every :class:`ScoopEnv` uses.
@@ -239,7 +247,9 @@ class ScoopEnv(SkillEnv):
         )
         self._carrier = Carrier(world, spatula, max_force=ph.carrier_force)
         verts = patty_vertices(ph)
-        col = c.createCollisionShape(pybullet.GEOM_MESH, vertices=verts.tolist())
+        # (one list per physics for every reset: PyBullet keeps references to the items of
+        # the list it is given and never releases them, so a fresh list per reset leaked)
+        col = c.createCollisionShape(pybullet.GEOM_MESH, vertices=_patty_vertex_list(ph))
         vis = c.createVisualShape(
             pybullet.GEOM_MESH, fileName=mesh_file(trimesh.convex.convex_hull(verts)),
             rgbaColor=[0.45, 0.25, 0.15, 1.0],

@@ -14,7 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 from envs.errors import InvalidActionError, UnknownObjectError
 from envs.registration import ENV_IDS
-from envs.sim.experiments import rss_growth_mb
+from envs.sim.experiments import reset_rss_growth_mb, rss_growth_mb
 
 M = 32
 
@@ -162,3 +162,9 @@ def test_action_psi_mapping_round_trip(env_id):
 def test_create_close_cycles_keep_memory_flat():
     # 200 cycles are measured by scripts/bench_sim.py (rss_growth_mb); 20 here.
     assert rss_growth_mb("pour", 20) < 10.0
+
+
+def test_resets_of_one_scoop_env_keep_memory_flat():
+    # a fresh vertex list for the patty on every reset grew 18.8 MB over 1000 resets
+    # (PyBullet keeps references to its items); one list per physics: 0.4 MB
+    assert reset_rss_growth_mb("scoop", 1000) < 6.0
