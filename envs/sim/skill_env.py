@@ -277,7 +277,8 @@ class SkillEnv(gym.Env, EzPickle):
         options = dict(options or {})
         unknown = set(options) - {"object"}
         if unknown:
-            raise InvalidArgumentError(f"unknown reset options {sorted(unknown)}; the only option is 'object'")
+            raise InvalidArgumentError(
+                f"unknown reset options {sorted(unknown, key=repr)}; the only option is 'object'")
         if options.get("object") is None:
             obj = self.get_object(int(self.np_random.integers(len(self._objects))))
         else:
@@ -326,6 +327,8 @@ class SkillEnv(gym.Env, EzPickle):
                 f"control lies outside this object's psi box (psi_margin={self.psi_margin}): execute it with "
                 "execute_psi, or make the env with a larger psi_margin"
             )
+        if not self._ready:  # (before the action's mapping, which needs the episode's object)
+            raise ResetNeededError("the episode has ended (or never started); call reset() before step()")
         psi = self.action_to_psi(np.clip(a, -1.0, 1.0))
         info = self.execute_psi(psi)
         return self._last_obs.copy(), -float(info["cost"]), True, False, info

@@ -168,6 +168,17 @@ def test_reset_options_that_are_not_a_dict_are_named(options, message):
     env.close()
 
 
+def test_unknown_reset_options_and_a_step_before_reset_are_named():
+    env = gym.make("sst/Pour-v1")
+    # (gym.make's order check names it first; the unwrapped env, as the runner's workers use it, too)
+    with pytest.raises(ResetNeededError, match=r"call reset\(\) before step\(\)"):  # (not "pass a name")
+        env.unwrapped.step(np.zeros(6, dtype=np.float32))
+    # keys of mixed types are named too (sorting them raised a TypeError)
+    with pytest.raises(InvalidArgumentError, match=r"unknown reset options \['objet', 2\]; the only option is"):
+        env.reset(seed=0, options={"objet": 1, 2: 3})
+    env.close()
+
+
 @pytest.mark.parametrize("env_id", envs.ENV_IDS)
 def test_a_camera_that_is_not_a_depth_camera_is_refused_at_construction(env_id):
     message = "camera must be an envs.sim.camera.DepthCamera or None (the default camera); got 'x' (type str)"
