@@ -275,10 +275,18 @@ def unpaired_executions(
     return dict(sorted(counts.items()))
 
 
-def summarise(results: Mapping[str, tuple[float, float, int]], *, baseline: str = "WARP") -> str:
-    """The paper's table for one task as Markdown: ``method-W | mean ± ci``."""
+def summarise(
+    results: Mapping[str, tuple[float, float, int]], *, baseline: str = "WARP", confidence: float = 0.95
+) -> str:
+    """The paper's table for one task as Markdown: ``method-W | mean ± ci``.
+
+    Args:
+        results: :func:`relative_to_baseline`'s output.
+        baseline: Its baseline method (the table's ``-W``).
+        confidence: Its ``confidence``, named in the header.
+    """
     short = baseline[0]
-    lines = ["| | mean ± 95% CI | n |", "|---|---|---|"]
+    lines = [f"| | mean ± {100 * confidence:g}% CI | n |", "|---|---|---|"]
     for method, (mean, ci, n) in results.items():
         lines.append(f"| {method}-{short} | {format_mean_ci(mean, ci)} | {n} |")
     return "\n".join(lines)
