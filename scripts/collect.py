@@ -36,11 +36,12 @@ from _cli import (
 
 from sst_torch.acquisition import (
     CollectionConfig,
+    check_cross_demonstrations,
     collect,
     read_task,
 )
 from sst_torch.cost_model import latent_bounds
-from sst_torch.errors import InputDataError
+from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.runner import Runner, RunnerConfig
 from sst_torch.shape_space import ShapeSpace, ShapeSpaceConfig
 from sst_torch.trust_region import TrustRegionConfig
@@ -73,8 +74,9 @@ class Args(AcquisitionArgs, CostModelArgs):
     seed: int = 0
     """Seed of every random choice."""
     output: str | None = None
-    """Dataset file; default runs/collect_<task>.pt. The cost model goes to <stem>_cost_model.pt after every batch
-    (<name>.cost_model.pt for a file name without a suffix), the shape space to <stem>_shape_space.pt."""
+    """Dataset file; default runs/collect_<task>.pt. The cost model goes to <stem>_cost_model.pt after every batch,
+    the shape space to <stem>_shape_space.pt (<name>.cost_model.pt and <name>.shape_space.pt for a file name without
+    a suffix)."""
     backend: str = "local"
     """Runner backend: "local" (process pool) or "ray"."""
     ray_address: str | None = None
@@ -104,7 +106,7 @@ def main() -> None:
 
     # every setting is checked before the catalogue is read and the shape space fitted
     # (the object names against the catalogue only after it is read)
-    check_at_least(args, {"n_components": 1})
+    check_at_least(args, {"n_components": 1}, seed="seed")  # (a seed of 2**32 or more gave another seed's jobs)
     given_objects = parse_names(args.objects, "objects") if args.objects else None
     acq = args.acquisition_config(batch=args.batch)
     if args.quick:
@@ -152,6 +154,10 @@ def main() -> None:
     unknown = [o for o in objects if o not in task.catalogue]
     if unknown:
         raise SystemExit(f"--objects {unknown} are not in the catalogue {list(task.catalogue)}.")
+    try:  # (the demonstrations' count is known once the catalogue is read; before any CPD)
+        check_cross_demonstrations(objects, task.demonstrations, config)
+    except ConfigError as exc:
+        raise SystemExit(f"--cross-demonstrations: {exc}") from None
     # a resume continues in the shape space the dataset's latents live in: the given one,
     # or the one saved beside the dataset (not a refit, which repeats the CPD of every object)
     resumed_space = args.resume and not args.shape_space and space_path.is_file() and output.exists()
@@ -168,14 +174,16 @@ def main() -> None:
     thetas = torch.stack([space.encode(task.clouds[o].to(space.canonical.dtype)) for o in objects])
 
     saved = bool(args.shape_space) or resumed_space  # a given or resumed shape-space file is not rewritten
-    # an overwritten dataset collected in a given shape space: the old dataset's saved
-    # space beside it goes (a later --resume without --shape-space would load it)
+    # a new dataset collected in a given shape space: a space beside it from an earlier
+    # run goes (a later --resume, or transfer.py, without --shape-space would load it)
     beside = collection_files(output)["shape space"]  # (with --shape-space, not space_path)
-    stale = bool(args.overwrite and args.shape_space and beside.is_file() and beside.resolve() != space_path.resolve())
+    stale = bool(not args.resume and args.shape_space and beside.is_file()
+                 and beside.resolve() != space_path.resolve())
 
     def save_space(*_: object) -> None:
         # the space the dataset's latents live in, for evaluating or transferring later;
-        # saved once collect has accepted the output, so a refused resume changes nothing
+        # saved right after collect first saves the dataset (collect's on_save), once it
+        # has accepted the output, so a refused resume changes nothing
         nonlocal saved, stale
         if stale:
             beside.unlink(missing_ok=True)
@@ -197,7 +205,7 @@ def main() -> None:
             output=output,
             resume=args.resume,
             overwrite=args.overwrite,
-            on_batch=save_space,
+            on_save=save_space,
         )
         save_space()
         executed = runner.n_executed

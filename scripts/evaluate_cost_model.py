@@ -56,6 +56,7 @@ import torch
 from _cli import (
     AcquisitionArgs,
     CostModelArgs,
+    check_at_least,
     check_output_paths,
     load_dataset,
     parse_dataclass_args,
@@ -225,6 +226,7 @@ def main() -> None:
             f"--iterations must be at least 1 (executions per policy object, and the random controls per policy "
             f"object of spearman_random_trained); got {args.iterations}."
         )
+    check_at_least(args, {}, seed="seed")  # (a seed of 2**32 or more gave another seed's simulations)
     compared = compared_settings(args.compare)
     check_output_paths(files={"json": args.json}, folders={"cache-dir": args.cache_dir})
     data = load_dataset(args.dataset, "dataset", env_id=env_id) if args.dataset else None

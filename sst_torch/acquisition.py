@@ -530,6 +530,7 @@ def collect(
     resume: bool = False,
     overwrite: bool = False,
     on_batch: Callable[[Dataset, CostModel], None] | None = None,
+    on_save: Callable[[Dataset], None] | None = None,
 ) -> tuple[Dataset, CostModel]:
     r"""Self-supervised GP-UCB data collection over the policy objects.
 
@@ -560,7 +561,13 @@ def collect(
             saved model) when it is first saved. Without ``resume`` or ``overwrite``,
             an existing ``output`` is an error, so no collection is lost to a
             forgotten flag.
-        on_batch: Called after every batch with the dataset and the refitted model.
+        on_batch: Called after every refit with the dataset and the refitted model: once
+            after round 0 (the demonstrations, and the cross demonstrations and
+            space-filling controls where set), then after every UCB batch.
+        on_save: Called with the dataset right after every save at ``output``; the first
+            call comes once the output has been accepted (a refused resume or a
+            refused setting makes none) and holds the first round's executions: the
+            place to write, or remove, files kept beside the dataset.
 
     Returns:
         The dataset and the cost model fitted on all of it.
@@ -652,6 +659,8 @@ def collect(
             if stale_model:
                 model_path.unlink(missing_ok=True)
                 stale_model = False
+            if on_save is not None:
+                on_save(data)
 
     restored = None
     if resume and model_path is not None and model_path.exists() and len(data):

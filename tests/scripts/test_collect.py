@@ -80,6 +80,18 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path, refused) -> None:
                    "--iterations", "2", "--initial", "3")
     assert proc.returncode != 0 and "initial=3 must be an integer in [0, iterations=2]" in proc.stderr
     assert not other.exists()
+    toy = ("--env-id", "sst_test/ToyPour-v0", "--env-module", "sst_toy_env", "--output", str(other))
+    for argv, message in [
+        # (a seed of 2**32 gave seed 0's jobs: derive_seed splits it into 32-bit words)
+        (("--seed", str(2**32)), "--seed must be at least 0 and below 2**32"),
+        # four toy cups of two demonstrations: six of the others' for each, beyond 2 iterations
+        # (named once the catalogue is read, before the shape space is fitted)
+        (("--cross-demonstrations", "--iterations", "2"), "--cross-demonstrations: cross_demonstrations gives an "
+                                                          "object 6 executions of the other objects' demonstrations"),
+    ]:
+        proc = refused(*toy, *argv)
+        assert proc.returncode != 0 and message in proc.stderr, proc.stderr[-2000:]
+    assert not other.exists()
     replaced = run(*common, "--overwrite", "--iterations", "1")
     assert replaced["rows"] == len(Dataset.load(output)) == 2 * 2 + 2 * 1
     # overwritten in a given shape space, the old run's space beside the dataset goes
@@ -87,6 +99,12 @@ def test_collect_quick_on_toy_env_and_resume(tmp_path: Path, refused) -> None:
     given.write_bytes((tmp_path / "data_shape_space.pt").read_bytes())
     in_given = run(*common, "--overwrite", "--iterations", "1", "--shape-space", str(given))
     assert in_given["shape_space"] == str(given) and not (tmp_path / "data_shape_space.pt").exists()
+    # so it does in a new run (no --overwrite) where only the old dataset was removed
+    run(*common, "--iterations", "1", "--overwrite")
+    assert (tmp_path / "data_shape_space.pt").is_file()
+    output.unlink()
+    anew = run(*common, "--iterations", "1", "--shape-space", str(given))
+    assert anew["shape_space"] == str(given) and not (tmp_path / "data_shape_space.pt").exists()
 
 
 def test_collect_quick_on_pour(quick_pour_collection) -> None:

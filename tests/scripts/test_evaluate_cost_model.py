@@ -97,6 +97,7 @@ def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path, monkeypatc
         (["--compare", "product,foo"], "--compare 'product,foo' names ['foo']; give a comma-separated list of product,"),
         (["--compare", ","], "--compare ',' names no setting"),
         (["--iterations", "0"], "--iterations must be at least 1"),
+        (["--seed", str(2**32)], "--seed must be at least 0 and below 2**32"),
         (["--json", str(tmp_path)], "is a folder; give a file path"),
         (["--objects", a], "needs at least 2 policy objects"),
         (["--objects", ",".join(OBJECTS)], "No held-out object is left"),

@@ -182,9 +182,12 @@ def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
     kw = dict(objects=names, thetas=thetas, demonstrations=demos, psi_bounds=PSI_BOUNDS, theta_bounds=tb, output=out)
     cfg = lambda it: CollectionConfig(env_id=ENV_ID, iterations=it, seed=3, acquisition=AcquisitionConfig(batch=2, **{  # noqa: E731
         k: getattr(FAST, k) for k in ("num_restarts", "raw_samples", "mc_samples")}), env_module="sst_toy_env")
+    saves = []  # (on_save: the rows on disk at every save; on_batch: after every refit)
     with Runner(RunnerConfig(n_workers=2, progress=False, cache_dir=str(cache))) as runner:
-        data, model = collect(runner=runner, config=cfg(3), **kw)
+        data, model = collect(runner=runner, config=cfg(3), on_save=lambda d: saves.append(len(Dataset.load(out))),
+                              **kw)
         first = runner.n_executed
+        assert saves == [4, 8, 10]  # the first right after the demonstrations, before any fit
         assert len(data) == 4 + 2 * 3 and first == len(data)
         assert data.source == ["demo"] * 4 + ["ucb"] * 6
         assert data.rounds == [0] * 4 + [1] * 4 + [2] * 2  # q=2, then the one left
@@ -221,8 +224,8 @@ def test_collect_runs_demos_then_ucb_and_resumes(tmp_path: Path) -> None:
             ({"theta_bounds": tb * 2}, "theta_bounds"),
         ]:
             with pytest.raises(ConfigError, match=rf"resume: .*{key}: other values than the dataset's"):
-                collect(runner=runner, config=cfg(6), resume=True, **{**kw, **change})
-        assert out.read_bytes() == before
+                collect(runner=runner, config=cfg(6), resume=True, on_save=saves.append, **{**kw, **change})
+        assert out.read_bytes() == before and saves == [4, 8, 10]  # (a refused resume saves nothing)
         # asked to, it starts afresh and replaces it
         fresh, _ = collect(runner=runner, config=cfg(1), overwrite=True, **kw)
         assert len(fresh) == len(Dataset.load(out)) == 4 + 2 * 1
