@@ -1,7 +1,11 @@
 """Expert demonstrations stored with the package, as metric ``psi`` in the object frame.
 
 Use :func:`load_demos` to read ``envs/data/<task>_demos.json`` (written by
-``scripts/make_demos.py``): ``{object name: [{"label", "psi", "cost"}, ...]}``.
+``scripts/make_demos.py``) as ``{object name: [{"label", "psi", "cost"}, ...]}``; the file
+holds that mapping under ``"demos"``, beside the search's record (e.g. ``frame``,
+``made_by``, ``verification_seeds``; for scooping ``selection_seeds``, ``failed``). A
+scoop's ``selection_cost`` is its mean over the selection and the re-scoring seeds
+together.
 """
 
 from __future__ import annotations
@@ -278,7 +282,8 @@ def _choose_and_verify(
     check = verify_scoop(env, name, psis[i], verify_seeds, bound)
     if check["cost"] > bound:
         raise DemoSearchError(
-            f"the best scoop of {name!r} found by {method} (mean {selection:.3f} m on the selection seeds) "
+            f"the best scoop of {name!r} found by {method} (mean {selection:.3f} m on the selection and "
+            "re-scoring seeds) "
             f"succeeds on {check['success_rate']:.0%} of the held-out seeds, fewer than half"
         )
     return {"label": "left", "psi": [float(v) for v in psis[i]], "method": method,
