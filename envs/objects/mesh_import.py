@@ -62,7 +62,7 @@ def load_mesh_object(
         MeshError: If the file cannot be read, is not watertight after repair, or its
             size in metres is implausible.
     """
-    path = _check_mesh_file(Path(path))
+    path = _check_mesh_file(Path(path).expanduser())  # (as mesh_spec reads it)
     _check_settings(scale, threshold)
     try:
         mesh = trimesh.load(path, force="mesh")
@@ -216,7 +216,10 @@ def _unit_hint(raw_extent: float) -> str:
 
 
 def _close(mesh: trimesh.Trimesh) -> None:
-    mesh.merge_vertices()
+    # (across texture seams and normals too: a file with texture coordinates, as most OBJ
+    # exports have, splits its vertices at every seam, and a hole filler would close each
+    # loose face with a back-to-back copy, a "watertight" mesh of no volume)
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)
     trimesh.repair.fill_holes(mesh)
     trimesh.repair.fix_normals(mesh)
 
@@ -251,6 +254,13 @@ def _repair(mesh: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
             raise MeshError(f"mesh {str(path)!r} {problem}")
     if mesh.volume < 0:
         mesh.invert()
+    # (CoACD crashes the process on a mesh that encloses nothing: refused before it runs)
+    if not mesh.volume > 1e-9 * float(mesh.extents.max()) ** 3:
+        raise MeshError(
+            f"mesh {str(path)!r} encloses no volume after repair ({mesh.volume:.3g} m^3 for "
+            f"{float(mesh.extents.max()):.3g} across): it is an open surface, or its faces come in "
+            "back-to-back pairs; give a closed solid (close it in a mesh editor)"
+        )
     return mesh
 
 
@@ -261,7 +271,7 @@ def _decompose_cached(
     digest.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
     digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
     digest.update(f"coacd|{threshold}".encode())
-    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
     file = folder / "decompositions" / f"{digest.hexdigest()[:32]}.npz"
     if file.is_file():
         try:

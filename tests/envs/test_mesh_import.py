@@ -97,6 +97,42 @@ def test_unrepairable_mesh(tmp_path):
         load_mesh_object(path, cache_dir=tmp_path)
 
 
+def _uv_seamed_cube(path, half=0.03):
+    """An OBJ of a closed box with texture coordinates of its own on each face, as mesh
+    editors export: trimesh splits its 8 corners at every seam (24 vertices, open)."""
+    corners = [(x, y, z) for x in (-half, half) for y in (-half, half) for z in (0.0, 2 * half)]
+    quads = [[0, 2, 6, 4], [1, 5, 7, 3], [0, 4, 5, 1], [4, 6, 7, 5], [6, 2, 3, 7], [2, 0, 1, 3]]  # (outward)
+    lines = [f"v {x} {y} {z}" for x, y, z in corners]
+    faces = []
+    for f, quad in enumerate(quads):
+        lines += [f"vt {0.1 * f + 0.05 * a} {0.05 * b}" for a, b in ((0, 0), (1, 0), (1, 1), (0, 1))]
+        v, t = [i + 1 for i in quad], [4 * f + k + 1 for k in range(4)]
+        faces += [f"f {v[0]}/{t[0]} {v[1]}/{t[1]} {v[2]}/{t[2]}", f"f {v[0]}/{t[0]} {v[2]}/{t[2]} {v[3]}/{t[3]}"]
+    path.write_text("\n".join(lines + faces) + "\n")
+
+
+def test_a_texture_mapped_obj_and_a_flat_mesh(tmp_path, monkeypatch):
+    path = tmp_path / "uv cube.obj"  # (a space in the name too)
+    _uv_seamed_cube(path)
+    raw = trimesh.load(path, force="mesh")
+    assert len(raw.vertices) == 24 and not raw.is_watertight
+    # merged across the seams, it is the closed box (it was closed by back-to-back faces
+    # of no volume, on which CoACD crashed the process)
+    obj = load_mesh_object(path, cache_dir=tmp_path / "cache")
+    assert len(obj.mesh.vertices) == 8 and obj.mesh.is_watertight
+    assert obj.mesh.volume == pytest.approx(0.06 * 0.06 * 0.06, rel=1e-6)
+    # a mesh that encloses nothing is refused before the decomposition
+    flat = tmp_path / "flat.obj"
+    trimesh.Trimesh([[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0]], [[0, 1, 2], [0, 2, 1]], process=False).export(flat)
+    with pytest.raises(MeshError, match="encloses no volume after repair"):
+        load_mesh_object(flat, cache_dir=tmp_path / "cache")
+    # a path and a cache folder under ~, as mesh_spec reads them
+    monkeypatch.setenv("HOME", str(tmp_path))
+    again = load_mesh_object("~/uv cube.obj", cache_dir="~/cache")
+    np.testing.assert_array_equal(again.convex_pieces[0], obj.convex_pieces[0])
+    assert not (tmp_path / "~").exists()
+
+
 def test_unreadable_files(tmp_path):
     bad = tmp_path / "garbage.stl"
     bad.write_bytes(b"\x00\x01 not a mesh at all")
