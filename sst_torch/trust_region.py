@@ -162,9 +162,16 @@ def region_box(
     """
     bounds = torch.as_tensor(bounds, dtype=torch.float64)
     center = torch.as_tensor(center, dtype=torch.float64).reshape(-1)
-    if bounds.shape != (2, center.shape[0]) or not (bounds[1] >= bounds[0]).all():
+    if bounds.shape != (2, center.shape[0]):
         raise InputDataError(
-            f"bounds must be an ordered `2 x {center.shape[0]}` tensor; got shape {tuple(bounds.shape)}."
+            f"bounds must be a `2 x {center.shape[0]}` tensor (lower, upper), as center has {center.shape[0]} "
+            f"dims; got shape {tuple(bounds.shape)}."
+        )
+    if not (bounds[1] >= bounds[0]).all():
+        bad = (bounds[1] < bounds[0]).nonzero().flatten().tolist()
+        raise InputDataError(
+            f"bounds must be ordered (lower <= upper); in dims {bad} lower {bounds[0, bad].tolist()} > upper "
+            f"{bounds[1, bad].tolist()}."
         )
     if not (math.isfinite(length) and length > 0) or not torch.isfinite(center).all():
         raise InputDataError(f"length must be positive and center finite; got {length!r}, {center.tolist()}.")

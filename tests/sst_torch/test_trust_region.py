@@ -103,8 +103,10 @@ def test_region_box_is_centred_scaled_and_clipped() -> None:
         region_box(centre, 0.2, bounds, widths=torch.tensor([1.0, -1.0, 1.0]))
     with pytest.raises(InputDataError, match="length"):
         region_box(torch.tensor([0.5, 1.0, 0.0]), 0.0, bounds)
-    with pytest.raises(InputDataError, match="ordered"):
+    with pytest.raises(InputDataError, match=r"bounds must be ordered \(lower <= upper\); in dims \[0, 1, 2\]"):
         region_box(torch.tensor([0.5, 1.0, 0.0]), 0.2, bounds.flip(0))
+    with pytest.raises(InputDataError, match=r"a `2 x 3` tensor \(lower, upper\), as center has 3 dims; got shape"):
+        region_box(torch.tensor([0.5, 1.0, 0.0]), 0.2, bounds[:, :2])
 
 
 def test_psi_lengthscales_of_the_fitted_kernel() -> None:
