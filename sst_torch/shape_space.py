@@ -205,6 +205,9 @@ class ShapeSpace:
         if canonical is None:
             index = select_canonical(cloud_list)
             s_c = cloud_list[index]
+        # its own storage: a view into a `N x n x 3` stack of clouds (or its unbind) saved,
+        # and kept alive, the whole stack, and aliased the caller's tensor
+        s_c = s_c.clone()
         low_rank = None
         if config.cpd.low_rank is not None:
             low_rank = LowRankG.build(
@@ -243,7 +246,7 @@ class ShapeSpace:
         Returns:
             The fitted shape space.
         """
-        canonical = as_cloud(canonical, name="canonical", min_points=2)
+        canonical = as_cloud(canonical, name="canonical", min_points=2).clone()  # (its own storage, as in fit)
         warps = torch.as_tensor(warps)
         if warps.dim() != 3 or warps.shape[1:] != canonical.shape:
             raise InputDataError(
@@ -436,10 +439,15 @@ class ShapeSpace:
         y_n, z_n = (y - mean) / scale, (points - mean) / scale
         y_aug = torch.cat([y_n, torch.ones_like(y_n[:, :1])], dim=-1)
         z_aug = torch.cat([z_n, torch.ones_like(z_n[:, :1])], dim=-1)
-        # "gels" (QR; y_aug has full column rank): deterministic to the bit, unlike the CPU
-        # default "gelsy", whose result varies in the last bit from call to call, which
-        # changed WARP's controls and so the runner's cache keys; also CUDA's only driver
-        affine = torch.linalg.lstsq(y_aug.expand(*warps.shape[:-2], -1, -1), warps, driver="gels").solution
+        if torch.linalg.matrix_rank(y_aug) < y_aug.shape[-1]:
+            # a planar (or straight) canonical has no unique affine part, and "gels" fails on
+            # it: the least-norm one
+            affine = torch.linalg.pinv(y_aug) @ warps
+        else:
+            # "gels" (QR; y_aug has full column rank): deterministic to the bit, unlike the CPU
+            # default "gelsy", whose result varies in the last bit from call to call, which
+            # changed WARP's controls and so the runner's cache keys; also CUDA's only driver
+            affine = torch.linalg.lstsq(y_aug.expand(*warps.shape[:-2], -1, -1), warps, driver="gels").solution
         resid = warps - y_aug @ affine
         if self.low_rank is not None:
             q = self.low_rank.q.to(torch.float64)
@@ -566,15 +574,24 @@ class ShapeSpace:
             raise InputDataError(
                 f"the saved shape space misses the keys {missing}; save it again with ShapeSpace.save."
             )
-        cpd = dict(state["cpd"])
-        cpd["dtype"] = None if cpd["dtype"] is None else getattr(torch, cpd["dtype"])
-        low_rank = None
-        if "low_rank" in state:
-            lr = state["low_rank"]
-            low_rank = LowRankG(
-                q=lr["q"], lam=lr["lam"], extend=lr["extend"], source=state["canonical"], beta=float(lr["beta"])
-            )
-        encoder = encoder_from_state(state["encoder"])
+        try:  # (a part's own keys and values: a damaged part is named, not a bare KeyError)
+            cpd = dict(state["cpd"])
+            cpd["dtype"] = None if cpd["dtype"] is None else getattr(torch, cpd["dtype"])
+            cpd = CPDConfig(**cpd)
+            low_rank = None
+            if "low_rank" in state:
+                lr = state["low_rank"]
+                low_rank = LowRankG(
+                    q=lr["q"], lam=lr["lam"], extend=lr["extend"], source=state["canonical"], beta=float(lr["beta"])
+                )
+            encoder = encoder_from_state(state["encoder"])
+        except InputDataError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputDataError(
+                f"the saved shape space is damaged ({exc!r} in its cpd, low_rank or encoder part); save it again "
+                "with ShapeSpace.save."
+            ) from None
         canonical, latents = state["canonical"], state["training_latents"]
         if not (
             canonical.dim() == 2 and canonical.shape[1] == 3 and encoder.dim == 3 * canonical.shape[0]
@@ -591,7 +608,7 @@ class ShapeSpace:
         return cls(
             canonical=canonical,
             encoder=encoder,
-            cpd=CPDConfig(**cpd),
+            cpd=cpd,
             low_rank=low_rank,
             training_latents=latents,
             canonical_index=int(state["canonical_index"]),

@@ -136,6 +136,7 @@ class AutoencoderEncoder(ShapeEncoder):
             "lr": cfg.lr,
             "weight_decay": cfg.weight_decay,
             "seed": cfg.seed,
+            "final_loss": self.final_loss,
         }
 
     def _load_state(self, state: dict[str, Any]) -> None:
@@ -147,3 +148,5 @@ class AutoencoderEncoder(ShapeEncoder):
             seed=int(state["seed"]),
         )
         self.params = {name: state[name] for name in _PARAMS}
+        loss = state.get("final_loss")  # (None in a file saved before it was)
+        self.final_loss = None if loss is None else float(loss)

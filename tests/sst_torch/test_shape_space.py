@@ -171,6 +171,32 @@ def test_displacement_at_matches_decoded_warps(space):
     assert (near - warps[:, :5]).norm(dim=-1).max() < 5e-3
 
 
+def test_displacement_at_a_planar_canonical():
+    # flat clouds (z = 0): the affine part is not unique (QR least squares raised); the
+    # least-norm one still gives the decoded warps at the canonical points
+    flat = [torch.cat([c[:, :2], torch.zeros(len(c), 1, dtype=c.dtype)], 1) for c in CLOUDS[:6]]
+    space = ShapeSpace.fit(flat, config=ShapeSpaceConfig(n_components=2, cpd=CPDConfig(max_iter=30, low_rank=None)))
+    theta = space.training_latents[:2]
+    field = space.displacement_at(space.canonical, theta)
+    warps = space.decode(theta) - space.canonical
+    assert torch.isfinite(field).all()
+    assert (field - warps).norm(dim=-1).mean() < 0.05 * warps.norm(dim=-1).mean() + 1e-4
+
+
+def test_the_canonical_has_its_own_storage(tmp_path):
+    # fitted on a stack of clouds, the canonical was a view of it: saving wrote, and
+    # loading kept, every training cloud
+    stack = torch.stack(CLOUDS[:6])
+    space = ShapeSpace.fit(stack, config=ShapeSpaceConfig(n_components=2, cpd=CPDConfig(max_iter=30)))
+    canonical = space.canonical
+    assert canonical.untyped_storage().nbytes() == canonical.numel() * canonical.element_size()
+    stack.add_(1.0)  # an edit of the caller's tensor leaves the space as it was
+    torch.testing.assert_close(space.canonical, CLOUDS[space.canonical_index])
+    space.save(tmp_path / "space.pt")
+    loaded = ShapeSpace.load(tmp_path / "space.pt").canonical
+    assert loaded.untyped_storage().nbytes() == loaded.numel() * loaded.element_size()
+
+
 @pytest.mark.parametrize("kind", ["pca", "autoencoder"])
 def test_save_load_round_trip(tmp_path, kind):
     cfg = ShapeSpaceConfig(
@@ -190,6 +216,8 @@ def test_save_load_round_trip(tmp_path, kind):
     assert torch.equal(loaded.decode(theta), space.decode(theta))
     assert torch.allclose(loaded.displacement_at(CLOUDS[0][:4], theta), space.displacement_at(CLOUDS[0][:4], theta))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["space.pt"]  # no temp file left
+    if kind == "autoencoder":  # (its training loss, which a load lost)
+        assert loaded.encoder.final_loss == space.encoder.final_loss is not None
 
 
 def test_load_reads_a_file_saved_before_the_format_tag(tmp_path, space):
@@ -207,6 +235,21 @@ def test_load_refuses_an_inconsistent_shape_space(tmp_path, space):
         torch.save({**space.state_dict(), key: value, "format": "sst_torch.ShapeSpace/1"}, tmp_path / f"{key}.pt")
         with pytest.raises(InputDataError, match=r"the saved shape space is inconsistent: canonical .*save it again"):
             ShapeSpace.load(tmp_path / f"{key}.pt")
+
+
+def test_load_names_a_damaged_part(tmp_path, space):
+    # a part's own keys or values (they raised a bare KeyError or TypeError)
+    state = space.state_dict()
+    assert "low_rank" in state and "n_components" in state["encoder"]
+    damaged = {
+        "cpd": {**state, "cpd": {**state["cpd"], "sigma": 1.0}},
+        "encoder": {**state, "encoder": {k: v for k, v in state["encoder"].items() if k != "n_components"}},
+        "low_rank": {**state, "low_rank": {k: v for k, v in state["low_rank"].items() if k != "q"}},
+    }
+    for part, value in damaged.items():
+        torch.save({**value, "format": "sst_torch.ShapeSpace/1"}, tmp_path / f"{part}.pt")
+        with pytest.raises(InputDataError, match=r"the saved shape space is damaged .* save it again"):
+            ShapeSpace.load(tmp_path / f"{part}.pt")
 
 
 def test_load_refuses_a_tagged_file_that_misses_keys(tmp_path, space):
