@@ -252,12 +252,15 @@ def _repair(mesh: trimesh.Trimesh, path: Path) -> trimesh.Trimesh:
             repair(mesh)
         if not getattr(mesh, prop):
             raise MeshError(f"mesh {str(path)!r} {problem}")
-    if mesh.volume < 0:
+    with np.errstate(divide="ignore", invalid="ignore"):  # (trimesh's centre of mass of a zero volume)
+        volume = float(mesh.volume)
+    if volume < 0:
         mesh.invert()
+        volume = -volume
     # (CoACD crashes the process on a mesh that encloses nothing: refused before it runs)
-    if not mesh.volume > 1e-9 * float(mesh.extents.max()) ** 3:
+    if not volume > 1e-9 * float(mesh.extents.max()) ** 3:
         raise MeshError(
-            f"mesh {str(path)!r} encloses no volume after repair ({mesh.volume:.3g} m^3 for "
+            f"mesh {str(path)!r} encloses no volume after repair ({volume:.3g} m^3 for "
             f"{float(mesh.extents.max()):.3g} across): it is an open surface, or its faces come in "
             "back-to-back pairs; give a closed solid (close it in a mesh editor)"
         )
