@@ -221,6 +221,11 @@ def main() -> None:
     payload = {**{k: v for k, v in kept.items() if k not in payload}, **payload}
     demos.write_json_atomic(out, payload)
     print(f"wrote {out}")
+    lost = [n for n in names if n in failures and n not in result]  # (this run's objects)
+    if lost:  # (a full rebuild drops their stored demonstrations: said once more, at the end)
+        print(f"WARNING: {len(lost)} object(s) have no demonstration in {out} now: {lost} (the FAILED lines above); "
+              "a catalogue object without one leaves the catalogue by its rule, or search again with "
+              f"--objects {','.join(lost)} --update", flush=True)
 
 
 if __name__ == "__main__":

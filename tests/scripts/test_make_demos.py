@@ -112,6 +112,9 @@ def test_make_demos_writes_the_found_and_lists_the_failed_when_some_fail(tmp_pat
     made = json.loads(out.read_text())
     assert list(made["demos"]) == ["cup_mug"] and [d["label"] for d in made["demos"]["cup_mug"]] == ["left", "right"]
     assert made["failed"] == {"cup_bowl": ["test: no left pour of cup_bowl", "test: no right pour of cup_bowl"]}
+    # said once more at the end: a full rebuild drops a failed object's stored demonstrations
+    assert f"WARNING: 1 object(s) have no demonstration in {out} now: ['cup_bowl']" in proc.stdout
+    assert "--objects cup_bowl --update" in proc.stdout
 
 
 def test_make_demos_update_checks_the_existing_file_before_searching(tmp_path: Path, run_script) -> None:
