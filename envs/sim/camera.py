@@ -121,8 +121,11 @@ class DepthCamera:
                 + ("; from below the horizontal (elevation_deg <= 0) the table may hide it, so raise elevation_deg"
                    if self.elevation_deg <= 0 else "")
             )
-        x = 2.0 * (us + 0.5) / self.width - 1.0
-        y = 1.0 - 2.0 * (vs + 0.5) / self.height
+        # TinyRenderer puts pixel (u, v) at NDC (2u / W - 1, 1 - 2 (v + 1) / H), not at the
+        # pixel centre: with +0.5 on both, every point lay half a pixel off, 1.2-2.0 mm from
+        # the surface at 96 x 96 (before the fix of 2026-12-25; a box's faces: now 0)
+        x = 2.0 * us / self.width - 1.0
+        y = 1.0 - 2.0 * (vs + 1.0) / self.height
         z = 2.0 * depth[vs, us] - 1.0
         ndc = np.stack([x, y, z, np.ones_like(x)], axis=0)
         v_m = np.asarray(view, dtype=np.float64).reshape(4, 4, order="F")

@@ -111,7 +111,9 @@ def test_depth_camera_cloud_lies_on_the_object_surface():
     from trimesh.proximity import ProximityQuery
 
     dist = np.abs(ProximityQuery(obj.mesh).signed_distance(pts))
-    assert np.median(dist) < 0.003
+    # on the surface, bar a silhouette pixel (the pixel-centre back-projection put the
+    # median 1.3 mm and the 90th percentile 2.2 mm off it)
+    assert np.median(dist) < 1e-4 and np.percentile(dist, 90) < 5e-4 and dist.max() < 2e-3
     world.close()
 
 
