@@ -57,7 +57,8 @@ class Args:
     repeats: int = 3
     """Timed runs of each implementation; the median is reported."""
     threads: int = 2
-    """torch intra-op threads."""
+    """Threads of both implementations: torch's intra-op threads, and the BLAS and OpenMP pools
+    numpy (pycpd) calls, limited with threadpoolctl."""
     seed: int = 0
     """Seed of the point sampling and of the randomised eigen-solver."""
     json: str = ""
@@ -70,6 +71,13 @@ def _cloud(name: str, n: int, seed: int) -> torch.Tensor:
     return torch.as_tensor(envs.get_object(name).sample_volume(n, seed=seed), dtype=torch.float64)
 
 
+def _pools() -> list[dict]:
+    """The BLAS and OpenMP thread pools loaded now, with their thread counts."""
+    from threadpoolctl import threadpool_info
+
+    return [{k: p.get(k) for k in ("user_api", "internal_api", "num_threads")} for p in threadpool_info()]
+
+
 def parse_args() -> Args:
     """The arguments, checked before the first registration."""
     args = parse_dataclass_args(Args, __doc__)
@@ -80,6 +88,15 @@ def parse_args() -> Args:
 
 def main() -> None:
     args = parse_args()
+    from threadpoolctl import threadpool_limits  # (a BoTorch dependency)
+
+    # pycpd's work is numpy's BLAS calls, which set_num_threads does not limit: without
+    # this, pycpd ran on every core while ours had --threads
+    with threadpool_limits(limits=args.threads):
+        run(args)
+
+
+def run(args: Args) -> None:
     started = provenance()  # (the code and machine this run starts on)
     if args.quick:
         args.n_points, args.max_iter, args.repeats = 300, 20, 1
@@ -123,6 +140,9 @@ def main() -> None:
     refined_s, refined_res = timed(refined)
 
     pycpd_times, pycpd_warped, pycpd_iters = [], None, 0
+    pycpd.DeformableRegistration(  # warm-up, as ours had (its first call's costs are not its speed)
+        X=target.numpy() * 100.0, Y=source.numpy() * 100.0, max_iterations=args.max_iter
+    ).register()
     for _ in range(args.repeats):
         start = time.perf_counter()  # its constructor builds G and sigma2: timed, as ours is
         reg = pycpd.DeformableRegistration(
@@ -238,6 +258,7 @@ def main() -> None:
         "canonical_cup": cups[canon],
         "batch_size": len(others),
         "threads": args.threads,
+        "thread_pools": _pools(),  # (what threadpoolctl limited, as it ran: numpy's BLAS among them)
         "repeats": args.repeats,
         "device": "cpu",
         "provenance": started,

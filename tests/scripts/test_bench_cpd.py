@@ -32,6 +32,9 @@ def test_bench_cpd_quick_writes_json(tmp_path: Path) -> None:
     assert KEYS <= set(result)
     assert result == json.loads(proc.stdout)
     assert "centimetres" in result["pycpd_units"]
+    # --threads 1 holds for numpy's BLAS too (pycpd's work), not only for torch
+    blas = [p for p in result["thread_pools"] if p["user_api"] == "blas"]
+    assert blas and all(p["num_threads"] == 1 for p in blas)
     for key in ("ours_s", "pycpd_s", "batched_per_shape_s"):
         assert result[key] > 0
     assert abs(result["speedup"] - result["pycpd_s"] / result["ours_s"]) < 1e-9
