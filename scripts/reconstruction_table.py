@@ -38,7 +38,7 @@ class Args:
     train_sizes: str = "6,50,100,500"
     """Comma-separated numbers of training spatulas (nested sets)."""
     n_novel: int = 10
-    """Novel spatulas the error is measured on."""
+    """Novel spatulas the error is measured on (at least 2: the table gives the std over them)."""
     n_points: int = 1000
     """Points sampled from each spatula's volume."""
     n_components: int = 5
@@ -69,7 +69,7 @@ def parse_args() -> Args:
     check_output_paths(files={"json": args.json or None})
     check_at_least(
         args,
-        {"n_novel": 1, "n_points": 2, "n_components": 1, "restarts": 1, "fit_steps": 1, "fit_points": 2,
+        {"n_novel": 2, "n_points": 2, "n_components": 1, "restarts": 1, "fit_steps": 1, "fit_points": 2,
          "ae_epochs": 1, "rank": 1, "threads": 1},
         seed="seed",
     )
@@ -100,7 +100,6 @@ def main() -> None:
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
 
-    start = time.monotonic()
     spatulas = generate_spatulas(sizes[-1] + args.n_novel, seed=args.seed)
     clouds = [
         torch.as_tensor(s.sample_volume(args.n_points, seed=args.seed + i), dtype=torch.float64)
@@ -110,6 +109,7 @@ def main() -> None:
     canon = select_canonical(train[: sizes[0]])
     canonical = train[canon]
     cpd = CPDConfig(low_rank=args.rank, dtype=torch.float32, seed=args.seed)
+    start = time.monotonic()  # (the warps alone: the kernel and the registrations)
     low_rank = LowRankG.build(canonical, beta=cpd.beta, k=args.rank, seed=args.seed, dtype=torch.float32)
     warps = register_all(canonical, train, cpd=cpd, low_rank=low_rank, batch_size=16).double()
     warp_s = time.monotonic() - start

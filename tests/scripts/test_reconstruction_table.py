@@ -40,7 +40,7 @@ def test_reconstruction_table_refuses_bad_sizes_before_any_warp(tmp_path: Path, 
         (["--train-sizes", "6,x"], "--train-sizes '6,x' must be comma-separated ints"),
         (["--train-sizes", "50,6,50"], "--train-sizes '50,6,50' repeats a value"),
         (["--fit-points", "301", "--n-points", "300"], "--fit-points 301 is more than the --n-points 300"),
-        (["--n-novel", "0"], "--n-novel must be at least 1; got 0"),
+        (["--n-novel", "1"], "--n-novel must be at least 2; got 1"),  # (the std over them needs two)
     ]
     for argv, message in cases:
         proc = run_script("reconstruction_table", *script, *argv)
