@@ -168,10 +168,10 @@ def region_box(
             f"dims; got shape {tuple(bounds.shape)}."
         )
     if not (bounds[1] >= bounds[0]).all():
-        bad = (bounds[1] < bounds[0]).nonzero().flatten().tolist()
+        bad = (~(bounds[1] >= bounds[0])).nonzero().flatten().tolist()  # (NaN ones too)
         raise InputDataError(
-            f"bounds must be ordered (lower <= upper); in dims {bad} lower {bounds[0, bad].tolist()} > upper "
-            f"{bounds[1, bad].tolist()}."
+            f"bounds must be ordered (lower <= upper); in dims {bad} lower {bounds[0, bad].tolist()} is not <= "
+            f"upper {bounds[1, bad].tolist()}."
         )
     if not (math.isfinite(length) and length > 0) or not torch.isfinite(center).all():
         raise InputDataError(f"length must be positive and center finite; got {length!r}, {center.tolist()}.")

@@ -122,8 +122,9 @@ class DepthCamera:
                    if self.elevation_deg <= 0 else "")
             )
         # TinyRenderer puts pixel (u, v) at NDC (2u / W - 1, 1 - 2 (v + 1) / H), not at the
-        # pixel centre: with +0.5 on both, every point lay half a pixel off, 1.2-2.0 mm from
-        # the surface at 96 x 96 (before the fix of 2026-12-25; a box's faces: now 0)
+        # pixel centre: with +0.5 on both, every point lay half a pixel off (at 96 x 96 a
+        # median 1.3 mm from cup_jar's surface, 2.2 mm from spatula_fish's, before the fix of
+        # 2026-12-25; a box's faces: now 0)
         x = 2.0 * us / self.width - 1.0
         y = 1.0 - 2.0 * (vs + 1.0) / self.height
         z = 2.0 * depth[vs, us] - 1.0
