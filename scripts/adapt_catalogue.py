@@ -239,11 +239,12 @@ def main(argv: list[str] | None = None) -> dict:
             argv_one += ["--cache-dir", cache] + (["--workers", str(args.workers)] if args.workers else [])
             argv_one += ["--no-progress"] if args.no_progress else []
             done = progress.get(name)
-            # (and with --sequential its adapted collection as that run left it: one that a later,
-            # interrupted run rewrote is not the one the next object should start from)
-            there = folder and (folder / f"{name}.json").is_file() and (
-                adapted is None or (done or {}).get("adapted") == collection_hashes(adapted))
-            if done is not None and done["key"] == key and there:
+            # finished with these settings, its report still there, and with --sequential its
+            # adapted collection as that run left it (one that a later, interrupted run rewrote
+            # is not the one the next object should start from; hashed only when the rest holds)
+            finished = (done is not None and done["key"] == key and (folder / f"{name}.json").is_file()
+                        and (adapted is None or done.get("adapted") == collection_hashes(adapted)))
+            if finished:
                 ran_at = done.get("commit")  # (None: recorded before the commit was)
                 other = ("" if ran_at == started["commit"] else
                          f" at commit {ran_at}, not this run's {started['commit']}")
