@@ -8,7 +8,9 @@ R and SST-on-partial-clouds on each of the 5 test objects) and writes, under --o
 - ``results.json`` (and --json PATH): {"SST-W": [mean, ci], ..., "n": ...};
 - ``bars.png``: the differences with their 95 % confidence intervals;
 - ``executions.csv``: every execution (repetition, object, method, seed, cost, anomaly,
-  and the SST cost model's prediction at its control), written first;
+  and the SST cost model's prediction at its control), written first; the outputs an
+  earlier run in --out made from its executions are removed then, so that a run stopped
+  later leaves none beside executions they were not made from (``--from-csv`` re-makes them);
 - ``warp_grid.json`` / ``warp_grid.png``: Fig. 3, the first demonstration of the first
   object with one, warped onto every object.
 
@@ -354,6 +356,19 @@ def policy_config(args: Args) -> SSTPolicyConfig:
     return policy
 
 
+#: The outputs made from ``executions.csv`` (by this run, or by --from-csv from it).
+DERIVED_OUTPUTS = ("table.md", "results.json", "bars.png", "warp_grid.json", "warp_grid.png")
+
+
+def drop_earlier_outputs(out: Path) -> None:
+    """Remove the outputs an earlier run in ``out`` made from its executions, once this
+    run's ``executions.csv`` has replaced that run's: were this run stopped before it
+    writes its own (in the Fig. 3 grid, say), they would sit beside executions they were
+    not made from. ``--from-csv out/executions.csv`` re-makes the table."""
+    for name in DERIVED_OUTPUTS:
+        (out / name).unlink(missing_ok=True)
+
+
 def main() -> None:
     args = parse_dataclass_args(Args, __doc__)
     env_id = task_env_id(args.task)
@@ -423,6 +438,7 @@ def main() -> None:
         result = run_protocol(config, runner=runner, out_dir=out, data=data)
         # the executions first: the rest can be re-made from them with --from-csv
         write_csv(result.executions, out / "executions.csv")
+        drop_earlier_outputs(out)  # (an --overwrite run stopped from here on leaves no stale table)
         grid = warp_grid(data, config=config, runner=runner)
     wall = time.monotonic() - start
 

@@ -310,3 +310,17 @@ def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_mod
     reproduce.check_same_settings(reproduce.Args(), older)
     with pytest.raises(SystemExit, match=r"--beta-schedule 'constant' -> 'gp-ucb'.*change the collections"):
         reproduce.check_same_settings(reproduce.Args(beta_schedule="gp-ucb"), older)
+
+
+def test_a_new_executions_csv_drops_the_tables_made_from_the_old_one(tmp_path, script_module):
+    # An --overwrite run that stops after replacing executions.csv (in the Fig. 3 grid,
+    # say) must not leave the earlier run's table beside executions it was not made from.
+    reproduce = script_module("reproduce")
+    kept = ["executions.csv", "settings.json", "rep0_dataset.pt"]
+    for name in (*reproduce.DERIVED_OUTPUTS, *kept):
+        (tmp_path / name).write_text("earlier run")
+    (tmp_path / "cache").mkdir()
+    reproduce.drop_earlier_outputs(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "cache"])
+    reproduce.drop_earlier_outputs(tmp_path)  # (a first run has none to drop)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "cache"])
