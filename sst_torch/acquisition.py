@@ -33,7 +33,7 @@ from botorch.utils.sampling import draw_sobol_samples
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save, load_torch_file
-from sst_torch.config_values import check_choices, normalise_numbers
+from sst_torch.config_values import check_choices, check_seed, normalise_numbers
 from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds, check_inside_bounds
 from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
 from sst_torch.runner import Job, JobResult, Runner
@@ -404,8 +404,7 @@ class CollectionConfig:
         if self.env_kwargs is None:
             object.__setattr__(self, "env_kwargs", {})  # (as read_task takes it)
         normalise_numbers(self)
-        if self.seed < 0:
-            raise ConfigError(f"seed={self.seed} must be >= 0 (numpy's seed sequences take no negative seed).")
+        check_seed(self.seed)
         if not isinstance(self.env_kwargs, Mapping):
             raise ConfigError(f"env_kwargs must be a dict of gym.make keyword arguments (or None); got {self.env_kwargs!r}.")
         if not isinstance(self.iterations, int) or self.iterations < 0:

@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.acquisition import AcquisitionConfig, Dataset, derive_seed, propose_controls
-from sst_torch.config_values import check_choices, normalise_numbers
+from sst_torch.config_values import check_choices, check_seed, normalise_numbers
 from sst_torch.cost_model import CostModel
 from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
 from sst_torch.policies.sst import SSTPolicy, _as_latent
@@ -112,8 +112,7 @@ class AdaptationConfig:
             raise ConfigError(f"acquisition must be an AcquisitionConfig; got {type(self.acquisition).__name__}.")
         if self.target is not None and not (isinstance(self.target, (int, float)) and math.isfinite(self.target)):
             raise ConfigError(f"target={self.target!r} must be a finite cost or None (run every trial).")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError(f"seed={self.seed!r} must be an integer >= 0.")
+        check_seed(self.seed)
         check_choices(self, {"proposals": PROPOSALS, "recommend": RECOMMENDATIONS, "hyperparameters": HYPERPARAMETERS})
 
 

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 
 from sst_torch.errors import ConfigError
 
-__all__ = ["as_count", "as_positive", "check_choices", "normalise_numbers"]
+__all__ = ["SEED_LIMIT", "as_count", "as_positive", "check_choices", "check_seed", "normalise_numbers"]
 
 
 def _kinds(annotation: object) -> tuple[set[str], bool]:
@@ -91,3 +91,17 @@ def check_choices(config: object, choices: dict[str, Sequence[str]]) -> None:
         value = getattr(config, name)
         if value not in allowed:
             raise ConfigError(f"{name}={value!r} is unknown; use one of {list(allowed)}.")
+
+
+#: Seeds lie below this: ``derive_seed`` splits a larger one into 32-bit words, so that
+#: ``derive_seed(2**32, 3, 0) == derive_seed(0, 1, 3)`` (another seed's jobs).
+SEED_LIMIT = 2**32
+
+
+def check_seed(value: object, name: str = "seed") -> None:
+    """Raise a ``ConfigError`` unless ``value`` is an integer in ``[0, 2**32)`` (bools refused)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 0 <= value < SEED_LIMIT:
+        raise ConfigError(
+            f"{name}={value!r} must be an integer in [0, 2**32): numpy's seed sequences take no negative "
+            "seed, and a larger one is split into 32-bit words that give another seed's draws."
+        )

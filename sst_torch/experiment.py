@@ -47,7 +47,7 @@ from sst_torch.acquisition import (
     derive_seed,
     read_task,
 )
-from sst_torch.config_values import normalise_numbers
+from sst_torch.config_values import check_seed, normalise_numbers
 from sst_torch.cost_model import CostModel, CostModelConfig, latent_bounds
 from sst_torch.errors import ConfigError, InputDataError, SSTWarning
 from sst_torch.evaluation import (
@@ -164,8 +164,7 @@ class ProtocolConfig:
             value = getattr(self, name)
             if not isinstance(value, cls):  # (a dict used to fail late, after a collection)
                 raise ConfigError(f"{name}={value!r} must be a {cls.__name__}, e.g. {cls.__name__}(...)")
-        if self.seed < 0:
-            raise ConfigError(f"seed={self.seed} must be >= 0 (numpy's seed sequences take no negative seed)")
+        check_seed(self.seed)
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown:
             raise ConfigError(f"unknown methods {unknown}; choose from {list(METHODS)}")

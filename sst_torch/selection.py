@@ -32,6 +32,7 @@ from typing import Any
 import torch
 
 from sst_torch.acquisition import Dataset, derive_seed, model_costs
+from sst_torch.config_values import check_seed
 from sst_torch.cost_model import CostModel, CostModelConfig
 from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
 from sst_torch.evaluation import mean_ci
@@ -122,8 +123,7 @@ def leave_one_object_out(
         )
     if isinstance(executions, bool) or not isinstance(executions, int) or executions < 1:
         raise ConfigError(f"executions={executions!r} must be an integer >= 1.")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"seed={seed!r} must be an integer >= 0.")
+    check_seed(seed)
     collection, inputs, collected = _collection_record(dataset)
     objects = collected if objects is None else list(objects)
     unknown = [o for o in objects if o not in collected]

@@ -72,8 +72,13 @@ def test_settings_are_validated() -> None:
         CollectionConfig(env_id=ENV_ID, iterations=-1)
     with pytest.raises(ConfigError, match="raw_samples=4 must be at least num_restarts=8"):  # (botorch's RuntimeError, after the demos)
         AcquisitionConfig(raw_samples=4)
-    with pytest.raises(ConfigError, match="seed=-1 must be >= 0"):
+    with pytest.raises(ConfigError, match=r"seed=-1 must be an integer in \[0, 2\*\*32\)"):
         CollectionConfig(env_id=ENV_ID, seed=-1)
+    # (derive_seed splits a larger seed into 32-bit words: another seed's jobs)
+    assert job_seed(2**32, 3, 0) == job_seed(0, 1, 3)
+    with pytest.raises(ConfigError, match=r"seed=4294967296 must be an integer in \[0, 2\*\*32\).*another seed's"):
+        CollectionConfig(env_id=ENV_ID, seed=2**32)
+    assert CollectionConfig(env_id=ENV_ID, seed=2**32 - 1).seed == 2**32 - 1
     with pytest.raises(ConfigError, match="derive_seed takes integers >= 0"):
         derive_seed(-1, 2)
     assert CollectionConfig(env_id=ENV_ID, env_kwargs=None).to_dict()["env_kwargs"] == {}  # as read_task takes None

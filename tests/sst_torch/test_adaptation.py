@@ -319,7 +319,8 @@ def test_adapt_refuses_bad_input(runner, collection) -> None:
     policy, data, theta = collection
     for bad, match in (
         (dict(trials=0), "trials=0"), (dict(trials=True), "trials"), (dict(target=math.nan), "target=nan"),
-        (dict(seed=-1), "seed=-1"), (dict(acquisition={"beta": 2.0}), "AcquisitionConfig"),
+        (dict(seed=-1), r"seed=-1 must be an integer in \[0, 2\*\*32\)"), (dict(seed=2**32), "seed=4294967296"),
+        (dict(acquisition={"beta": 2.0}), "AcquisitionConfig"),
         (dict(proposals="sobol"), "proposals='sobol' is unknown"),
         (dict(recommend="best"), "recommend='best' is unknown; use one of \\['model', 'observed'\\]"),
         (dict(hyperparameters="fixed"), "hyperparameters='fixed' is unknown; use one of \\['refit', 'keep'\\]"),

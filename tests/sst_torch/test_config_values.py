@@ -46,3 +46,15 @@ def test_numpy_scalars_are_stored_as_the_python_numbers_they_equal() -> None:
 def test_bools_and_non_numbers_are_refused_naming_the_field(make, message) -> None:
     with pytest.raises(ConfigError, match=message):
         make()
+
+
+def test_check_seed_takes_32_bit_seeds_only() -> None:
+    from sst_torch.config_values import check_seed
+
+    for seed in (0, 2**32 - 1, np.int64(7)):
+        check_seed(seed)
+    for bad in (-1, 2**32, True, 1.0, "3"):
+        with pytest.raises(ConfigError, match=rf"^seed={bad!r} must be an integer in \[0, 2\*\*32\)"):
+            check_seed(bad)
+    with pytest.raises(ConfigError, match=r"^trial_seed=-2 "):
+        check_seed(-2, "trial_seed")

@@ -186,8 +186,9 @@ def test_bad_protocol_settings():
         _config(methods=("WARP", "MAGIC"))
     with pytest.raises(ConfigError, match="executions"):
         _config(executions=0)
-    with pytest.raises(ConfigError, match="seed=-1 must be >= 0"):
-        _config(seed=-1)
+    for seed in (-1, 2**32):
+        with pytest.raises(ConfigError, match=rf"seed={seed} must be an integer in \[0, 2\*\*32\)"):
+            _config(seed=seed)
     with pytest.raises(ConfigError, match="cross_demonstrations='yes'"):
         _config(cross_demonstrations="yes")
     with pytest.raises(ConfigError, match="trust_region=True"):

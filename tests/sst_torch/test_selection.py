@@ -136,6 +136,8 @@ def test_bad_input_is_named(collection: Dataset) -> None:
         leave_one_object_out(collection, {"a": {"kappa": 0.0}}, runner=runner)
     with pytest.raises(ConfigError, match="executions=0"):
         leave_one_object_out(collection, SETTINGS, runner=runner, executions=0)
+    with pytest.raises(ConfigError, match=r"seed=4294967296 must be an integer in \[0, 2\*\*32\)"):
+        leave_one_object_out(collection, SETTINGS, runner=runner, seed=2**32)
     with pytest.raises(InputDataError, match=r"objects \['cup_z'\] were not collected"):
         leave_one_object_out(collection, SETTINGS, runner=runner, objects=["cup_z"])
     bare = replace(collection, config={})
