@@ -11,6 +11,7 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import sys
 import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -167,7 +168,8 @@ def load_dataset(path: str, flag: str, *, env_id: str | None = None) -> Any:
     Refused: a missing file or a folder, a file that is not a saved dataset, a dataset
     collected on an env id that is not registered (such as an env version since
     replaced, whose costs can no longer be simulated), and, with ``env_id``, one
-    collected on another env.
+    collected on another env. Warned of on stderr: an unfinished collection
+    (:meth:`~sst_torch.acquisition.Dataset.unfinished`, one stopped midway).
     """
     import importlib
 
@@ -178,9 +180,15 @@ def load_dataset(path: str, flag: str, *, env_id: str | None = None) -> Any:
 
     try:
         data = Dataset.load(path)
+    except FileNotFoundError:
+        raise SystemExit(f"--{flag} {path!r}: no such file; give the dataset that collect.py --output wrote") from None
     except (OSError, InputDataError) as exc:
         raise SystemExit(f"--{flag} {path!r}: {exc}") from None
     collection = data.config.get("collection", {})
+    if unfinished := data.unfinished():  # (its figures would be those of a smaller budget)
+        print(f"warning: --{flag} {path} is an unfinished collection: {unfinished} executions of "
+              f"{collection['iterations']} per object; `collect.py --resume` with its command finishes it",
+              file=sys.stderr)
     recorded = collection.get("env_id")
     if recorded is None:
         return data

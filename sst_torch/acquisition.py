@@ -227,6 +227,10 @@ def model_costs(cost: Tensor, anomaly: Sequence[bool]) -> Tensor:
     return torch.where(flags, worst.to(cost), cost)
 
 
+#: The sources of the rows that count in an object's ``CollectionConfig.iterations``.
+COUNTED_SOURCES = ("ucb", "sobol", "cross_demo")
+
+
 @dataclass
 class Dataset:
     """Executions ``(object, theta, psi, cost)`` collected for the cost model.
@@ -336,6 +340,22 @@ class Dataset:
     def count(self, name: str, *, source: str | None = None) -> int:
         """Rows of object ``name`` (optionally of one source)."""
         return sum(o == name and (source is None or s == source) for o, s in zip(self.objects, self.source))
+
+    def counted(self, name: str) -> int:
+        """Rows of object ``name`` that count in its ``iterations`` (every source but
+        the demonstrations: UCB's, the space-filling ones and other objects' demonstrations)."""
+        return sum(self.count(name, source=s) for s in COUNTED_SOURCES)
+
+    def unfinished(self) -> dict[str, int]:
+        """``{object: counted rows}`` for each object the collection was run on that holds
+        fewer than the collection's ``iterations``: a collection stopped before it
+        finished (``collect(..., resume=True)``, ``collect.py --resume``, finishes it).
+        Empty for a finished collection, and for a dataset without a collection record."""
+        iterations = self.config.get("collection", {}).get("iterations")
+        if not isinstance(iterations, int):
+            return {}
+        names = self.config.get("objects") or dict.fromkeys(self.objects)
+        return {name: n for name in names if (n := self.counted(name)) < iterations}
 
     def save(self, path: str | PathLike[str]) -> None:
         """Save atomically (temp file, fsync, rename); loadable with ``weights_only=True``."""
@@ -736,7 +756,7 @@ def collect(
     while True:
         batch = []
         for i, name in enumerate(objects):
-            done = sum(data.count(name, source=s) for s in ("ucb", "sobol", "cross_demo"))
+            done = data.counted(name)
             left = config.iterations - done
             if left <= 0:
                 continue

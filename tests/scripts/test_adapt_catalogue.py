@@ -126,7 +126,7 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
         ([], "--dataset is required"),
         (["--dataset", str(source), "--adapt", "0"], "--adapt must be at least 1"),
         (["--dataset", str(source), "--task", "stir"], "--task 'stir' is unknown"),
-        (["--dataset", str(tmp_path / "none.pt")], "--dataset"),
+        (["--dataset", str(tmp_path / "none.pt")], f"--dataset '{tmp_path / 'none.pt'}': no such file; give the dataset"),
         (["--dataset", str(source), "--objects", "cup_tulip,cup_nope"], "['cup_nope'] are not in the catalogue"),
         (["--dataset", str(source), "--objects", "cup_tulip,cup_tulip"], "lists 'cup_tulip' twice"),
         (["--dataset", str(source), "--task", "scoop"], "was collected on sst/Pour-v1"),

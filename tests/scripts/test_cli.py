@@ -223,3 +223,39 @@ def test_an_adapted_collections_policy_objects_are_its_records(script_module) ->
     # a dataset saved without the record: its rows' objects, in order; no adaptation
     data.config = {}
     assert cli.policy_objects(data) == ["cup_a", "cup_b", "my_cup", "cup_c"] and data.adapted_objects == []
+
+
+def test_an_unfinished_collection_is_named_when_a_script_reads_it(script_module, tmp_path, capsys) -> None:
+    import torch
+
+    from sst_torch.acquisition import Dataset
+
+    cli = script_module("_cli")
+
+    def dataset(objects, sources, config):
+        n = len(objects)
+        return Dataset(objects=objects, theta=torch.zeros(n, 2, dtype=torch.float64),
+                       psi=torch.zeros(n, 6, dtype=torch.float64), cost=torch.zeros(n, dtype=torch.float64),
+                       seeds=list(range(n)), source=sources, rounds=[0] * n, errors=[None] * n, config=config)
+
+    # cup_a finished its 2 executions after its demonstration; cup_b was stopped after 1
+    record = {"collection": {"iterations": 2}, "objects": ["cup_a", "cup_b"]}
+    objects = ["cup_a", "cup_a", "cup_a", "cup_b", "cup_b"]
+    data = dataset(objects, ["demo", "ucb", "ucb", "demo", "cross_demo"], record)
+    assert data.counted("cup_a") == 2 and data.counted("cup_b") == 1
+    assert data.unfinished() == {"cup_b": 1}
+    data.save(tmp_path / "stopped.pt")
+    loaded = cli.load_dataset(str(tmp_path / "stopped.pt"), "dataset")
+    assert len(loaded) == len(objects)  # (read all the same: a smaller budget may be the point)
+    err = capsys.readouterr().err
+    assert "--dataset" in err and "is an unfinished collection: {'cup_b': 1} executions of 2 per object" in err
+    assert "collect.py --resume" in err
+    # finished, or without a record: nothing to say; an object of the record with no row is unfinished
+    finished = dataset([*objects, "cup_b"], ["demo", "ucb", "ucb", "demo", "cross_demo", "ucb"], record)
+    assert finished.unfinished() == {}
+    assert dataset(objects, ["demo", "ucb", "ucb", "demo", "ucb"], {**record, "objects": ["cup_a", "cup_b", "cup_c"]}
+                   ).unfinished() == {"cup_b": 1, "cup_c": 0}
+    assert dataset(objects, ["demo"] * 5, {"objects": ["cup_a", "cup_b"]}).unfinished() == {}
+    finished.save(tmp_path / "finished.pt")
+    cli.load_dataset(str(tmp_path / "finished.pt"), "dataset")
+    assert "unfinished" not in capsys.readouterr().err
