@@ -204,6 +204,7 @@ def main(argv: list[str] | None = None) -> dict:
     import transfer
 
     from envs.demos import BOUNDS
+    from envs.objects.mesh_import import file_sha256
 
     bound = BOUNDS[args.task]
     folder = Path(args.json).with_suffix("") if args.json else None
@@ -239,10 +240,14 @@ def main(argv: list[str] | None = None) -> dict:
             argv_one += ["--cache-dir", cache] + (["--workers", str(args.workers)] if args.workers else [])
             argv_one += ["--no-progress"] if args.no_progress else []
             done = progress.get(name)
-            # finished with these settings, its report still there, and with --sequential its
-            # adapted collection as that run left it (one that a later, interrupted run rewrote
-            # is not the one the next object should start from; hashed only when the rest holds)
+            # finished with these settings, its report still there as that run wrote it (one
+            # that a run with other settings, stopped before it recorded its own, rewrote is
+            # that run's; a record made before reports were hashed names no hash), and with
+            # --sequential its adapted collection as that run left it (one that a later,
+            # interrupted run rewrote is not the one the next object should start from);
+            # hashed only when the rest holds
             finished = (done is not None and done["key"] == key and (folder / f"{name}.json").is_file()
+                        and done.get("report") in (None, file_sha256(folder / f"{name}.json"))
                         and (adapted is None or done.get("adapted") == collection_hashes(adapted)))
             if finished:
                 ran_at = done.get("commit")  # (None: recorded before the commit was)
@@ -257,7 +262,8 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"--- {name}" + (f" (from {dataset})" if args.sequential else ""), flush=True)
                 rows[name] = row(transfer.main(argv_one), bound)
                 if progress_path is not None:
-                    progress[name] = {"key": key, "row": rows[name], "commit": started["commit"]}
+                    progress[name] = {"key": key, "row": rows[name], "commit": started["commit"],
+                                      "report": file_sha256(folder / f"{name}.json")}
                     if adapted:
                         progress[name]["adapted"] = collection_hashes(adapted)
                     atomic_json_dump({"objects": progress}, progress_path)

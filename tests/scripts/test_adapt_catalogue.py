@@ -63,6 +63,17 @@ def test_adapt_catalogue_quick_tabulates_each_objects_transfer(tmp_path: Path, r
     assert f"at commit 0123abc, not this run's {commit}" in capsys.readouterr().out
     assert main(argv + ["--recommend", "observed"])["resumed"] == []
     assert main(argv + ["--recommend", "observed"])["resumed"] == [name]
+    # a report that is not the one the record was made with (another run's, stopped before it
+    # recorded its own) is not resumed from: the object runs again, and its report is rewritten
+    report_path = tmp_path / "adapt" / f"{name}.json"
+    report_path.write_text(json.dumps({**full, "object": "another run's"}))
+    assert main(argv + ["--recommend", "observed"])["resumed"] == []
+    assert json.loads(report_path.read_text())["object"] == name
+    # a record made before reports were hashed resumes while the report is there
+    record = json.loads(progress_path.read_text())
+    del record["objects"][name]["report"]
+    progress_path.write_text(json.dumps(record))
+    assert main(argv + ["--recommend", "observed"])["resumed"] == [name]
 
     # --sequential: each object starts from the collection adapted on the one before it; on
     # the same cache the first object's row is the independent run's
