@@ -9,8 +9,10 @@ prediction at every executed control, beside the paper's baselines on the same s
 WARP (the canonical object's demonstrations warped onto the object) and R (a GP
 regression from the policy objects' latents to one demonstration each, picked with
 ``--seed``). An object with an expert demonstration gets its demonstrations executed
-too, for reference. ``--mesh`` transfers to your own object, a mesh file, instead of a
-catalogue object (the runner's jobs carry it as a spec with the file's hash, so its
+too, for reference (a warning names the reset seeds among them that a demonstration was
+chosen or verified on, and the report lists them, ``reused_demonstration_seeds``: its
+cost on those is not one on new resets). ``--mesh`` transfers to your own object, a mesh
+file, instead of a catalogue object (the runner's jobs carry it as a spec with the file's hash, so its
 cache stays apart from any other file's). ``--candidates K`` executes SST's K
 spread-apart candidates too (``SSTPolicy.propose``). ``--adapt N`` then adapts to the
 object (``sst_torch.adaptation.adapt``: N trials on it, SST's choice and then UCB, the
@@ -34,6 +36,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -254,6 +257,22 @@ def mesh_spec_of(args: Args) -> dict:
         raise _mesh_error(exc) from None
 
 
+def reused_demonstration_seeds(task: str, name: str, seeds: list[int]) -> tuple[dict[str, list[int]], int]:
+    """``({"demonstration j": reset seeds}, first new seed)``: those of ``seeds`` on which
+    the catalogue object's stored demonstration j was chosen or verified
+    (``envs.demos.search_seeds``; pouring: 0 and 1, scooping: 0-9, 1000-1019 and more),
+    where there are any, and the first seed past every such one."""
+    from envs.demos import load_demos, search_seeds
+
+    found, past = {}, 0
+    for j, record in enumerate(load_demos(task).get(name, [])):
+        searched = search_seeds(task, record)
+        past = max(past, max(searched, default=-1) + 1)
+        if overlap := sorted(set(seeds) & searched):
+            found[f"demonstration {j}"] = overlap
+    return found, past
+
+
 def object_to_transfer(args: Args) -> tuple[str, dict, str]:
     """The object's name, the env kwargs that hold it (none for a catalogue object; for
     --mesh its spec, JSON values that the runner's jobs carry) and what to tell the user
@@ -416,6 +435,7 @@ def main(argv: list[str] | None = None) -> dict:
         data, space, env_id, theta, cloud, bounds, partial=args.partial, seed=args.seed,
         catalogue=task if same_read else None)
     demos = task.demonstrations[name]  # (none for a mesh)
+    reused, new_seed = ({}, 0) if args.mesh else reused_demonstration_seeds(args.task, name, seeds)
     proposed = policy.propose_latent(theta, args.candidates) if args.candidates else []
     controls = ({"SST": psi} | {f"SST candidate {j}": c for j, c in enumerate(proposed)} | baselines
                 | {f"demonstration {j}": d for j, d in enumerate(demos)})
@@ -454,6 +474,8 @@ def main(argv: list[str] | None = None) -> dict:
         "theta": theta.tolist(), "seeds": seeds, "methods": {},
         "policy": asdict(config), "policy_out": args.policy_out,
         "baselines": {"canonical": canonical, "notes": notes} | fitted,
+        # the reset seeds of these executions that the object's demonstrations were chosen or verified on
+        "reused_demonstration_seeds": reused,
         "cost_model": model_record(model),  # (the collection's, as loaded)
         "provenance": started,
     }
@@ -490,6 +512,9 @@ def main(argv: list[str] | None = None) -> dict:
               f"{', '.join('-' if c is None else f'{c:.3f}' for c in r['costs'])}")
     for note in notes:
         print(f"{'':>16}  {note}")
+    for method, reused_seeds in reused.items():
+        print(f"warning: {method} was chosen or verified on reset seeds {reused_seeds} executed here, so its cost "
+              f"on them is not one on new resets; --seed {new_seed} or more gives new ones", file=sys.stderr)
     if adaptation is not None:
         a = report["adaptation"]
         print(f"{'adaptation':>16}: trial costs {', '.join('-' if c is None else f'{c:.3f}' for c in a['cost'])}; "

@@ -15,10 +15,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _transfer(*argv: str) -> None:
+def _transfer(*argv: str) -> subprocess.CompletedProcess:
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "transfer.py"), *argv, "--no-progress"],
                           cwd=ROOT, timeout=300, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
 
 
 def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path, run_script, quick_pour_collection) -> None:
@@ -29,9 +30,9 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     for suffix in ("", "_cost_model", "_shape_space"):
         shutil.copy(source.with_name(source.stem + suffix + ".pt"), tmp_path / f"pour{suffix}.pt")
     report_path, policy_path, strip = tmp_path / "tulip.json", tmp_path / "sst.pt", tmp_path / "tulip.png"
-    _transfer("--task", "pour", "--dataset", str(data), "--object", "cup_tulip", "--executions", "2",
-            "--samples", "512", "--candidates", "2", "--json", str(report_path), "--policy-out", str(policy_path),
-            "--png", str(strip), "--adapt", "5", "--adapt-baselines")
+    proc = _transfer("--task", "pour", "--dataset", str(data), "--object", "cup_tulip", "--executions", "2",
+                     "--samples", "512", "--candidates", "2", "--json", str(report_path), "--policy-out", str(policy_path),
+                     "--png", str(strip), "--adapt", "5", "--adapt-baselines")
     report = json.loads(report_path.read_text())
     assert report["object"] == "cup_tulip" and not report["policy_object"] and report["seeds"] == [0, 1]
     assert report["partial"] is False and report["adapted_object"] is False
@@ -58,6 +59,10 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     # 0.125 over 10 seeds in results/demo_robustness_pour.json)
     demos = [v for k, v in report["methods"].items() if k.startswith("demonstration")]
     assert len(demos) == 2 and all(d["mean_cost"] <= 0.2 for d in demos)
+    # ... though they were verified on these very reset seeds, 0 and 1: the report and a warning say so
+    assert report["reused_demonstration_seeds"] == {"demonstration 0": [0, 1], "demonstration 1": [0, 1]}
+    assert ("warning: demonstration 1 was chosen or verified on reset seeds [0, 1] executed here" in proc.stderr
+            and "--seed 2 or more gives new ones" in proc.stderr)
     # WARP beside SST: the canonical object's two demonstrations (left, right), warped onto
     # cup_tulip's cloud by the collection's shape space and clipped into its box
     from sst_torch.acquisition import read_task
@@ -183,6 +188,7 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     assert report["object"] == "my_cup" and not report["policy_object"]
     # (the baselines, a mesh having no demonstrations, and the adapted control)
     assert sorted(report["methods"]) == ["R", "SST", "SST adapted", "WARP 0", "WARP 1"]
+    assert report["reused_demonstration_seeds"] == {}  # (a mesh has no demonstration)
     assert report["mesh"]["sha256"] == file_sha256(mesh) and report["mesh"]["scale"] == 0.001
     sst = report["methods"]["SST"]
     assert len(sst["costs"]) == 2 and sst["left_out"] == 0 and all(0.0 <= c <= 1.0 for c in sst["costs"])
