@@ -80,3 +80,37 @@ def quick_pour_collection(tmp_path_factory):
     )
     assert out.returncode == 0, out.stderr[-3000:]
     return path, json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture
+def fit_that_retries(monkeypatch):
+    """Make the first attempt of every BoTorch fit in a module fail, so that BoTorch
+    retries from hyperparameters sampled from the priors (and, to be quick, keeps them
+    without optimising): ``fits = fit_that_retries("sst_torch.cost_model")``.
+
+    ``fits`` gets one list per call of the module's ``fit_gpytorch_mll``: the
+    hyperparameters (a copy of the marginal likelihood's state dict) each attempt started
+    from, so that a test can check that the retry happened and started elsewhere.
+    """
+    import botorch.fit
+    from linear_operator.utils.errors import NotPSDError
+
+    def patch(module: str) -> list[list[dict]]:
+        fits: list[list[dict]] = []
+
+        def fit(mll, **kwargs):
+            attempts: list[dict] = []
+            fits.append(attempts)
+
+            def optimizer(mll, closure=None, **kw):
+                attempts.append({name: value.clone() for name, value in mll.state_dict().items()})
+                if len(attempts) == 1:
+                    raise NotPSDError("first attempt fails")
+
+            return botorch.fit.fit_gpytorch_mll(mll, optimizer=optimizer, **kwargs)
+
+        monkeypatch.setattr(f"{module}.fit_gpytorch_mll", fit)
+        return fits
+
+    return patch
+

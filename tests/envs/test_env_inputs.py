@@ -26,7 +26,7 @@ def test_a_failed_reset_leaves_nothing_to_step(monkeypatch):
     monkeypatch.setattr(env, "_observe", fail)  # the scene is built, then observing fails
     with pytest.raises(ValueError, match="no pixel"):
         env.reset(seed=1, options={"object": 1})
-    with pytest.raises(ResetNeededError):
+    with pytest.raises(ResetNeededError, match=r"call reset\(\) before step\(\)"):
         env.step(np.zeros(6, dtype=np.float32))
     env.close()
 
@@ -126,12 +126,12 @@ def test_a_complex_action_is_refused():
 
 def test_render_needs_a_reset_and_does_not_reopen_a_closed_env():
     env = ScoopEnv(render_mode="rgb_array")
-    with pytest.raises(ResetNeededError):
+    with pytest.raises(ResetNeededError, match=r"nothing to render: call reset\(\) first"):
         env.render()
     env.reset(seed=0, options={"object": 0})
     assert env.render().ndim == 3
     env.close()
-    with pytest.raises(ResetNeededError):
+    with pytest.raises(ResetNeededError, match=r"nothing to render: call reset\(\) first"):
         env.render()
     assert env._world is None  # no PyBullet client was connected again
 

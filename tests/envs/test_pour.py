@@ -80,7 +80,7 @@ def test_step_after_the_episode_needs_reset(env):
 
     env.reset(seed=0, options={"object": 0})
     env.step(np.zeros(6, dtype=np.float32))
-    with pytest.raises(ResetNeededError):
+    with pytest.raises(ResetNeededError, match=r"the episode has ended \(or never started\); call reset\(\) before step"):
         env.step(np.zeros(6, dtype=np.float32))
 
 
@@ -98,7 +98,7 @@ def test_user_mesh_cup_can_be_poured(tmp_path):
     e.reset(seed=0)
     info = e.execute_psi(np.array([0.0, 0, 0.09, -0.026, 0, 0.105]))
     # The imported cup holds its particles and pours them like a catalogue cup.
-    assert info["landed"] + info["spilled"] + info["in_cup"] == 40
+    assert info["landed"] + info["spilled"] + info["in_cup"] == POUR_PHYSICS.num_particles
     assert not info["anomaly"]
     assert info["cost"] <= 0.2
     e.close()

@@ -145,7 +145,12 @@ def test_cavity_points_are_cached_by_geometry_not_by_name():
 
 def test_world_looks_bodies_up_by_name():
     world = World()
-    assert world.body("table") >= 0
+    table = world.body("table")
+    # the body of that id is the table's box: its half extents, its top at z = 0
+    (shape,) = world.client.getCollisionShapeData(table, -1)
+    np.testing.assert_allclose(shape[3], 2 * np.array(world.settings.table_half_extents))
+    top = world.client.getAABB(table)[1][2]
+    assert abs(top) < 1e-3
     with pytest.raises(KeyError, match="table"):
         world.body("nothing")
     world.close()

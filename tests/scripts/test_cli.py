@@ -114,7 +114,7 @@ def test_demo_refuses_an_out_that_is_a_file(script_module, monkeypatch, tmp_path
     taken = tmp_path / "taken"
     taken.write_text("x")
     monkeypatch.setattr("sys.argv", ["demo", "--out", str(taken)])
-    with pytest.raises(SystemExit, match="--out"):  # (it failed at the first cache write, minutes in)
+    with pytest.raises(SystemExit, match=r"--out .*taken is a file; give a folder"):  # (it failed at the first cache write, minutes in)
         module.parse_args()
 
 

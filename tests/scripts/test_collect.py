@@ -132,7 +132,9 @@ def test_collect_passes_the_cost_model_flags(tmp_path: Path, refused) -> None:
     assert bad.returncode != 0 and "control_nu=3.0 is not a Matern smoothness" in bad.stderr, bad.stderr[-2000:]
     assert not output.exists()  # checked before anything ran
     (tmp_path / "notes.txt").write_text("not a shape space")
-    for space, message in ((tmp_path / "none.pt", "--shape-space"), (tmp_path / "notes.txt", "--shape-space")):
+    for space, message in ((tmp_path / "none.pt", "--shape-space '{}': [Errno 2] No such file or directory"),
+                           (tmp_path / "notes.txt", "--shape-space '{}': {} is not a saved shape space")):
+        message = message.format(space, space)
         bad = refused(*common, "--shape-space", str(space))  # (a traceback after the catalogue was read)
         assert bad.returncode != 0 and message in bad.stderr and "Traceback" not in bad.stderr, bad.stderr[-2000:]
     # every flag at a value other than its default, so that a flag the script dropped fails

@@ -86,7 +86,7 @@ def test_evaluate_cost_model_rejects_bad_object_lists(tmp_path: Path, monkeypatc
     cases = [
         # another env's collection: named, not blamed on objects the user did not pass
         (["--dataset", str(tmp_path / "pour.pt")], "was collected on sst/Pour-v1, but this run simulates sst_test/ToyPour-v0"),
-        (["--dataset", str(tmp_path / "r.json")], "--dataset"),
+        (["--dataset", str(tmp_path / "r.json")], f"--dataset '{tmp_path / 'r.json'}': {tmp_path / 'r.json'} is not a saved SST dataset"),
         # an adapted collection (transfer.py --adapted-out): its trials' objects are no policy objects
         (["--dataset", str(tmp_path / "adapted.pt")], "is an adapted collection (trials on ['my_cup']"),
         (["--objects", f"{a},{b}", "--held-out", f"{b},{c}"], "must not share objects"),

@@ -49,16 +49,20 @@ SCRIPT = ROOT / "scripts" / "make_demos.py"
 
 #: Runs make_demos.py with envs.demos.find_pour_demo replaced (argv: the script's flags),
 #: so that a run whose every search fails, or only some, takes seconds, not a search.
-#: The replacement finds a demonstration for the cups in FOUND and none for the others.
+#: The replacement finds, for the cups in FOUND, the stored demonstration the real search
+#: found and verified (envs/data/pour_demos.json), and none for the others.
 PATCHED_RUN = """
 import runpy, sys
 sys.path.insert(0, {scripts!r})
 from envs import demos
 from envs.errors import DemoSearchError
 
+STORED = demos.load_demos("pour")
+
 def find_pour_demo(env, name, side, *, seeds=(0, 1), bound=0.1):
     if name in {found!r}:
-        return {{"label": side, "psi": [0.0] * 6, "cost": 0.0}}
+        (record,) = [d for d in STORED[name] if d["label"] == side]
+        return {{k: v for k, v in record.items() if k != "verify_seeds"}}
     raise DemoSearchError(f"test: no {{side}} pour of {{name}}")
 
 demos.find_pour_demo = find_pour_demo
@@ -111,6 +115,8 @@ def test_make_demos_writes_the_found_and_lists_the_failed_when_some_fail(tmp_pat
     assert proc.returncode == 0, proc.stderr[-2000:]
     made = json.loads(out.read_text())
     assert list(made["demos"]) == ["cup_mug"] and [d["label"] for d in made["demos"]["cup_mug"]] == ["left", "right"]
+    stored = json.loads((ROOT / "envs" / "data" / "pour_demos.json").read_text())["demos"]["cup_mug"]
+    assert [d["psi"] for d in made["demos"]["cup_mug"]] == [d["psi"] for d in stored]  # (what the search found)
     assert made["failed"] == {"cup_bowl": ["test: no left pour of cup_bowl", "test: no right pour of cup_bowl"]}
     # said once more at the end: a full rebuild drops a failed object's stored demonstrations
     assert f"WARNING: 1 object(s) have no demonstration in {out} now: ['cup_bowl']" in proc.stdout

@@ -102,7 +102,7 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     assert torch.allclose(torch.tensor(r["psi"], dtype=torch.float64), torch.clamp(raw, lo, hi), rtol=0, atol=1e-9)
     assert ("R: clipped into the object's control box" in report["baselines"]["notes"]) == bool(
         (torch.clamp(raw, lo, hi) != raw).any())
-    assert len(r["costs"]) == 2 and all(isinstance(c, float) for c in r["costs"])
+    assert len(r["costs"]) == 2 and r["left_out"] == 0 and all(0.0 <= c <= 1.0 for c in r["costs"])
     # the saved policy is the one that chose: the same control for the same latent
     policy = SSTPolicy.load(policy_path)
     psi = policy.act_latent(torch.tensor(report["theta"], dtype=torch.float64))
@@ -196,7 +196,10 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     # recommendation is a trial's control, executed on the scored seeds
     adaptation = report["adaptation"]
     assert adaptation["source"] == ["transfer", "ucb", "ucb"] and adaptation["psi"][0] == sst["psi"]
-    assert adaptation["config"]["acquisition"]["beta"] == 2.0 and adaptation["config"]["trials"] == 3
+    from sst_torch.acquisition import Dataset
+
+    collected_beta = Dataset.load(source).config["collection"]["acquisition"]["beta"]
+    assert adaptation["config"]["acquisition"]["beta"] == collected_beta and adaptation["config"]["trials"] == 3
     best = adaptation["psi"][adaptation["best_index"]]
     assert report["methods"]["SST adapted"]["psi"] == adaptation["best_psi"] == best
     from sst_torch.acquisition import derive_seed

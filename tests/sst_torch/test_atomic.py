@@ -60,7 +60,7 @@ def test_load_torch_file_names_the_file_it_cannot_read(tmp_path) -> None:
             load_torch_file(tmp_path / "cut_n.pt", what="a saved thing", writer="Thing.save")
     with pytest.raises(InputDataError, match="is a folder, not a saved thing; give the file written by Thing.save"):
         load_torch_file(tmp_path, what="a saved thing", writer="Thing.save")
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):  # (the path, as open() names it)
         load_torch_file(tmp_path / "missing.pt", what="a saved thing", writer="Thing.save")
     assert torch.equal(load_torch_file(good, what="a saved thing", writer="Thing.save")["x"], torch.arange(3.0))
 

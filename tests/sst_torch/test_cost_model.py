@@ -245,7 +245,7 @@ def test_zero_points_raise_and_duplicates_are_fine() -> None:
     with pytest.raises(InputDataError, match="at least one"), warnings.catch_warnings():
         warnings.simplefilter("ignore", DroppedDataWarning)
         model.fit(torch.zeros(2, 2, dtype=D), torch.zeros(2, 6, dtype=D), torch.full((2,), float("nan")))
-    with pytest.raises(NotFittedError):
+    with pytest.raises(NotFittedError, match=r"not fitted; call fit\(theta, psi, cost\) first"):
         model.predict(torch.zeros(2, dtype=D), torch.zeros(6, dtype=D))
     # n one-dim latents given as a vector are not read as one n-dim latent (they were)
     with pytest.raises(InputDataError, match=r"theta has shape \(8,\), as many values as there are costs"):
@@ -561,27 +561,8 @@ def test_predict_rejects_non_finite_inputs() -> None:
     assert p.grad is not None and torch.isfinite(p.grad).all()
 
 
-def fit_that_retries(monkeypatch: pytest.MonkeyPatch, module: str) -> None:
-    """Make the first attempt of each fit fail, so BoTorch retries from hyperparameters
-    sampled from the priors (and, to be quick, keeps them without optimising)."""
-    import botorch.fit
-    from linear_operator.utils.errors import NotPSDError
-
-    def fit(mll, **kwargs):  # type: ignore[no-untyped-def]
-        calls = []
-
-        def optimizer(mll, closure=None, **kw):  # type: ignore[no-untyped-def]
-            calls.append(1)
-            if len(calls) == 1:
-                raise NotPSDError("first attempt fails")
-
-        return botorch.fit.fit_gpytorch_mll(mll, optimizer=optimizer, **kwargs)
-
-    monkeypatch.setattr(f"{module}.fit_gpytorch_mll", fit)
-
-
-def test_fit_retries_are_seeded_and_leave_the_global_rng_alone(monkeypatch: pytest.MonkeyPatch) -> None:
-    fit_that_retries(monkeypatch, "sst_torch.cost_model")
+def test_fit_retries_are_seeded_and_leave_the_global_rng_alone(fit_that_retries) -> None:
+    fits = fit_that_retries("sst_torch.cost_model")
     theta, psi, cost = data(20)
     states = []
     for seed in (1, 2):
@@ -591,6 +572,9 @@ def test_fit_retries_are_seeded_and_leave_the_global_rng_alone(monkeypatch: pyte
         model = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
         assert model.last_fit_ok
         assert torch.equal(torch.rand(3), expected)  # the global RNG was not consumed
+        # the retry happened, from hyperparameters sampled away from the initial ones
+        first, retry = fits[-1]
+        assert any(not torch.equal(first[name], retry[name]) for name in first)
         states.append(model.model.state_dict())
     for name, value in states[0].items():
         assert torch.equal(value, states[1][name]), name

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -180,22 +181,23 @@ def test_outlier_weight_ignores_far_outliers():
 
 
 @pytest.mark.parametrize(
-    "bad",
+    "bad, match",
     [
-        torch.zeros(0, 3),
-        torch.zeros(1, 3),
-        torch.tensor([[0.0, 0.0, float("nan")], [1.0, 1.0, 1.0]]),
-        torch.tensor([[0.0, 0.0, float("inf")], [1.0, 1.0, 1.0]]),
-        torch.zeros(5, 2),
-        torch.zeros(3, 10),
-        torch.zeros(10),
+        (torch.zeros(0, 3), r"has 0 points, but at least 2 are needed"),
+        (torch.zeros(1, 3), r"has 1 points, but at least 2 are needed"),
+        (torch.tensor([[0.0, 0.0, float("nan")], [1.0, 1.0, 1.0]]), r"1 point\(s\) with NaN or inf coordinates; remove them"),
+        (torch.tensor([[0.0, 0.0, float("inf")], [1.0, 1.0, 1.0]]), r"1 point\(s\) with NaN or inf coordinates; remove them"),
+        (torch.zeros(5, 2), r"must have shape `n x 3`.*got shape \(5, 2\)"),
+        (torch.zeros(3, 10), r"got shape \(3, 10\)\. It looks transposed.*pass cloud\.T"),
+        (torch.zeros(10), r"got shape \(10,\)\. Reshape it to `n x 3`"),
     ],
     ids=["empty", "one-point", "nan", "inf", "2d-points", "transposed", "flat"],
 )
-def test_bad_clouds_raise(bad):
-    with pytest.raises(InputDataError):
+def test_bad_clouds_raise(bad, match):
+    # each message names the cloud (source or target), what is wrong with it and the fix
+    with pytest.raises(InputDataError, match=rf"^target .*{match}"):
         register(SRC, bad)
-    with pytest.raises(InputDataError):
+    with pytest.raises(InputDataError, match=rf"^source .*{match}"):
         register(bad, TGT)
 
 
@@ -246,12 +248,16 @@ def test_bad_masks_raise():
         {"dtype": torch.bfloat16},
         {"refine_beta": 0.0},
         {"refine_beta": 0.5, "refine_lambda": -1.0},
-        {"refine_lambda": 3.0},
     ],
 )
 def test_bad_config_raises(kwargs):
-    with pytest.raises(ConfigError, match=list(kwargs)[-1].rstrip("_")):
+    # each message names the field and the value it got
+    field, value = list(kwargs.items())[-1]
+    got = f"({re.escape(repr(value))}|{re.escape(str(value))})"
+    with pytest.raises(ConfigError, match=rf"^CPDConfig\.{field} .*got {got}"):
         CPDConfig(**kwargs)
+    with pytest.raises(ConfigError, match=r"^CPDConfig\.refine_lambda is set but refine_beta is not; set refine_beta too"):
+        CPDConfig(refine_lambda=3.0)
 
 
 def test_config_is_frozen_and_keyword_only():

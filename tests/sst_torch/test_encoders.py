@@ -86,9 +86,9 @@ class ShapeEncoderTestMixin:
         enc = self.make(2)
         with pytest.raises(NotFittedError, match="fit"):
             enc.encode(low_dim_warps(3))
-        with pytest.raises(NotFittedError):
+        with pytest.raises(NotFittedError, match=r"is not fitted; call fit\(warps\) or load_state_dict\(state\) first"):
             enc.decode(torch.zeros(1, 2))
-        with pytest.raises(NotFittedError):
+        with pytest.raises(NotFittedError, match=r"is not fitted; call fit\(warps\) or load_state_dict\(state\) first"):
             enc.state_dict()
 
     def test_too_many_components_raises(self):
@@ -111,7 +111,7 @@ class ShapeEncoderTestMixin:
             self.make(2).fit(warps)
         with pytest.raises(InputDataError, match="n x 3M"):
             self.make(2).fit(torch.zeros(2, 3, 4))
-        with pytest.raises(InputDataError):
+        with pytest.raises(InputDataError, match=r"non-empty; got \(0, 12\)"):
             self.make(2).fit(torch.zeros(0, 12))
 
     def test_bad_n_components_raises(self):
@@ -134,7 +134,7 @@ class ShapeEncoderTestMixin:
         # a missing key left a half-loaded encoder that failed in encode with an AttributeError
         with pytest.raises(InputDataError, match=rf"misses the key '{variant_key}'"):
             fresh.load_state_dict({k: v for k, v in state.items() if k != variant_key})
-        with pytest.raises(NotFittedError):
+        with pytest.raises(NotFittedError, match=r"is not fitted; call fit\(warps\) or load_state_dict\(state\) first"):
             fresh.encode(warps)
         # tensors of the wrong shapes gave latents of the wrong size, without a word
         wrong = {**state, "n_components": 3}
@@ -216,7 +216,10 @@ class TestAutoencoderEncoder(ShapeEncoderTestMixin):
          {"weight_decay": float("nan")}],
     )
     def test_bad_config_raises(self, kwargs):
-        with pytest.raises(ConfigError, match=next(iter(kwargs))):
+        # each message names the field and the value it got
+        ((field, value),) = kwargs.items()
+        got = f"({re.escape(repr(value))}|{re.escape(str(value))})"
+        with pytest.raises(ConfigError, match=rf"^AutoencoderConfig\.{field} .*got {got}"):
             AutoencoderConfig(**kwargs)
 
     def test_diverged_training_raises_and_keeps_the_previous_fit(self):

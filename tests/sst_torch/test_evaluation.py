@@ -44,9 +44,17 @@ def test_policy_objects_come_from_the_candidates():
         protocol_splits(NAMES, policy_candidates=NAMES[:3])
 
 
-@pytest.mark.parametrize("kw", [{"n_shape": 12}, {"n_policy": 8}, {"n_policy": 0}, {"n_repetitions": 0}])
-def test_bad_split_settings(kw):
-    with pytest.raises(ConfigError):
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"n_shape": 12}, r"n_policy \(4\) <= n_shape \(12\) < number of objects \(12\)"),
+        ({"n_policy": 8}, r"n_policy \(8\) <= n_shape \(7\)"),
+        ({"n_policy": 0}, r"need 0 < n_policy \(0\)"),
+        ({"n_repetitions": 0}, r"n_repetitions must be at least 1; got 0"),
+    ],
+)
+def test_bad_split_settings(kw, match):
+    with pytest.raises(ConfigError, match=match):
         protocol_splits(NAMES, **kw)
 
 

@@ -93,7 +93,7 @@ def test_canonical_accepts_clouds_of_different_sizes():
 def test_bad_clouds_get_clear_errors(cloud, match):
     with pytest.raises(InputDataError, match=match):
         as_cloud(cloud)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=match):
         summed_distance(cloud, _cloud(10, 0))
 
 
@@ -119,7 +119,7 @@ def test_rms_radius_of_known_clouds():
     assert float(rms_radius(shifted)) == pytest.approx(2.0)
     assert torch.allclose(rms_radius(torch.stack([axes, 3.0 * axes])), torch.tensor([2.0, 6.0], dtype=torch.float64))
     assert float(rms_radius(torch.ones(4, 3))) == 0.0
-    with pytest.raises(InputDataError):
+    with pytest.raises(InputDataError, match=r"`n x 3`.*got shape \(4, 2\)"):
         rms_radius(torch.ones(4, 2))
 
 

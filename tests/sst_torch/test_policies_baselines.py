@@ -222,21 +222,8 @@ def test_regress_fit_failure_warns_and_keeps_the_initial_hyperparameters(space, 
     assert torch.isfinite(out).all() and out.shape == (6,)
 
 
-def test_regress_fit_retries_are_seeded_and_leave_the_global_rng_alone(space, monkeypatch):
-    import botorch.fit
-    from linear_operator.utils.errors import NotPSDError
-
-    def fit(mll, **kwargs):  # the first attempt fails, so BoTorch samples the priors
-        calls = []
-
-        def optimizer(mll, closure=None, **kw):
-            calls.append(1)
-            if len(calls) == 1:
-                raise NotPSDError("first attempt fails")
-
-        return botorch.fit.fit_gpytorch_mll(mll, optimizer=optimizer, **kwargs)
-
-    monkeypatch.setattr("sst_torch.policies.regress.fit_gpytorch_mll", fit)
+def test_regress_fit_retries_are_seeded_and_leave_the_global_rng_alone(space, fit_that_retries):
+    fits = fit_that_retries("sst_torch.policies.regress")
     theta = space.training_latents[:4]
     psi = torch.zeros(4, 6, dtype=DTYPE)
     psi[:, 0] = theta[:, 0]
@@ -247,6 +234,10 @@ def test_regress_fit_retries_are_seeded_and_leave_the_global_rng_alone(space, mo
         torch.manual_seed(seed)
         policy = RegressPolicy(shape_space=space, theta=theta, psi=psi)
         assert torch.equal(torch.rand(3), expected)  # the global RNG was not consumed
+        # the retry happened, from hyperparameters sampled away from the initial ones
+        (first, retry), = fits
+        assert any(not torch.equal(first[name], retry[name]) for name in first)
+        fits.clear()
         states.append(policy.model.state_dict())
     for name, value in states[0].items():
         assert torch.equal(value, states[1][name]), name

@@ -236,6 +236,9 @@ def test_data_candidates_find_narrow_low_cost_regions(trained: tuple[ShapeSpace,
         assert informed.score(theta, b) <= uniform_only.score(theta, a) + 1e-12
     assert (b >= PSI_BOUNDS[0]).all() and (b <= PSI_BOUNDS[1]).all()
     assert toy_cost(HELD_OUT, b.numpy()) < 0.5
+    # ... where 16 uniform samples alone miss the narrow region ("<=" above holds by
+    # construction; measured: uniform only 0.54, informed 0.01)
+    assert toy_cost(HELD_OUT, b.numpy()) < 0.5 * toy_cost(HELD_OUT, a.numpy())
     with pytest.raises(ConfigError, match="data_candidates"):
         SSTPolicyConfig(data_candidates=-1)
 

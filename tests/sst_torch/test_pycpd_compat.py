@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pycpd  # (the test extra pins pycpd 2.0.0: a missing one is a broken set-up, not a skip)
 import pytest
 import torch
 
 from sst_torch.errors import ConfigError, InputDataError
 from sst_torch.registration import CPDConfig, pycpd_config, register
-
-pycpd = pytest.importorskip("pycpd")
 
 
 def cloud(n: int, *, seed: int, stretch: tuple[float, float, float], radius: float) -> torch.Tensor:

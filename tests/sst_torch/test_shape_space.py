@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -50,8 +52,11 @@ def test_fit_exposes_canonical_latents_and_bounds(space):
     assert space.training_latents.shape == (12, 3)
     assert space.training_latents.dtype == torch.float64
     assert space.training_warps.shape == (12, 200, 3)
+    # the raw range of the training latents, no margin (the GP's bounds add one)
     lo, hi = space.latent_bounds
-    assert (lo <= space.training_latents).all() and (space.training_latents <= hi).all()
+    assert torch.equal(lo, space.training_latents.min(0).values)
+    assert torch.equal(hi, space.training_latents.max(0).values)
+    assert (lo < hi).all()  # (twelve distinct clouds spread along every component)
 
 
 def test_full_encode_is_cpd_then_encoder(space):
@@ -279,8 +284,10 @@ def test_load_refuses_a_file_that_is_not_a_shape_space(tmp_path):
 
 
 def test_canonical_can_be_given_and_encoder_swapped():
-    space = ShapeSpace.fit(CLOUDS[:5], canonical=2, encoder=PCAEncoder(2))
-    assert space.canonical_index == 2 and isinstance(space.encoder, PCAEncoder)
+    encoder = PCAEncoder(2)
+    space = ShapeSpace.fit(CLOUDS[:5], canonical=2, encoder=encoder)
+    assert ShapeSpaceConfig().n_components != 2  # (so that the components show which encoder was used)
+    assert space.canonical_index == 2 and space.encoder is encoder and space.n_components == 2
     given_cloud = ShapeSpace.fit(CLOUDS[:5], canonical=CLOUDS[7], encoder=PCAEncoder(2))
     assert given_cloud.canonical_index == -1 and torch.equal(given_cloud.canonical, CLOUDS[7])
 
@@ -351,15 +358,15 @@ def test_bad_input_raises(space):
     # (too many components: test_too_many_components_is_refused_before_any_registration)
     with pytest.raises(InputDataError, match="index"):
         ShapeSpace.fit(CLOUDS[:4], canonical=9)
-    with pytest.raises(InputDataError):
+    with pytest.raises(InputDataError, match="at least one cloud is needed; got an empty list"):
         ShapeSpace.fit([])
     with pytest.raises(InputDataError, match="NaN"):
         space.encode(torch.full((10, 3), float("nan")))
-    with pytest.raises(InputDataError):
+    with pytest.raises(InputDataError, match=r"`n x 3`.*got shape \(10, 2\)"):
         space.encode(torch.zeros(10, 2))
     with pytest.raises(InputDataError, match="latent"):
         space.decode(torch.zeros(4))
-    with pytest.raises(InputDataError):
+    with pytest.raises(InputDataError, match="has 1 points, but at least 2 are needed"):
         space.encode(torch.zeros(1, 3))  # one point cannot be registered
 
 
@@ -379,5 +386,8 @@ def test_bad_input_raises(space):
     ],
 )
 def test_bad_config_raises(cls, kwargs):
-    with pytest.raises(ConfigError, match=next(iter(kwargs))):
+    # each message names the field and the value it got
+    ((field, value),) = kwargs.items()
+    got = f"({re.escape(repr(value))}|{re.escape(str(value))})"
+    with pytest.raises(ConfigError, match=rf"^{cls.__name__}\.{field} .*got {got}"):
         cls(**kwargs)
