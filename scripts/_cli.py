@@ -162,6 +162,10 @@ def parse_dataclass_args(cls: type[T], description: str | None, argv: list[str] 
     return cls(**vars(parser.parse_args(argv)))
 
 
+#: The datasets :func:`load_dataset` has warned of as unfinished in this process.
+_WARNED_UNFINISHED: set[str] = set()
+
+
 def load_dataset(path: str, flag: str, *, env_id: str | None = None) -> Any:
     """The :class:`~sst_torch.acquisition.Dataset` saved at ``path``, or an exit naming ``--flag``.
 
@@ -185,10 +189,14 @@ def load_dataset(path: str, flag: str, *, env_id: str | None = None) -> Any:
     except (OSError, InputDataError) as exc:
         raise SystemExit(f"--{flag} {path!r}: {exc}") from None
     collection = data.config.get("collection", {})
-    if unfinished := data.unfinished():  # (its figures would be those of a smaller budget)
+    if (unfinished := data.unfinished()) and str(path) not in _WARNED_UNFINISHED:  # (a smaller budget's figures)
+        _WARNED_UNFINISHED.add(str(path))  # (once per process: adapt_catalogue reads it for every object)
+        fix = ("it was adapted from an unfinished collection: finish that one (`collect.py --resume` with its "
+               "command) and adapt again" if data.adapted_objects else
+               "`collect.py --resume` with its command finishes a collect.py collection (a reproduce.py "
+               "repetition's, the same reproduce.py command)")
         print(f"warning: --{flag} {path} is an unfinished collection: {unfinished} executions of "
-              f"{collection['iterations']} per object; `collect.py --resume` with its command finishes it",
-              file=sys.stderr)
+              f"{collection['iterations']} per object; {fix}", file=sys.stderr)
     recorded = collection.get("env_id")
     if recorded is None:
         return data
@@ -230,6 +238,16 @@ def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = No
     if seed is not None and not 0 <= getattr(args, seed) < 2**32:
         value = getattr(args, seed)
         raise SystemExit(f"--{seed.replace('_', '-')} must be at least 0 and below 2**32 (numpy's seed range); got {value}")
+
+
+def check_reset_seeds(args: Any, first: str, count: str) -> None:
+    """Exit unless the reset seeds ``args.<first>``, ``+ 1``, ... (``args.<count>`` of them;
+    ``first`` None: not given) lie in Gymnasium's range ``[0, 2**32)``."""
+    start, n = getattr(args, first), getattr(args, count)
+    if start is not None and not 0 <= start <= 2**32 - n:
+        flag, flag_n = (f"--{name.replace('_', '-')}" for name in (first, count))
+        raise SystemExit(f"{flag} must be at least 0, and its {flag_n} {n} seeds below 2**32 (Gymnasium's reset "
+                         f"seeds); got {start}")
 
 
 def check_choices(args: Any, choices: dict[str, Sequence[str]]) -> None:

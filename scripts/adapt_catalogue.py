@@ -24,8 +24,10 @@ objects whose trials that collection held (``adapted_on``).
 
 With ``--json``, a rerun resumes: every finished object is recorded in
 ``<json stem>/progress.json`` with the settings it ran with and the SHA-256 of the
-collection it started from, and an object whose record matches (and whose report, and
-with ``--sequential`` its adapted collection, are still there) is not transferred again;
+collection it started from and of its report, and an object whose record matches (its
+report, and with ``--sequential`` its adapted collection, as that run left them; a record
+made before reports were hashed checks only that the report is there) is not transferred
+again;
 the JSON lists those under ``resumed``. Any other setting, or another starting
 collection, runs the object again (and, with ``--sequential``, the objects after it,
 whose starting collection it rewrites); so does, with ``--sequential``, an adapted
@@ -52,6 +54,7 @@ from _cli import (
     check_at_least,
     check_choices,
     check_output_paths,
+    check_reset_seeds,
     collection_cache_dir,
     collection_files,
     load_dataset,
@@ -79,9 +82,12 @@ class Args:
     adapt: int = 10
     """Trials on each object (the first SST's choice)."""
     executions: int = 10
-    """Executions of each method's control, on reset seeds --seed, --seed + 1, ..."""
+    """Executions of each method's control, on reset seeds --reset-seed (default --seed), --reset-seed + 1, ..."""
     seed: int = 0
     """transfer.py's --seed: SST's samples, the resets, R's picks and the trials' seeds."""
+    reset_seed: int | None = None
+    """transfer.py's --reset-seed: the first execution's reset seed (default --seed), e.g. past the seeds the
+    demonstrations were chosen on (pour 0-1, scoop 0-29 and 1000-1019: --reset-seed 1020)."""
     proposals: str = "ucb"
     """How the trials after the first are chosen: "ucb", or "random" (uniform in the object's box: the ablation)."""
     recommend: str = "model"
@@ -119,6 +125,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if args.quick:
         args.adapt, args.executions = 2, 1
     check_at_least(args, {"adapt": 1, "executions": 1}, seed="seed")
+    check_reset_seeds(args, "reset_seed", "executions")
     from sst_torch.adaptation import HYPERPARAMETERS, PROPOSALS, RECOMMENDATIONS
 
     check_choices(args, {"proposals": PROPOSALS, "recommend": RECOMMENDATIONS, "hyperparameters": HYPERPARAMETERS})
@@ -231,6 +238,7 @@ def main(argv: list[str] | None = None) -> dict:
                         "--executions", str(args.executions), "--seed", str(args.seed),
                         "--adapt-proposals", args.proposals]
             argv_one += ["--adapt-baselines"] if args.baselines else []
+            argv_one += ["--reset-seed", str(args.reset_seed)] if args.reset_seed is not None else []
             argv_one += ["--adapt-recommend", args.recommend, "--adapt-hyperparameters", args.hyperparameters]
             argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
             adapted = Path(folder or scratch.name) / f"{name}_collection.pt" if args.sequential else None
@@ -299,7 +307,8 @@ def main(argv: list[str] | None = None) -> dict:
               "started_from": started_from if args.sequential else None,
               "adapted_on": adapted_on if args.sequential else None, "resumed": resumed,
               "resumed_commits": resumed_commits,
-              "executions": args.executions, "seed": args.seed, "success_bound": bound, "order": names, "objects": rows,
+              "executions": args.executions, "seed": args.seed, "reset_seed": args.reset_seed,
+              "success_bound": bound, "order": names, "objects": rows,
               "mean_cost": means, "provenance": started}
     if args.json:
         atomic_json_dump(report, args.json)

@@ -21,7 +21,7 @@ import sys
 from dataclasses import dataclass
 
 import numpy as np
-from _cli import check_output_paths, parse_dataclass_args, provenance, task_env_id
+from _cli import check_output_paths, check_reset_seeds, parse_dataclass_args, provenance, task_env_id
 
 import envs.registration  # noqa: F401  (registers the ids)
 from envs.demos import BOUNDS, costs_on_seeds, search_seeds, summarise_costs
@@ -52,11 +52,7 @@ def parse_args() -> Args:
     check_output_paths(files={"json": args.json or None})
     if args.num_seeds < 1:
         raise SystemExit(f"--num-seeds must be >= 1; got {args.num_seeds}")
-    if args.first_seed is not None and not (0 <= args.first_seed and args.first_seed + args.num_seeds <= 2**32):
-        raise SystemExit(
-            f"--first-seed must be at least 0, and its --num-seeds seeds below 2**32 (Gymnasium's reset seeds); "
-            f"got {args.first_seed}"
-        )
+    check_reset_seeds(args, "first_seed", "num_seeds")
     if args.bound is not None and not (math.isfinite(args.bound) and args.bound >= 0):
         raise SystemExit(f"--bound must be a finite cost of at least 0 (a success is a cost at most it); got {args.bound}")
     return args

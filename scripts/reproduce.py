@@ -8,9 +8,10 @@ R and SST-on-partial-clouds on each of the 5 test objects) and writes, under --o
 - ``results.json`` (and --json PATH): {"SST-W": [mean, ci], ..., "n": ...};
 - ``bars.png``: the differences with their 95 % confidence intervals;
 - ``executions.csv``: every execution (repetition, object, method, seed, cost, anomaly,
-  and the SST cost model's prediction at its control), written first; the outputs an
-  earlier run in --out made from its executions are removed then, so that a run stopped
-  later leaves none beside executions they were not made from (``--from-csv`` re-makes them);
+  and the SST cost model's prediction at its control), written first; the other outputs
+  listed here that an earlier run in --out wrote are removed then, so that a run stopped
+  later leaves none beside executions they were not made from (``--from-csv`` prints the
+  table of the new ones; the earlier run's settings stay recorded);
 - ``warp_grid.json`` / ``warp_grid.png``: Fig. 3, the first demonstration of the first
   object with one, warped onto every object.
 
@@ -356,15 +357,19 @@ def policy_config(args: Args) -> SSTPolicyConfig:
     return policy
 
 
-#: The outputs made from ``executions.csv`` (by this run, or by --from-csv from it).
+#: The outputs a run writes after its ``executions.csv``.
 DERIVED_OUTPUTS = ("table.md", "results.json", "bars.png", "warp_grid.json", "warp_grid.png")
 
 
 def drop_earlier_outputs(out: Path) -> None:
-    """Remove the outputs an earlier run in ``out`` made from its executions, once this
+    """Remove the outputs an earlier run in ``out`` wrote after its executions, once this
     run's ``executions.csv`` has replaced that run's: were this run stopped before it
     writes its own (in the Fig. 3 grid, say), they would sit beside executions they were
-    not made from. ``--from-csv out/executions.csv`` re-makes the table."""
+    not made from (``--from-csv out/executions.csv`` prints the table of the new ones).
+    The earlier run's settings stay recorded: a run older than ``settings.json`` has
+    them only in ``results.json``, so they are written to ``settings.json`` first."""
+    if not (out / "settings.json").is_file() and (recorded := _recorded_settings(out)) is not None:
+        atomic_json_dump(recorded, out / "settings.json")
     for name in DERIVED_OUTPUTS:
         (out / name).unlink(missing_ok=True)
 

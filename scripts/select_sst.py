@@ -106,7 +106,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     args = parse_dataclass_args(Args, __doc__, argv)
     if not args.run:
         raise SystemExit("--run is required: a reproduce.py --out folder or a collect.py dataset.")
-    check_at_least(args, {"executions": 1, "seed": 0})
+    check_at_least(args, {"executions": 1}, seed="seed")
     settings_of(args.data_candidates, args.kappa, args.refine_steps)  # (each value, and each setting, checked)
     for path in datasets_of(args.run, args.repetitions).values():
         load_dataset(str(path), "run")  # (a saved dataset, of an env that is registered)

@@ -45,6 +45,7 @@ from _cli import (
     check_at_least,
     check_choices,
     check_output_paths,
+    check_reset_seeds,
     collection_cache_dir,
     collection_files,
     load_dataset,
@@ -78,7 +79,7 @@ class Args:
     task: str = "pour"
     """The skill the dataset was collected on: "pour" or "scoop"."""
     executions: int = 5
-    """Executions of the chosen control, on reset seeds --seed, --seed + 1, ..."""
+    """Executions of the chosen control, on reset seeds --reset-seed (default --seed), --reset-seed + 1, ..."""
     partial: bool = False
     """Encode a depth-camera view of the object (the env's partial cloud) instead of its volume sample."""
     kappa: float = 0.25
@@ -115,8 +116,11 @@ class Args:
     shape space beside it, as collect.py --output saves them), once every execution has run: a --dataset for the
     next transfer. Its runner cache defaults to <stem>_cache; pass --cache-dir to reuse this run's simulations."""
     seed: int = 0
-    """Seed of SST's samples, of the cloud's reset, of the first execution's reset, of R's picks of
-    one demonstration per policy object and of the adaptation's trials."""
+    """Seed of SST's samples, of the cloud's reset, of the first execution's reset (unless --reset-seed), of R's
+    picks of one demonstration per policy object and of the adaptation's trials."""
+    reset_seed: int | None = None
+    """The first execution's reset seed (default --seed): the same controls scored on other resets, e.g. past
+    those the object's demonstrations were chosen on."""
     json: str | None = None
     """Also write the report here."""
     policy_out: str | None = None
@@ -151,6 +155,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
         mesh_spec_of(args)  # (the file is there and readable by suffix: checked before the dataset is read)
     check_at_least(args, {"executions": 1, "samples": 1, "refine_steps": 0, "frames": 1, "candidates": 0, "adapt": 0},
                    seed="seed")
+    check_reset_seeds(args, "reset_seed", "executions")
     if not args.adapt and (args.adapt_beta is not None or args.adapt_target is not None
                            or args.adapt_proposals != "ucb" or args.adapted_out or args.adapt_baselines
                            or args.adapt_recommend != "model" or args.adapt_hyperparameters != "refit"):
@@ -429,7 +434,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.policy_out:
         policy.save(args.policy_out)
 
-    seeds = [args.seed + i for i in range(args.executions)]
+    first = args.seed if args.reset_seed is None else args.reset_seed
+    seeds = [first + i for i in range(args.executions)]
     same_read = not args.mesh and not args.partial and args.seed == collection_seed(data)  # (the catalogue, as read)
     canonical, baselines, notes, fitted = baseline_controls(
         data, space, env_id, theta, cloud, bounds, partial=args.partial, seed=args.seed,
@@ -514,7 +520,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{'':>16}  {note}")
     for method, reused_seeds in reused.items():
         print(f"warning: {method} was chosen or verified on reset seeds {reused_seeds} executed here, so its cost "
-              f"on them is not one on new resets; --seed {new_seed} or more gives new ones", file=sys.stderr)
+              f"on them is not one on new resets; --reset-seed {new_seed} or more gives new ones", file=sys.stderr)
     if adaptation is not None:
         a = report["adaptation"]
         print(f"{'adaptation':>16}: trial costs {', '.join('-' if c is None else f'{c:.3f}' for c in a['cost'])}; "

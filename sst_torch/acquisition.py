@@ -244,7 +244,9 @@ class Dataset:
         seeds: The env seed of each row.
         source: ``"demo"``, ``"cross_demo"`` (another object's demonstration, see
             :attr:`CollectionConfig.cross_demonstrations`), ``"sobol"`` (space-filling)
-            or ``"ucb"`` for each row.
+            or ``"ucb"`` for each row; an adapted dataset's trials
+            (:func:`~sst_torch.adaptation.adapt`) add ``"transfer"``, ``"initial"``,
+            ``"ucb"`` and ``"random"``.
         rounds: The collection round of each row (0: demonstrations).
         errors: The runner's error for each row, or None.
         anomaly: Whether the env flagged each row's simulation as anomalous
@@ -342,8 +344,10 @@ class Dataset:
         return sum(o == name and (source is None or s == source) for o, s in zip(self.objects, self.source))
 
     def counted(self, name: str) -> int:
-        """Rows of object ``name`` that count in its ``iterations`` (every source but
-        the demonstrations: UCB's, the space-filling ones and other objects' demonstrations)."""
+        """Rows of object ``name`` that count in its collection's ``iterations``
+        (:data:`COUNTED_SOURCES`: UCB's, the space-filling ones and other objects'
+        demonstrations; not its own demonstrations, nor an adaptation's ``"transfer"``,
+        ``"initial"`` and ``"random"`` trials, though its ``"ucb"`` ones count)."""
         return sum(self.count(name, source=s) for s in COUNTED_SOURCES)
 
     def unfinished(self) -> dict[str, int]:

@@ -249,7 +249,15 @@ def test_an_unfinished_collection_is_named_when_a_script_reads_it(script_module,
     assert len(loaded) == len(objects)  # (read all the same: a smaller budget may be the point)
     err = capsys.readouterr().err
     assert "--dataset" in err and "is an unfinished collection: {'cup_b': 1} executions of 2 per object" in err
-    assert "collect.py --resume" in err
+    assert "`collect.py --resume` with its command finishes a collect.py collection" in err
+    cli.load_dataset(str(tmp_path / "stopped.pt"), "dataset")  # (said once per process: adapt_catalogue's objects)
+    assert "unfinished" not in capsys.readouterr().err
+    adapted = dataset([*objects, "cup_new"], ["demo", "ucb", "ucb", "demo", "cross_demo", "transfer"],
+                      {**record, "adaptations": [{"object": "cup_new"}]})
+    assert adapted.unfinished() == {"cup_b": 1}  # (the trials' object is no policy object)
+    adapted.save(tmp_path / "adapted.pt")
+    cli.load_dataset(str(tmp_path / "adapted.pt"), "dataset")
+    assert "it was adapted from an unfinished collection: finish that one" in capsys.readouterr().err
     # finished, or without a record: nothing to say; an object of the record with no row is unfinished
     finished = dataset([*objects, "cup_b"], ["demo", "ucb", "ucb", "demo", "cross_demo", "ucb"], record)
     assert finished.unfinished() == {}

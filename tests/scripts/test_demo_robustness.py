@@ -56,5 +56,5 @@ def test_demo_robustness_checks_the_bound_and_the_last_seed(script_module, monke
     monkeypatch.setattr("sys.argv", ["demo_robustness", "--num-seeds", "2", "--first-seed", str(2**32 - 2)])
     assert module.parse_args().first_seed == 2**32 - 2
     monkeypatch.setattr("sys.argv", ["demo_robustness", "--num-seeds", "2", "--first-seed", str(2**32 - 1)])
-    with pytest.raises(SystemExit, match="--first-seed must be at least 0, and its --num-seeds seeds below 2"):
+    with pytest.raises(SystemExit, match=r"--first-seed must be at least 0, and its --num-seeds 2 seeds below 2\*\*32"):
         module.parse_args()

@@ -324,3 +324,11 @@ def test_a_new_executions_csv_drops_the_tables_made_from_the_old_one(tmp_path, s
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "cache"])
     reproduce.drop_earlier_outputs(tmp_path)  # (a first run has none to drop)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "cache"])
+    # a run older than settings.json records its settings only in results.json: they are kept
+    older = tmp_path / "older"
+    older.mkdir()
+    (older / "results.json").write_text(json.dumps({"args": {**dataclasses.asdict(reproduce.Args()), "out": "x"}}))
+    reproduce.drop_earlier_outputs(older)
+    assert sorted(p.name for p in older.iterdir()) == ["settings.json"]
+    with pytest.raises(SystemExit, match=r"other settings \(--kappa 0.25 -> 0.5\)"):
+        reproduce.check_same_settings(reproduce.Args(kappa=0.5), older)

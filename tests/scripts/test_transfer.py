@@ -62,7 +62,7 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
     # ... though they were verified on these very reset seeds, 0 and 1: the report and a warning say so
     assert report["reused_demonstration_seeds"] == {"demonstration 0": [0, 1], "demonstration 1": [0, 1]}
     assert ("warning: demonstration 1 was chosen or verified on reset seeds [0, 1] executed here" in proc.stderr
-            and "--seed 2 or more gives new ones" in proc.stderr)
+            and "--reset-seed 2 or more gives new ones" in proc.stderr)
     # WARP beside SST: the canonical object's two demonstrations (left, right), warped onto
     # cup_tulip's cloud by the collection's shape space and clipped into its box
     from sst_torch.acquisition import read_task
@@ -139,6 +139,9 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
         ([], "--dataset is required"),
         (["--dataset", str(data)], "give one of --object (a catalogue object) and --mesh"),
         (["--dataset", str(data), "--object", "cup_tulip", "--executions", "0"], "--executions must be at least 1"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--reset-seed", "-1"],
+         "--reset-seed must be at least 0, and its --executions 5 seeds below 2**32 (Gymnasium's reset seeds); got -1"),
+        (["--dataset", str(data), "--object", "cup_tulip", "--reset-seed", str(2**32 - 2)], "--reset-seed must be"),
         (["--dataset", str(data), "--object", "cup_tulip", "--kappa", "-1"], "--kappa must be a finite number >= 0"),
         (["--dataset", str(data), "--object", "cup_tulip", "--candidates", "9", "--samples", "8"],
          "--candidates 9 exceeds --samples 8"),
@@ -181,11 +184,12 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     trimesh.creation.revolve(outline, sections=32).export(mesh)
     report_path = tmp_path / "my_cup.json"
     _transfer("--task", "pour", "--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.001",
-              "--executions", "2", "--samples", "512", "--adapt", "3", "--json", str(report_path),
+              "--executions", "2", "--reset-seed", "7", "--samples", "512", "--adapt", "3", "--json", str(report_path),
               "--cache-dir", str(tmp_path / "runs"), "--adapted-out", str(tmp_path / "adapted" / "pour.pt"),
               "--adapt-hyperparameters", "keep")
     report = json.loads(report_path.read_text())
     assert report["object"] == "my_cup" and not report["policy_object"]
+    assert report["seeds"] == [7, 8]  # (--reset-seed; SST's samples, R's picks and the trials keep --seed 0's)
     # (the baselines, a mesh having no demonstrations, and the adapted control)
     assert sorted(report["methods"]) == ["R", "SST", "SST adapted", "WARP 0", "WARP 1"]
     assert report["reused_demonstration_seeds"] == {}  # (a mesh has no demonstration)
