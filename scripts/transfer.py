@@ -11,9 +11,10 @@ regression from the policy objects' latents to one demonstration each, picked wi
 ``--seed``). An object with an expert demonstration gets its demonstrations executed
 too, for reference (a warning names the reset seeds among them that a demonstration was
 chosen or verified on, and the report lists them, ``reused_demonstration_seeds``: its
-cost on those is not one on new resets). ``--mesh`` transfers to your own object, a mesh
-file, instead of a catalogue object (the runner's jobs carry it as a spec with the file's hash, so its
-cache stays apart from any other file's). ``--candidates K`` executes SST's K
+cost on those is not one on new resets; ``--reset-seed`` scores the same controls on
+others). ``--mesh`` transfers to your own object, a mesh file, instead of a catalogue
+object (the runner's jobs carry it as a spec with the file's hash, so its cache stays
+apart from any other file's). ``--candidates K`` executes SST's K
 spread-apart candidates too (``SSTPolicy.propose``). ``--adapt N`` then adapts to the
 object (``sst_torch.adaptation.adapt``: N trials on it, SST's choice and then UCB, the
 cost model refitted after each, or with ``--adapt-hyperparameters keep`` conditioned on
