@@ -218,9 +218,8 @@ def load_dataset(path: str, flag: str, *, env_id: str | None = None) -> Any:
 
 
 def policy_objects(data: Any) -> list[str]:
-    """The objects a dataset was collected on (its record's; an adapted collection's rows
-    hold trials on other objects too, which are not policy objects)."""
-    return list(data.config.get("objects") or dict.fromkeys(data.objects))
+    """The objects a dataset was collected on (:attr:`~sst_torch.acquisition.Dataset.policy_objects`)."""
+    return data.policy_objects
 
 
 def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = None) -> None:
@@ -235,7 +234,9 @@ def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = No
         value = getattr(args, name)
         if value < low:
             raise SystemExit(f"--{name.replace('_', '-')} must be at least {low}; got {value}")
-    if seed is not None and not 0 <= getattr(args, seed) < 2**32:
+    from sst_torch.config_values import SEED_LIMIT
+
+    if seed is not None and not 0 <= getattr(args, seed) < SEED_LIMIT:
         value = getattr(args, seed)
         raise SystemExit(f"--{seed.replace('_', '-')} must be at least 0 and below 2**32 (numpy's seed range); got {value}")
 

@@ -240,7 +240,8 @@ def main(argv: list[str] | None = None) -> dict:
             argv_one += ["--adapt-baselines"] if args.baselines else []
             argv_one += ["--reset-seed", str(args.reset_seed)] if args.reset_seed is not None else []
             argv_one += ["--adapt-recommend", args.recommend, "--adapt-hyperparameters", args.hyperparameters]
-            argv_one += ["--json", str(folder / f"{name}.json")] if folder else []
+            report_path = folder / f"{name}.json" if folder else None
+            argv_one += ["--json", str(report_path)] if report_path else []
             adapted = Path(folder or scratch.name) / f"{name}_collection.pt" if args.sequential else None
             argv_one += ["--adapted-out", str(adapted)] if adapted else []
             key = resume_key(argv_one, dataset) if folder else None
@@ -254,8 +255,8 @@ def main(argv: list[str] | None = None) -> dict:
             # --sequential its adapted collection as that run left it (one that a later,
             # interrupted run rewrote is not the one the next object should start from);
             # hashed only when the rest holds
-            finished = (done is not None and done["key"] == key and (folder / f"{name}.json").is_file()
-                        and done.get("report") in (None, file_sha256(folder / f"{name}.json"))
+            finished = (done is not None and done["key"] == key and report_path.is_file()
+                        and done.get("report") in (None, file_sha256(report_path))
                         and (adapted is None or done.get("adapted") == collection_hashes(adapted)))
             if finished:
                 ran_at = done.get("commit")  # (None: recorded before the commit was)
@@ -271,7 +272,7 @@ def main(argv: list[str] | None = None) -> dict:
                 rows[name] = row(transfer.main(argv_one), bound)
                 if progress_path is not None:
                     progress[name] = {"key": key, "row": rows[name], "commit": started["commit"],
-                                      "report": file_sha256(folder / f"{name}.json")}
+                                      "report": file_sha256(report_path)}
                     if adapted:
                         progress[name]["adapted"] = collection_hashes(adapted)
                     atomic_json_dump({"objects": progress}, progress_path)

@@ -350,6 +350,13 @@ class Dataset:
         ``"initial"`` and ``"random"`` trials, though its ``"ucb"`` ones count)."""
         return sum(self.count(name, source=s) for s in COUNTED_SOURCES)
 
+    @property
+    def policy_objects(self) -> list[str]:
+        """The objects the dataset was collected on: its record's ``"objects"`` (an
+        adapted dataset's rows hold trials on other objects too, which are not policy
+        objects), or, for a dataset saved without it, its rows' objects in order."""
+        return list(self.config.get("objects") or dict.fromkeys(self.objects))
+
     def unfinished(self) -> dict[str, int]:
         """``{object: counted rows}`` for each object the collection was run on that holds
         fewer than the collection's ``iterations``: a collection stopped before it
@@ -358,8 +365,7 @@ class Dataset:
         iterations = self.config.get("collection", {}).get("iterations")
         if not isinstance(iterations, int):
             return {}
-        names = self.config.get("objects") or dict.fromkeys(self.objects)
-        return {name: n for name in names if (n := self.counted(name)) < iterations}
+        return {name: n for name in self.policy_objects if (n := self.counted(name)) < iterations}
 
     def save(self, path: str | PathLike[str]) -> None:
         """Save atomically (temp file, fsync, rename); loadable with ``weights_only=True``."""
