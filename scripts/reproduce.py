@@ -8,10 +8,11 @@ R and SST-on-partial-clouds on each of the 5 test objects) and writes, under --o
 - ``results.json`` (and --json PATH): {"SST-W": [mean, ci], ..., "n": ...};
 - ``bars.png``: the differences with their 95 % confidence intervals;
 - ``executions.csv``: every execution (repetition, object, method, seed, cost, anomaly,
-  and the SST cost model's prediction at its control), written first; the other outputs
-  listed here that an earlier run in --out wrote are removed then, so that a run stopped
-  later leaves none beside executions they were not made from (``--from-csv`` prints the
-  table of the new ones; the earlier run's settings stay recorded);
+  and the SST cost model's prediction at its control), written first, with the settings
+  that made them (``settings.json``); the other outputs listed here that an earlier run
+  in --out wrote are removed then, so that a run stopped later leaves none beside
+  executions they were not made from (``--from-csv`` prints the table of the new ones),
+  and the same command resumes it;
 - ``warp_grid.json`` / ``warp_grid.png``: Fig. 3, the first demonstration of the first
   object with one, warped onto every object.
 
@@ -275,7 +276,7 @@ def _recorded_settings(out: Path) -> dict[str, object] | None:
 
 
 def record_settings(args: Args, out: Path) -> None:
-    """Record the settings of the run just finished in ``out/settings.json``."""
+    """Record this run's settings in ``out/settings.json`` (once its executions are written)."""
     atomic_json_dump(_settings(args), out / "settings.json")
 
 
@@ -361,15 +362,17 @@ def policy_config(args: Args) -> SSTPolicyConfig:
 DERIVED_OUTPUTS = ("table.md", "results.json", "bars.png", "warp_grid.json", "warp_grid.png")
 
 
-def drop_earlier_outputs(out: Path) -> None:
-    """Remove the outputs an earlier run in ``out`` wrote after its executions, once this
-    run's ``executions.csv`` has replaced that run's: were this run stopped before it
-    writes its own (in the Fig. 3 grid, say), they would sit beside executions they were
-    not made from (``--from-csv out/executions.csv`` prints the table of the new ones).
-    The earlier run's settings stay recorded: a run older than ``settings.json`` has
-    them only in ``results.json``, so they are written to ``settings.json`` first."""
-    if not (out / "settings.json").is_file() and (recorded := _recorded_settings(out)) is not None:
-        atomic_json_dump(recorded, out / "settings.json")
+def record_executions(executions: list[Execution], args: Args, out: Path) -> None:
+    """Write this run's ``executions.csv`` into ``out``, record the settings that made
+    them (``settings.json``), and remove the outputs an earlier run in ``out`` wrote after
+    its executions.
+
+    Were this run stopped later (in the Fig. 3 grid, say), the earlier run's table would
+    otherwise sit beside executions it was not made from, and its settings would refuse
+    the same command's resume as another run's (``--from-csv out/executions.csv`` prints
+    the table of the new executions)."""
+    write_csv(executions, out / "executions.csv")
+    record_settings(args, out)
     for name in DERIVED_OUTPUTS:
         (out / name).unlink(missing_ok=True)
 
@@ -441,9 +444,7 @@ def main() -> None:
     with Runner(runner_config) as runner:
         data = read_task_data(config)
         result = run_protocol(config, runner=runner, out_dir=out, data=data)
-        # the executions first: the rest can be re-made from them with --from-csv
-        write_csv(result.executions, out / "executions.csv")
-        drop_earlier_outputs(out)  # (an --overwrite run stopped from here on leaves no stale table)
+        record_executions(result.executions, args, out)  # (first: the rest can be re-made from them)
         grid = warp_grid(data, config=config, runner=runner)
     wall = time.monotonic() - start
 
@@ -467,7 +468,6 @@ def main() -> None:
     plot_bars(args.task, result, out / "bars.png")
     atomic_json_dump(grid, out / "warp_grid.json")
     plot_grid(args.task, grid, out / "warp_grid.png", warp_grid_source(data))
-    record_settings(args, out)  # (last: a run that failed leaves the earlier run's)
     print(table)
     print(f"wall time {wall:.0f} s; outputs in {out}")
 

@@ -124,7 +124,27 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     proc = subprocess.run(variant_argv, capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert proc.returncode != 0 and "holds a run with other settings (--data-candidates 0 -> 64)" in proc.stderr
     assert (out / "results.json").read_bytes() == first_results
-    subprocess.run(variant_argv + ["--overwrite"], check=True, cwd=ROOT, timeout=600)
+    # Stopped in the Fig. 3 grid (its grid made to fail; reproduce imports warp_grid when
+    # it is loaded): the new executions are written with their settings, and the first
+    # run's table is gone.
+    stopped = (
+        "import runpy, sys\n"
+        f"sys.path.insert(0, {str(ROOT / 'scripts')!r})  # (for its `from _cli import ...`)\n"
+        "import sst_torch.experiment as experiment\n"
+        "def stopped(*args, **kwargs):\n"
+        "    raise RuntimeError('stopped in the grid')\n"
+        "experiment.warp_grid = stopped\n"
+        f"sys.argv = [{str(ROOT / 'scripts' / 'reproduce.py')!r}, *sys.argv[1:]]\n"
+        "runpy.run_path(sys.argv[0], run_name='__main__')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", stopped, *variant_argv[2:], "--overwrite"], capture_output=True,
+                          text=True, cwd=ROOT, timeout=600)
+    assert proc.returncode != 0 and "stopped in the grid" in proc.stderr, proc.stderr[-2000:]
+    assert not any((out / name).exists() for name in ("table.md", "results.json", "bars.png", "warp_grid.json"))
+    assert json.loads((out / "settings.json").read_text())["data_candidates"] == 64
+    assert len(list(csv.DictReader((out / "executions.csv").open()))) == len(rows)
+    # so the same command resumes it, without --overwrite
+    subprocess.run(variant_argv, check=True, cwd=ROOT, timeout=600)
     assert (out / "rep0_dataset.pt").read_bytes() == dataset
     variant = json.loads((out / "results.json").read_text())
     assert variant["args"]["data_candidates"] == 64
@@ -312,23 +332,25 @@ def test_a_rerun_into_the_same_out_must_repeat_the_settings(tmp_path, script_mod
         reproduce.check_same_settings(reproduce.Args(beta_schedule="gp-ucb"), older)
 
 
-def test_a_new_executions_csv_drops_the_tables_made_from_the_old_one(tmp_path, script_module):
+def test_new_executions_record_their_settings_and_drop_the_old_tables(tmp_path, script_module):
     # An --overwrite run that stops after replacing executions.csv (in the Fig. 3 grid,
-    # say) must not leave the earlier run's table beside executions it was not made from.
+    # say) must not leave the earlier run's table beside executions it was not made from,
+    # nor the earlier run's settings, which would refuse the same command's resume.
     reproduce = script_module("reproduce")
-    kept = ["executions.csv", "settings.json", "rep0_dataset.pt"]
-    for name in (*reproduce.DERIVED_OUTPUTS, *kept):
+    earlier, variant = reproduce.Args(kappa=0.25), reproduce.Args(kappa=0.5, overwrite=True)
+    reproduce.record_settings(earlier, tmp_path)
+    kept = ["rep0_dataset.pt"]
+    for name in (*reproduce.DERIVED_OUTPUTS, *kept, "executions.csv"):
         (tmp_path / name).write_text("earlier run")
     (tmp_path / "cache").mkdir()
-    reproduce.drop_earlier_outputs(tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "cache"])
-    reproduce.drop_earlier_outputs(tmp_path)  # (a first run has none to drop)
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "cache"])
-    # a run older than settings.json records its settings only in results.json: they are kept
-    older = tmp_path / "older"
-    older.mkdir()
-    (older / "results.json").write_text(json.dumps({"args": {**dataclasses.asdict(reproduce.Args()), "out": "x"}}))
-    reproduce.drop_earlier_outputs(older)
-    assert sorted(p.name for p in older.iterdir()) == ["settings.json"]
-    with pytest.raises(SystemExit, match=r"other settings \(--kappa 0.25 -> 0.5\)"):
-        reproduce.check_same_settings(reproduce.Args(kappa=0.5), older)
+    execution = reproduce.Execution(repetition=0, object="cup_a", method="SST", seed=5, cost=0.25, anomaly=False,
+                                    predicted=0.3)
+    reproduce.record_executions([execution], variant, tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "cache", "executions.csv", "settings.json"])
+    assert reproduce.read_csv(tmp_path / "executions.csv") == [execution]
+    # the stopped variant resumes without --overwrite; the earlier settings need it now
+    reproduce.check_same_settings(dataclasses.replace(variant, overwrite=False), tmp_path)
+    with pytest.raises(SystemExit, match=r"other settings \(--kappa 0.5 -> 0.25\).*--overwrite"):
+        reproduce.check_same_settings(earlier, tmp_path)
+    reproduce.record_executions([], variant, tmp_path)  # (a first run has no tables to drop)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "cache", "executions.csv", "settings.json"])
