@@ -168,3 +168,16 @@ def test_resets_of_one_scoop_env_keep_memory_flat():
     # a fresh vertex list for the patty on every reset grew 18.8 MB over 1000 resets
     # (PyBullet keeps references to its items); one list per physics: 0.4 MB
     assert reset_rss_growth_mb("scoop", 1000) < 6.0
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_a_refused_first_reset_leaves_the_next_episode_intact(env_id):
+    # Gymnasium's passive env checker counted a refused first reset as checked, so the
+    # first step after a good reset ran the episode and then raised inside the wrapper
+    env = make(env_id)
+    with pytest.raises(UnknownObjectError):
+        env.reset(options={"object": "no_such_object"})
+    env.reset(seed=0)
+    _, reward, terminated, truncated, info = env.step(np.full(6, 0.1, dtype=np.float32))
+    assert terminated and not truncated and reward == -info["cost"]
+    env.close()
