@@ -530,7 +530,12 @@ def _check_resumable(
     else:
         rows = torch.tensor([objects.index(o) for o in data.objects], dtype=torch.long)
         if len(data) and (data.theta.shape[1] != thetas.shape[1] or not torch.allclose(data.theta, thetas[rows], rtol=1e-6, atol=1e-9)):
-            differ.append("theta: the objects' latents differ from the dataset's (another shape space)")
+            differ.append(
+                "theta: the objects' latents differ from the dataset's (another shape space: pass the one it was "
+                "collected in; collect.py resumes in the one saved beside the dataset, which is still the earlier "
+                "run's if an --overwrite run in another shape space stopped right after its first save, so start "
+                "that run again with --overwrite)"
+            )
     before = data.config.get("inputs")
     if isinstance(before, Mapping):  # (datasets saved before the inputs were recorded are not checked)
         differ += [

@@ -12,7 +12,9 @@ or ``float`` (or ``int | None``, ...) then
 - refuses anything else that is not a number (``None`` where the annotation does not allow
   it, a string), naming the field and the value.
 
-Range checks stay with each dataclass, which knows them.
+Range checks stay with each dataclass, which knows them. :func:`check_type` refuses an
+argument of the wrong type (a dict for a settings dataclass, a path for a model) where it
+is passed, not where it is first used.
 """
 
 from __future__ import annotations
@@ -22,9 +24,9 @@ import math
 import numbers
 from collections.abc import Sequence
 
-from sst_torch.errors import ConfigError
+from sst_torch.errors import ConfigError, SSTError
 
-__all__ = ["SEED_LIMIT", "as_count", "as_positive", "check_choices", "check_seed", "normalise_numbers"]
+__all__ = ["SEED_LIMIT", "as_count", "as_positive", "check_choices", "check_seed", "check_type", "normalise_numbers"]
 
 
 def _kinds(annotation: object) -> tuple[set[str], bool]:
@@ -105,3 +107,12 @@ def check_seed(value: object, name: str = "seed") -> None:
             f"{name}={value!r} must be an integer in [0, 2**32): numpy's seed sequences take no negative "
             "seed, and a larger one is split into 32-bit words that give another seed's draws."
         )
+
+
+def check_type(value: object, kind: type, name: str, *, fix: str, error: type[SSTError] = ConfigError) -> None:
+    """Raise ``error`` (a :class:`ConfigError` unless given) unless ``value`` is a ``kind``,
+    naming the argument, what it got, and ``fix``, e.g. ``"pass SSTPolicyConfig(**d) for a dict d"``."""
+    if not isinstance(value, kind):
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        raise error(f"{name} must be a {kind.__name__}; got {type(value).__name__} {shown}: {fix}.")

@@ -52,7 +52,7 @@ import copy
 import math
 import warnings
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from os import PathLike
 from pathlib import Path
 from typing import Literal
@@ -564,7 +564,25 @@ class CostModel:
                 f"theta has {X.shape[1] - PSI_DIM} dims but theta_bounds has "
                 f"{self.theta_bounds.shape[1]}; encode with the same shape space."
             )
+        self._check_psi_near_bounds(X[:, -PSI_DIM:])
         return X, cost
+
+    def _check_psi_near_bounds(self, psi: Tensor) -> None:
+        """Refuse controls that lie more than the box's width outside :attr:`psi_bounds` in
+        some coordinate: controls in other units than the bounds (centimetres lie 100 times
+        farther), or normalised actions not mapped to metres, which the GP would fit far
+        outside the box it normalises. Executed controls lie inside the env's box."""
+        low, high = self.psi_bounds
+        unit = (psi - low) / (high - low).clamp_min(1e-12)
+        far = ((unit < -1.0) | (unit > 2.0)).any(-1).nonzero().flatten()
+        if far.numel():
+            i = int(far[0])
+            raise InputDataError(
+                f"psi row {i} {[round(v, 4) for v in psi[i].tolist()]} (and {far.numel() - 1} more) lies more than "
+                f"the box's width outside psi_bounds {[round(v, 4) for v in low.tolist()]} .. "
+                f"{[round(v, 4) for v in high.tolist()]}: controls are metric, in metres in the object frame like "
+                "the bounds; scale centimetres by 0.01 and map normalised actions to metres first."
+            )
 
     def fit(self, theta: Tensor, psi: Tensor, cost: Tensor) -> CostModel:
         r"""Fit the GP to all of the given executions (replacing earlier data).
@@ -844,18 +862,33 @@ class CostModel:
         """Rebuild a model saved by :meth:`state` (no refit: same predictions)."""
         if not isinstance(state, dict) or state.get("format") != _FORMAT:
             raise InputDataError(f"Not a saved CostModel (expected format {_FORMAT!r}).")
-        if state["custom_kernel"] and covar_module is None:
+        missing = sorted(_STATE_KEYS - state.keys())
+        if missing:
+            raise InputDataError(f"The saved cost model is damaged (it lacks {missing}); save it again.")
+        configured = {"kernel": f"kernel={state['config'].get('kernel')!r}",
+                      "likelihood": "SingleTaskGP's Gaussian one"}
+        for custom, given, what, argument in ((state["custom_kernel"], covar_module, "kernel", "covar_module"),
+                                              (state["custom_likelihood"], likelihood, "likelihood", "likelihood")):
+            if custom and given is None:
+                raise InputDataError(
+                    f"This cost model was saved with a custom {what}; pass the same {argument} to load it."
+                )
+            if given is not None and not custom:
+                raise InputDataError(
+                    f"This cost model was saved with its configured {what} ({configured[what]}), not a custom one; "
+                    f"load it without {argument}."
+                )
+        config = dict(state["config"])
+        unknown = sorted(set(config) - {f.name for f in fields(CostModelConfig)})
+        if unknown:
             raise InputDataError(
-                "This cost model was saved with a custom kernel; pass the same covar_module to load it."
-            )
-        if state["custom_likelihood"] and likelihood is None:
-            raise InputDataError(
-                "This cost model was saved with a custom likelihood; pass the same likelihood to load it."
+                f"The saved cost model has settings {unknown} that this version of sst_torch does not know; load it "
+                "with the version that saved it, or fit the model again from its dataset."
             )
         out = cls(
             psi_bounds=state["psi_bounds"],
             theta_bounds=state["theta_bounds"],
-            config=CostModelConfig(**state["config"]),
+            config=CostModelConfig(**config),
             covar_module=covar_module,
             likelihood=likelihood,
         )
@@ -864,7 +897,13 @@ class CostModel:
         out.dropped_X = out._all_X[~torch.isfinite(out._all_y)]
         out.fit_failures = int(state["fit_failures"])
         model = out._build(out.train_X, out.train_Y)
-        model.load_state_dict(state["model_state"])
+        try:
+            model.load_state_dict(state["model_state"])
+        except RuntimeError as exc:  # (a custom kernel or likelihood of another structure)
+            raise InputDataError(
+                "The saved GP's parameters do not fit the model rebuilt from its settings: pass the covar_module "
+                f"and likelihood it was saved with ({str(exc).splitlines()[0]})."
+            ) from None
         out.model = model.eval()
         out.last_fit_ok = bool(state.get("last_fit_ok", True))
         out.cold_refits = int(state.get("cold_refits", 0))  # (files saved before it was recorded: 0)
@@ -898,6 +937,14 @@ class CostModel:
                 "saved it (e.g. ShapeSpace.load or Dataset.load)."
             )
         return cls.from_state(state, covar_module=covar_module, likelihood=likelihood)
+
+
+#: The keys of :meth:`CostModel.state` that :meth:`CostModel.from_state` cannot do without
+#: (the others came later, and files saved before them load with their defaults).
+_STATE_KEYS = frozenset({
+    "config", "custom_kernel", "custom_likelihood", "theta_bounds", "psi_bounds", "train_X", "train_Y", "all_X",
+    "all_y", "fit_failures", "model_state",
+})
 
 
 def _objective(model: SingleTaskGP) -> float:

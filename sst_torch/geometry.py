@@ -9,11 +9,25 @@ from __future__ import annotations
 
 import numbers
 from collections.abc import Sequence
+from os import PathLike
 
 import torch
 from torch import Tensor
 
 from sst_torch.errors import InputDataError
+
+
+def _as_tensor(cloud: Tensor, name: str) -> Tensor:
+    """``cloud`` as a tensor, or an error that names what it got (a path, say)."""
+    if isinstance(cloud, Tensor):
+        return cloud
+    try:
+        return torch.as_tensor(cloud)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise InputDataError(
+            f"{name} must be a tensor or array of shape `n x 3`; got {type(cloud).__name__}"
+            + (f" {cloud!r} (load the file first, e.g. with numpy.load)" if isinstance(cloud, (str, PathLike)) else "")
+        ) from exc
 
 
 def as_cloud(cloud: Tensor, *, name: str = "cloud", min_points: int = 1) -> Tensor:
@@ -34,13 +48,7 @@ def as_cloud(cloud: Tensor, *, name: str = "cloud", min_points: int = 1) -> Tens
     Raises:
         InputDataError: If the cloud has the wrong shape, too few points, or NaN/inf.
     """
-    if not isinstance(cloud, Tensor):
-        try:
-            cloud = torch.as_tensor(cloud)
-        except (TypeError, ValueError, RuntimeError) as exc:
-            raise InputDataError(
-                f"{name} must be a tensor or array of shape `n x 3`; got {type(cloud).__name__}"
-            ) from exc
+    cloud = _as_tensor(cloud, name)
     if not cloud.is_floating_point():
         cloud = cloud.to(torch.get_default_dtype())
     if cloud.dim() < 2 or cloud.shape[-1] != 3:
@@ -94,8 +102,7 @@ def masked_cloud(
     Returns:
         ``(cloud, mask)``: the cloud as a tensor, and the mask on its device.
     """
-    if not isinstance(cloud, Tensor):
-        cloud = torch.as_tensor(cloud)
+    cloud = _as_tensor(cloud, name)
     if mask is None:
         return cloud, None
     mask = torch.as_tensor(mask, device=cloud.device)

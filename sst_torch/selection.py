@@ -36,8 +36,7 @@ from sst_torch.config_values import check_seed
 from sst_torch.cost_model import CostModel, CostModelConfig
 from sst_torch.errors import ConfigError, DroppedDataWarning, InputDataError
 from sst_torch.evaluation import mean_ci
-from sst_torch.policies.fsst import _FeatureSpace
-from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig
+from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig, _FeatureSpace
 from sst_torch.runner import Job, Runner
 
 __all__ = ["COLLECTION_SEED_TAG", "FoldResult", "leave_one_object_out", "lowest_mean_cost", "summarise_folds"]

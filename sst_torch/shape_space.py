@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save, load_torch_file
-from sst_torch.config_values import as_count, normalise_numbers
+from sst_torch.config_values import as_count, check_type, normalise_numbers
 from sst_torch.encoders import (
     AutoencoderConfig,
     AutoencoderEncoder,
@@ -173,7 +173,18 @@ class ShapeSpace:
 
         Returns:
             The fitted shape space.
+
+        Raises:
+            InputDataError: If a training cloud's points lie, on average, more than
+                :attr:`max_scale_ratio` (10) times the canonical cloud's RMS radius from
+                its centre, or less than a tenth of it (a cloud in millimetres, or in
+                another frame), as :meth:`encode` would refuse it.
         """
+        check_type(config, ShapeSpaceConfig, "config", fix="pass ShapeSpaceConfig(**d) for a dict d")
+        if encoder is not None:
+            check_type(encoder, ShapeEncoder, "encoder",
+                       fix="pass an unfitted encoder such as AutoencoderEncoder(k), or name one with "
+                           "config=ShapeSpaceConfig(encoder='autoencoder')")
         cloud_list = _as_cloud_list(clouds)
         if encoder is None:
             if config.encoder == "pca":
@@ -208,6 +219,7 @@ class ShapeSpace:
         # its own storage: a view into a `N x n x 3` stack of clouds (or its unbind) saved,
         # and kept alive, the whole stack, and aliased the caller's tensor
         s_c = s_c.clone()
+        _check_training_frames(s_c, cloud_list, cls.max_scale_ratio)  # (before the registrations)
         low_rank = None
         if config.cpd.low_rank is not None:
             low_rank = LowRankG.build(
@@ -380,12 +392,7 @@ class ShapeSpace:
         """Refuse a cloud that is not in metres in the training clouds' frame (see :attr:`max_scale_ratio`)."""
         cloud, target_mask = masked_cloud(cloud, target_mask, name="cloud", purpose="encode")
         cloud = as_cloud(cloud, name="cloud", min_points=2)
-        y = self.canonical.to(device=cloud.device, dtype=torch.float64)
-        centre, radius = y.mean(0), rms_radius(y).clamp_min(1e-12)
-        sq = (cloud.to(torch.float64) - centre).pow(2).sum(-1)  # `batch_shape x n`
-        weight = torch.ones_like(sq) if target_mask is None else target_mask.to(sq)
-        spread = ((sq * weight).sum(-1) / weight.sum(-1).clamp_min(1.0)).sqrt().reshape(-1)
-        ratio = spread / radius
+        spread, ratio, radius = _spread_ratio(self.canonical, cloud, target_mask)
         bad = ((ratio > self.max_scale_ratio) | (ratio < 1.0 / self.max_scale_ratio)).nonzero().flatten()
         if bad.numel():
             i = int(bad[0])
@@ -491,7 +498,8 @@ class ShapeSpace:
     def _fit_partial(self, cloud: Tensor, *, target_mask: Tensor | None, config: LatentFitConfig) -> Tensor:
         # the mask is checked as register checks it; masked points may hold NaN padding
         cloud, target_mask = masked_cloud(cloud, target_mask, name="cloud", purpose="the latent fit")
-        cloud = as_cloud(cloud, name="cloud", min_points=2).to(torch.float64)
+        # (detached: the fit's gradients are the latents', not the cloud's)
+        cloud = as_cloud(cloud, name="cloud", min_points=2).detach().to(torch.float64)
         device = cloud.device
         single = cloud.dim() == 2
         if single:
@@ -643,6 +651,33 @@ class ShapeSpace:
             )
         state = {key: value for key, value in state.items() if key != "format"}
         return cls.from_state_dict(state)
+
+
+def _spread_ratio(canonical: Tensor, cloud: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """The RMS distance of ``cloud``'s (real) points from ``canonical``'s centre, that
+    distance over ``canonical``'s RMS radius, and the radius: the units and frame check of
+    :meth:`ShapeSpace.encode` and :meth:`ShapeSpace.fit`."""
+    y = canonical.to(device=cloud.device, dtype=torch.float64)
+    centre, radius = y.mean(0), rms_radius(y).clamp_min(1e-12)
+    sq = (cloud.to(torch.float64) - centre).pow(2).sum(-1)  # `batch_shape x n`
+    weight = torch.ones_like(sq) if mask is None else mask.to(sq)
+    spread = ((sq * weight).sum(-1) / weight.sum(-1).clamp_min(1.0)).sqrt().reshape(-1)
+    return spread, spread / radius, radius
+
+
+def _check_training_frames(canonical: Tensor, clouds: Sequence[Tensor], max_ratio: float) -> None:
+    """Refuse training clouds that :meth:`ShapeSpace.encode` would refuse in the space they
+    fit: a cloud in other units or another frame than the canonical's, on which PCA would
+    spend its first component."""
+    for i, cloud in enumerate(clouds):
+        spread, ratio, radius = _spread_ratio(canonical, cloud)
+        if not 1.0 / max_ratio <= float(ratio) <= max_ratio:
+            raise InputDataError(
+                f"clouds[{i}] lies {float(spread):.4g} (RMS) from the canonical cloud's centre, {float(ratio):.3g} "
+                f"times the canonical's RMS radius ({float(radius):.4g}): the training clouds must share their "
+                "units (metres) and the object frame. Scale a cloud in millimetres by 0.001, or transform one in "
+                "a camera, robot or world frame into the object frame first."
+            )
 
 
 def register_all(

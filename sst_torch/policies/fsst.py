@@ -8,6 +8,7 @@ It stands for an "upper bound" on what the learned shape space can achieve.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Mapping, Sequence
 from os import PathLike
 
@@ -16,9 +17,11 @@ from gpytorch.kernels import Kernel
 from gpytorch.likelihoods import Likelihood
 from torch import Tensor
 
+from sst_torch.config_values import check_type
 from sst_torch.cost_model import CostModel
 from sst_torch.errors import InputDataError
-from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig, _read_policy, _write_policy
+from sst_torch.policies.base import check_cost_model
+from sst_torch.policies.sst import SSTPolicy, SSTPolicyConfig, _FeatureSpace, _read_policy, _write_policy
 
 __all__ = ["FeatureEncoder", "FSSTPolicy"]
 
@@ -35,9 +38,16 @@ class FeatureEncoder:
     """
 
     def __init__(self, names: Sequence[str], features: Sequence[Mapping[str, float]]) -> None:
+        if isinstance(names, str):  # (a string is a sequence of one-letter names)
+            raise InputDataError(f"names must be a list of feature names; got the string {names!r}: pass [{names!r}].")
         self.names = tuple(names)
         if not self.names:
             raise InputDataError("FeatureEncoder needs at least one feature name")
+        if isinstance(features, Mapping):
+            raise InputDataError(
+                "features must hold one mapping per object (info['features'] of each); got one mapping "
+                f"{dict(features)!r}: pass [features] for one object."
+            )
         if not features:
             raise InputDataError("FeatureEncoder needs the features of at least one object")
         table = torch.stack([self._row(f) for f in features])
@@ -47,12 +57,21 @@ class FeatureEncoder:
         self.std = torch.where(std > 1e-12, std, torch.ones_like(std))
 
     def _row(self, features: Mapping[str, float]) -> Tensor:
+        if not isinstance(features, Mapping):
+            raise InputDataError(
+                f"an object's features must be a mapping of name to value (info['features']); got "
+                f"{type(features).__name__} {features!r:.60}"
+            )
         missing = [n for n in self.names if n not in features]
         if missing:
             raise InputDataError(
                 f"features {missing} are missing; the object has {sorted(features)}"
             )
-        row = torch.tensor([float(features[n]) for n in self.names], dtype=DTYPE)
+        try:
+            row = torch.tensor([float(features[n]) for n in self.names], dtype=DTYPE)
+        except (TypeError, ValueError):
+            bad = {n: features[n] for n in self.names if not isinstance(features[n], numbers.Real)}
+            raise InputDataError(f"features must be numbers (in metres, radians, ...); got {bad}") from None
         if not torch.isfinite(row).all():
             raise InputDataError(f"features contain NaN or inf: {dict(features)}")
         return row
@@ -99,6 +118,9 @@ class FSSTPolicy(SSTPolicy):
         psi_bounds: Tensor | None = None,
         config: SSTPolicyConfig | None = None,
     ) -> None:
+        check_type(features, FeatureEncoder, "features",
+                   fix="pass FeatureEncoder(names, [info['features'] of each policy object])", error=InputDataError)
+        check_cost_model(cost_model)
         if cost_model.is_fitted and cost_model.dim_theta != len(features.names):
             raise InputDataError(
                 f"the cost model was trained on k={cost_model.dim_theta} inputs but there "
@@ -159,10 +181,3 @@ class FSSTPolicy(SSTPolicy):
         ``covar_module`` and ``likelihood`` as in :meth:`SSTPolicy.load`."""
         state, parts = _read_policy(path, _FORMAT, "FSSTPolicy", covar_module=covar_module, likelihood=likelihood)
         return cls(features=FeatureEncoder.from_state_dict(state["features"]), **parts)
-
-
-class _FeatureSpace:
-    """Stands in for the shape space: it only reports the input dimension."""
-
-    def __init__(self, k: int) -> None:
-        self.n_components = k

@@ -19,9 +19,10 @@ from botorch.models.transforms import Normalize, Standardize
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from torch import Tensor
 
+from sst_torch.config_values import check_type
 from sst_torch.cost_model import _FIT_ERRORS, _FIT_SEED, PSI_DIM, latent_bounds
 from sst_torch.errors import InputDataError, ModelFitWarning
-from sst_torch.policies.base import Policy
+from sst_torch.policies.base import Policy, check_shape_space
 from sst_torch.policies.sst import _as_latent
 from sst_torch.shape_space import LatentFitConfig, ShapeSpace
 
@@ -77,6 +78,9 @@ class RegressPolicy(Policy):
         psi: Tensor,
         latent_fit: LatentFitConfig | None = None,
     ) -> None:
+        check_shape_space(shape_space)
+        if latent_fit is not None:
+            check_type(latent_fit, LatentFitConfig, "latent_fit", fix="pass LatentFitConfig(**d) for a dict d")
         theta = torch.as_tensor(theta, dtype=DTYPE, device="cpu")  # (the regression GP lives on the CPU)
         psi = torch.as_tensor(psi, dtype=DTYPE, device="cpu")
         if theta.dim() != 2 or psi.shape != (theta.shape[0], PSI_DIM) or theta.shape[0] < 1:

@@ -25,10 +25,10 @@ from gpytorch.likelihoods import Likelihood
 from torch import Tensor
 
 from sst_torch.atomic import atomic_torch_save, load_torch_file
-from sst_torch.config_values import normalise_numbers
+from sst_torch.config_values import check_type, normalise_numbers
 from sst_torch.cost_model import PSI_DIM, CostModel, _as_bounds, check_inside_bounds
 from sst_torch.errors import ConfigError, InputDataError
-from sst_torch.policies.base import Policy
+from sst_torch.policies.base import Policy, check_cost_model, check_shape_space
 from sst_torch.shape_space import LatentFitConfig, ShapeSpace
 
 __all__ = ["SSTPolicy", "SSTPolicyConfig"]
@@ -91,6 +91,15 @@ class SSTPolicyConfig:
             raise ConfigError(f"refine_lr={self.refine_lr} must be > 0, e.g. 0.02.")
 
 
+class _FeatureSpace:
+    """Stands in for the shape space where the latent is known beforehand (FSST's features,
+    a collection's latents in :mod:`sst_torch.selection`): it only reports the input
+    dimension, so only the ``*_latent`` methods work."""
+
+    def __init__(self, k: int) -> None:
+        self.n_components = k
+
+
 class SSTPolicy(Policy):
     r"""Shape-based skill transfer: ``argmin_psi mu(theta, psi) + kappa * sigma(theta, psi)``.
 
@@ -118,6 +127,11 @@ class SSTPolicy(Policy):
         psi_bounds: Tensor | None = None,
         config: SSTPolicyConfig | None = None,
     ) -> None:
+        if not isinstance(shape_space, _FeatureSpace):  # (FSST's features, or latents known beforehand)
+            check_shape_space(shape_space)
+        check_cost_model(cost_model)
+        if config is not None:
+            check_type(config, SSTPolicyConfig, "config", fix="pass SSTPolicyConfig(**d) for a dict d")
         if not cost_model.is_fitted:
             raise InputDataError("SSTPolicy needs a fitted cost model; call cost_model.fit first.")
         if shape_space.n_components != cost_model.dim_theta:
@@ -375,7 +389,17 @@ def _read_policy(
     (the cost model rebuilt with ``covar_module`` and ``likelihood`` where it had custom ones)."""
     state = load_torch_file(path, what=f"a saved {kind}", writer=f"{kind}.save")
     if not isinstance(state, dict) or state.get("format") != fmt:
-        raise InputDataError(f"{path} is not a saved {kind} (format {fmt!r}).")
+        found = state.get("format") if isinstance(state, dict) else None
+        # (every sst_torch file's format is "sst_torch.<class>/<version>")
+        sst_file = isinstance(found, str) and found.startswith("sst_torch.")
+        other = found[len("sst_torch."):].split("/")[0] if sst_file else None
+        raise InputDataError(
+            f"{path} is not a saved {kind} (format {fmt!r}); "
+            + (f"it holds a saved {other}: load it with {other}.load." if other else f"found format {found!r}.")
+        )
+    missing = sorted({"cost_model", "psi_bounds", "config"} - state.keys())
+    if missing:
+        raise InputDataError(f"{path}: the saved {kind} is damaged (it lacks {missing}); save it again.")
     try:
         model = CostModel.from_state(state["cost_model"], covar_module=covar_module, likelihood=likelihood)
     except InputDataError as exc:

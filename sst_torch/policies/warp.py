@@ -15,10 +15,11 @@ from numbers import Integral
 import torch
 from torch import Tensor
 
+from sst_torch.config_values import check_type
 from sst_torch.cost_model import PSI_DIM
 from sst_torch.errors import InputDataError
 from sst_torch.geometry import as_cloud
-from sst_torch.policies.base import Policy
+from sst_torch.policies.base import Policy, check_shape_space
 from sst_torch.shape_space import LatentFitConfig, ShapeSpace
 
 __all__ = ["WarpPolicy"]
@@ -55,6 +56,9 @@ class WarpPolicy(Policy):
         demonstration: int = 0,
         latent_fit: LatentFitConfig | None = None,
     ) -> None:
+        check_shape_space(shape_space)
+        if latent_fit is not None:
+            check_type(latent_fit, LatentFitConfig, "latent_fit", fix="pass LatentFitConfig(**d) for a dict d")
         demos = torch.as_tensor(demonstrations, dtype=DTYPE)
         if demos.dim() == 1:
             demos = demos.unsqueeze(0)

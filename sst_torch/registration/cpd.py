@@ -414,7 +414,8 @@ def register(
         InputDataError: If a cloud has the wrong shape, fewer than 2 points, NaN or inf,
             or if ``low_rank`` was built for another source.
     """
-    source = as_cloud(source, name="source", min_points=2)
+    # (CPD is not differentiable: a cloud that requires grad is registered as its values)
+    source = as_cloud(source, name="source", min_points=2).detach()
     if source.dim() != 2:
         raise InputDataError(
             f"source must have shape `M x 3`; got {tuple(source.shape)}. Register one "
@@ -422,7 +423,7 @@ def register(
         )
     target, target_mask = masked_cloud(target, target_mask, name="target")
     single = target.dim() == 2
-    target = as_cloud(target, name="target", min_points=2)
+    target = as_cloud(target, name="target", min_points=2).detach()
     if target.dim() not in (2, 3):
         raise InputDataError(
             f"target must have shape `N x 3` or `B x N x 3`; got {tuple(target.shape)}."

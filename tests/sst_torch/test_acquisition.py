@@ -322,7 +322,7 @@ def test_warm_started_collection_resumes_exactly(tmp_path: Path) -> None:
         other = dataclasses.replace(kw["config"], cost_model=CostModelConfig(kernel="rbf"))
         with pytest.raises(ConfigError, match=r"cost_model.kernel: 'product' in the dataset, 'rbf' given"):
             collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **{**kw, "config": other})
-        with pytest.raises(ConfigError, match="theta: the objects' latents differ"):
+        with pytest.raises(ConfigError, match=r"theta: the objects' latents differ .*pass the one it was collected in"):
             collect(runner=runner, output=tmp_path / "whole.pt", resume=True, **{**kw, "thetas": kw["thetas"] + 0.01})
         # a saved model fitted with other settings is not reused: a warning, and a fit from the data
         rbf = CostModel(psi_bounds=PSI_BOUNDS, theta_bounds=kw["theta_bounds"], config=CostModelConfig(kernel="rbf"))

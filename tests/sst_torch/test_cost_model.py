@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from gpytorch.kernels import RBFKernel
+from gpytorch.kernels import RBFKernel, ScaleKernel
 
 from sst_torch.cost_model import (
     CostModel,
@@ -104,7 +104,7 @@ def test_predict_is_botorchs_posterior_marginals(settings: dict, tmp_path: Path)
 def test_predict_with_a_custom_likelihood_and_kernel_matches_the_posterior(sparse: bool) -> None:
     # a custom likelihood goes through the marginal path; a sparse (SGPR) kernel brings
     # its own prediction strategy, which predict leaves to model.posterior
-    from gpytorch.kernels import InducingPointKernel, ScaleKernel
+    from gpytorch.kernels import InducingPointKernel
     from gpytorch.likelihoods import GaussianLikelihood
 
     theta, psi, cost = data(50, seed=5)
@@ -236,6 +236,23 @@ def test_nan_costs_are_dropped_with_warning_and_recorded() -> None:
     assert model.num_data == 18 and model.dropped_X.shape == (2, 8)
     torch.testing.assert_close(model.dropped_X[:, 2:], psi[[3, 7]])
     assert torch.isfinite(model.predict(theta, psi)[0]).all()
+
+
+def test_controls_far_outside_the_box_are_refused_and_nothing_is_lost() -> None:
+    theta, psi, cost = data(12)
+    model = CostModel(psi_bounds=PSI_BOUNDS).fit(theta, psi, cost)
+    before = model.predict(theta, psi)[0]
+    # controls in centimetres (the box is in metres): 100 times farther out
+    with pytest.raises(InputDataError, match=r"psi row 0 .* \(and 11 more\) lies more than the box's width outside "
+                                             r"psi_bounds .*scale centimetres by 0.01"):
+        model.fit(theta, psi * 100.0, cost)
+    with pytest.raises(InputDataError, match=r"psi row 1 "):
+        model.update(theta[:2], torch.stack([psi[0], psi[1] + 0.5]), cost[:2])
+    assert model.num_data == 12
+    torch.testing.assert_close(model.predict(theta, psi)[0], before, rtol=0, atol=0)
+    # up to a box width outside is accepted (a demonstration just outside the box, say)
+    model.update(theta[:1], (psi[:1] * 0 + PSI_BOUNDS[1] + 0.19), cost[:1])
+    assert model.num_data == 13
 
 
 def test_zero_points_raise_and_duplicates_are_fine() -> None:
@@ -386,6 +403,21 @@ def test_save_load_roundtrip_weights_only(tmp_path: Path) -> None:
         CostModel.load(path, covar_module=RBFKernel(ard_num_dims=8)).predict(theta, psi)[0],
         custom.predict(theta, psi)[0],
     )
+    with pytest.raises(InputDataError, match=r"parameters do not fit the model rebuilt .*pass the covar_module"):
+        CostModel.load(path, covar_module=ScaleKernel(RBFKernel(ard_num_dims=8)))  # (another structure)
+    model.save(path)
+    with pytest.raises(InputDataError, match=r"configured kernel \(kernel='rbf'\), not a custom one; load it without "
+                                             r"covar_module"):
+        CostModel.load(path, covar_module=RBFKernel(ard_num_dims=8))
+    # a damaged file, and one from a version with other settings, are named as such
+    state = torch.load(path, weights_only=True)
+    torch.save({k: v for k, v in state.items() if k != "custom_kernel"}, tmp_path / "damaged.pt")
+    with pytest.raises(InputDataError, match=r"damaged \(it lacks \['custom_kernel'\]\); save it again"):
+        CostModel.load(tmp_path / "damaged.pt")
+    torch.save({**state, "config": {**state["config"], "warp_outcome": True}}, tmp_path / "newer.pt")
+    with pytest.raises(InputDataError,
+                       match=r"settings \['warp_outcome'\] that this version of sst_torch does not know"):
+        CostModel.load(tmp_path / "newer.pt")
 
 
 def test_control_nu_sets_the_control_factor_and_survives_save_and_load(tmp_path: Path) -> None:

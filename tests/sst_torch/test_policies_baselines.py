@@ -177,6 +177,25 @@ def test_fsst_acts_on_standardised_features(fsst):
         enc.encode({"height": 0.1})
 
 
+def test_feature_encoder_and_fsst_name_bad_arguments(fsst):
+    feats, enc, model = fsst
+    with pytest.raises(InputDataError,
+                       match=r"names must be a list of feature names; got the string 'height': pass \['height'\]"):
+        FeatureEncoder("height", feats)
+    with pytest.raises(InputDataError, match=r"one mapping per object .*pass \[features\] for one object"):
+        FeatureEncoder(["height"], feats[0])
+    with pytest.raises(InputDataError, match=r"features must be numbers .*\{'height': '10cm'\}"):
+        FeatureEncoder(["height"], [{"height": "10cm"}])
+    with pytest.raises(InputDataError, match=r"an object's features must be a mapping .*got list"):
+        enc.encode([0.1, 0.05])
+    with pytest.raises(InputDataError, match=r"features must be a FeatureEncoder; got list"):
+        FSSTPolicy(features=["height", "width"], cost_model=model)
+    with pytest.raises(InputDataError, match=r"shape_space must be a ShapeSpace; got str 'space.pt'"):
+        WarpPolicy(shape_space="space.pt", demonstrations=torch.zeros(1, 6))
+    with pytest.raises(InputDataError, match=r"shape_space must be a ShapeSpace; got str 'space.pt'"):
+        RegressPolicy(shape_space="space.pt", theta=torch.zeros(1, 2), psi=torch.zeros(1, 6))
+
+
 def test_fsst_latent_propose_save_and_load(fsst, tmp_path: Path):
     feats, enc, model = fsst
     policy = FSSTPolicy(features=enc, cost_model=model, config=SSTPolicyConfig(n_samples=512, seed=3))
@@ -196,7 +215,8 @@ def test_fsst_latent_propose_save_and_load(fsst, tmp_path: Path):
     assert loaded.config == policy.config and loaded.features.names == enc.names
     torch.testing.assert_close(loaded.latent(obj), policy.latent(obj))
     torch.testing.assert_close(loaded.act_features(obj), policy.act_features(obj))
-    with pytest.raises(InputDataError, match="not a saved SSTPolicy"):
+    with pytest.raises(InputDataError, match=r"not a saved SSTPolicy .*it holds a saved FSSTPolicy: load it with "
+                                             r"FSSTPolicy.load"):
         SSTPolicy.load(path)
 
 

@@ -161,6 +161,17 @@ def test_save_load_one_file(trained: tuple[ShapeSpace, CostModel], tmp_path: Pat
     loaded = SSTPolicy.load(path)
     assert loaded.config == policy.config
     torch.testing.assert_close(loaded.psi_bounds, policy.psi_bounds)
+    from gpytorch.kernels import RBFKernel
+
+    with pytest.raises(InputDataError,
+                       match=r"saved with its configured kernel \(kernel='product'\).*without covar_module"):
+        SSTPolicy.load(path, covar_module=RBFKernel())
+    state = torch.load(path, weights_only=True)
+    del state["cost_model"]
+    torch.save(state, tmp_path / "damaged.pt")
+    with pytest.raises(InputDataError,
+                       match=r"damaged.pt: the saved SSTPolicy is damaged \(it lacks \['cost_model'\]\)"):
+        SSTPolicy.load(tmp_path / "damaged.pt")
     obs = cloud(HELD_OUT, seed=3)
     torch.testing.assert_close(loaded.act(obs), policy.act(obs))
 
@@ -178,6 +189,8 @@ def test_save_load_with_a_custom_kernel(trained: tuple[ShapeSpace, CostModel], t
     policy.save(path)
     with pytest.raises(InputDataError, match=r"custom kernel.*SSTPolicy.load takes covar_module="):
         SSTPolicy.load(path)
+    with pytest.raises(InputDataError, match=r"parameters do not fit .*pass the covar_module"):
+        SSTPolicy.load(path, covar_module=ScaleKernel(RBFKernel(ard_num_dims=3)))  # (another structure)
     loaded = SSTPolicy.load(path, covar_module=ScaleKernel(RBFKernel(ard_num_dims=8)))
     obs = cloud(HELD_OUT, seed=3)
     torch.testing.assert_close(loaded.act(obs), policy.act(obs))
@@ -199,6 +212,13 @@ def test_bad_settings_raise(trained: tuple[ShapeSpace, CostModel]) -> None:
         SSTPolicy(shape_space=space, cost_model=model, psi_bounds=PSI_BOUNDS[:, :5])
     with pytest.raises(InputDataError, match="fitted"):
         SSTPolicy(shape_space=space, cost_model=CostModel(psi_bounds=PSI_BOUNDS))
+    # arguments of the wrong type are named where they are passed, not at the first act()
+    with pytest.raises(ConfigError, match=r"config must be a SSTPolicyConfig; got dict \{'kappa': 0.5\}.*\(\*\*d\)"):
+        SSTPolicy(shape_space=space, cost_model=model, config={"kappa": 0.5})
+    with pytest.raises(InputDataError, match=r"cost_model must be a CostModel; got str '/tmp/cm.pt'.*CostModel.load"):
+        SSTPolicy(shape_space=space, cost_model="/tmp/cm.pt")
+    with pytest.raises(InputDataError, match=r"shape_space must be a ShapeSpace; got str 'x'.*ShapeSpace.load"):
+        SSTPolicy(shape_space="x", cost_model=model)
 
 
 def test_psi_bounds_must_lie_inside_the_cost_models(trained: tuple[ShapeSpace, CostModel]) -> None:

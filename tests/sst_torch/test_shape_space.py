@@ -391,3 +391,39 @@ def test_bad_config_raises(cls, kwargs):
     got = f"({re.escape(repr(value))}|{re.escape(str(value))})"
     with pytest.raises(ConfigError, match=rf"^{cls.__name__}\.{field} .*got {got}"):
         cls(**kwargs)
+
+
+def test_fit_refuses_a_training_cloud_in_other_units_before_any_registration(monkeypatch):
+    import sst_torch.shape_space as shape_space
+
+    def never(*args, **kwargs):
+        raise AssertionError("registered a cloud before the units were checked")
+
+    monkeypatch.setattr(shape_space, "register_all", never)
+    # one cloud of six in millimetres: PCA would have spent its first component on it
+    for bad, name in [(CLOUDS[5] * 1000.0, "millimetres"), (CLOUDS[5] + torch.tensor([0.0, 3.0, 0.0]), "frame")]:
+        with pytest.raises(InputDataError, match=r"clouds\[5\] lies .* the training clouds must share their units"):
+            ShapeSpace.fit([*CLOUDS[:5], bad], canonical=0, config=ShapeSpaceConfig(n_components=2))
+
+
+def test_fit_names_a_config_or_encoder_of_the_wrong_type():
+    with pytest.raises(ConfigError, match=r"config must be a ShapeSpaceConfig; got dict .*ShapeSpaceConfig\(\*\*d\)"):
+        ShapeSpace.fit(CLOUDS[:4], config={"n_components": 2})
+    with pytest.raises(ConfigError, match=r"encoder must be a ShapeEncoder; got str 'autoencoder'.*"
+                                          r"config=ShapeSpaceConfig\(encoder='autoencoder'\)"):
+        ShapeSpace.fit(CLOUDS[:4], encoder="autoencoder")
+
+
+def test_a_cloud_that_requires_grad_is_encoded_as_its_values(space):
+    cloud = CLOUDS[4].clone().requires_grad_()
+    fit = LatentFitConfig(n_restarts=1, n_steps=3)
+    torch.testing.assert_close(space.encode(cloud), space.encode(CLOUDS[4]), rtol=0, atol=0)
+    torch.testing.assert_close(space.encode(cloud, partial=True, fit=fit),
+                               space.encode(CLOUDS[4], partial=True, fit=fit), rtol=0, atol=0)
+    assert cloud.grad is None  # (the latent fit's gradients are the latents', not the caller's cloud's)
+
+
+def test_a_path_given_as_a_cloud_is_named(space):
+    for call in (lambda: space.encode("cup.npy"), lambda: space.encode("cup.npy", target_mask=torch.ones(3).bool())):
+        with pytest.raises(InputDataError, match=r"must be a tensor or array .*got str 'cup.npy' \(load the file"):
+            call()
