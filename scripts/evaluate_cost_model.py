@@ -127,7 +127,7 @@ class Args(AcquisitionArgs, CostModelArgs):
     """The runner's result cache (reruns skip finished simulations)."""
     compare: str = "all"
     """Comma-separated cost-model settings compared in kernels_leave_one_object_out and kernels_on_random_controls
-    (product, product_nu1.5, product_nu0.5, shared, rbf), or "all"."""
+    (product, product_nu1.5, product_nu0.5, product_shift, shared, rbf), or "all"."""
     quick: bool = False
     """A tiny run: 5 iterations, 20 random controls, budget 5."""
     no_progress: bool = False
