@@ -357,8 +357,17 @@ def check_output_paths(
             an existing file, or lies under one.
     """
 
+    from sst_torch.atomic import unwritable_folder
+
     def file_above(path: Path) -> Path | None:
         return next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+
+    def unwritable(flag: str, value: str, folder: Path | None) -> None:
+        if folder is not None:
+            raise SystemExit(
+                f"--{flag} {value}: no file can be created in {folder} (permissions, or a read-only file system); "
+                "choose another path."
+            )
 
     for flag, value in (files or {}).items():
         if value is None:
@@ -368,6 +377,7 @@ def check_output_paths(
             raise SystemExit(f"--{flag} {value} is a folder; give a file path, e.g. {path / 'results.json'}.")
         if (above := file_above(path)) is not None:
             raise SystemExit(f"--{flag} {value}: {above} is a file, not a folder; choose another path.")
+        unwritable(flag, value, unwritable_folder(path))
     for flag, value in (folders or {}).items():
         if value is None:
             continue
@@ -376,3 +386,4 @@ def check_output_paths(
             raise SystemExit(f"--{flag} {value} is a file; give a folder (it is created if missing).")
         if (above := file_above(path)) is not None:
             raise SystemExit(f"--{flag} {value}: {above} is a file, not a folder; choose another path.")
+        unwritable(flag, value, unwritable_folder(path, inside=True))

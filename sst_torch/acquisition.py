@@ -18,7 +18,7 @@ import math
 import pickle
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -32,7 +32,7 @@ from botorch.sampling import SobolQMCNormalSampler
 from botorch.utils.sampling import draw_sobol_samples
 from torch import Tensor
 
-from sst_torch.atomic import atomic_torch_save, load_torch_file
+from sst_torch.atomic import atomic_torch_save, load_torch_file, unwritable_folder
 from sst_torch.config_values import check_choices, check_seed, normalise_numbers
 from sst_torch.cost_model import PSI_DIM, CostModel, CostModelConfig, _as_bounds, check_inside_bounds
 from sst_torch.errors import ConfigError, DroppedDataWarning, ImputedDataWarning, InputDataError
@@ -271,6 +271,23 @@ class Dataset:
     def __post_init__(self) -> None:
         # rows of datasets saved before the flag existed count as not anomalous
         self.anomaly = list(self.anomaly) + [False] * (len(self.objects) - len(self.anomaly))
+        self._check_rows()
+
+    def _check_rows(self) -> None:
+        """Refuse columns of different lengths (one entry per row in each)."""
+        n = len(self.objects)
+        lengths = {
+            "theta": self.theta.shape[0],
+            "psi": self.psi.shape[0], "cost": self.cost.shape[0], "seeds": len(self.seeds),
+            "source": len(self.source), "rounds": len(self.rounds), "errors": len(self.errors),
+            "anomaly": len(self.anomaly),
+        }
+        off = {name: count for name, count in lengths.items() if count != n}
+        if off:
+            raise InputDataError(
+                f"the dataset's columns disagree: objects has {n} rows, but {off}; a dataset holds one entry "
+                "per row in each column (a damaged file: load the original, or collect it again)."
+            )
 
     def __len__(self) -> int:
         return len(self.objects)
@@ -300,8 +317,24 @@ class Dataset:
         round_index: int,
     ) -> None:
         """Add one batch of executions (one row per result)."""
-        theta = torch.as_tensor(theta, dtype=DTYPE).reshape(len(results), -1)
-        psi = torch.as_tensor(psi, dtype=DTYPE).reshape(len(results), PSI_DIM)
+        counts = {"objects": len(objects), "seeds": len(seeds)}
+        if any(c != len(results) for c in counts.values()):
+            raise InputDataError(
+                f"append: {counts} for {len(results)} results; give one object and one seed per result."
+            )
+        try:
+            theta = torch.as_tensor(theta, dtype=DTYPE).reshape(len(results), -1)
+            psi = torch.as_tensor(psi, dtype=DTYPE).reshape(len(results), PSI_DIM)
+        except RuntimeError:
+            raise InputDataError(
+                f"append: theta {tuple(torch.as_tensor(theta).shape)} and psi {tuple(torch.as_tensor(psi).shape)} "
+                f"must hold one `k` latent and one `6` control per result ({len(results)})."
+            ) from None
+        if len(self) and theta.shape[1] != self.theta.shape[1]:
+            raise InputDataError(
+                f"append: {theta.shape[1]}-d latents, but the dataset holds {self.theta.shape[1]}-d ones; encode "
+                "with the dataset's shape space."
+            )
         cost = torch.tensor([r.cost for r in results], dtype=DTYPE)
         self.theta = theta if len(self) == 0 else torch.cat([self.theta, theta])
         self.psi = torch.cat([self.psi, psi])
@@ -375,9 +408,24 @@ class Dataset:
     def load(cls, path: str | PathLike[str]) -> Dataset:
         """Load a dataset written by :meth:`save` (on the CPU)."""
         state = load_torch_file(path, what="a saved SST dataset", writer="Dataset.save")
-        if not isinstance(state, dict) or state.pop("format", None) != _FORMAT:
+        found = state.pop("format", None) if isinstance(state, dict) else None
+        if isinstance(found, str) and found.startswith("sst_torch.Dataset/") and found != _FORMAT:
+            raise InputDataError(
+                f"{path} is a saved SST dataset of format {found!r}, which this version of sst_torch does not read "
+                f"(it reads {_FORMAT!r}); load it with the version that saved it."
+            )
+        if found != _FORMAT:
             raise InputDataError(f"{path} is not a saved SST dataset (format {_FORMAT!r}).")
-        return cls(**state)
+        unknown = sorted(set(state) - {f.name for f in fields(cls)})
+        if unknown:
+            raise InputDataError(
+                f"{path} holds fields {unknown} that this version of sst_torch does not know; load it with the "
+                "version that saved it."
+            )
+        try:
+            return cls(**state)
+        except InputDataError as exc:
+            raise InputDataError(f"{path}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -511,6 +559,17 @@ def _same_numbers(a: Any, b: Any) -> bool:
     return ta.shape == tb.shape and torch.allclose(ta, tb, rtol=1e-9, atol=1e-12)
 
 
+def _object_names(objects: Sequence[str], *, empty: str) -> list[str]:
+    """``objects`` as a list of names: a bare string (a sequence of one-letter names) and
+    an empty list are refused, the latter with ``empty`` as what to give instead."""
+    if isinstance(objects, str):
+        raise InputDataError(f"objects must be a list of names; got the string {objects!r}: pass [{objects!r}].")
+    names = list(objects)
+    if not names:
+        raise InputDataError(f"objects is empty; give {empty}.")
+    return names
+
+
 def _check_resumable(
     data: Dataset, path: Path, config: CollectionConfig, objects: Sequence[str], thetas: Tensor, inputs: Mapping[str, Any]
 ) -> None:
@@ -607,6 +666,7 @@ def collect(
         The dataset and the cost model fitted on all of it.
     """
     thetas = torch.as_tensor(thetas, dtype=DTYPE, device="cpu")  # (a shape space's CUDA latents too)
+    objects = _object_names(objects, empty="the objects to collect on")
     if thetas.dim() != 2 or thetas.shape[0] != len(objects) or len(objects) == 0:
         raise InputDataError(
             f"thetas must be `n_objects x k` with n_objects={len(objects)} >= 1; got {tuple(thetas.shape)}."
@@ -650,6 +710,11 @@ def collect(
         raise ConfigError(
             f"{out_path} exists; pass resume=True "
             "(--resume) to continue it, overwrite=True (--overwrite) to replace it, or another output."
+        )
+    if out_path is not None and (folder := unwritable_folder(out_path)) is not None:
+        raise ConfigError(
+            f"output {out_path}: no file can be created in {folder} (permissions, or a read-only file system); "
+            "choose another output."
         )
     if resume and out_path is not None and out_path.exists():
         data = Dataset.load(out_path)
@@ -1005,7 +1070,7 @@ def read_task(
     try:
         u = env.unwrapped
         catalogue = tuple(str(o) for o in getattr(u, "objects"))
-        names = list(catalogue if objects is None else objects)
+        names = list(catalogue if objects is None else _object_names(objects, empty="None for the whole catalogue"))
         unknown = [n for n in names if n not in catalogue]
         if unknown:
             raise InputDataError(f"Unknown objects {unknown} for {env_id}; the catalogue is {list(catalogue)}.")

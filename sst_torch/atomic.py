@@ -18,7 +18,9 @@ from pathlib import Path
 
 from .errors import InputDataError
 
-__all__ = ["atomic_json_dump", "atomic_torch_save", "atomic_write_bytes", "finite_or_null", "load_torch_file"]
+__all__ = [
+    "atomic_json_dump", "atomic_torch_save", "atomic_write_bytes", "finite_or_null", "load_torch_file", "unwritable_folder",
+]
 
 
 def _umask() -> int:
@@ -147,3 +149,20 @@ def load_torch_file(path: str | os.PathLike[str], *, what: str, writer: str) -> 
             f"{path} is not {what}: torch.load could not read it ({type(exc).__name__}: {detail}). "
             f"It may be truncated or another kind of file; write it with {writer}."
         ) from exc
+
+
+def unwritable_folder(path: str | os.PathLike[str], *, inside: bool = False) -> Path | None:
+    """The folder that keeps this process from writing ``path``, or None.
+
+    That is the nearest existing folder above ``path`` (``path`` itself too, with
+    ``inside``: a folder to write into) where no file can be created: no write or search
+    permission, or a read-only file system. None where it can, and where a file, not a
+    folder, lies above ``path`` (a different error, which the writer names). Checked
+    before hours of work, so that they are not lost at the first save."""
+    target = Path(path).absolute()
+    for folder in ([target] if inside else []) + list(target.parents):
+        if folder.exists():
+            if not folder.is_dir() or os.access(folder, os.W_OK | os.X_OK):
+                return None
+            return folder
+    return None

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -33,7 +35,7 @@ def test_inherited_cost_model_flags_parse_and_come_after_the_scripts_own(script_
         cli.parse_dataclass_args(Args, "demo", ["--prior-mean", "best"]).cost_model_config()
 
 
-def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, tmp_path) -> None:
+def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, tmp_path, monkeypatch) -> None:
     cli = script_module("_cli")
     a_file = tmp_path / "taken.json"
     a_file.write_text("{}")
@@ -49,6 +51,21 @@ def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, 
         with pytest.raises(SystemExit, match=message):
             cli.check_output_paths(**kwargs)
     assert a_file.read_text() == "{}"
+    # a folder where no file can be created (it was found at the first save, after the work)
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        if os.access(locked, os.W_OK):  # (root ignores the permission bits: the check is os.access's)
+            real = os.access
+            monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != locked and real(p, mode))
+        for kwargs, message in [({"files": {"json": str(locked / "sub" / "r.json")}}, "--json .*r.json: no file can be "
+                                                                                       "created in .*locked"),
+                                ({"folders": {"out": str(locked)}}, "--out .*locked: no file can be created in .*locked")]:
+            with pytest.raises(SystemExit, match=message):
+                cli.check_output_paths(**kwargs)
+    finally:
+        locked.chmod(0o755)
 
 
 @pytest.mark.parametrize(

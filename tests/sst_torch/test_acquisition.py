@@ -541,3 +541,71 @@ def test_overwrite_removes_the_old_datasets_model_when_it_replaces_the_dataset(t
             collect(runner=runner, config=cfg(raise_above_x=-1e9), overwrite=True, **kw)
     assert len(Dataset.load(kw["output"])) == 4
     assert not model_checkpoint_path(kw["output"]).exists()
+
+
+def _results(*costs: float) -> list[JobResult]:
+    return [JobResult(key=f"k{i}", cost=c, info={}, error=None) for i, c in enumerate(costs)]
+
+
+def test_a_dataset_refuses_rows_that_do_not_line_up(tmp_path: Path) -> None:
+    data = Dataset()
+    data.append(objects=["cup_a", "cup_c"], theta=torch.zeros(2, 2), psi=torch.zeros(2, 6), results=_results(0.1, 0.2),
+                seeds=[1, 2], source="demo", round_index=0)
+    before = (len(data), data.cost.clone())
+    for kw, message in [
+        ({"objects": ["cup_a"]}, r"append: \{'objects': 1, 'seeds': 2\} for 2 results; give one object and one seed"),
+        ({"seeds": []}, r"append: \{'objects': 2, 'seeds': 0\} for 2 results"),
+        ({"psi": torch.zeros(2, 5)}, r"append: theta \(2, 2\) and psi \(2, 5\) must hold one `k` latent and one `6`"),
+        ({"theta": torch.zeros(2, 3)}, r"append: 3-d latents, but the dataset holds 2-d ones"),
+    ]:
+        args = dict(objects=["cup_a", "cup_c"], theta=torch.zeros(2, 2), psi=torch.zeros(2, 6), results=_results(0.3, 0.4),
+                    seeds=[3, 4], source="ucb", round_index=1) | kw
+        with pytest.raises(InputDataError, match=message):
+            data.append(**args)
+    assert (len(data), data.cost.tolist()) == (before[0], before[1].tolist())  # nothing half-appended
+    path = tmp_path / "data.pt"
+    data.save(path)
+    state = torch.load(path, weights_only=True)
+    damaged = {**state, "cost": state["cost"][:1]}
+    for name, value, message in [
+        ("cut.pt", damaged, r"cut.pt: the dataset's columns disagree: objects has 2 rows, but \{'cost': 1\}"),
+        ("newer.pt", {**state, "format": "sst_torch.Dataset/2"},
+         r"newer.pt is a saved SST dataset of format 'sst_torch.Dataset/2', which this version .* does not read"),
+        ("extra.pt", {**state, "weights": [1.0, 2.0]}, r"extra.pt holds fields \['weights'\] that this version"),
+    ]:
+        torch.save(value, tmp_path / name)
+        with pytest.raises(InputDataError, match=message):
+            Dataset.load(tmp_path / name)
+
+
+def test_collect_names_bad_object_lists_and_an_output_it_cannot_write(tmp_path: Path, monkeypatch) -> None:
+    import os
+
+    from sst_torch.acquisition import read_task
+    from sst_torch.atomic import unwritable_folder
+
+    kw = two_cups()
+    config = CollectionConfig(env_id=ENV_ID, iterations=1, seed=1, acquisition=FAST, env_module="sst_toy_env")
+    with Runner(RunnerConfig(n_workers=1, progress=False)) as runner:
+        with pytest.raises(InputDataError, match=r"objects must be a list of names; got the string 'cup_a': pass \['cup_a'\]"):
+            collect(runner=runner, config=config, **{**kw, "objects": "cup_a", "thetas": kw["thetas"][:1]})
+        with pytest.raises(InputDataError, match=r"objects must be a list of names; got the string 'cup_a'"):
+            read_task(ENV_ID, env_module="sst_toy_env", objects="cup_a")
+        with pytest.raises(InputDataError, match=r"objects is empty; give None for the whole catalogue"):
+            read_task(ENV_ID, env_module="sst_toy_env", objects=[])
+        # an output folder it cannot write in is named before any simulation (it was found at the first save)
+        locked = tmp_path / "locked"
+        locked.mkdir()
+        locked.chmod(0o555)
+        if os.access(locked, os.W_OK):  # (root ignores the permission bits: the check is os.access's)
+            real = os.access
+            monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != locked and real(p, mode))
+        assert unwritable_folder(locked / "runs" / "data.pt") == locked
+        assert unwritable_folder(locked, inside=True) == locked and unwritable_folder(locked / "x.pt") == locked
+        assert unwritable_folder(tmp_path / "data.pt") is None
+        with pytest.raises(ConfigError, match=r"output .*data.pt: no file can be created in .*locked"):
+            collect(runner=runner, config=config, output=locked / "runs" / "data.pt", **kw)
+        assert runner.n_executed == 0
+    (tmp_path / "notes.txt").write_text("a file")
+    assert unwritable_folder(tmp_path / "notes.txt" / "data.pt") is None  # (a file above: the writer names that)
+    locked.chmod(0o755)
