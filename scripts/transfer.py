@@ -74,7 +74,9 @@ class Args:
     """The catalogue object to transfer to (a policy object of the dataset is allowed, and marked)."""
     mesh: str | None = None
     """Or your own object: an OBJ, STL or PLY file, in the frame of the env's objects (a cup: base
-    centred on the origin, opening up +z; a spatula: see sst/Scoop-v1); named by the file's stem."""
+    centred on the origin, opening up +z; a spatula: see sst/Scoop-v1); named by the file's stem, or --mesh-name."""
+    mesh_name: str | None = None
+    """--mesh's object name (default: the file's stem); it must differ from the objects the collection holds."""
     mesh_scale: float | None = None
     """--mesh's factor to metres (0.001 for a file in millimetres; default 1, a file in metres)."""
     task: str = "pour"
@@ -149,6 +151,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
                          f"got --object {args.object!r} and --mesh {args.mesh!r}")
     if args.mesh_scale is not None and not args.mesh:
         raise SystemExit(f"--mesh-scale applies to --mesh only; got --mesh-scale {args.mesh_scale} "
+                         f"with --object {args.object}")
+    if args.mesh_name is not None and not args.mesh:
+        raise SystemExit(f"--mesh-name applies to --mesh only; got --mesh-name {args.mesh_name!r} "
                          f"with --object {args.object}")
     if args.mesh_scale is not None and not (math.isfinite(args.mesh_scale) and args.mesh_scale > 0):
         raise SystemExit(f"--mesh-scale must be a positive number (the factor to metres); got {args.mesh_scale}")
@@ -258,7 +263,7 @@ def mesh_spec_of(args: Args) -> dict:
     from envs.objects import mesh_spec
 
     try:
-        return mesh_spec(args.mesh, scale=1.0 if args.mesh_scale is None else args.mesh_scale)
+        return mesh_spec(args.mesh, scale=1.0 if args.mesh_scale is None else args.mesh_scale, name=args.mesh_name)
     except MeshError as exc:
         raise _mesh_error(exc) from None
 
@@ -402,6 +407,12 @@ def main(argv: list[str] | None = None) -> dict:
     started = provenance()  # (the code and machine this run starts on)
     env_id = task_env_id(args.task)
     data, space, model = load_collection(args.dataset, env_id, args.shape_space)
+    if args.mesh and (mesh_name := mesh_spec_of(args)["name"]) in set(data.objects):
+        # (its rows, and an adaptation's trials on it, would mix with that object's under one name)
+        raise SystemExit(
+            f"--mesh {args.mesh} is named {mesh_name!r}, as an object of --dataset {args.dataset}; "
+            "give it another name with --mesh-name."
+        )
 
     from sst_torch.policies import SSTPolicy, SSTPolicyConfig
     from sst_torch.runner import Job, Runner, RunnerConfig

@@ -236,7 +236,8 @@ _REPAIRS = (
         "is_watertight", _close,
         "is not watertight and could not be repaired (open boundaries remain after merging "
         "vertices and filling holes); close it in a mesh editor, e.g. with a 'make manifold' "
-        "or 'fill holes' tool",
+        "or 'fill holes' tool, but give a cup or spatula modelled as one surface a wall "
+        "thickness (e.g. a 'solidify' modifier) instead: filling a cup's opening closes its cavity",
     ),
     (
         "is_winding_consistent", _rewind,

@@ -258,8 +258,13 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     brick = tmp_path / "brick.stl"
     trimesh.creation.box(extents=[0.06, 0.06, 0.06], transform=trimesh.transformations.translation_matrix([0, 0, 0.03])
                          ).export(brick)
+    taken = tmp_path / f"{Dataset.load(source).objects[0]}.stl"  # (named as a policy cup)
+    taken.write_bytes(mesh.read_bytes())
     cases = [
         (["--dataset", str(source), "--object", "cup_tulip", "--mesh", str(mesh)], "give one of --object"),
+        (["--dataset", str(source), "--mesh", str(taken), "--mesh-scale", "0.001"],
+         f"is named {taken.stem!r}, as an object of --dataset"),
+        (["--dataset", str(source), "--object", "cup_tulip", "--mesh-name", "x"], "--mesh-name applies to --mesh only"),
         (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0"], "--mesh-scale must be a positive number"),
         (["--dataset", str(source), "--mesh", str(tmp_path / "none.stl")], "--mesh: mesh file"),
         (["--dataset", str(source), "--mesh", str(mesh)], "pass --mesh-scale 0.001 if it is in millimetres"),
