@@ -352,9 +352,11 @@ def check_output_paths(
 
     Args:
         files: ``{flag: path}`` of files the script will write (``None``: not asked
-            for): refused if the path is a folder, or lies under an existing file.
+            for): refused if the path is a folder, lies under an existing file, or under
+            a folder where no file can be created (permissions, a read-only file system).
         folders: ``{flag: path}`` of folders it will write into: refused if the path is
-            an existing file, or lies under one.
+            an existing file, or lies under one (a read-only one is not refused: a cache
+            folder whose every job is cached is only read).
     """
 
     from sst_torch.atomic import unwritable_folder
@@ -386,4 +388,3 @@ def check_output_paths(
             raise SystemExit(f"--{flag} {value} is a file; give a folder (it is created if missing).")
         if (above := file_above(path)) is not None:
             raise SystemExit(f"--{flag} {value}: {above} is a file, not a folder; choose another path.")
-        unwritable(flag, value, unwritable_folder(path, inside=True))

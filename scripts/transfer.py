@@ -155,6 +155,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if args.mesh_name is not None and not args.mesh:
         raise SystemExit(f"--mesh-name applies to --mesh only; got --mesh-name {args.mesh_name!r} "
                          f"with --object {args.object}")
+    if args.mesh_name is not None and not args.mesh_name.strip():
+        raise SystemExit("--mesh-name must not be empty; give a name, or leave it out for the file's stem.")
     if args.mesh_scale is not None and not (math.isfinite(args.mesh_scale) and args.mesh_scale > 0):
         raise SystemExit(f"--mesh-scale must be a positive number (the factor to metres); got {args.mesh_scale}")
     if args.mesh:
@@ -255,6 +257,15 @@ def load_collection(path: str, env_id: str, shape_space: str | None = None):
 def _mesh_error(exc: Exception) -> SystemExit:
     """A mesh's error for the command line: the library's ``scale=`` is ``--mesh-scale``."""
     return SystemExit(f"--mesh: {str(exc).replace('scale=', '--mesh-scale ')}")
+
+
+def taken_names(data) -> set[str]:
+    """The names a user mesh may not take: the catalogue's (cups and spatulas, retired ones
+    too) and the collection's policy objects. An adapted collection's trials on a mesh of
+    the same name are the mesh's own (read back with --dataset), so they do not count."""
+    from envs.objects import CUPS, RETIRED_SPATULAS, SPATULAS
+
+    return {*CUPS, *SPATULAS, *RETIRED_SPATULAS, *data.policy_objects}
 
 
 def mesh_spec_of(args: Args) -> dict:
@@ -407,11 +418,11 @@ def main(argv: list[str] | None = None) -> dict:
     started = provenance()  # (the code and machine this run starts on)
     env_id = task_env_id(args.task)
     data, space, model = load_collection(args.dataset, env_id, args.shape_space)
-    if args.mesh and (mesh_name := mesh_spec_of(args)["name"]) in set(data.objects):
-        # (its rows, and an adaptation's trials on it, would mix with that object's under one name)
+    if args.mesh and (mesh_name := mesh_spec_of(args)["name"]) in taken_names(data):
+        # (its trials would mix with that object's rows under one name)
         raise SystemExit(
-            f"--mesh {args.mesh} is named {mesh_name!r}, as an object of --dataset {args.dataset}; "
-            "give it another name with --mesh-name."
+            f"--mesh {args.mesh} is named {mesh_name!r}, as a catalogue object or a policy object of --dataset "
+            f"{args.dataset}; give it another name with --mesh-name."
         )
 
     from sst_torch.policies import SSTPolicy, SSTPolicyConfig

@@ -286,7 +286,7 @@ class Dataset:
         if off:
             raise InputDataError(
                 f"the dataset's columns disagree: objects has {n} rows, but {off}; a dataset holds one entry "
-                "per row in each column (a damaged file: load the original, or collect it again)."
+                "per row in each column (for a damaged file: load the original, or collect it again)."
             )
 
     def __len__(self) -> int:

@@ -159,7 +159,7 @@ def unwritable_folder(path: str | os.PathLike[str], *, inside: bool = False) -> 
     permission, or a read-only file system. None where it can, and where a file, not a
     folder, lies above ``path`` (a different error, which the writer names). Checked
     before hours of work, so that they are not lost at the first save."""
-    target = Path(path).absolute()
+    target = Path(os.path.abspath(path))  # (".." collapsed, as the writer's mkdir would see it)
     for folder in ([target] if inside else []) + list(target.parents):
         if folder.exists():
             if not folder.is_dir() or os.access(folder, os.W_OK | os.X_OK):

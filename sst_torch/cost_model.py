@@ -578,8 +578,9 @@ class CostModel:
         if far.numel():
             i = int(far[0])
             raise InputDataError(
-                f"psi row {i} {[round(v, 4) for v in psi[i].tolist()]} (and {far.numel() - 1} more) lies more than "
-                f"the box's width outside psi_bounds {[round(v, 4) for v in low.tolist()]} .. "
+                f"psi row {i} {[round(v, 4) for v in psi[i].tolist()]}"
+                + (f" (and {far.numel() - 1} more)" if far.numel() > 1 else "")
+                + f" lies more than the box's width outside psi_bounds {[round(v, 4) for v in low.tolist()]} .. "
                 f"{[round(v, 4) for v in high.tolist()]}: controls are metric, in metres in the object frame like "
                 "the bounds; scale centimetres by 0.01 and map normalised actions to metres first."
             )
@@ -604,7 +605,10 @@ class CostModel:
             ``self``.
 
         Raises:
-            InputDataError: If there are no finite costs, or the shapes disagree.
+            InputDataError: If there are no finite costs, the shapes disagree, or a
+                control lies more than the box's width outside :attr:`psi_bounds` (other
+                units than the bounds'; also refused by :meth:`update` and
+                :meth:`condition`, before anything is recorded).
         """
         X, cost = self._take_data(theta, psi, cost)
         model = self._build(X, cost)

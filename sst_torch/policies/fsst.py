@@ -179,5 +179,6 @@ class FSSTPolicy(SSTPolicy):
     ) -> FSSTPolicy:
         """Load a policy written by :meth:`save` (``torch.load(weights_only=True)``);
         ``covar_module`` and ``likelihood`` as in :meth:`SSTPolicy.load`."""
-        state, parts = _read_policy(path, _FORMAT, "FSSTPolicy", covar_module=covar_module, likelihood=likelihood)
+        state, parts = _read_policy(path, _FORMAT, "FSSTPolicy", part="features", covar_module=covar_module,
+                                     likelihood=likelihood)
         return cls(features=FeatureEncoder.from_state_dict(state["features"]), **parts)

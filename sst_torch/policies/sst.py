@@ -324,7 +324,8 @@ class SSTPolicy(Policy):
                 (a fresh instance of the same structure; its values are loaded).
             likelihood: Likewise for a custom likelihood.
         """
-        state, parts = _read_policy(path, _FORMAT, "SSTPolicy", covar_module=covar_module, likelihood=likelihood)
+        state, parts = _read_policy(path, _FORMAT, "SSTPolicy", part="shape_space", covar_module=covar_module,
+                                     likelihood=likelihood)
         return cls(shape_space=ShapeSpace.from_state_dict(state["shape_space"]), **parts)
 
 
@@ -382,22 +383,29 @@ def _read_policy(
     fmt: str,
     kind: str,
     *,
+    part: str,
     covar_module: Kernel | None = None,
     likelihood: Likelihood | None = None,
 ) -> tuple[dict, dict[str, object]]:
     """The saved state at ``path``, and the constructor arguments every policy shares
-    (the cost model rebuilt with ``covar_module`` and ``likelihood`` where it had custom ones)."""
+    (the cost model rebuilt with ``covar_module`` and ``likelihood`` where it had custom ones);
+    ``part`` is the key of the policy's own part (its shape space, FSST's features)."""
     state = load_torch_file(path, what=f"a saved {kind}", writer=f"{kind}.save")
     if not isinstance(state, dict) or state.get("format") != fmt:
         found = state.get("format") if isinstance(state, dict) else None
         # (every sst_torch file's format is "sst_torch.<class>/<version>")
         sst_file = isinstance(found, str) and found.startswith("sst_torch.")
         other = found[len("sst_torch."):].split("/")[0] if sst_file else None
+        if other == kind:
+            raise InputDataError(
+                f"{path} is a saved {kind} of format {found!r}, which this version of sst_torch does not read (it "
+                f"reads {fmt!r}); load it with the version that saved it."
+            )
         raise InputDataError(
             f"{path} is not a saved {kind} (format {fmt!r}); "
             + (f"it holds a saved {other}: load it with {other}.load." if other else f"found format {found!r}.")
         )
-    missing = sorted({"cost_model", "psi_bounds", "config"} - state.keys())
+    missing = sorted({"cost_model", "psi_bounds", "config", part} - state.keys())
     if missing:
         raise InputDataError(f"{path}: the saved {kind} is damaged (it lacks {missing}); save it again.")
     try:

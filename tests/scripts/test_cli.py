@@ -59,11 +59,9 @@ def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, 
         if os.access(locked, os.W_OK):  # (root ignores the permission bits: the check is os.access's)
             real = os.access
             monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != locked and real(p, mode))
-        for kwargs, message in [({"files": {"json": str(locked / "sub" / "r.json")}}, "--json .*r.json: no file can be "
-                                                                                       "created in .*locked"),
-                                ({"folders": {"out": str(locked)}}, "--out .*locked: no file can be created in .*locked")]:
-            with pytest.raises(SystemExit, match=message):
-                cli.check_output_paths(**kwargs)
+        with pytest.raises(SystemExit, match="--json .*r.json: no file can be created in .*locked"):
+            cli.check_output_paths(files={"json": str(locked / "sub" / "r.json")})
+        cli.check_output_paths(folders={"cache-dir": str(locked)})  # (a cache whose every job is cached is only read)
     finally:
         locked.chmod(0o755)
 

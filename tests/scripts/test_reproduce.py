@@ -16,7 +16,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_reproduce_quick_writes_every_output(tmp_path):
+def test_reproduce_quick_writes_every_output(tmp_path, run_script):
     out = tmp_path / "repro"
     summary_path = tmp_path / "scoop.json"
     subprocess.run(
@@ -121,7 +121,7 @@ def test_reproduce_quick_writes_every_output(tmp_path):
     variant_argv = [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick", "--warm-start",
                     "--no-progress", "--workers", "2", "--out", str(out), "--data-candidates", "64"]
     first_results = (out / "results.json").read_bytes()
-    proc = subprocess.run(variant_argv, capture_output=True, text=True, cwd=ROOT, timeout=120)
+    proc = run_script("reproduce", *variant_argv[2:])  # (refused before any work: in this process)
     assert proc.returncode != 0 and "holds a run with other settings (--data-candidates 0 -> 64)" in proc.stderr
     assert (out / "results.json").read_bytes() == first_results
     # Stopped in the Fig. 3 grid (its grid made to fail; reproduce imports warp_grid when

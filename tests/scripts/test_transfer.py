@@ -167,8 +167,8 @@ def test_transfer_scores_sst_on_a_novel_cup_and_saves_the_policy(tmp_path: Path,
         assert proc.returncode != 0 and message in proc.stderr, (argv, proc.stderr[-2000:])
 
 
-def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_script, quick_pour_collection,
-                                                            monkeypatch) -> None:
+def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_script, script_module,
+                                                            quick_pour_collection, monkeypatch) -> None:
     import gymnasium as gym
     import numpy as np
     import trimesh
@@ -227,6 +227,9 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     assert adapted.psi[-3:].tolist() == adaptation["psi"] and adapted.seeds[-3:] == adaptation["seeds"]
     assert adapted.config["collection"] == collection.config["collection"]
     assert [a["object"] for a in adapted.config["adaptations"]] == ["my_cup"]
+    # (read back with --dataset, the mesh keeps its name: its own trials do not take it)
+    names = script_module("transfer").taken_names(adapted)
+    assert "my_cup" not in names and {"cup_tulip", *collection.policy_objects} <= names
     assert CostModel.load(files["cost model"]).all_count == len(adapted)
     # --adapt-hyperparameters keep: the saved model is the collection's kernel, conditioned on the trials
     assert adaptation["config"]["hyperparameters"] == "keep"
@@ -263,8 +266,11 @@ def test_transfer_to_a_user_mesh_runs_it_through_the_runner(tmp_path: Path, run_
     cases = [
         (["--dataset", str(source), "--object", "cup_tulip", "--mesh", str(mesh)], "give one of --object"),
         (["--dataset", str(source), "--mesh", str(taken), "--mesh-scale", "0.001"],
-         f"is named {taken.stem!r}, as an object of --dataset"),
+         f"is named {taken.stem!r}, as a catalogue object or a policy object of --dataset"),
         (["--dataset", str(source), "--object", "cup_tulip", "--mesh-name", "x"], "--mesh-name applies to --mesh only"),
+        (["--dataset", str(source), "--mesh", str(mesh), "--mesh-name", " "], "--mesh-name must not be empty"),
+        (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0.001", "--mesh-name", "cup_tulip"],
+         "is named 'cup_tulip', as a catalogue object"),
         (["--dataset", str(source), "--mesh", str(mesh), "--mesh-scale", "0"], "--mesh-scale must be a positive number"),
         (["--dataset", str(source), "--mesh", str(tmp_path / "none.stl")], "--mesh: mesh file"),
         (["--dataset", str(source), "--mesh", str(mesh)], "pass --mesh-scale 0.001 if it is in millimetres"),

@@ -172,6 +172,13 @@ def test_save_load_one_file(trained: tuple[ShapeSpace, CostModel], tmp_path: Pat
     with pytest.raises(InputDataError,
                        match=r"damaged.pt: the saved SSTPolicy is damaged \(it lacks \['cost_model'\]\)"):
         SSTPolicy.load(tmp_path / "damaged.pt")
+    del state["shape_space"]
+    torch.save(state, tmp_path / "damaged.pt")
+    with pytest.raises(InputDataError, match=r"it lacks \['cost_model', 'shape_space'\]"):
+        SSTPolicy.load(tmp_path / "damaged.pt")
+    torch.save({**torch.load(path, weights_only=True), "format": "sst_torch.SSTPolicy/2"}, tmp_path / "newer.pt")
+    with pytest.raises(InputDataError, match=r"newer.pt is a saved SSTPolicy of format 'sst_torch.SSTPolicy/2', which"):
+        SSTPolicy.load(tmp_path / "newer.pt")
     obs = cloud(HELD_OUT, seed=3)
     torch.testing.assert_close(loaded.act(obs), policy.act(obs))
 
