@@ -70,6 +70,7 @@ def load_mesh_object(
         raise MeshError(f"cannot read mesh file {str(path)!r}: {exc}") from exc
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise MeshError(f"mesh file {str(path)!r} holds no triangles")
+    _check_finite_vertices(path)
     mesh = mesh.copy()
     mesh.apply_scale(scale)
     mesh = _repair(mesh, path)
@@ -89,6 +90,18 @@ def load_mesh_object(
         features={f"extent_{a}": float(e) for a, e in zip("xyz", mesh.extents)},
         params={"path": str(path), "scale": scale, "threshold": threshold},
     )
+
+
+def _check_finite_vertices(path: Path) -> None:
+    """Refuse a file with NaN or inf vertices: trimesh's processing drops the faces that
+    use them without a word, and the hole filling then builds another shape."""
+    raw = trimesh.load(path, force="mesh", process=False)
+    bad = int((~np.isfinite(raw.vertices).all(axis=1)).sum()) if isinstance(raw, trimesh.Trimesh) else 0
+    if bad:
+        raise MeshError(
+            f"mesh file {str(path)!r} has {bad} of its {len(raw.vertices)} vertices at NaN or inf "
+            "coordinates; fix or delete them in a mesh editor (the faces that use them would be dropped)"
+        )
 
 
 def _check_mesh_file(path: Path) -> Path:

@@ -145,6 +145,15 @@ def test_unreadable_files(tmp_path):
     (tmp_path / "folder.obj").mkdir()
     with pytest.raises(MeshError, match="is a folder, not a mesh file"):
         load_mesh_object(tmp_path / "folder.obj", cache_dir=tmp_path)
+    # a NaN vertex: trimesh dropped the faces that used it, and the hole filling made another shape
+    box = trimesh.creation.box(extents=[0.06] * 3)
+    vertices = box.vertices.copy()
+    vertices[0] = np.nan
+    rows = [f"v {x} {y} {z}" for x, y, z in vertices.tolist()]
+    rows += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in box.faces.tolist()]
+    (tmp_path / "nan.obj").write_text("\n".join(rows) + "\n")
+    with pytest.raises(MeshError, match=r"nan.obj' has 1 of its 8 vertices at NaN or inf coordinates"):
+        load_mesh_object(tmp_path / "nan.obj", cache_dir=tmp_path)
 
 
 def test_mesh_spec_builds_the_env_as_json_and_refuses_an_edited_file(tmp_path, monkeypatch):
