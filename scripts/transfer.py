@@ -76,7 +76,7 @@ class Args:
     """Or your own object: an OBJ, STL or PLY file, in the frame of the env's objects (a cup: base
     centred on the origin, opening up +z; a spatula: see sst/Scoop-v1); named by the file's stem, or --mesh-name."""
     mesh_name: str | None = None
-    """--mesh's object name (default: the file's stem); it must differ from the objects the collection holds."""
+    """--mesh's object name (default: the file's stem); not a catalogue object's or a policy object's of --dataset."""
     mesh_scale: float | None = None
     """--mesh's factor to metres (0.001 for a file in millimetres; default 1, a file in metres)."""
     task: str = "pour"

@@ -63,10 +63,8 @@ def test_reproduce_quick_writes_every_output(tmp_path, run_script):
     assert len(grid) == 12
     # The CSV re-summarised without simulating gives the same table, and the per-object one
     resummed = tmp_path / "resummed.json"
-    subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--from-csv",
-         str(out / "executions.csv"), "--json", str(resummed)], check=True, cwd=ROOT, timeout=120,
-    )
+    proc = run_script("reproduce", "--task", "scoop", "--from-csv", str(out / "executions.csv"), "--json", str(resummed))
+    assert proc.returncode == 0, proc.stderr[-2000:]
     again = json.loads(resummed.read_text())
     assert again["provenance"]["commit"] == again["commit"]
     for key in ("SST-W", "FSST-W", "R-W", "SSTpartial-W"):
@@ -102,17 +100,6 @@ def test_reproduce_quick_writes_every_output(tmp_path, run_script):
     assert sorted(p.name for p in (out / "cache").iterdir()) == run_cache
     # (two settings that chose the same control share its simulation)
     assert 0 < len(list((out / "select_cache").glob("*.json"))) <= 2 * len(selection["folds"])
-    # A second run resumes: every simulation comes from the cache. The collections are
-    # warm-started, so this holds only because each resumes from its saved cost model.
-    cached = len(list((out / "cache").glob("*.json")))
-    subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--task", "scoop", "--quick", "--warm-start",
-         "--no-progress", "--workers", "2", "--out", str(out)],
-        check=True, cwd=ROOT, timeout=600,
-    )
-    assert len(list((out / "cache").glob("*.json"))) == cached
-    again = json.loads((out / "results.json").read_text())
-    assert again["SST-W"] == summary["SST-W"]
     # The SST variant that also scores the data's controls reuses the collection: only
     # SST's and FSST's test executions change, WARP's and R's come from the cache.
     # Into the same --out that needs --overwrite: without it the run is refused, and the
@@ -143,8 +130,13 @@ def test_reproduce_quick_writes_every_output(tmp_path, run_script):
     assert not any((out / name).exists() for name in ("table.md", "results.json", "bars.png", "warp_grid.json"))
     assert json.loads((out / "settings.json").read_text())["data_candidates"] == 64
     assert len(list(csv.DictReader((out / "executions.csv").open()))) == len(rows)
-    # so the same command resumes it, without --overwrite
+    # so the same command resumes it, without --overwrite, and repeats it: every simulation
+    # comes from the cache and every execution is the stopped run's. The collections are
+    # warm-started, so this holds only because each resumes from its saved cost model.
+    stopped_rows, cached = (out / "executions.csv").read_text(), len(list((out / "cache").glob("*.json")))
     subprocess.run(variant_argv, check=True, cwd=ROOT, timeout=600)
+    assert (out / "executions.csv").read_text() == stopped_rows
+    assert len(list((out / "cache").glob("*.json"))) == cached
     assert (out / "rep0_dataset.pt").read_bytes() == dataset
     variant = json.loads((out / "results.json").read_text())
     assert variant["args"]["data_candidates"] == 64
