@@ -217,11 +217,6 @@ def load_dataset(path: str, flag: str, *, env_id: str | None = None) -> Any:
     return data
 
 
-def policy_objects(data: Any) -> list[str]:
-    """The objects a dataset was collected on (:attr:`~sst_torch.acquisition.Dataset.policy_objects`)."""
-    return data.policy_objects
-
-
 def check_at_least(args: Any, minimums: dict[str, int], *, seed: str | None = None) -> None:
     """Exit naming the first option of ``args`` below its minimum.
 

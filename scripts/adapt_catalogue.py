@@ -60,7 +60,6 @@ from _cli import (
     load_dataset,
     parse_dataclass_args,
     parse_names,
-    policy_objects,
     provenance,
     task_env_id,
 )
@@ -206,7 +205,7 @@ def main(argv: list[str] | None = None) -> dict:
     started = provenance()
     env_id = task_env_id(args.task)
     data = load_dataset(args.dataset, "dataset", env_id=env_id)
-    names = objects_to_adapt(args, env_id, policy_objects(data))
+    names = objects_to_adapt(args, env_id, data.policy_objects)
 
     import transfer
 

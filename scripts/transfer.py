@@ -51,7 +51,6 @@ from _cli import (
     collection_files,
     load_dataset,
     parse_dataclass_args,
-    policy_objects,
     provenance,
     task_env_id,
 )
@@ -361,7 +360,7 @@ def baseline_controls(data, space, env_id: str, theta: torch.Tensor, cloud: torc
     recorded = data.config.get("inputs", {}).get("demonstrations")
     demos_of = ({o: torch.tensor(d, dtype=torch.float64).reshape(-1, 6) for o, d in recorded.items()}
                 if recorded is not None else catalogue.demonstrations)
-    objects = policy_objects(data)  # (an adapted collection's trials on other objects are no demonstrations)
+    objects = data.policy_objects  # (an adapted collection's trials on other objects are no demonstrations)
     policy = [o for o in objects if len(demos_of.get(o, ())) > 0]
     if len(policy) < len(objects):
         notes.append(f"R: {[o for o in objects if o not in policy]} have no demonstration; "
@@ -497,7 +496,7 @@ def main(argv: list[str] | None = None) -> dict:
     report = {
         "task": args.task, "env_id": env_id, "object": name, "dataset": args.dataset,
         "mesh": env_kwargs["objects"][0] if args.mesh else None,
-        "policy_object": not args.mesh and name in policy_objects(data),
+        "policy_object": not args.mesh and name in data.policy_objects,
         "adapted_object": name in data.adapted_objects,  # (an adapted collection holds trials on it)
         "partial": args.partial,
         "theta": theta.tolist(), "seeds": seeds, "methods": {},

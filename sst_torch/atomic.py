@@ -151,16 +151,15 @@ def load_torch_file(path: str | os.PathLike[str], *, what: str, writer: str) -> 
         ) from exc
 
 
-def unwritable_folder(path: str | os.PathLike[str], *, inside: bool = False) -> Path | None:
-    """The folder that keeps this process from writing ``path``, or None.
+def unwritable_folder(path: str | os.PathLike[str]) -> Path | None:
+    """The folder that keeps this process from writing the file ``path``, or None.
 
-    That is the nearest existing folder above ``path`` (``path`` itself too, with
-    ``inside``: a folder to write into) where no file can be created: no write or search
-    permission, or a read-only file system. None where it can, and where a file, not a
+    That is the nearest existing folder above ``path`` where no file can be created: no
+    write or search permission, or a read-only file system. None where it can, and where a file, not a
     folder, lies above ``path`` (a different error, which the writer names). Checked
     before hours of work, so that they are not lost at the first save."""
     target = Path(os.path.abspath(path))  # (".." collapsed, as the writer's mkdir would see it)
-    for folder in ([target] if inside else []) + list(target.parents):
+    for folder in target.parents:
         if folder.exists():
             if not folder.is_dir() or os.access(folder, os.W_OK | os.X_OK):
                 return None

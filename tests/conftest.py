@@ -114,3 +114,20 @@ def fit_that_retries(monkeypatch):
 
     return patch
 
+
+@pytest.fixture
+def locked_folder(tmp_path, monkeypatch):
+    """``tmp_path / "locked"``, a folder where no file can be created (mode 0o555; for root,
+    which ignores the permission bits, ``os.access`` reports it so, the check the code
+    makes). Its mode is restored afterwards, so that pytest can remove it."""
+    import os
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    if os.access(locked, os.W_OK):
+        real = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != locked and real(p, mode))
+    yield locked
+    locked.chmod(0o755)
+

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import pytest
 
@@ -35,7 +33,7 @@ def test_inherited_cost_model_flags_parse_and_come_after_the_scripts_own(script_
         cli.parse_dataclass_args(Args, "demo", ["--prior-mean", "best"]).cost_model_config()
 
 
-def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, tmp_path, monkeypatch) -> None:
+def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, tmp_path, locked_folder) -> None:
     cli = script_module("_cli")
     a_file = tmp_path / "taken.json"
     a_file.write_text("{}")
@@ -52,18 +50,9 @@ def test_output_paths_that_cannot_be_written_are_refused_by_flag(script_module, 
             cli.check_output_paths(**kwargs)
     assert a_file.read_text() == "{}"
     # a folder where no file can be created (it was found at the first save, after the work)
-    locked = tmp_path / "locked"
-    locked.mkdir()
-    locked.chmod(0o555)
-    try:
-        if os.access(locked, os.W_OK):  # (root ignores the permission bits: the check is os.access's)
-            real = os.access
-            monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != locked and real(p, mode))
-        with pytest.raises(SystemExit, match="--json .*r.json: no file can be created in .*locked"):
-            cli.check_output_paths(files={"json": str(locked / "sub" / "r.json")})
-        cli.check_output_paths(folders={"cache-dir": str(locked)})  # (a cache whose every job is cached is only read)
-    finally:
-        locked.chmod(0o755)
+    with pytest.raises(SystemExit, match="--json .*r.json: no file can be created in .*locked"):
+        cli.check_output_paths(files={"json": str(locked_folder / "sub" / "r.json")})
+    cli.check_output_paths(folders={"cache-dir": str(locked_folder)})  # (a cache whose every job is cached is only read)
 
 
 @pytest.mark.parametrize(
@@ -222,22 +211,22 @@ def test_provenance_names_the_commit_machine_and_package_versions(script_module,
     assert cli.provenance()["versions"] == {"torch": torch.__version__, "no-such-package-sst": None}
 
 
-def test_an_adapted_collections_policy_objects_are_its_records(script_module) -> None:
+def test_an_adapted_collections_policy_objects_are_its_records() -> None:
+    # (the scripts read them from Dataset.policy_objects)
     import torch
 
     from sst_torch.acquisition import Dataset
 
-    cli = script_module("_cli")
     n = 4
     data = Dataset(objects=["cup_a", "cup_b", "my_cup", "cup_c"], theta=torch.zeros(n, 2, dtype=torch.float64),
                    psi=torch.zeros(n, 6, dtype=torch.float64), cost=torch.zeros(n, dtype=torch.float64),
                    seeds=[0] * n, source=["demo", "demo", "transfer", "transfer"], rounds=[0] * n, errors=[None] * n,
                    config={"objects": ["cup_a", "cup_b"],
                            "adaptations": [{"object": "my_cup"}, {"object": "cup_c"}]})
-    assert cli.policy_objects(data) == ["cup_a", "cup_b"] and data.adapted_objects == ["my_cup", "cup_c"]
+    assert data.policy_objects == ["cup_a", "cup_b"] and data.adapted_objects == ["my_cup", "cup_c"]
     # a dataset saved without the record: its rows' objects, in order; no adaptation
     data.config = {}
-    assert cli.policy_objects(data) == ["cup_a", "cup_b", "my_cup", "cup_c"] and data.adapted_objects == []
+    assert data.policy_objects == ["cup_a", "cup_b", "my_cup", "cup_c"] and data.adapted_objects == []
 
 
 def test_an_unfinished_collection_is_named_when_a_script_reads_it(script_module, tmp_path, capsys) -> None:

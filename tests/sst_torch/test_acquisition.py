@@ -578,9 +578,7 @@ def test_a_dataset_refuses_rows_that_do_not_line_up(tmp_path: Path) -> None:
             Dataset.load(tmp_path / name)
 
 
-def test_collect_names_bad_object_lists_and_an_output_it_cannot_write(tmp_path: Path, monkeypatch) -> None:
-    import os
-
+def test_collect_names_bad_object_lists_and_an_output_it_cannot_write(tmp_path: Path, locked_folder) -> None:
     from sst_torch.acquisition import read_task
     from sst_torch.atomic import unwritable_folder
 
@@ -594,21 +592,13 @@ def test_collect_names_bad_object_lists_and_an_output_it_cannot_write(tmp_path: 
         with pytest.raises(InputDataError, match=r"objects is empty; give None for the whole catalogue"):
             read_task(ENV_ID, env_module="sst_toy_env", objects=[])
         # an output folder it cannot write in is named before any simulation (it was found at the first save)
-        locked = tmp_path / "locked"
-        locked.mkdir()
-        locked.chmod(0o555)
-        try:
-            if os.access(locked, os.W_OK):  # (root ignores the permission bits: the check is os.access's)
-                real = os.access
-                monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != locked and real(p, mode))
-            assert unwritable_folder(locked / "runs" / "data.pt") == locked
-            assert unwritable_folder(locked, inside=True) == locked and unwritable_folder(locked / "x.pt") == locked
-            assert unwritable_folder(tmp_path / "missing" / ".." / "locked" / "x.pt") == locked  # (".." collapsed)
-            assert unwritable_folder(tmp_path / "data.pt") is None
-            with pytest.raises(ConfigError, match=r"output .*data.pt: no file can be created in .*locked"):
-                collect(runner=runner, config=config, output=locked / "runs" / "data.pt", **kw)
-            assert runner.n_executed == 0
-        finally:
-            locked.chmod(0o755)
+        locked = locked_folder
+        assert unwritable_folder(locked / "runs" / "data.pt") == locked
+        assert unwritable_folder(locked / "x.pt") == locked
+        assert unwritable_folder(tmp_path / "missing" / ".." / "locked" / "x.pt") == locked  # (".." collapsed)
+        assert unwritable_folder(tmp_path / "data.pt") is None
+        with pytest.raises(ConfigError, match=r"output .*data.pt: no file can be created in .*locked"):
+            collect(runner=runner, config=config, output=locked / "runs" / "data.pt", **kw)
+        assert runner.n_executed == 0
     (tmp_path / "notes.txt").write_text("a file")
     assert unwritable_folder(tmp_path / "notes.txt" / "data.pt") is None  # (a file above: the writer names that)
